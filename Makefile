@@ -1,0 +1,30 @@
+# Two commands do all of the set-up on a fresh machine: `make demo` and `make test`.
+PYTHON ?= $(shell command -v python3.11 || echo $(HOME)/.pyenv/versions/3.11.7/bin/python3.11)
+VENV   := .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.installed
+# Keep Blender's first-run files out of the home folder.
+export BLENDER_USER_RESOURCES ?= $(CURDIR)/.blender-user
+
+.PHONY: setup test demo bench clean
+
+setup: $(STAMP)
+
+$(STAMP): requirements.lock .ci/system-packages
+	bash .ci/system-packages
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip==23.2.1
+	$(PY) -m pip install --quiet --only-binary :all: -r requirements.lock
+	touch $(STAMP)
+
+test: $(STAMP)
+	$(PY) -m pytest
+
+demo: $(STAMP)
+	$(PY) -m trainer demo
+
+bench: $(STAMP)
+	$(PY) -m trainer bench
+
+clean:
+	rm -rf $(VENV) .blender-user .pytest_cache build
