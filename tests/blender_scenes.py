@@ -1,0 +1,257 @@
+"""Tiny Blender test scenes built with bpy: a Cornell box and variants that exercise one feature each.
+
+``build(name, resolution, tmp_dir)`` empties the Blender session, builds the scene named ``name``
+(one of ``SCENES``) and returns it.  Every scene is a few hundred triangles lit so that 32x32 pixels
+converge in a fraction of a second per hundred samples.  Files the scene needs (a texture, an
+environment map) are written into ``tmp_dir``.
+"""
+
+import math
+import pathlib
+
+import bmesh
+import bpy
+import numpy as np
+
+
+def build(name, resolution=32, tmp_dir=None):
+    """Reset Blender and build scene ``name`` at ``resolution`` x ``resolution`` pixels."""
+    if name not in SCENES:
+        raise ValueError(f"unknown test scene {name!r}; known: {', '.join(SCENES)}")
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    scene = bpy.context.scene
+    scene.render.engine = "CYCLES"
+    scene.render.resolution_x = scene.render.resolution_y = int(resolution)
+    scene.render.resolution_percentage = 100
+    SCENES[name](scene, pathlib.Path(tmp_dir) if tmp_dir else None)
+    return scene
+
+
+# ---- building blocks --------------------------------------------------------------------------
+
+def mesh_object(scene, name, vertices, faces, material=None, location=(0, 0, 0), smooth=False):
+    mesh = bpy.data.meshes.new(name)
+    mesh.from_pydata([tuple(v) for v in vertices], [], [tuple(f) for f in faces])
+    mesh.shade_smooth() if smooth else mesh.shade_flat()
+    obj = bpy.data.objects.new(name, mesh)
+    obj.location = location
+    if material is not None:
+        mesh.materials.append(material)
+    scene.collection.objects.link(obj)
+    return obj
+
+
+def bsdf_material(name, idname, **inputs):
+    """A material whose surface is one BSDF node ``idname`` with the given socket values."""
+    material = bpy.data.materials.new(name)
+    tree = material.node_tree
+    tree.nodes.clear()
+    bsdf = tree.nodes.new(idname)
+    if "distribution" in bsdf.bl_rna.properties:
+        bsdf.distribution = "GGX"
+    for socket, value in inputs.items():
+        bsdf.inputs[socket].default_value = value
+    output = tree.nodes.new("ShaderNodeOutputMaterial")
+    tree.links.new(bsdf.outputs[0], output.inputs["Surface"])
+    return material
+
+
+def diffuse(name, rgb):
+    return bsdf_material(name, "ShaderNodeBsdfDiffuse", Color=(*rgb, 1.0))
+
+
+def world_color(scene, rgb, strength=1.0):
+    world = bpy.data.worlds.new("World")
+    background = world.node_tree.nodes["Background"]
+    background.inputs["Color"].default_value = (*rgb, 1.0)
+    background.inputs["Strength"].default_value = strength
+    scene.world = world
+    return world
+
+
+def camera(scene, location, rotation_deg, lens=35.0):
+    data = bpy.data.cameras.new("Camera")
+    data.lens = lens
+    obj = bpy.data.objects.new("Camera", data)
+    obj.location = location
+    obj.rotation_euler = [math.radians(a) for a in rotation_deg]
+    scene.collection.objects.link(obj)
+    scene.camera = obj
+    return obj
+
+
+def light(scene, kind, name, location, power, rotation_deg=(0, 0, 0), color=(1, 1, 1), **props):
+    data = bpy.data.lights.new(name, kind)
+    data.energy = power
+    data.color = color
+    for key, value in props.items():
+        setattr(data, key, value)
+    obj = bpy.data.objects.new(name, data)
+    obj.location = location
+    obj.rotation_euler = [math.radians(a) for a in rotation_deg]
+    # Mitsuba always shows emitters to the camera: make Cycles do the same.
+    obj.visible_camera = True
+    scene.collection.objects.link(obj)
+    return obj
+
+
+def box(scene, name, size, location, material, rotation_z_deg=0.0):
+    sx, sy, sz = (s / 2 for s in size)
+    vertices = [(x, y, z) for x in (-sx, sx) for y in (-sy, sy) for z in (-sz, sz)]
+    faces = [(0, 1, 3, 2), (4, 6, 7, 5), (0, 4, 5, 1), (2, 3, 7, 6), (0, 2, 6, 4), (1, 5, 7, 3)]
+    obj = mesh_object(scene, name, vertices, faces, material, location)
+    obj.rotation_euler.z = math.radians(rotation_z_deg)
+    return obj
+
+
+def sphere(scene, name, radius, location, material, smooth, subdivisions=2):
+    mesh = bpy.data.meshes.new(name)
+    bm = bmesh.new()
+    bmesh.ops.create_icosphere(bm, subdivisions=subdivisions, radius=radius)
+    bm.to_mesh(mesh)
+    bm.free()
+    mesh.shade_smooth() if smooth else mesh.shade_flat()
+    mesh.materials.append(material)
+    obj = bpy.data.objects.new(name, mesh)
+    obj.location = location
+    scene.collection.objects.link(obj)
+    return obj
+
+
+def cornell(scene, tmp_dir=None, light_power=40.0):
+    """Open-front box 2 x 2 x 2 (floor z=0), red left / green right walls, square ceiling light."""
+    white, red, green = diffuse("White", (0.8, 0.8, 0.8)), diffuse("Red", (0.8, 0.1, 0.1)), diffuse("Green", (0.1, 0.7, 0.1))
+    vertices = [(-1, -1, 0), (1, -1, 0), (1, 1, 0), (-1, 1, 0), (-1, -1, 2), (1, -1, 2), (1, 1, 2), (-1, 1, 2)]
+    faces = [(0, 1, 2, 3), (4, 7, 6, 5), (3, 2, 6, 7), (0, 3, 7, 4), (1, 5, 6, 2)]
+    walls = mesh_object(scene, "Walls", vertices, faces)
+    for material in (white, red, green):
+        walls.data.materials.append(material)
+    walls.data.polygons.foreach_set("material_index", [0, 0, 0, 1, 2])
+    camera(scene, (0, -3.6, 1.0), (90, 0, 0), lens=35.0)
+    if light_power:
+        light(scene, "AREA", "Key", (0, 0, 1.98), light_power, size=0.6)
+    world_color(scene, (0.02, 0.025, 0.03))
+    return white
+
+
+def scene_cornell(scene, tmp_dir):
+    white = cornell(scene)
+    box(scene, "Block", (0.6, 0.6, 1.2), (0.35, 0.3, 0.6), white, rotation_z_deg=20)
+
+
+def scene_glass(scene, tmp_dir):
+    cornell(scene)
+    glass = bsdf_material("Glass", "ShaderNodeBsdfGlass", IOR=1.5, Roughness=0.0)
+    sphere(scene, "Ball", 0.45, (0.0, 0.0, 0.45), glass, smooth=False)
+
+
+def scene_mirror(scene, tmp_dir):
+    white = cornell(scene)
+    mirror = bsdf_material("Mirror", "ShaderNodeBsdfGlossy", Color=(0.9, 0.9, 0.9, 1.0), Roughness=0.0)
+    box(scene, "Mirror", (0.8, 0.05, 1.4), (-0.3, 0.6, 0.7), mirror, rotation_z_deg=-25)
+    box(scene, "Block", (0.4, 0.4, 0.4), (0.4, -0.2, 0.2), white)
+
+
+def scene_rough_metal(scene, tmp_dir):
+    cornell(scene)
+    metal = bsdf_material("Metal", "ShaderNodeBsdfGlossy", Color=(0.9, 0.6, 0.3, 1.0), Roughness=0.4)
+    sphere(scene, "Ball", 0.5, (0.0, 0.1, 0.5), metal, smooth=True)
+
+
+def scene_smooth(scene, tmp_dir):
+    white = cornell(scene)
+    # A coarse icosphere (80 faces), smooth shaded: flat and smooth normals differ visibly.
+    sphere(scene, "Ball", 0.55, (0.0, 0.1, 0.55), white, smooth=True, subdivisions=1)
+
+
+def scene_textured(scene, tmp_dir):
+    cornell(scene)
+    path = checker_png(tmp_dir / "checker.png")
+    material = bpy.data.materials.new("Checker")
+    tree = material.node_tree
+    tree.nodes.clear()
+    texture = tree.nodes.new("ShaderNodeTexImage")
+    texture.image = bpy.data.images.load(str(path))
+    texture.image.colorspace_settings.name = "sRGB"
+    bsdf = tree.nodes.new("ShaderNodeBsdfDiffuse")
+    output = tree.nodes.new("ShaderNodeOutputMaterial")
+    tree.links.new(texture.outputs["Color"], bsdf.inputs["Color"])
+    tree.links.new(bsdf.outputs[0], output.inputs["Surface"])
+    # A quad facing the camera with UVs over the whole image: a misread u or v flips the pattern.
+    quad = mesh_object(scene, "Panel", [(-0.8, 0.9, 0.2), (0.8, 0.9, 0.2), (0.8, 0.9, 1.8), (-0.8, 0.9, 1.8)],
+                       [(0, 1, 2, 3)], material)
+    uv = quad.data.uv_layers.new(name="UVMap")
+    uv.data.foreach_set("uv", [0, 0, 1, 0, 1, 1, 0, 1])
+
+
+def checker_png(path):
+    """An asymmetric 8x8 pattern (bright top-left quadrant) saved as an sRGB PNG."""
+    size = 8
+    image = bpy.data.images.new("checker", size, size, alpha=False)
+    rgba = np.zeros((size, size, 4), np.float32)
+    yy, xx = np.mgrid[0:size, 0:size]
+    rgba[..., 0] = 0.15 + 0.7 * ((xx + yy) % 2)
+    rgba[..., 1] = 0.2 + 0.6 * (xx < size // 2)
+    rgba[..., 2] = 0.1 + 0.8 * (yy >= size // 2)  # Blender rows go bottom-up: blue on the top half
+    rgba[..., 3] = 1.0
+    image.pixels.foreach_set(rgba.ravel())
+    image.filepath_raw = str(path)
+    image.file_format = "PNG"
+    image.save()
+    bpy.data.images.remove(image)
+    return path
+
+
+def scene_envmap(scene, tmp_dir):
+    """Objects outdoors under an asymmetric equirectangular sky: tests the map's orientation."""
+    white = diffuse("White", (0.8, 0.8, 0.8))
+    mesh_object(scene, "Ground", [(-3, -3, 0), (3, -3, 0), (3, 3, 0), (-3, 3, 0)], [(0, 1, 2, 3)], white)
+    sphere(scene, "Ball", 0.5, (0.0, 0.0, 0.5), white, smooth=True)
+    camera(scene, (0, -4.0, 1.2), (85, 0, 0), lens=30.0)
+    path = sky_exr(tmp_dir / "sky.exr")
+    world = bpy.data.worlds.new("Sky")
+    tree = world.node_tree
+    environment = tree.nodes.new("ShaderNodeTexEnvironment")
+    environment.image = bpy.data.images.load(str(path))
+    tree.links.new(environment.outputs["Color"], tree.nodes["Background"].inputs["Color"])
+    scene.world = world
+
+
+def sky_exr(path, width=32, height=16):
+    """An equirectangular map with a distinct colour per direction (+X red, +Y green, +Z blue)."""
+    image = bpy.data.images.new("sky", width, height, alpha=False, float_buffer=True)
+    u = (np.arange(width) + 0.5) / width
+    v = (np.arange(height) + 0.5) / height
+    phi = (0.5 - u) * 2 * np.pi  # Blender: u = 0.5 - atan2(y, x) / (2 pi), image row 0 at the bottom
+    theta = (1 - v) * np.pi
+    direction = np.stack([np.sin(theta)[:, None] * np.cos(phi)[None, :],
+                          np.sin(theta)[:, None] * np.sin(phi)[None, :],
+                          np.cos(theta)[:, None] * np.ones_like(phi)[None, :]], axis=-1)
+    rgba = np.ones((height, width, 4), np.float32)
+    rgba[..., :3] = 0.05 + 1.5 * np.clip(direction, 0, None) ** 2
+    image.pixels.foreach_set(rgba.ravel())
+    image.filepath_raw = str(path)
+    image.file_format = "OPEN_EXR"
+    image.save()
+    bpy.data.images.remove(image)
+    return path
+
+
+def scene_point_spot(scene, tmp_dir):
+    white = cornell(scene, light_power=0.0)
+    box(scene, "Block", (0.5, 0.5, 0.5), (0.3, 0.2, 0.25), white)
+    light(scene, "POINT", "Bulb", (-0.4, -0.2, 1.6), 60.0, shadow_soft_size=0.0, color=(1.0, 0.9, 0.7))
+    light(scene, "SPOT", "Spot", (0.5, -0.5, 1.8), 80.0, rotation_deg=(25, 10, 0), shadow_soft_size=0.0,
+          spot_size=math.radians(50), spot_blend=0.0)
+
+
+SCENES = {
+    "cornell": scene_cornell,
+    "glass": scene_glass,
+    "mirror": scene_mirror,
+    "rough_metal": scene_rough_metal,
+    "smooth": scene_smooth,
+    "textured": scene_textured,
+    "envmap": scene_envmap,
+    "point_spot": scene_point_spot,
+}
