@@ -1,0 +1,523 @@
+"""Scene package: the data classes, JSON read / write / validation and the PLY writer.
+
+The add-on gathers a Blender scene into these plain data classes and writes them with
+``write_package``; the trainer reads them back with ``load_package`` and builds a Mitsuba scene.
+Every check lives in ``load_package`` (``write_package`` writes into a temporary folder, loads it
+back and only then renames it into place), so a package on disk is valid or absent, and an error
+always names the file and the entry (camera / material / shape / light / world) at fault.
+The format itself is described in ``SCENE_PACKAGE.md`` next to this file.
+"""
+
+import json
+import math
+import os
+import pathlib
+import re
+import shutil
+import tempfile
+from dataclasses import dataclass, field
+
+import numpy as np
+
+FORMAT = "autoblend-scene"
+VERSION = 1
+SCENE_FILE = "scene.json"
+MESH_DIR = "meshes"
+# A GGX lobe with alpha = roughness**2 below this is sampled as a delta lobe (an S vertex): a
+# near-delta microfacet lobe has a pdf too peaked to sample or evaluate stably in float32.
+SMOOTH_ALPHA = 1e-3
+MAX_PATH_LENGTH_RANGE = (1, 24)
+MATERIAL_TYPES = ("diffuse", "conductor", "dielectric", "emission")
+LIGHT_TYPES = ("area", "point", "spot")
+AREA_SHAPES = ("rectangle", "disk")
+WORLD_TYPES = ("constant", "envmap")
+FOV_AXES = ("x", "y", "larger")
+COLORSPACES = ("srgb", "linear")
+IDENTITY = ((1.0, 0.0, 0.0, 0.0), (0.0, 1.0, 0.0, 0.0), (0.0, 0.0, 1.0, 0.0), (0.0, 0.0, 0.0, 1.0))
+
+
+class ScenePackageError(ValueError):
+    """A scene package that cannot be read or rendered; the message names the file and the entry."""
+
+
+# ---------------------------------------------------------------------------------------------
+# Data classes (what the add-on gathers, what the trainer reads)
+# ---------------------------------------------------------------------------------------------
+@dataclass
+class Texture:
+    path: str                      # relative to the package folder
+    colorspace: str = "srgb"       # "srgb" (8-bit colour images) or "linear" (EXR, data)
+
+
+@dataclass
+class Camera:
+    to_world: tuple
+    fov_deg: float
+    resolution: tuple              # (width, height)
+    fov_axis: str = "larger"
+    near: float = 0.01
+    far: float = 1000.0
+
+
+@dataclass
+class Material:
+    type: str
+    color: object = (0.8, 0.8, 0.8)    # RGB triple or Texture
+    roughness: float = 0.0
+    ior: float = 1.5
+    radiance: tuple = (0.0, 0.0, 0.0)
+    two_sided: bool = True
+
+    def alpha(self):
+        """GGX alpha of the lobe, 0 for a smooth (delta) one (see SMOOTH_ALPHA)."""
+        a = float(self.roughness) ** 2
+        return 0.0 if a < SMOOTH_ALPHA else a
+
+
+# The JSON keys each material type carries besides "type".
+MATERIAL_KEYS = {
+    "diffuse": ("color",),
+    "conductor": ("color", "roughness"),
+    "dielectric": ("color", "ior", "roughness"),
+    "emission": ("radiance", "two_sided"),
+}
+
+
+@dataclass
+class Shape:
+    name: str
+    mesh: str                      # relative path of the PLY file
+    material: str
+    to_world: tuple = IDENTITY
+
+
+@dataclass
+class Light:
+    type: str
+    name: str
+    to_world: tuple = IDENTITY
+    shape: str = "rectangle"
+    size: tuple = (1.0, 1.0)       # rectangle: (x, y); disk: (diameter,)
+    radiance: tuple = (1.0, 1.0, 1.0)
+    position: tuple = (0.0, 0.0, 0.0)
+    intensity: tuple = (1.0, 1.0, 1.0)
+    cutoff_deg: float = 30.0
+    beam_width_deg: float = 25.0
+
+    def area(self):
+        """World-space area of an area light (its to_world may scale it)."""
+        m = np.asarray(self.to_world, dtype=np.float64)[:3, :3]
+        if self.shape == "disk":
+            d = float(self.size[0])
+            return math.pi * d * d / 4.0 * float(np.linalg.norm(np.cross(m[:, 0], m[:, 1])))
+        sx, sy = (float(s) for s in self.size)
+        return float(np.linalg.norm(np.cross(m[:, 0] * sx, m[:, 1] * sy)))
+
+
+LIGHT_KEYS = {
+    "area": ("name", "to_world", "shape", "size", "radiance"),
+    "point": ("name", "position", "intensity"),
+    "spot": ("name", "to_world", "intensity", "cutoff_deg", "beam_width_deg"),
+}
+
+
+@dataclass
+class World:
+    type: str = "constant"
+    radiance: tuple = (0.0, 0.0, 0.0)
+    texture: str = ""
+    strength: float = 1.0
+    to_world: tuple = IDENTITY
+
+
+WORLD_KEYS = {"constant": ("radiance",), "envmap": ("texture", "strength", "to_world")}
+
+
+@dataclass
+class ScenePackage:
+    camera: Camera
+    materials: dict = field(default_factory=dict)     # name -> Material
+    shapes: list = field(default_factory=list)        # [Shape]
+    lights: list = field(default_factory=list)        # [Light]
+    world: object = None                              # World or None (black)
+    max_path_length: int = 10
+    filter: str = "box"
+    filter_width: float = 1.0
+    generator: str = "Auto-blend"
+    source: str = ""
+    root: object = None                               # folder it was loaded from (not serialised)
+
+
+@dataclass
+class MeshData:
+    positions: np.ndarray           # (N, 3) float, object space
+    faces: np.ndarray               # (M, 3) int, triangles
+    normals: object = None          # (N, 3) float or None (flat shading)
+    uvs: object = None              # (N, 2) float or None
+
+
+# ---------------------------------------------------------------------------------------------
+# Serialisation
+# ---------------------------------------------------------------------------------------------
+def to_dict(package):
+    """The JSON-serialisable description of a package (the ``scene.json`` content)."""
+    cam = package.camera
+    return {
+        "format": FORMAT,
+        "version": VERSION,
+        "generator": package.generator,
+        "source": package.source,
+        "camera": {"to_world": _matrix_list(cam.to_world), "fov_deg": float(cam.fov_deg),
+                   "fov_axis": cam.fov_axis, "resolution": [int(v) for v in cam.resolution],
+                   "near": float(cam.near), "far": float(cam.far)},
+        "film": {"filter": package.filter, "filter_width": float(package.filter_width)},
+        "render": {"max_path_length": int(package.max_path_length)},
+        "materials": {name: _entry_dict(m, MATERIAL_KEYS.get(m.type, ()))
+                      for name, m in package.materials.items()},
+        "shapes": [{"name": s.name, "mesh": s.mesh, "to_world": _matrix_list(s.to_world),
+                    "material": s.material} for s in package.shapes],
+        "lights": [_entry_dict(light, LIGHT_KEYS.get(light.type, ())) for light in package.lights],
+        "world": None if package.world is None else _entry_dict(
+            package.world, WORLD_KEYS.get(package.world.type, ())),
+    }
+
+
+def _entry_dict(obj, keys):
+    out = {"type": obj.type}
+    for key in keys:
+        value = getattr(obj, key)
+        if key == "to_world":
+            value = _matrix_list(value)
+        elif isinstance(value, Texture):
+            value = {"texture": value.path, "colorspace": value.colorspace}
+        elif isinstance(value, (tuple, list, np.ndarray)):
+            value = [float(v) for v in value]
+        out[key] = value
+    return out
+
+
+def _matrix_list(m):
+    return [[float(v) for v in row] for row in np.asarray(m, dtype=np.float64).reshape(4, 4)]
+
+
+def mesh_path(name):
+    """Package-relative PLY path for a mesh datablock name (characters unsafe in files replaced)."""
+    safe = re.sub(r"[^A-Za-z0-9._-]", "_", str(name)) or "_"
+    return f"{MESH_DIR}/{safe}.ply"
+
+
+def write_package(path, package, meshes, textures=None):
+    """Write a package folder atomically: build it in a temporary sibling, validate, rename.
+
+    ``meshes`` maps mesh names to MeshData, written to ``mesh_path(name)``; ``textures`` maps
+    package-relative texture paths to existing image files to copy.  An existing package at
+    ``path`` is replaced only once the new one has been written and validated.
+    """
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = pathlib.Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
+    try:
+        _write_files(tmp, package, meshes, textures or {})
+        load_package(tmp)
+        _replace_dir(tmp, path)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def _write_files(folder, package, meshes, textures):
+    written = {}
+    for name, mesh in meshes.items():
+        rel = mesh_path(name)
+        if rel in written:
+            raise ScenePackageError(f"meshes {written[rel]!r} and {name!r} both map to file {rel}")
+        written[rel] = name
+        write_ply(folder / rel, mesh.positions, mesh.faces, mesh.normals, mesh.uvs)
+    for rel, source in textures.items():
+        target = folder / _inside(folder, rel, f"texture {rel!r}")
+        target.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(source, target)
+    text = json.dumps(to_dict(package), indent=1)
+    (folder / SCENE_FILE).write_text(text, encoding="utf-8")
+
+
+def _replace_dir(new, path):
+    if not path.exists():
+        os.replace(new, path)
+        return
+    old = pathlib.Path(tempfile.mkdtemp(prefix=f".{path.name}.old.", dir=path.parent))
+    os.replace(path, old / "pkg")
+    os.replace(new, path)
+    shutil.rmtree(old, ignore_errors=True)
+
+
+def write_ply(path, positions, faces, normals=None, uvs=None):
+    """Binary little-endian PLY of a triangle mesh, written atomically (temp file + rename)."""
+    path = pathlib.Path(path)
+    positions = np.asarray(positions, dtype=np.float32).reshape(-1, 3)
+    faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    n = len(positions)
+    if len(faces) and (faces.min() < 0 or faces.max() >= n):
+        raise ScenePackageError(f"{path}: face indices out of range 0..{n - 1}")
+    columns = [("x", positions[:, 0]), ("y", positions[:, 1]), ("z", positions[:, 2])]
+    for names, extra, width in ((("nx", "ny", "nz"), normals, 3), (("u", "v"), uvs, 2)):
+        if extra is not None:
+            extra = np.asarray(extra, dtype=np.float32).reshape(-1, width)
+            if len(extra) != n:
+                raise ScenePackageError(f"{path}: {len(extra)} {names[0]}... rows for {n} vertices")
+            columns += [(c, extra[:, i]) for i, c in enumerate(names)]
+    vertex = np.empty(n, dtype=[(c, "<f4") for c, _ in columns])
+    for c, values in columns:
+        vertex[c] = values
+    face = np.empty(len(faces), dtype=[("n", "u1"), ("i", "<i4", (3,))])
+    face["n"] = 3
+    face["i"] = faces
+    header = ["ply", "format binary_little_endian 1.0", f"element vertex {n}"]
+    header += [f"property float {c}" for c, _ in columns]
+    header += [f"element face {len(faces)}", "property list uchar int vertex_indices",
+               "end_header"]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    with open(tmp, "wb") as f:
+        f.write(("\n".join(header) + "\n").encode("ascii"))
+        f.write(vertex.tobytes())
+        f.write(face.tobytes())
+    os.replace(tmp, path)
+
+
+# ---------------------------------------------------------------------------------------------
+# Loading and validation
+# ---------------------------------------------------------------------------------------------
+def load_package(path):
+    """Read and validate a package folder (or its scene.json); raise ScenePackageError if bad."""
+    path = pathlib.Path(path)
+    root = path.parent if path.name == SCENE_FILE else path
+    file = root / SCENE_FILE
+    try:
+        data = json.loads(file.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ScenePackageError(f"{file}: no scene description (not a scene package)") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ScenePackageError(f"{file}: cannot read JSON: {exc}") from None
+    return _Reader(root, file).package(data)
+
+
+class _Reader:
+    """Turns the parsed JSON into data classes; every failure names the file and the entry."""
+
+    def __init__(self, root, file):
+        self.root = root
+        self.file = file
+
+    def fail(self, where, message):
+        raise ScenePackageError(f"{self.file}: {where}: {message}")
+
+    def package(self, data):
+        self.obj(data, "top level", ("format", "version", "camera"),
+                 ("generator", "source", "film", "render", "materials", "shapes", "lights", "world"))
+        if data["format"] != FORMAT:
+            self.fail("format", f"expected {FORMAT!r}, got {data['format']!r}")
+        if data["version"] != VERSION:
+            self.fail("version", f"unsupported version {data['version']!r} (this reader: {VERSION})")
+        film = data.get("film") or {}
+        self.obj(film, "film", (), ("filter", "filter_width"))
+        if film.get("filter", "box") != "box" or self.number(film.get("filter_width", 1.0),
+                                                              "film.filter_width") != 1.0:
+            self.fail("film", "only a box filter of width 1 px is supported")
+        render = data.get("render") or {}
+        self.obj(render, "render", (), ("max_path_length",))
+        max_len = self.integer(render.get("max_path_length", 10), "render.max_path_length",
+                               *MAX_PATH_LENGTH_RANGE)
+        materials = self.obj(data.get("materials", {}), "materials", (), None)
+        materials = {name: self.material(m, f"material {name!r}") for name, m in materials.items()}
+        shapes = [self.shape(s, i, materials) for i, s in enumerate(self.array(
+            data.get("shapes", []), "shapes"))]
+        self.unique([s.name for s in shapes], "shape")
+        lights = [self.light(x, i) for i, x in enumerate(self.array(data.get("lights", []),
+                                                                    "lights"))]
+        self.unique([x.name for x in lights], "light")
+        world = data.get("world")
+        return ScenePackage(
+            camera=self.camera(data["camera"]), materials=materials, shapes=shapes, lights=lights,
+            world=None if world is None else self.world(world), max_path_length=max_len,
+            generator=str(data.get("generator", "")), source=str(data.get("source", "")),
+            root=self.root)
+
+    # --- entries -------------------------------------------------------------------------------
+    def camera(self, d):
+        self.obj(d, "camera", ("to_world", "fov_deg", "resolution"), ("fov_axis", "near", "far"))
+        m = self.matrix(d["to_world"], "camera.to_world")
+        fov = self.number(d["fov_deg"], "camera.fov_deg")
+        if not 0.0 < fov < 180.0:
+            self.fail("camera.fov_deg", f"{fov} is not in (0, 180)")
+        res = self.array(d["resolution"], "camera.resolution", 2)
+        res = tuple(self.integer(v, "camera.resolution", 1, 1 << 16) for v in res)
+        axis = self.choice(d.get("fov_axis", "larger"), FOV_AXES, "camera.fov_axis")
+        near = self.number(d.get("near", 0.01), "camera.near")
+        far = self.number(d.get("far", 1000.0), "camera.far")
+        if not 0.0 < near < far:
+            self.fail("camera", f"need 0 < near < far, got near={near}, far={far}")
+        return Camera(m, fov, res, axis, near, far)
+
+    def material(self, d, where):
+        self.obj(d, where, ("type",), None)
+        mtype = d["type"]
+        if mtype not in MATERIAL_TYPES:
+            self.fail(where, f"unsupported material type {mtype!r} (supported: "
+                             f"{', '.join(MATERIAL_TYPES)})")
+        self.obj(d, where, ("type",), MATERIAL_KEYS[mtype])
+        m = Material(mtype)
+        if "color" in d:
+            m.color = self.color(d["color"], f"{where}.color")
+        if "roughness" in d:
+            m.roughness = self.number(d["roughness"], f"{where}.roughness", 0.0, 1.0)
+        if "ior" in d:
+            m.ior = self.number(d["ior"], f"{where}.ior", 0.0)
+            if m.ior <= 0.0 or m.ior == 1.0:
+                # IOR 1 makes an interface that neither reflects nor refracts: an invisible
+                # surface that still counts as an S vertex; refused rather than guessed at.
+                self.fail(f"{where}.ior", f"{m.ior} must be > 0 and != 1 (IOR 1 is an "
+                                          "invisible interface; remove the object instead)")
+        if "radiance" in d:
+            m.radiance = self.rgb(d["radiance"], f"{where}.radiance")
+        if "two_sided" in d:
+            if not isinstance(d["two_sided"], bool):
+                self.fail(f"{where}.two_sided", "must be true or false")
+            m.two_sided = d["two_sided"]
+        return m
+
+    def shape(self, d, i, materials):
+        where = f"shapes[{i}]"
+        self.obj(d, where, ("name", "mesh", "material"), ("to_world",))
+        where = f"shape {d['name']!r}"
+        if d["material"] not in materials:
+            self.fail(where, f"unknown material {d['material']!r}")
+        self.file_exists(d["mesh"], f"{where}.mesh")
+        m = self.matrix(d.get("to_world", IDENTITY), f"{where}.to_world")
+        return Shape(str(d["name"]), d["mesh"], d["material"], m)
+
+    def light(self, d, i):
+        where = f"lights[{i}]"
+        self.obj(d, where, ("type", "name"), None)
+        where = f"light {d['name']!r}"
+        ltype = self.choice(d["type"], LIGHT_TYPES, f"{where}.type")
+        self.obj(d, where, ("type",) + LIGHT_KEYS[ltype], ())
+        light = Light(ltype, str(d["name"]))
+        if ltype == "point":
+            light.position = tuple(self.number(v, f"{where}.position")
+                                   for v in self.array(d["position"], f"{where}.position", 3))
+            light.intensity = self.rgb(d["intensity"], f"{where}.intensity")
+            return light
+        light.to_world = self.matrix(d["to_world"], f"{where}.to_world")
+        if ltype == "spot":
+            light.intensity = self.rgb(d["intensity"], f"{where}.intensity")
+            light.cutoff_deg = self.number(d["cutoff_deg"], f"{where}.cutoff_deg", 0.0, 90.0)
+            light.beam_width_deg = self.number(d["beam_width_deg"], f"{where}.beam_width_deg",
+                                               0.0, light.cutoff_deg)
+            if light.cutoff_deg <= 0.0:
+                self.fail(f"{where}.cutoff_deg", "must be > 0")
+            return light
+        light.shape = self.choice(d["shape"], AREA_SHAPES, f"{where}.shape")
+        size = self.array(d["size"], f"{where}.size", 2 if light.shape == "rectangle" else 1)
+        light.size = tuple(self.number(v, f"{where}.size", 0.0) for v in size)
+        light.radiance = self.rgb(d["radiance"], f"{where}.radiance")
+        if not light.area() > 0.0:
+            self.fail(where, f"zero-area {light.shape} light (size {list(light.size)})")
+        return light
+
+    def world(self, d):
+        self.obj(d, "world", ("type",), None)
+        wtype = self.choice(d["type"], WORLD_TYPES, "world.type")
+        self.obj(d, "world", ("type",) + WORLD_KEYS[wtype], ())
+        if wtype == "constant":
+            return World(wtype, radiance=self.rgb(d["radiance"], "world.radiance"))
+        self.file_exists(d["texture"], "world.texture")
+        return World(wtype, texture=d["texture"],
+                     strength=self.number(d["strength"], "world.strength", 0.0),
+                     to_world=self.matrix(d["to_world"], "world.to_world"))
+
+    # --- values --------------------------------------------------------------------------------
+    def obj(self, d, where, required, optional):
+        """Check a JSON object's keys; ``optional=None`` allows any further key."""
+        if not isinstance(d, dict):
+            self.fail(where, f"expected an object, got {type(d).__name__}")
+        missing = [k for k in required if k not in d]
+        if missing:
+            self.fail(where, f"missing key(s) {', '.join(missing)}")
+        if optional is not None:
+            unknown = sorted(set(d) - set(required) - set(optional))
+            if unknown:
+                self.fail(where, f"unknown key(s) {', '.join(unknown)}")
+        return d
+
+    def array(self, v, where, length=None):
+        if not isinstance(v, list) or (length is not None and len(v) != length):
+            self.fail(where, f"expected a list{'' if length is None else f' of {length}'}, "
+                             f"got {v!r}")
+        return v
+
+    def number(self, v, where, lo=-math.inf, hi=math.inf):
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            self.fail(where, f"expected a number, got {v!r}")
+        if not math.isfinite(v):
+            self.fail(where, f"non-finite number {v!r}")
+        if not lo <= v <= hi:
+            self.fail(where, f"{v} is outside [{lo}, {hi}]")
+        return float(v)
+
+    def integer(self, v, where, lo, hi):
+        if isinstance(v, bool) or not isinstance(v, int):
+            self.fail(where, f"expected an integer, got {v!r}")
+        if not lo <= v <= hi:
+            self.fail(where, f"{v} is outside [{lo}, {hi}]")
+        return v
+
+    def choice(self, v, options, where):
+        if v not in options:
+            self.fail(where, f"unsupported value {v!r} (supported: {', '.join(options)})")
+        return v
+
+    def rgb(self, v, where):
+        return tuple(self.number(c, where, 0.0) for c in self.array(v, where, 3))
+
+    def color(self, v, where):
+        if isinstance(v, dict):
+            self.obj(v, where, ("texture",), ("colorspace",))
+            self.file_exists(v["texture"], f"{where}.texture")
+            return Texture(v["texture"], self.choice(v.get("colorspace", "srgb"), COLORSPACES,
+                                                     f"{where}.colorspace"))
+        return self.rgb(v, where)
+
+    def matrix(self, v, where):
+        rows = self.array(v, where, 4)
+        m = np.array([[self.number(x, where) for x in self.array(r, where, 4)] for r in rows])
+        if not np.allclose(m[3], (0.0, 0.0, 0.0, 1.0)):
+            self.fail(where, f"last row must be [0, 0, 0, 1] (affine), got {m[3].tolist()}")
+        lin = m[:3, :3]
+        scale = float(np.abs(lin).max())
+        if scale == 0.0 or abs(np.linalg.det(lin / scale)) < 1e-9:
+            self.fail(where, "singular transform (zero scale or collapsed axis)")
+        return tuple(tuple(float(x) for x in row) for row in m)
+
+    def file_exists(self, rel, where):
+        if not isinstance(rel, str):
+            self.fail(where, f"expected a relative path, got {rel!r}")
+        target = self.root / _inside(self.root, rel, f"{self.file}: {where}")
+        if not target.is_file():
+            self.fail(where, f"missing file {rel!r} (looked for {target})")
+
+    def unique(self, names, kind):
+        seen = set()
+        for name in names:
+            if name in seen:
+                self.fail(f"{kind} {name!r}", f"duplicate {kind} name")
+            seen.add(name)
+
+
+def _inside(root, rel, where):
+    """``rel`` as a path that stays inside ``root`` (no absolute paths, no '..')."""
+    p = pathlib.PurePosixPath(rel)
+    if p.is_absolute() or ".." in p.parts or not p.parts:
+        raise ScenePackageError(f"{where}: path {rel!r} must be relative and stay inside {root}")
+    return pathlib.Path(*p.parts)
+
