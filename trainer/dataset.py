@@ -1,0 +1,230 @@
+"""The on-disk training dataset (layout in docs/dataset.md): a JSON index, per scene a reference EXR,
+per (budget, run) the two algorithms' EXRs; loading with checks, and training samples for the forest.
+"""
+
+import dataclasses
+import json
+import os
+import pathlib
+import tempfile
+
+import numpy as np
+
+from addon.core.blend import optimal_weights, weight_defined
+from addon.core.features import feature_matrix, path_features, used_columns
+from trainer.exr import ExrError, read_exr, rgb, write_exr
+
+FORMAT = "autoblend-dataset"
+VERSION = 1
+INDEX = "index.json"
+ALGORITHMS = ("a", "b")
+
+
+class DatasetError(ValueError):
+    """A dataset that cannot be used as asked; the message names the file or entry."""
+
+
+def render_path(scene, budget, run, algorithm):
+    """Relative path of one render, e.g. ``cornell/budget_2/run_0/a.exr``."""
+    return f"{scene}/budget_{budget:g}/run_{run}/{algorithm}.exr"
+
+
+@dataclasses.dataclass(frozen=True)
+class Capture:
+    """One (scene, budget, run): the reference and both renders, all the same resolution."""
+
+    scene: str
+    budget: float
+    run: int
+    reference: np.ndarray   # (H, W, 3) float32
+    a: object               # trainer.exr.ExrImage
+    b: object
+
+    @property
+    def rgb_a(self):
+        return rgb(self.a)
+
+    @property
+    def rgb_b(self):
+        return rgb(self.b)
+
+    def features(self):
+        """(columns, valid) of this capture: features from both renders' contributions summed."""
+        return path_features(self.a.channels, self.b.channels)
+
+
+class Dataset:
+    """A dataset opened from its ``index.json``; images are read when asked for."""
+
+    def __init__(self, root, index):
+        self.root = pathlib.Path(root)
+        self.algorithms = index["algorithms"]
+        self._scenes = index["scenes"]
+        self._references = {}
+
+    @classmethod
+    def open(cls, root):
+        path = pathlib.Path(root) / INDEX
+        try:
+            index = json.loads(path.read_text())
+        except FileNotFoundError:
+            raise DatasetError(f"{path}: no dataset index") from None
+        except (json.JSONDecodeError, UnicodeDecodeError) as err:
+            raise DatasetError(f"{path}: not valid JSON ({err})") from None
+        _check_index(path, index)
+        return cls(root, index)
+
+    @property
+    def scenes(self):
+        return sorted(self._scenes)
+
+    def budgets(self, scene):
+        return sorted({r["budget"] for r in self._entry(scene)["renders"]})
+
+    def runs(self, scene, budget):
+        return sorted(r["run"] for r in self._entry(scene)["renders"] if r["budget"] == budget)
+
+    def reference(self, scene):
+        if scene not in self._references:
+            image = self._read(self._entry(scene)["reference"], require_time=False)
+            self._references[scene] = (rgb(image), image.size)
+        return self._references[scene][0]
+
+    def load(self, scene, budget, run):
+        """The capture of one (scene, budget, run), every file checked against the reference."""
+        matches = [r for r in self._entry(scene)["renders"] if r["budget"] == budget and r["run"] == run]
+        if not matches:
+            raise DatasetError(f"{self.root / INDEX}: scene {scene!r} has no render at budget {budget:g}, run {run}")
+        reference = self.reference(scene)
+        size = self._references[scene][1]
+        images = {}
+        for algorithm in ALGORITHMS:
+            images[algorithm] = self._read(matches[0][algorithm], require_time=True)
+            if images[algorithm].size != size:
+                raise DatasetError(f"{self.root / matches[0][algorithm]}: {images[algorithm].size[0]}x"
+                                   f"{images[algorithm].size[1]} but the reference is {size[0]}x{size[1]}")
+        return Capture(scene, budget, run, reference, images["a"], images["b"])
+
+    def captures(self, scenes=None):
+        """Every capture of the given scenes (default all), in (scene, budget, run) order."""
+        for scene in scenes if scenes is not None else self.scenes:
+            for budget in self.budgets(scene):
+                for run in self.runs(scene, budget):
+                    yield self.load(scene, budget, run)
+
+    def _entry(self, scene):
+        if scene not in self._scenes:
+            raise DatasetError(f"{self.root / INDEX}: no scene {scene!r}; scenes: {', '.join(self.scenes)}")
+        return self._scenes[scene]
+
+    def _read(self, relative, require_time):
+        path = self.root / relative
+        try:
+            image = read_exr(path)
+        except ExrError as err:
+            raise DatasetError(str(err)) from None
+        missing = [c for c in "RGB" if c not in image.channels]
+        if missing:
+            raise DatasetError(f"{path}: missing channel(s) {', '.join(missing)}")
+        if require_time and not isinstance(image.header.get("render_time"), (int, float)):
+            raise DatasetError(f"{path}: header has no numeric 'render_time'")
+        return image
+
+
+def _check_index(path, index):
+    if not isinstance(index, dict) or index.get("format") != FORMAT or index.get("version") != VERSION:
+        raise DatasetError(f"{path}: not an {FORMAT} version {VERSION} index")
+    for key in ("algorithms", "scenes"):
+        if not isinstance(index.get(key), dict):
+            raise DatasetError(f"{path}: '{key}' must be an object")
+    for scene, entry in index["scenes"].items():
+        if not isinstance(entry, dict) or not isinstance(entry.get("reference"), str):
+            raise DatasetError(f"{path}: scene {scene!r} needs a 'reference' path")
+        _check_relative(path, scene, entry["reference"])
+        for render in entry.get("renders", []):
+            if not (isinstance(render.get("budget"), (int, float)) and isinstance(render.get("run"), int)):
+                raise DatasetError(f"{path}: scene {scene!r} has a render without numeric budget and run")
+            for algorithm in ALGORITHMS:
+                _check_relative(path, scene, render.get(algorithm))
+
+
+def _check_relative(path, scene, relative):
+    if not isinstance(relative, str) or pathlib.PurePosixPath(relative).is_absolute() or ".." in relative.split("/"):
+        raise DatasetError(f"{path}: scene {scene!r}: {relative!r} must be a relative path inside the dataset")
+
+
+class DatasetWriter:
+    """Writes EXRs in the dataset layout and, on ``finish``, the index (atomically)."""
+
+    def __init__(self, root, algorithms):
+        self.root = pathlib.Path(root)
+        self.root.mkdir(parents=True, exist_ok=True)
+        self.index = {"format": FORMAT, "version": VERSION, "algorithms": dict(algorithms), "scenes": {}}
+
+    def add_reference(self, scene, channels, header=None):
+        relative = f"{scene}/reference.exr"
+        self._write(relative, channels, header)
+        self.index["scenes"][scene] = {"reference": relative, "renders": []}
+
+    def add_render(self, scene, budget, run, renders):
+        """``renders`` maps "a" and "b" to (channels, header); the header must hold render_time."""
+        entry = {"budget": float(budget), "run": int(run)}
+        for algorithm in ALGORITHMS:
+            channels, header = renders[algorithm]
+            entry[algorithm] = render_path(scene, budget, run, algorithm)
+            self._write(entry[algorithm], channels, header)
+        self.index["scenes"][scene]["renders"].append(entry)
+
+    def finish(self):
+        write_json(self.root / INDEX, self.index)
+        return Dataset.open(self.root)
+
+    def _write(self, relative, channels, header):
+        path = self.root / relative
+        path.parent.mkdir(parents=True, exist_ok=True)
+        write_exr(path, channels, header)
+
+
+def write_json(path, data):
+    """Write JSON atomically (temp file in the same folder + os.replace)."""
+    path = pathlib.Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(data, f, indent=1, sort_keys=True)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+@dataclasses.dataclass
+class TrainingSet:
+    """Feature matrix, target weights and the column names (the model's feature order)."""
+
+    X: np.ndarray
+    y: np.ndarray
+    feature_names: list
+
+
+def training_set(dataset, scenes=None, max_pixels_per_capture=4096, seed=0):
+    """Samples from every capture of ``scenes``: valid pixels with a defined w_opt, at most
+    ``max_pixels_per_capture`` from each (uniformly at random) so training stays fast."""
+    rng = np.random.default_rng(seed)
+    picked = []
+    for capture in dataset.captures(scenes):
+        columns, valid = capture.features()
+        w = optimal_weights(capture.reference, capture.rgb_a, capture.rgb_b)
+        keep = np.flatnonzero((valid & weight_defined(capture.reference, capture.rgb_a, capture.rgb_b)).ravel())
+        if keep.size > max_pixels_per_capture:
+            keep = np.sort(rng.choice(keep, max_pixels_per_capture, replace=False))
+        picked.append(({name: col.ravel()[keep] for name, col in columns.items()}, w.ravel()[keep]))
+    if not picked:
+        raise DatasetError(f"{dataset.root / INDEX}: no captures in scenes {scenes}")
+    names = sorted(set().union(*(used_columns(cols) for cols, _ in picked)))
+    if not names:
+        raise DatasetError(f"{dataset.root / INDEX}: no pixel carries any class or group contribution")
+    X = np.concatenate([feature_matrix(cols, names) for cols, _ in picked])
+    y = np.concatenate([w for _, w in picked]).astype(np.float32)
+    return TrainingSet(X, y, names)

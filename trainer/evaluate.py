@@ -1,0 +1,216 @@
+"""Leave-one-scene-out evaluation: one forest per held-out scene, errors of every blending method.
+
+Budgets pair up as in the paper's equal-time comparison: a blend "at budget T" uses A rendered for
+T and B rendered for T, so it cost ``total_time = 2T``.  "A alone" and "B alone" are given that whole
+time: the dataset's renders at budget 2T (same run index); where 2T is not in the dataset they are
+left out.  Methods:
+
+| method | image |
+|---|---|
+| ``a_full``, ``b_full`` | A or B alone at budget 2T |
+| ``average`` | 0.5 (A_T + B_T) |
+| ``inverse_variance`` | weights var_B / (var_A + var_B) from ``variance.R/G/B`` channels if both renders have them, else the per-pixel variance across the runs at T (needs 2+ runs) |
+| ``forest`` | weights predicted by a forest trained on the other scenes (0.5 where no features) |
+| ``oracle`` | w_opt from the reference (a bound, not a method) |
+
+Errors over all pixels and channels, against the reference ``I``:
+``rmse = sqrt(mean((x - I)^2))`` and ``relmse = mean((x - I)^2 / (I^2 + 1e-2))``, computed in float64;
+pixels with a non-finite reference are left out, a non-finite estimate makes the error infinite.
+Each figure is the mean over the runs at that budget.
+"""
+
+import csv
+import io
+import os
+import pathlib
+import tempfile
+
+import numpy as np
+
+from addon.core.blend import blend, inverse_variance_weights, masked_weights, optimal_weights
+from addon.core.features import feature_matrix
+from trainer.dataset import DatasetError, training_set, write_json
+from trainer.progress import progress
+
+METHODS = ("a_full", "b_full", "average", "inverse_variance", "forest", "oracle")
+RELMSE_EPSILON = 1e-2
+FIELDS = ("scene", "budget", "total_time", "method", "rmse", "relmse", "runs")
+
+
+def errors(x, I):
+    """(rmse, relmse) of an estimate against the reference, see the module docstring."""
+    x, I = np.asarray(x, dtype=np.float64), np.asarray(I, dtype=np.float64)
+    keep = np.isfinite(I)
+    with np.errstate(over="ignore", invalid="ignore"):
+        sq = (x[keep] - I[keep]) ** 2
+        sq = np.where(np.isnan(sq), np.inf, sq)
+        return float(np.sqrt(sq.mean())), float((sq / (I[keep] ** 2 + RELMSE_EPSILON)).mean())
+
+
+def train_forest(dataset, scenes, max_pixels_per_capture=4096, seed=0):
+    """A fitted ``BlendForest`` and its feature names, from the captures of ``scenes``."""
+    from trainer.forest import BlendForest
+    samples = training_set(dataset, scenes, max_pixels_per_capture, seed)
+    forest = BlendForest(n_trees=5, max_depth=15, random_state=seed).fit(samples.X, samples.y)
+    return forest, samples.feature_names
+
+
+def forest_weights(forest, names, capture):
+    """Per-pixel weights the forest predicts for a capture, 0.5 where it has no features."""
+    columns, valid = capture.features()
+    return masked_weights(forest.predict(feature_matrix(columns, names)), valid)
+
+
+def _variance_weights(captures):
+    first = captures[0]
+    names = [f"variance.{c}" for c in "RGB"]
+    if all(n in first.a.channels and n in first.b.channels for n in names):
+        stack = lambda image: np.stack([image.channels[n] for n in names], axis=-1)
+        return [inverse_variance_weights(stack(c.a), stack(c.b)) for c in captures]
+    if len(captures) < 2:
+        return None
+    var_a = np.var([c.rgb_a for c in captures], axis=0, ddof=1)
+    var_b = np.var([c.rgb_b for c in captures], axis=0, ddof=1)
+    return [inverse_variance_weights(var_a, var_b)] * len(captures)
+
+
+def scene_errors(dataset, scene, forest, names):
+    """Error records of every method at every budget of one scene."""
+    records = []
+    budgets = dataset.budgets(scene)
+    for budget in budgets:
+        captures = [dataset.load(scene, budget, run) for run in dataset.runs(scene, budget)]
+        images = {
+            "average": [blend(0.5, c.rgb_a, c.rgb_b) for c in captures],
+            "forest": [blend(forest_weights(forest, names, c), c.rgb_a, c.rgb_b) for c in captures],
+            "oracle": [blend(optimal_weights(c.reference, c.rgb_a, c.rgb_b), c.rgb_a, c.rgb_b) for c in captures],
+        }
+        variance_weights = _variance_weights(captures)
+        if variance_weights is not None:
+            images["inverse_variance"] = [blend(w, c.rgb_a, c.rgb_b) for w, c in zip(variance_weights, captures)]
+        full_runs = [c.run for c in captures if 2 * budget in budgets and c.run in dataset.runs(scene, 2 * budget)]
+        if full_runs:
+            full = [dataset.load(scene, 2 * budget, run) for run in full_runs]
+            images["a_full"], images["b_full"] = [f.rgb_a for f in full], [f.rgb_b for f in full]
+        reference = captures[0].reference
+        for method in METHODS:
+            if method in images:
+                pairs = np.array([errors(x, reference) for x in images[method]])
+                records.append({"scene": scene, "budget": budget, "total_time": 2 * budget, "method": method,
+                                "rmse": float(pairs[:, 0].mean()), "relmse": float(pairs[:, 1].mean()),
+                                "runs": len(pairs)})
+    return records
+
+
+def leave_one_out(dataset, max_pixels_per_capture=4096, seed=0):
+    """Records of every scene, each evaluated with a forest trained on all the other scenes."""
+    scenes = dataset.scenes
+    if len(scenes) < 2:
+        raise DatasetError(f"{dataset.root}: leave-one-scene-out needs 2+ scenes, found {len(scenes)}")
+    records = []
+    for held_out in progress(scenes, desc="leave-one-scene-out"):
+        forest, names = train_forest(dataset, [s for s in scenes if s != held_out], max_pixels_per_capture, seed)
+        records += scene_errors(dataset, held_out, forest, names)
+    return records
+
+
+def scaled(records, metric="relmse"):
+    """{(scene, budget): {method: error / average's error}}, the paper's scaled chart data."""
+    table = {}
+    for r in records:
+        table.setdefault((r["scene"], r["budget"]), {})[r["method"]] = r[metric]
+    return {key: {m: e / row["average"] if row["average"] > 0 else float("nan") for m, e in row.items()}
+            for key, row in table.items()}
+
+
+def format_table(records, metric="relmse"):
+    """A plain-text table: one row per (scene, budget), one column per method."""
+    table = {}
+    for r in records:
+        table.setdefault((r["scene"], r["budget"]), {})[r["method"]] = r[metric]
+    lines = [f"{metric} by scene and budget T (blends use A_T + B_T; a_full/b_full use 2T)",
+             f"{'scene':<14}{'T':>6}" + "".join(f"{m:>17}" for m in METHODS)]
+    for (scene, budget), row in sorted(table.items()):
+        cells = "".join(f"{row[m]:>17.4g}" if m in row else f"{'-':>17}" for m in METHODS)
+        lines.append(f"{scene:<14}{budget:>6g}{cells}")
+    ratios = [row["forest"] for row in scaled(records, metric).values()]
+    lines.append(f"median forest / average {metric}: {np.median(ratios):.3f}")
+    return "\n".join(lines)
+
+
+def write_results(records, out_dir):
+    """errors.csv, errors.json, errors.png (error vs total time) and scaled.png, each atomically."""
+    out = pathlib.Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    buffer = io.StringIO()
+    writer = csv.DictWriter(buffer, fieldnames=FIELDS, lineterminator="\n")
+    writer.writeheader()
+    writer.writerows(records)
+    _atomic_bytes(out / "errors.csv", buffer.getvalue().encode())
+    write_json(out / "errors.json", {"methods": list(METHODS), "relmse_epsilon": RELMSE_EPSILON,
+                                     "records": records})
+    _plot_errors(records, out / "errors.png")
+    _plot_scaled(records, out / "scaled.png")
+
+
+def _atomic_bytes(path, data):
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    with os.fdopen(fd, "wb") as f:
+        f.write(data)
+    os.replace(tmp, path)
+
+
+def _save_figure(figure, path):
+    buffer = io.BytesIO()
+    figure.savefig(buffer, format="png", dpi=100)
+    _atomic_bytes(path, buffer.getvalue())
+
+
+def _pyplot():
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    return plt
+
+
+def _plot_errors(records, path):
+    """Per scene, relMSE against total render time, one line per method (log-log)."""
+    plt = _pyplot()
+    scenes = sorted({r["scene"] for r in records})
+    figure, axes = plt.subplots(1, len(scenes), figsize=(3.2 * len(scenes), 3.2), squeeze=False)
+    for axis, scene in zip(axes[0], scenes):
+        for method in METHODS:
+            points = sorted((r["total_time"], r["relmse"]) for r in records
+                            if r["scene"] == scene and r["method"] == method)
+            if points:
+                axis.loglog(*zip(*points), marker="o", label=method)
+        axis.set_title(scene)
+        axis.set_xlabel("total render time")
+    axes[0][0].set_ylabel("relMSE")
+    axes[0][-1].legend(fontsize=7)
+    figure.tight_layout()
+    _save_figure(figure, path)
+    plt.close(figure)
+
+
+def _plot_scaled(records, path):
+    """Per scene, each method's relMSE divided by the average's (geometric mean over budgets)."""
+    plt = _pyplot()
+    ratios = {}
+    for (scene, _), row in scaled(records).items():
+        for method, ratio in row.items():
+            ratios.setdefault(scene, {}).setdefault(method, []).append(ratio)
+    scenes = sorted(ratios)
+    figure, axis = plt.subplots(figsize=(max(4.0, 1.2 * len(scenes)), 3.2))
+    width = 0.8 / len(METHODS)
+    for i, method in enumerate(METHODS):
+        heights = [float(np.exp(np.mean(np.log(ratios[s][method])))) if method in ratios[s] else 0.0
+                   for s in scenes]
+        axis.bar(np.arange(len(scenes)) + i * width, heights, width, label=method)
+    axis.axhline(1.0, color="black", linewidth=0.8)
+    axis.set_xticks(np.arange(len(scenes)) + 0.4 - width / 2, scenes, rotation=30, fontsize=7)
+    axis.set_ylabel("relMSE / average's")
+    axis.legend(fontsize=7)
+    figure.tight_layout()
+    _save_figure(figure, path)
+    plt.close(figure)
