@@ -32,9 +32,10 @@ class ServiceError(RuntimeError):
 class ServiceClient:
     """HTTP client of one running service; every method is one request."""
 
-    def __init__(self, url, token, timeout_s=30.0):
+    def __init__(self, url, token, workdir=None, timeout_s=30.0):
         self.url = url.rstrip("/")
         self.token = token
+        self.workdir = None if workdir is None else pathlib.Path(workdir)
         self.timeout_s = timeout_s
 
     def request(self, method, path, body=None):
@@ -174,7 +175,7 @@ class ServiceProcess:
 def _client_from_line(line):
     try:
         ready = json.loads(line)
-        return ServiceClient(ready["url"], ready["token"])
+        return ServiceClient(ready["url"], ready["token"], ready.get("workdir"))
     except (ValueError, KeyError, TypeError):
         return None  # not the ready line: the service may print other things first
 

@@ -1,0 +1,285 @@
+"""The steps of "Render and blend", "Add this scene to training set" and "Train model".
+
+Each job is a generator of ``Step``s: it yields before every stage and while it waits for the
+service, and returns its result.  ``StepRunner`` drives one: ``run()`` to the end in this thread
+(batch, ``execute``), or ``tick()`` once per timer event (the modal operators), so the same code
+serves the UI and the command line.  Closing a generator (a cancel) cancels the service job it waits
+for.  Cycles renders inside Blender and blocks for its time budget; everything else that is long
+runs in the service.
+
+Files of a render-and-blend run in its output folder (``FILES``): the scene package, the two full
+renders with their path passes, the features, the four RGB EXRs A / B / weights / blended, a PNG
+preview and ``summary.json``, all written atomically; the scene gets the "Auto-blend" compositor group.
+"""
+
+import collections
+import json
+import os
+import pathlib
+import time
+
+import bpy
+import numpy as np
+
+from . import compositor, images
+from .properties import DEFAULT_PAIR, pair_settings
+
+Step = collections.namedtuple("Step", "fraction message waiting")
+FILES = {
+    "package": "package", "cycles": "cycles.exr", "mitsuba": "mitsuba.exr", "features": "features.npz",
+    "a": "A.exr", "b": "B.exr", "weights": "weights.exr", "blended": "blended.exr",
+    "preview": "blended.png", "summary": "summary.json",
+}
+SUMMARY_FORMAT = "autoblend-blend-summary"
+
+
+class PipelineError(RuntimeError):
+    """A stage that cannot run or failed; the message names the scene, file or job."""
+
+
+class Cancelled(Exception):
+    """The user cancelled; the message names the stage that was running."""
+
+
+class StepRunner:
+    """Drive a step generator: ``tick`` advances one step, ``run`` to the end.
+
+    ``progress(fraction, message)`` is called on each step; ``cancelled()`` is asked after each one.
+    """
+
+    def __init__(self, steps, progress=None, cancelled=None):
+        self.steps = steps
+        self.progress = progress
+        self.cancelled = cancelled
+        self.step = Step(0.0, "starting", False)
+        self.result = None
+        self.done = False
+
+    def tick(self):
+        """Advance one step; True once the job has finished (``result`` is then set)."""
+        try:
+            self.step = next(self.steps)
+        except StopIteration as stop:
+            self.result, self.done = stop.value, True
+            return True
+        if self.progress is not None:
+            self.progress(self.step.fraction, self.step.message)
+        if self.cancelled is not None and self.cancelled():
+            self.cancel()
+        return False
+
+    def cancel(self):
+        self.steps.close()
+        raise Cancelled(f"cancelled during: {self.step.message}")
+
+    def run(self, poll_s=0.25):
+        while not self.tick():
+            if self.step.waiting:
+                time.sleep(poll_s)
+        return self.result
+
+
+def follow_job(service, job_type, params, start, end):
+    """Submit a service job and yield its progress mapped onto [start, end]; return its result."""
+    job_id = service.submit(job_type, params)
+    jobs = service.follow(job_id, job_type)
+    while True:
+        try:
+            status = next(jobs)
+        except StopIteration as stop:
+            return stop.value
+        try:
+            share = float(status.get("progress") or 0.0)
+            detail = status.get("message") or status.get("status", "")
+            yield Step(start + (end - start) * min(max(share, 0.0), 1.0), f"{job_type}: {detail}", True)
+        except GeneratorExit:
+            jobs.close()  # cancels the job on the service
+            raise
+
+
+def service_path(service, path):
+    """A path as the service wants it: relative to its work directory, which it must lie in."""
+    path = pathlib.Path(path).resolve()
+    if service.workdir is None:
+        return str(path)
+    try:
+        return str(path.relative_to(service.workdir.resolve()))
+    except ValueError:
+        raise PipelineError(f"{path} is outside the service work directory {service.workdir}; "
+                            f"the service only reads and writes inside it") from None
+
+
+# ------------------------------------------------------------------------------------------------
+# Render and blend
+
+def render_and_blend(scene, workdir, time_s, model_path, service, progress=None, cancelled=None,
+                     algorithms=DEFAULT_PAIR, seed=0):
+    """Blocking "Render and blend": return the dict of result paths (``FILES`` keys)."""
+    steps = render_and_blend_steps(scene, workdir, time_s, model_path, service, algorithms, seed)
+    return StepRunner(steps, progress, cancelled).run()
+
+
+def render_and_blend_steps(scene, workdir, time_s, model_path, service, algorithms=DEFAULT_PAIR, seed=0):
+    from .core.model import load_model
+
+    guiding, integrator = pair_settings(algorithms)
+    _check_budget(time_s)
+    _check_camera(scene)
+    model = _load_model(load_model, model_path)
+    out = pathlib.Path(workdir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = {key: out / name for key, name in FILES.items()}
+
+    yield Step(0.02, f"exporting scene {scene.name!r}", False)
+    package = _export(scene, paths["package"])
+    yield Step(0.05, f"Cycles render, {time_s:g} s", False)
+    cycles = _render_cycles(scene, paths["cycles"], time_s, seed, guiding)
+    mitsuba = yield from follow_job(service, "render", {
+        "package": service_path(service, package), "integrator": integrator, "time_s": float(time_s),
+        "seed": int(seed), "out": service_path(service, paths["mitsuba"])}, 0.45, 0.85)
+    yield from follow_job(service, "features", {
+        "a": service_path(service, paths["cycles"]), "b": service_path(service, paths["mitsuba"]),
+        "feature_names": list(model.feature_names), "out": service_path(service, paths["features"])},
+        0.85, 0.9)
+    yield Step(0.9, "predicting weights", False)
+    a, b, weights, valid = _predict(model, paths["features"])
+    yield Step(0.95, "writing results", False)
+    blended = _write_images(paths, a, b, weights)
+    compositor.build_blend_group(scene, paths["a"], paths["b"], paths["weights"])
+    _write_json(paths["summary"], _summary(scene, time_s, algorithms, model_path, cycles, mitsuba,
+                                           a, b, weights, valid, blended, paths))
+    yield Step(1.0, "done", False)
+    return {key: str(path) for key, path in paths.items()}
+
+
+def _check_budget(time_s):
+    if not (isinstance(time_s, (int, float)) and np.isfinite(time_s) and time_s > 0):
+        raise PipelineError(f"time budget must be a positive number of seconds, got {time_s!r}")
+
+
+def _check_camera(scene):
+    if scene.camera is None:
+        raise PipelineError(f"scene {scene.name!r} has no active camera")
+
+
+def _load_model(load_model, model_path):
+    path = pathlib.Path(model_path)
+    if not path.is_file():
+        raise PipelineError(f"model file not found: {path}")
+    try:
+        return load_model(path)
+    except (ValueError, KeyError, OSError) as err:
+        raise PipelineError(f"cannot load model {path}: {err}") from err
+
+
+def _export(scene, package_dir):
+    from .export import export_scene
+
+    depsgraph = bpy.context.evaluated_depsgraph_get()
+    return pathlib.Path(export_scene(scene, depsgraph, package_dir))
+
+
+def _render_cycles(scene, out_exr, time_s, seed, guiding):
+    from .cycles import render_cycles
+
+    return render_cycles(scene, out_exr, time_s=time_s, seed=seed, guiding=guiding)
+
+
+def _predict(model, features_path):
+    """A, B (H, W, 3), weights (H, W) with 0.5 where a pixel has no feature information, valid mask."""
+    from .core.blend import masked_weights
+    from .core.infer import predict
+
+    with np.load(features_path, allow_pickle=False) as data:
+        try:
+            X, valid, a, b = (data[key] for key in ("X", "valid", "a", "b"))
+        except KeyError as err:
+            raise PipelineError(f"{features_path}: missing array {err}; present: {', '.join(data.files)}")
+    valid = valid.astype(bool)
+    if X.shape[0] != valid.size:
+        raise PipelineError(f"{features_path}: {X.shape[0]} feature rows for {valid.size} pixels")
+    predicted = np.full(valid.size, 0.5)
+    if valid.any():
+        predicted[valid.ravel()] = predict(model, X[valid.ravel()])
+    return a, b, masked_weights(predicted, valid), valid
+
+
+def _write_images(paths, a, b, weights):
+    from .core.blend import blend
+
+    blended = blend(weights, a, b)
+    for key, image in (("a", a), ("b", b), ("weights", weights), ("blended", blended)):
+        images.write_exr(paths[key], image)
+    images.write_png_preview(paths["preview"], blended)
+    return blended
+
+
+def _summary(scene, time_s, algorithms, model_path, cycles, mitsuba, a, b, weights, valid, blended, paths):
+    return {
+        "format": SUMMARY_FORMAT, "version": 1,
+        "scene": scene.name, "blend_file": bpy.data.filepath, "time_s": float(time_s),
+        "algorithms": algorithms, "model": str(model_path),
+        "resolution": [int(weights.shape[1]), int(weights.shape[0])],
+        "cycles": {k: v for k, v in cycles.items() if isinstance(v, (int, float, str, bool))},
+        "mitsuba": mitsuba,
+        "pixels": {"total": int(valid.size), "with_features": int(valid.sum()),
+                   "fallback_0.5": int(valid.size - valid.sum()),
+                   "non_finite_a": int((~np.isfinite(a)).any(axis=-1).sum()),
+                   "non_finite_b": int((~np.isfinite(b)).any(axis=-1).sum()),
+                   "non_finite_blended": int((~np.isfinite(blended)).any(axis=-1).sum())},
+        "mean_weight": float(weights.mean()),
+        "files": {key: path.name for key, path in paths.items()},
+    }
+
+
+def _write_json(path, data):
+    path = pathlib.Path(path)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(data, indent=2, default=str), "utf-8")
+    os.replace(tmp, path)
+
+
+# ------------------------------------------------------------------------------------------------
+# Training set and training
+
+def add_to_training_set(scene, workdir, dataset_dir, time_s, service, progress=None, cancelled=None,
+                        algorithms=DEFAULT_PAIR, seed=0):
+    steps = add_to_training_set_steps(scene, workdir, dataset_dir, time_s, service, algorithms, seed)
+    return StepRunner(steps, progress, cancelled).run()
+
+
+def add_to_training_set_steps(scene, workdir, dataset_dir, time_s, service, algorithms=DEFAULT_PAIR, seed=0):
+    guiding, integrator = pair_settings(algorithms)
+    _check_budget(time_s)
+    _check_camera(scene)
+    out = pathlib.Path(workdir)
+    out.mkdir(parents=True, exist_ok=True)
+    yield Step(0.02, f"exporting scene {scene.name!r}", False)
+    package = _export(scene, out / FILES["package"])
+    yield Step(0.05, f"Cycles render, {time_s:g} s", False)
+    _render_cycles(scene, out / FILES["cycles"], time_s, seed, guiding)
+    result = yield from follow_job(service, "dataset", {
+        "package": service_path(service, package), "scene": scene_key(scene),
+        "a": service_path(service, out / FILES["cycles"]), "integrator": integrator,
+        "time_s": float(time_s), "seed": int(seed), "dataset": service_path(service, dataset_dir)},
+        0.3, 1.0)
+    return result
+
+
+def train_model(dataset_dir, model_out, service, progress=None, cancelled=None):
+    return StepRunner(train_model_steps(dataset_dir, model_out, service), progress, cancelled).run()
+
+
+def train_model_steps(dataset_dir, model_out, service):
+    yield Step(0.0, f"training on {dataset_dir}", False)
+    result = yield from follow_job(service, "train", {
+        "dataset": service_path(service, dataset_dir), "out": service_path(service, model_out)}, 0.0, 1.0)
+    return result
+
+
+def scene_key(scene):
+    """A file-name-safe dataset key for the scene: the .blend's name and the scene's."""
+    stem = pathlib.Path(bpy.data.filepath).stem or "untitled"
+    raw = f"{stem}-{scene.name}"
+    return "".join(c if c.isalnum() or c in "-_" else "_" for c in raw)
+

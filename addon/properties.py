@@ -1,0 +1,73 @@
+"""``scene.autoblend``: the per-scene settings and the status of the running job.
+
+Every enum item has an explicit integer index so that .blend files keep their choice when an item
+is renamed or reordered.
+"""
+
+import os
+
+import bpy
+
+# key -> (label, description, index, Cycles path guiding, integrator of the service render)
+ALGORITHM_PAIRS = {
+    "PATH_SPPM": ("Cycles path + Mitsuba SPPM", "Cycles path tracing blended with Mitsuba SPPM", 0,
+                  False, "sppm"),
+    "PATH_PATH": ("Cycles path + Mitsuba path", "Cycles path tracing blended with Mitsuba path tracing",
+                  1, False, "path"),
+    "GUIDING_SPPM": ("Cycles guiding + SPPM", "Cycles with path guiding blended with Mitsuba SPPM", 2,
+                     True, "sppm"),
+}
+DEFAULT_PAIR = "PATH_SPPM"
+MODEL_SOURCES = (
+    ("DEFAULT", "Default model", "The model set in the add-on preferences (bundled by default)", 0),
+    ("FILE", "Model file", "A model file trained with Train model", 1),
+)
+
+
+def pair_settings(key):
+    """(Cycles guiding, service integrator) of an algorithm pair key."""
+    if key not in ALGORITHM_PAIRS:
+        raise ValueError(f"unknown algorithm pair {key!r}; known: {', '.join(ALGORITHM_PAIRS)}")
+    _, _, _, guiding, integrator = ALGORITHM_PAIRS[key]
+    return guiding, integrator
+
+
+class AutoblendSceneProperties(bpy.types.PropertyGroup):
+    time_budget: bpy.props.FloatProperty(
+        name="Time budget", description="Seconds of rendering for each of the two algorithms",
+        default=10.0, min=0.1, soft_max=600.0, unit="TIME_ABSOLUTE")
+    algorithms: bpy.props.EnumProperty(
+        name="Algorithms", description="Algorithm A (Cycles) and algorithm B (Mitsuba) to blend",
+        items=[(key, label, desc, index) for key, (label, desc, index, _, _) in ALGORITHM_PAIRS.items()],
+        default=DEFAULT_PAIR)
+    model_source: bpy.props.EnumProperty(name="Model", items=MODEL_SOURCES, default="DEFAULT")
+    model_path: bpy.props.StringProperty(name="Model file", subtype="FILE_PATH")
+    dataset_dir: bpy.props.StringProperty(
+        name="Training set", subtype="DIR_PATH",
+        description="Dataset folder (empty: 'dataset' in the working directory)")
+    status: bpy.props.StringProperty(name="Status", default="Idle")
+    progress: bpy.props.FloatProperty(name="Progress", min=0.0, max=1.0, subtype="FACTOR")
+    # The process id of the Blender running the job: a flag saved in a .blend by a Blender that
+    # then quit is not "running" for the next one.
+    running_in: bpy.props.IntProperty(name="Running in process", default=0)
+    cancel_requested: bpy.props.BoolProperty(name="Cancel requested", default=False)
+    last_weights: bpy.props.StringProperty(name="Last weight map", subtype="FILE_PATH")
+
+
+def is_running(props):
+    return props.running_in == os.getpid()
+
+
+classes = (AutoblendSceneProperties,)
+
+
+def register():
+    for cls in classes:
+        bpy.utils.register_class(cls)
+    bpy.types.Scene.autoblend = bpy.props.PointerProperty(type=AutoblendSceneProperties)
+
+
+def unregister():
+    del bpy.types.Scene.autoblend
+    for cls in reversed(classes):
+        bpy.utils.unregister_class(cls)

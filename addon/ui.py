@@ -1,0 +1,49 @@
+"""The "Auto-blend renders" panel in the Render properties."""
+
+import bpy
+
+from .properties import is_running
+
+
+class AUTOBLEND_PT_render(bpy.types.Panel):
+    bl_idname = "AUTOBLEND_PT_render"
+    bl_label = "Auto-blend renders"
+    bl_space_type = "PROPERTIES"
+    bl_region_type = "WINDOW"
+    bl_context = "render"
+
+    def draw(self, context):
+        layout = self.layout
+        props = context.scene.autoblend
+        layout.use_property_split = True
+        layout.prop(props, "time_budget")
+        layout.prop(props, "algorithms")
+        layout.prop(props, "model_source")
+        if props.model_source == "FILE":
+            layout.prop(props, "model_path")
+        layout.prop(props, "dataset_dir")
+        col = layout.column(align=True)
+        col.enabled = not is_running(props)
+        col.operator("autoblend.render_and_blend", icon="RENDER_STILL")
+        col.operator("autoblend.add_to_training", icon="ADD")
+        col.operator("autoblend.train_model", icon="EXPERIMENTAL")
+        layout.operator("autoblend.show_weights", icon="IMAGE_DATA")
+        if is_running(props):
+            row = layout.row()
+            row.progress(factor=props.progress, type="BAR", text=props.status)
+            row.operator("autoblend.cancel", icon="CANCEL", text="")
+        else:
+            layout.label(text=props.status, icon="INFO")
+
+
+classes = (AUTOBLEND_PT_render,)
+
+
+def register():
+    for cls in classes:
+        bpy.utils.register_class(cls)
+
+
+def unregister():
+    for cls in reversed(classes):
+        bpy.utils.unregister_class(cls)
