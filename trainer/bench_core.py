@@ -1,0 +1,31 @@
+"""Benchmark figures of the core pipeline: feature memory and blend quality on synthetic scenes."""
+
+import tempfile
+
+import numpy as np
+
+from addon.core.features import feature_bytes
+from trainer.evaluate import leave_one_out, scaled
+from trainer.synthetic import SyntheticConfig, make_dataset
+
+QUICK = SyntheticConfig(n_scenes=3, size=16, budgets=(1.0, 2.0), runs=2)
+FULL = SyntheticConfig()
+
+
+def run(quick=False):
+    with tempfile.TemporaryDirectory(prefix="autoblend-bench-") as scratch:
+        dataset = make_dataset(scratch, QUICK if quick else FULL)
+        n_columns = len(dataset.load(dataset.scenes[0], dataset.budgets(dataset.scenes[0])[0], 0).features()[0])
+        records = leave_one_out(dataset, max_pixels_per_capture=1024 if quick else 4096)
+    per_scene = {}
+    for (scene, _), row in scaled(records).items():
+        per_scene.setdefault(scene, []).append(row["forest"])
+    # Geometric mean over budgets: one ratio per held-out scene.
+    ratios = np.array([np.exp(np.mean(np.log(r))) for r in per_scene.values()])
+    return [
+        {"name": "feature_columns_synthetic", "value": n_columns, "unit": "columns"},
+        {"name": "feature_bytes_720p", "value": feature_bytes(1280, 720, n_columns), "unit": "bytes"},
+        {"name": "feature_bytes_720p_dense_512", "value": feature_bytes(1280, 720, 512), "unit": "bytes"},
+        {"name": "synthetic_blend_over_average", "value": float(np.median(ratios)), "unit": "relMSE ratio"},
+        {"name": "synthetic_scenes_blend_lt_average", "value": float(np.mean(ratios < 1)), "unit": "fraction"},
+    ]
