@@ -1,0 +1,103 @@
+"""The architecture line: bpy only in addon/, addon/ only bpy + stdlib + numpy, addon/core/ no bpy.
+
+Checked twice: statically (every import statement of every module, found with ast) and dynamically
+(importing every trainer module with bpy unimportable, every addon.core module with the trainer's
+heavy libraries unimportable).
+"""
+import ast
+import pathlib
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+STDLIB = set(sys.stdlib_module_names)
+HEAVY = ["bpy", "sklearn", "OpenEXR", "mitsuba", "drjit", "numba", "scipy", "trimesh", "dask", "matplotlib", "tqdm"]
+
+
+def _imports(path):
+    """(top-level module name or "." for relative, line) of every import in a file."""
+    for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+        if isinstance(node, ast.Import):
+            for alias in node.names:
+                yield alias.name.split(".")[0], node.lineno
+        elif isinstance(node, ast.ImportFrom):
+            yield ("." if node.level else node.module.split(".")[0]), node.lineno
+
+
+def _modules(folder):
+    return sorted((ROOT / folder).rglob("*.py"))
+
+
+def _offences(folder, allowed):
+    return [f"{path.relative_to(ROOT)}:{line} imports {name}"
+            for path in _modules(folder) for name, line in _imports(path) if name not in allowed]
+
+
+def test_the_scan_finds_modules():
+    assert len(_modules("trainer")) >= 5 and len(_modules("addon/core")) >= 3
+
+
+def test_trainer_never_imports_bpy():
+    offences = [f"{p.relative_to(ROOT)}:{line}" for p in _modules("trainer")
+                for name, line in _imports(p) if name == "bpy"]
+    assert not offences, "bpy imported in the trainer: " + ", ".join(offences)
+
+
+def test_addon_imports_only_bpy_stdlib_numpy_and_itself():
+    offences = _offences("addon", STDLIB | {"bpy", "numpy", "."})
+    assert not offences, "\n".join(offences)
+
+
+def test_addon_core_imports_only_stdlib_and_numpy():
+    offences = _offences("addon/core", STDLIB | {"numpy", "."})
+    assert not offences, "\n".join(offences)
+
+
+def test_scan_catches_a_forbidden_import(tmp_path):
+    module = tmp_path / "bad.py"
+    module.write_text("import os\nfrom sklearn.tree import DecisionTreeRegressor\nfrom . import x\n")
+    assert list(_imports(module)) == [("os", 1), ("sklearn", 2), (".", 3)]
+
+
+_BLOCKER = """
+import importlib.abc, importlib.util, pkgutil, sys
+BLOCKED = set({blocked!r})
+class Blocker(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path=None, target=None):
+        if name.split(".")[0] in BLOCKED:
+            raise ImportError(f"{{name}} is blocked in this test")
+        return None
+sys.meta_path.insert(0, Blocker())
+import {package}
+names = [m.name for m in pkgutil.walk_packages({package}.__path__, "{package}.")
+         if not m.name.endswith("__main__")]
+for name in names:
+    importlib.import_module(name)
+print(len(names))
+"""
+
+
+def _import_all(package, blocked):
+    code = textwrap.dedent(_BLOCKER.format(blocked=sorted(blocked), package=package))
+    return subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
+
+
+def test_every_trainer_module_imports_without_bpy():
+    done = _import_all("trainer", ["bpy"])
+    assert done.returncode == 0, done.stderr
+    assert int(done.stdout) >= 5
+
+
+def test_every_addon_core_module_imports_without_the_trainer_libraries():
+    done = _import_all("addon.core", HEAVY)
+    assert done.returncode == 0, done.stderr
+    assert int(done.stdout) >= 3
+
+
+def test_the_blocker_blocks():
+    done = subprocess.run([sys.executable, "-c", textwrap.dedent(_BLOCKER.format(blocked=["numpy"], package="addon.core"))],
+                          cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert done.returncode != 0 and "numpy is blocked" in done.stderr
