@@ -57,7 +57,7 @@ def scene_contributions(rng, size):
         "LDE": 0.3 + _bumps(rng, shape, 3, 0.4),
         "LDDE": 0.2 * (0.3 + _bumps(rng, shape, 3, 0.4)),
         "LDDDE": 0.05 * (0.3 + _bumps(rng, shape, 2, 0.5)),
-        "LSDE": 3.0 * _bumps(rng, shape, rng.integers(1, 4), 0.08),
+        "LSDE": 6.0 * _bumps(rng, shape, rng.integers(2, 5), 0.1),
         "LSDDE": 0.5 * _bumps(rng, shape, rng.integers(1, 3), 0.15),
         "LDSDE": 0.8 * _bumps(rng, shape, rng.integers(1, 3), 0.1),
         "LE": np.zeros(shape),
