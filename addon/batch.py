@@ -1,0 +1,173 @@
+"""Headless Auto-blend: render-and-blend a .blend file, add it to a training set, or train a model.
+
+Inside Blender (arguments after ``--``)::
+
+    blender -b scene.blend --python-exit-code 1 --python addon/batch.py -- --time 4 --model M --out DIR
+
+With the bpy module (the .blend is the first argument)::
+
+    python addon/batch.py scene.blend --time 4 --model M --out DIR
+    python addon/batch.py scene.blend --mode add-to-training --dataset D --time 4
+    python addon/batch.py --mode train --dataset D --out M.json
+
+``blend`` writes into DIR the A / B / weights / blended EXRs, a PNG preview, ``summary.json`` and
+``<name>_blended.blend`` (the scene with its "Auto-blend" compositor group).  The service is started
+with its work directory at the folder that holds every path of the run (it reads and writes only
+inside it) and stopped at the end.  Progress goes to stdout, errors to stderr.
+"""
+
+import argparse
+import importlib
+import os
+import pathlib
+import sys
+import time
+
+EXIT_OK, EXIT_USAGE, EXIT_SERVICE, EXIT_FAILED, EXIT_CANCELLED = 0, 2, 3, 4, 130
+MODES = ("blend", "add-to-training", "train")
+
+
+def _package():
+    """The add-on package: relative imports when imported as one, else the folder beside sys.path."""
+    if __package__:
+        return importlib.import_module(__package__)
+    here = pathlib.Path(__file__).resolve().parent
+    # ``python addon/batch.py`` puts addon/ first on sys.path, where our cycles.py would shadow
+    # Blender's own "cycles" add-on when bpy starts: the package is imported from its parent instead.
+    sys.path[:] = [p for p in sys.path if pathlib.Path(p or ".").resolve() != here]
+    sys.path.insert(0, str(here.parent))
+    return importlib.import_module(here.name)
+
+
+def script_args(argv):
+    """The script's own arguments: after ``--`` inside Blender, after the script name otherwise."""
+    return argv[argv.index("--") + 1:] if "--" in argv else argv[1:]
+
+
+def parse_args(args):
+    parser = argparse.ArgumentParser(prog="batch.py", description=__doc__.splitlines()[0])
+    parser.add_argument("blend_file", nargs="?", help=".blend to open (bpy module only; Blender opens its own)")
+    parser.add_argument("--mode", choices=MODES, default="blend")
+    parser.add_argument("--time", type=float, help="seconds of rendering per algorithm (blend, add-to-training)")
+    parser.add_argument("--model", help="model file for blend (default: the bundled model)")
+    parser.add_argument("--out", help="output folder (blend, add-to-training) or model file (train)")
+    parser.add_argument("--dataset", help="training set folder (add-to-training, train)")
+    parser.add_argument("--algorithms", default=None, help="algorithm pair, e.g. PATH_SPPM (default), "
+                        "PATH_PATH, GUIDING_SPPM")
+    parser.add_argument("--scene", help="scene name (default: the active scene)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--interpreter", help="Python for the service (default: as in the preferences)")
+    parser.add_argument("--project-root", help="folder with the trainer package (default: this checkout)")
+    args = parser.parse_args(args)
+    problem = _missing(args)
+    if problem:
+        parser.error(problem)
+    return args
+
+
+def _missing(args):
+    needs = {"blend": ("time", "out"), "add-to-training": ("time", "dataset"), "train": ("dataset", "out")}
+    missing = [f"--{name}" for name in needs[args.mode] if getattr(args, name) is None]
+    if missing:
+        return f"mode {args.mode} needs {', '.join(missing)}"
+    if args.time is not None and not args.time > 0:
+        return f"--time must be a positive number of seconds, got {args.time}"
+    return None
+
+
+def _print_progress(fraction, message):
+    print(f"[{fraction * 100:5.1f}%] {message}", flush=True)
+
+
+def _open_scene(bpy, args):
+    if args.blend_file:
+        path = pathlib.Path(args.blend_file)
+        if not path.is_file():
+            raise FileNotFoundError(f"blend file not found: {path}")
+        bpy.ops.wm.open_mainfile(filepath=str(path.resolve()))
+    scene = bpy.data.scenes.get(args.scene) if args.scene else bpy.context.scene
+    if scene is None:
+        raise LookupError(f"no scene {args.scene!r} in {bpy.data.filepath or 'the open file'}; "
+                          f"scenes: {', '.join(s.name for s in bpy.data.scenes)}")
+    return scene
+
+
+def _start_service(pkg, args, paths):
+    """Launch the service with its work directory at the common folder of ``paths``."""
+    defaults = pkg.preferences
+    workdir = pathlib.Path(os.path.commonpath([str(pathlib.Path(p).resolve()) for p in paths]))
+    process = pkg.service_client.launch(args.interpreter or defaults.default_interpreter(),
+                                        args.project_root or defaults.default_project_root(), workdir)
+    _print_progress(0.0, f"starting the service (work directory {workdir})")
+    for _ in process.ready_steps():
+        time.sleep(0.1)
+    return process
+
+
+def run(pkg, args):
+    import bpy
+
+    pipeline, props = pkg.pipeline, pkg.properties
+    algorithms = args.algorithms or props.DEFAULT_PAIR
+    props.pair_settings(algorithms)  # an unknown pair fails before any work
+    out = pathlib.Path(args.out).resolve() if args.out else None
+    if args.mode == "train":
+        process = _start_service(pkg, args, [args.dataset, out.parent])
+        try:
+            result = pipeline.train_model(args.dataset, out, process.client, _print_progress)
+        finally:
+            process.stop()
+        print(f"model written: {result.get('model', out)}")
+        return
+    scene = _open_scene(bpy, args)
+    if args.mode == "add-to-training":
+        dataset = pathlib.Path(args.dataset).resolve()
+        out = out or dataset.parent / "captures" / pipeline.scene_key(scene)
+        process = _start_service(pkg, args, [dataset, out])
+        try:
+            pipeline.add_to_training_set(scene, out, dataset, args.time, process.client, _print_progress,
+                                         algorithms=algorithms, seed=args.seed)
+        finally:
+            process.stop()
+        print(f"scene {scene.name!r} added to {dataset}")
+        return
+    model = args.model or pkg.preferences.BUNDLED_MODEL
+    process = _start_service(pkg, args, [out])
+    try:
+        files = pipeline.render_and_blend(scene, out, args.time, model, process.client, _print_progress,
+                                          algorithms=algorithms, seed=args.seed)
+    finally:
+        process.stop()
+    saved = out / f"{pathlib.Path(bpy.data.filepath).stem or 'scene'}_blended.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(saved), copy=True)
+    print(f"blended: {files['blended']}\npreview: {files['preview']}\nsummary: {files['summary']}\n"
+          f"blend file: {saved}")
+
+
+def main(argv=None):
+    pkg = _package()
+    args = parse_args(script_args(sys.argv if argv is None else argv))
+    for module in ("preferences", "properties", "service_client", "pipeline"):
+        importlib.import_module(f"{pkg.__name__}.{module}")
+    try:
+        run(pkg, args)
+    except pkg.pipeline.Cancelled as err:
+        print(f"cancelled: {err}", file=sys.stderr)
+        return EXIT_CANCELLED
+    except KeyboardInterrupt:
+        print("cancelled by the user", file=sys.stderr)
+        return EXIT_CANCELLED
+    except pkg.service_client.ServiceError as err:
+        print(f"service error: {err}", file=sys.stderr)
+        return EXIT_SERVICE
+    except (FileNotFoundError, LookupError, ValueError, pkg.pipeline.PipelineError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return EXIT_USAGE
+    except RuntimeError as err:
+        print(f"failed: {err}", file=sys.stderr)
+        return EXIT_FAILED
+    return EXIT_OK
+
+
+if __name__ == "__main__":
+    sys.exit(main())

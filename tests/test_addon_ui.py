@@ -1,0 +1,178 @@
+"""The add-on's Blender side driven headless: registration, scene.autoblend, the panel's contents,
+the operators' error paths, the modal job session stepped by hand, Show weights and Cancel.
+"""
+
+import os
+import pathlib
+
+import numpy as np
+import pytest
+
+bpy = pytest.importorskip("bpy")
+
+import addon  # noqa: E402
+from addon import images, operators, pipeline, preferences, properties, ui  # noqa: E402
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+
+
+@pytest.fixture
+def registered():
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    addon.register()
+    yield bpy.context.scene
+    addon.unregister()
+
+
+def _settings(tmp_path, interpreter=None):
+    return preferences.Settings(interpreter or preferences.default_interpreter(), str(ROOT),
+                                str(tmp_path / "work"), str(tmp_path / "model.json"))
+
+
+def test_register_unregister_leave_nothing_behind():
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    for _ in range(2):
+        addon.register()
+        assert hasattr(bpy.types.Scene, "autoblend") and hasattr(bpy.types, "AUTOBLEND_PT_render")
+        assert bpy.ops.autoblend.render_and_blend.poll()
+        addon.unregister()
+        assert not hasattr(bpy.types.Scene, "autoblend")
+        assert not [n for n in dir(bpy.types) if n.startswith("AUTOBLEND_")]
+
+
+def test_enum_items_have_stable_indices(registered):
+    rna = properties.AutoblendSceneProperties.bl_rna.properties
+    pairs = {item.identifier: item.value for item in rna["algorithms"].enum_items}
+    assert pairs == {key: value[2] for key, value in properties.ALGORITHM_PAIRS.items()}
+    assert sorted(pairs.values()) == list(range(len(pairs)))
+    assert registered.autoblend.algorithms == "PATH_SPPM"
+    assert properties.pair_settings("GUIDING_SPPM") == (True, "sppm")
+    with pytest.raises(ValueError, match="BDPT"):
+        properties.pair_settings("BDPT")
+
+
+def test_default_preferences_point_at_this_checkout():
+    assert preferences.default_project_root() == str(ROOT)
+    assert preferences.default_interpreter() == str(ROOT / ".venv" / "bin" / "python")
+    settings = preferences.settings(bpy.context)  # not enabled as an add-on: the defaults apply
+    assert settings.project_root == str(ROOT)
+
+
+class _Recorder:
+    """Collects what a panel's draw asks a UILayout for (bpy gives panels no layout headless)."""
+
+    def __init__(self, log):
+        self.log, self.enabled, self.use_property_split = log, True, False
+
+    def prop(self, data, name, **_):
+        self.log.append(("prop", data, name))
+
+    def operator(self, idname, **_):
+        self.log.append(("operator", idname))
+
+    def label(self, text="", **_):
+        self.log.append(("label", text))
+
+    def progress(self, factor=0.0, text="", **_):
+        self.log.append(("progress", factor, text))
+
+    def column(self, **_):
+        return self
+
+    def row(self, **_):
+        return self
+
+
+def _draw(scene):
+    log = []
+    panel = type("P", (), {"layout": _Recorder(log)})()
+    context = type("C", (), {"scene": scene})()
+    ui.AUTOBLEND_PT_render.draw(panel, context)
+    return log
+
+
+def test_panel_shows_buttons_status_and_progress(registered):
+    props = registered.autoblend
+    assert ui.AUTOBLEND_PT_render.bl_context == "render"
+    log = _draw(registered)
+    ops = [entry[1] for entry in log if entry[0] == "operator"]
+    for idname in ops:
+        category, name = idname.split(".")
+        assert hasattr(getattr(bpy.ops, category), name), idname
+    assert {"autoblend.render_and_blend", "autoblend.add_to_training", "autoblend.train_model",
+            "autoblend.show_weights"} <= set(ops)
+    for _, data, name in (entry for entry in log if entry[0] == "prop"):
+        assert name in data.bl_rna.properties, name
+    assert ("label", "Idle") in log
+    props.running_in, props.progress, props.status = os.getpid(), 0.4, "Render and blend: rendering"
+    log = _draw(registered)
+    assert ("progress", pytest.approx(0.4), "Render and blend: rendering") in log
+    assert ("operator", "autoblend.cancel") in log
+
+
+def test_stale_running_flag_from_another_process_is_not_running(registered):
+    registered.autoblend.running_in = os.getpid() + 100000
+    assert bpy.ops.autoblend.render_and_blend.poll() and not bpy.ops.autoblend.cancel.poll()
+    registered.autoblend.running_in = os.getpid()
+    assert not bpy.ops.autoblend.render_and_blend.poll() and bpy.ops.autoblend.cancel.poll()
+    bpy.ops.autoblend.cancel()
+    assert registered.autoblend.cancel_requested
+
+
+def test_render_and_blend_without_model_names_the_file(registered):
+    registered.autoblend.model_source = "FILE"
+    registered.autoblend.model_path = "/nonexistent/model.json"
+    with pytest.raises(RuntimeError, match="model file not found: /nonexistent/model.json"):
+        bpy.ops.autoblend.render_and_blend()
+    assert registered.autoblend.running_in == 0
+
+
+def _session(scene, tmp_path, interpreter, steps=None):
+    def make_steps(client):
+        return steps(client) if steps else pipeline.train_model_steps(tmp_path, tmp_path / "m.json", client)
+    return operators.JobSession(scene, _settings(tmp_path, interpreter), make_steps, "Train model")
+
+
+@pytest.mark.parametrize("interpreter, expected", [
+    ("/nonexistent/python3", "service interpreter not found: /nonexistent/python3"),
+    ("/bin/false", "exited with code 1 before it was ready"),
+])
+def test_missing_or_failing_service_is_a_clear_failure(registered, tmp_path, interpreter, expected):
+    session = _session(registered, tmp_path, interpreter)
+    assert registered.autoblend.running_in == os.getpid()
+    assert session.run(poll_s=0.05) == "FAILED"
+    assert expected in session.message and expected in registered.autoblend.status
+    assert registered.autoblend.running_in == 0
+
+
+def test_show_weights_loads_the_map_as_data(registered, tmp_path):
+    assert not bpy.ops.autoblend.show_weights.poll()
+    w = np.linspace(0, 1, 12, dtype=np.float32).reshape(3, 4)
+    images.write_exr(tmp_path / "weights.exr", w)
+    registered.autoblend.last_weights = str(tmp_path / "weights.exr")
+    assert bpy.ops.autoblend.show_weights() == {"FINISHED"}
+    image = next(i for i in bpy.data.images if i.filepath == str(tmp_path / "weights.exr"))
+    assert image.colorspace_settings.name == "Non-Color" and tuple(image.size) == (4, 3)
+    registered.autoblend.last_weights = str(tmp_path / "gone.exr")
+    with pytest.raises(RuntimeError, match="gone.exr"):
+        bpy.ops.autoblend.show_weights()
+
+
+def test_step_runner_reports_progress_and_cancels_by_closing():
+    closed = []
+
+    def steps():
+        try:
+            for i in range(5):
+                yield pipeline.Step(i / 5, f"step {i}", False)
+            return "result"
+        finally:
+            closed.append(True)
+
+    seen = []
+    assert pipeline.StepRunner(steps(), lambda f, m: seen.append(m)).run() == "result"
+    assert seen == [f"step {i}" for i in range(5)]
+    runner = pipeline.StepRunner(steps(), cancelled=lambda: len(closed) == 1)
+    with pytest.raises(pipeline.Cancelled, match="step 0"):
+        runner.run()
+    assert closed == [True, True]
