@@ -22,7 +22,7 @@ def _train(args):
     dataset = Dataset.open(args.dataset)
     forest, names = train_forest(dataset, dataset.scenes, args.max_pixels, args.seed)
     metadata = {"dataset": str(args.dataset), "scenes": dataset.scenes, "seed": args.seed}
-    save_model(forest.to_model(names, metadata), args.out)
+    save_model(args.out, forest.to_model(names, metadata))
     print(f"trained on {len(dataset.scenes)} scene(s), {len(names)} feature columns -> {args.out}")
 
 
@@ -143,10 +143,11 @@ def build_parser():
 
 def main(argv=None):
     args = build_parser().parse_args(argv)
+    from addon.core.model import ModelFileError
     from trainer.dataset import DatasetError
     from trainer.exr import ExrError
     try:
         return args.handler(args) or 0
-    except (DatasetError, ExrError, FileNotFoundError) as err:
+    except (DatasetError, ExrError, ModelFileError, FileNotFoundError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
