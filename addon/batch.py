@@ -55,6 +55,8 @@ def parse_args(args):
     parser.add_argument("--algorithms", default=None, help="algorithm pair, e.g. PATH_SPPM (default), "
                         "PATH_PATH, GUIDING_SPPM")
     parser.add_argument("--scene", help="scene name (default: the active scene)")
+    parser.add_argument("--reference-time", type=float, help="seconds of the reference render "
+                        "(add-to-training; default: 16 x --time)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--interpreter", help="Python for the service (default: as in the preferences)")
     parser.add_argument("--project-root", help="folder with the trainer package (default: this checkout)")
@@ -114,10 +116,10 @@ def run(pkg, args):
     if args.mode == "train":
         process = _start_service(pkg, args, [args.dataset, out.parent])
         try:
-            result = pipeline.train_model(args.dataset, out, process.client, _print_progress)
+            pipeline.train_model(args.dataset, out, process.client, _print_progress)
         finally:
             process.stop()
-        print(f"model written: {result.get('model', out)}")
+        print(f"model written: {out}")
         return
     scene = _open_scene(bpy, args)
     if args.mode == "add-to-training":
@@ -126,7 +128,8 @@ def run(pkg, args):
         process = _start_service(pkg, args, [dataset, out])
         try:
             pipeline.add_to_training_set(scene, out, dataset, args.time, process.client, _print_progress,
-                                         algorithms=algorithms, seed=args.seed)
+                                         algorithms=algorithms, seed=args.seed,
+                                         reference_time_s=args.reference_time)
         finally:
             process.stop()
         print(f"scene {scene.name!r} added to {dataset}")
@@ -135,7 +138,8 @@ def run(pkg, args):
     process = _start_service(pkg, args, [out])
     try:
         files = pipeline.render_and_blend(scene, out, args.time, model, process.client, _print_progress,
-                                          algorithms=algorithms, seed=args.seed)
+                                          algorithms=algorithms, seed=args.seed,
+                                         reference_time_s=args.reference_time)
     finally:
         process.stop()
     saved = out / f"{pathlib.Path(bpy.data.filepath).stem or 'scene'}_blended.blend"

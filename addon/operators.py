@@ -219,7 +219,7 @@ class AUTOBLEND_OT_train_model(_JobOperator, bpy.types.Operator):
         dataset = _dataset_dir(prefs, context.scene.autoblend)
         if not dataset.is_dir():
             raise pipeline.PipelineError(f"no training set at {dataset}: add scenes to it first")
-        self._model_out = pathlib.Path(prefs.workdir) / "models" / time.strftime("model-%Y%m%d-%H%M%S.json")
+        self._model_out = pathlib.Path(prefs.workdir) / "models" / time.strftime("model-%Y%m%d-%H%M%S.npz")
         return lambda client: pipeline.train_model_steps(dataset, self._model_out, client)
 
     def on_result(self, context, result):

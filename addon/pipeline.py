@@ -135,7 +135,7 @@ def render_and_blend_steps(scene, workdir, time_s, model_path, service, algorith
     yield Step(0.05, f"Cycles render, {time_s:g} s", False)
     cycles = _render_cycles(scene, paths["cycles"], time_s, seed, guiding)
     mitsuba = yield from follow_job(service, "render", {
-        "package": service_path(service, package), "integrator": integrator, "time_s": float(time_s),
+        "package": service_path(service, package), "algorithm": integrator, "time_s": float(time_s),
         "seed": int(seed), "out": service_path(service, paths["mitsuba"])}, 0.45, 0.85)
     yield from follow_job(service, "features", {
         "a": service_path(service, paths["cycles"]), "b": service_path(service, paths["mitsuba"]),
@@ -242,15 +242,24 @@ def _write_json(path, data):
 # ------------------------------------------------------------------------------------------------
 # Training set and training
 
+# The reference of a training scene is a Mitsuba path render this many times the budget.
+REFERENCE_FACTOR = 16
+
+
 def add_to_training_set(scene, workdir, dataset_dir, time_s, service, progress=None, cancelled=None,
-                        algorithms=DEFAULT_PAIR, seed=0):
-    steps = add_to_training_set_steps(scene, workdir, dataset_dir, time_s, service, algorithms, seed)
+                        algorithms=DEFAULT_PAIR, seed=0, reference_time_s=None):
+    steps = add_to_training_set_steps(scene, workdir, dataset_dir, time_s, service, algorithms, seed,
+                                      reference_time_s)
     return StepRunner(steps, progress, cancelled).run()
 
 
-def add_to_training_set_steps(scene, workdir, dataset_dir, time_s, service, algorithms=DEFAULT_PAIR, seed=0):
+def add_to_training_set_steps(scene, workdir, dataset_dir, time_s, service, algorithms=DEFAULT_PAIR, seed=0,
+                              reference_time_s=None):
+    """Cycles renders A here; the service renders B and the reference and files all three."""
     guiding, integrator = pair_settings(algorithms)
     _check_budget(time_s)
+    reference_time_s = REFERENCE_FACTOR * time_s if reference_time_s is None else reference_time_s
+    _check_budget(reference_time_s)
     _check_camera(scene)
     out = pathlib.Path(workdir)
     out.mkdir(parents=True, exist_ok=True)
@@ -259,10 +268,10 @@ def add_to_training_set_steps(scene, workdir, dataset_dir, time_s, service, algo
     yield Step(0.05, f"Cycles render, {time_s:g} s", False)
     _render_cycles(scene, out / FILES["cycles"], time_s, seed, guiding)
     result = yield from follow_job(service, "dataset", {
-        "package": service_path(service, package), "scene": scene_key(scene),
-        "a": service_path(service, out / FILES["cycles"]), "integrator": integrator,
-        "time_s": float(time_s), "seed": int(seed), "dataset": service_path(service, dataset_dir)},
-        0.3, 1.0)
+        "package": service_path(service, package), "dataset": service_path(service, dataset_dir),
+        "scene": scene_key(scene), "a_files": [service_path(service, out / FILES["cycles"])],
+        "b": integrator, "budgets": [float(time_s)], "runs": 1,
+        "reference_time_s": float(reference_time_s), "seed": int(seed)}, 0.3, 1.0)
     return result
 
 

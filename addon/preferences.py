@@ -13,7 +13,7 @@ import tempfile
 import bpy
 
 ADDON_DIR = pathlib.Path(__file__).resolve().parent
-BUNDLED_MODEL = ADDON_DIR / "models" / "default.json"
+BUNDLED_MODEL = ADDON_DIR / "models" / "default.npz"
 
 
 def default_project_root():
