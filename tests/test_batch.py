@@ -1,0 +1,95 @@
+"""``addon/batch.py`` run as a program with the bpy module: argument and input errors give clear
+messages and exit codes, and a tiny scene at a tiny budget goes through the whole pipeline (export,
+Cycles, Mitsuba SPPM in the service, features, numpy inference, blend, compositor, saved .blend).
+"""
+
+import json
+import os
+import pathlib
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+bpy = pytest.importorskip("bpy")
+
+from addon.core.model import Model, Tree, save_model  # noqa: E402
+from trainer.exr import read_exr, rgb  # noqa: E402
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+BATCH = ROOT / "addon" / "batch.py"
+
+
+def _batch(*args, timeout=240):
+    env = dict(os.environ, BLENDER_USER_RESOURCES=str(ROOT / ".blender-user"))
+    return subprocess.run([sys.executable, str(BATCH), *map(str, args)], capture_output=True, text=True,
+                          env=env, timeout=timeout, cwd=ROOT)
+
+
+@pytest.mark.parametrize("args, code, message", [
+    (["--time", "1"], 2, "mode blend needs --out"),
+    (["--time", "-1", "--out", "x"], 2, "--time must be a positive number"),
+    (["--mode", "train", "--dataset", "d"], 2, "mode train needs --out"),
+    (["--mode", "add-to-training", "--time", "1"], 2, "mode add-to-training needs --dataset"),
+    (["/nonexistent/scene.blend", "--time", "1", "--out", "x"], 2, "blend file not found: /nonexistent/scene.blend"),
+    (["--time", "1", "--out", "x", "--algorithms", "BDPT"], 2, "unknown algorithm pair 'BDPT'"),
+])
+def test_bad_arguments_exit_2_with_a_message(args, code, message):
+    answer = _batch(*args)
+    assert answer.returncode == code, answer.stderr
+    assert message in answer.stderr
+
+
+def test_missing_service_interpreter_exits_3(tmp_path):
+    answer = _batch("--mode", "train", "--dataset", tmp_path, "--out", tmp_path / "m.npz",
+                    "--interpreter", "/nonexistent/python")
+    assert answer.returncode == 3
+    assert "service interpreter not found: /nonexistent/python" in answer.stderr
+
+
+def _one_split_model(path, column, threshold=0.5, low=0.2, high=0.9):
+    """A real model file: w = high where feature ``column`` >= threshold, else low."""
+    tree = Tree(feature=[0, -1, -1], threshold=[threshold, 0, 0], left=[1, -1, -1], right=[2, -1, -1],
+                value=[0, low, high])
+    save_model(path, Model([column], [tree], {"note": "test model"}))
+    return path
+
+
+@pytest.fixture
+def tiny_blend(tmp_path):
+    sys.path.insert(0, str(ROOT / "tests"))
+    import blender_scenes
+
+    blender_scenes.build("cornell", resolution=16)
+    path = tmp_path / "cornell.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(path))
+    return path
+
+
+@pytest.mark.slow
+def test_blend_mode_writes_every_result(tiny_blend, tmp_path):
+    model = _one_split_model(tmp_path / "model.npz", "group.DiffDir")
+    out = tmp_path / "out"
+    answer = _batch(tiny_blend, "--time", "0.5", "--model", model, "--out", out)
+    assert answer.returncode == 0, answer.stdout[-3000:] + answer.stderr[-3000:]
+    assert "[100.0%] done" in answer.stdout
+    summary = json.loads((out / "summary.json").read_text())
+    a, b = rgb(read_exr(out / "A.exr")), rgb(read_exr(out / "B.exr"))
+    w = read_exr(out / "weights.exr").channel("R")
+    blended = rgb(read_exr(out / "blended.exr"))
+    assert a.shape == b.shape == blended.shape == (16, 16, 3)
+    with np.load(out / "features.npz", allow_pickle=False) as features:
+        valid, column = features["valid"], features["X"][:, 0].reshape(16, 16)
+    expected_w = np.where(valid, np.where(column >= 0.5, 0.9, 0.2), 0.5).astype(np.float32)
+    np.testing.assert_array_equal(w, expected_w)
+    np.testing.assert_allclose(blended, w[..., None] * a + (1 - w[..., None]) * b, rtol=1e-6, atol=1e-7)
+    assert summary["pixels"]["with_features"] == int(valid.sum()) > 0
+    assert summary["pixels"]["total"] == 256 and summary["algorithms"] == "PATH_SPPM"
+    assert (out / "blended.png").stat().st_size > 0
+    saved = out / "cornell_blended.blend"
+    bpy.ops.wm.open_mainfile(filepath=str(saved))
+    group = bpy.context.scene.compositing_node_group
+    assert group is not None and group.name == "Auto-blend"
+    assert {pathlib.Path(bpy.path.abspath(n.image.filepath)).name for n in group.nodes if n.bl_idname == "CompositorNodeImage"} \
+        == {"A.exr", "B.exr", "weights.exr"}
