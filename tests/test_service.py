@@ -1,0 +1,532 @@
+"""The training service over a real loopback socket (thread and subprocess) and in-process.
+
+Real parts throughout: Mitsuba renders of tiny scene packages, EXRs written with trainer/exr.py,
+a forest trained on real features, the job table on disk.
+"""
+
+import argparse
+import http.client
+import io
+import json
+import os
+import pathlib
+import stat
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+
+import scenes
+from addon.core.features import path_features, used_columns
+from trainer import jobs, service
+from trainer.exr import read_exr, rgb, write_exr
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+OWN = object()
+
+
+class Client:
+    """http.client against one service, so that tests control every header and byte."""
+
+    def __init__(self, port, token):
+        self.port, self.token = port, token
+
+    def __call__(self, method, path, body=None, token=OWN, raw=None, headers=None):
+        conn = http.client.HTTPConnection("127.0.0.1", self.port, timeout=30)
+        data = raw if raw is not None else (None if body is None else json.dumps(body).encode())
+        sent = dict(headers or {})
+        token = self.token if token is OWN else token
+        if token is not None:
+            sent["Authorization"] = f"Bearer {token}"
+        try:
+            conn.request(method, path, body=data, headers=sent)
+            answer = conn.getresponse()
+            payload = answer.read()
+        finally:
+            conn.close()
+        if answer.getheader("Content-Type") == "application/json":
+            payload = json.loads(payload)
+        return answer.status, answer, payload
+
+    def submit(self, job_type, params):
+        status, _, payload = self("POST", "/jobs", {"type": job_type, "params": params})
+        assert status == 202, payload
+        return payload["id"]
+
+    def wait(self, job_id, until=jobs.FINISHED, timeout=60.0):
+        deadline = time.monotonic() + timeout
+        while True:
+            status, _, job = self("GET", f"/jobs/{job_id}")
+            assert status == 200, job
+            if job["status"] in until:
+                return job
+            assert time.monotonic() < deadline, f"job still {job['status']}: {job}"
+            time.sleep(0.05)
+
+
+@pytest.fixture
+def rng():
+    """One fixed generator: these tests check plumbing, not statistics, so one seed is enough."""
+    return np.random.default_rng(7)
+
+
+@pytest.fixture
+def workdir(tmp_path):
+    path = (tmp_path / "work").resolve()
+    path.mkdir()
+    return path
+
+
+@pytest.fixture
+def running(workdir):
+    """A service serving on a thread of this process; shut down (and checked stopped) afterwards."""
+    svc = service.Service(workdir)
+    thread = threading.Thread(target=svc.serve_forever, daemon=True)
+    thread.start()
+    yield svc, Client(svc.port, svc.token)
+    svc.request_shutdown()
+    assert svc.wait_stopped(30)
+
+
+@pytest.fixture
+def client(running):
+    return running[1]
+
+
+def write_render(path, rng, classes=("LDE", "LDSE", "LSDE"), shape=(6, 8), scale=1.0):
+    """A render EXR: per-class contributions and their sum as R, G, B."""
+    channels = {}
+    for name in classes:
+        for c in "RGB":
+            channels[f"class.{name}.{c}"] = (scale * rng.random(shape)).astype(np.float32)
+    for c in "RGB":
+        channels[c] = sum(channels[f"class.{name}.{c}"] for name in classes)
+    write_exr(path, channels, {"algorithm": "synthetic", "render_time": 1.0})
+    return path
+
+
+def tiny_scene(workdir, name="cornell"):
+    return scenes.write(workdir / name, scenes.cornell, res=16)
+
+
+def leftovers(folder):
+    """Staged or temporary files that a finished job must not leave behind."""
+    return sorted(p.name for p in pathlib.Path(folder).rglob("*") if ".part" in p.name or p.suffix == ".tmp")
+
+
+# ---- start-up, token, ready line -----------------------------------------------------------------
+
+def test_health_is_open_and_every_other_endpoint_needs_the_token(client):
+    assert client("GET", "/health", token=None)[0] == 200
+    for method, path in [("GET", "/version"), ("GET", "/jobs"), ("POST", "/jobs"), ("GET", "/jobs/x"),
+                         ("POST", "/jobs/x/cancel"), ("GET", "/files?path=jobs.json"), ("POST", "/shutdown")]:
+        for token in (None, "wrong", client.token + "x", ""):
+            status, answer, payload = client(method, path, token=token)
+            assert status == 401, (method, path, token, payload)
+            assert answer.getheader("WWW-Authenticate", "").startswith("Bearer")
+    status, _, version = client("GET", "/version")
+    assert status == 200 and version["api_version"] == service.API_VERSION
+    assert set(version["job_types"]) == {"render", "dataset", "train", "blend", "features"}
+
+
+def test_tokens_differ_per_start(workdir):
+    first, second = service.Service(workdir), service.Service(workdir)
+    try:
+        assert first.token != second.token and len(first.token) >= 32
+        assert first.port != second.port and first.port > 0
+    finally:
+        first.httpd.server_close()
+        second.httpd.server_close()
+
+
+def test_subprocess_prints_ready_line_writes_token_file_and_shuts_down(workdir, tmp_path):
+    token_file = tmp_path / "secret" / "ready.json"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "trainer", "serve", "--workdir", str(workdir), "--port", "0",
+         "--token-file", str(token_file)],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        env=dict(os.environ, PYTHONPATH=str(ROOT)))
+    try:
+        line = proc.stdout.readline()
+        assert line, proc.stderr.read()
+        ready = json.loads(line)
+        assert set(ready) >= {"url", "port", "token", "pid"} and ready["pid"] == proc.pid
+        assert ready["url"] == f"http://127.0.0.1:{ready['port']}"
+        assert json.loads(token_file.read_text()) == ready
+        assert stat.S_IMODE(token_file.stat().st_mode) == 0o600
+        client = Client(ready["port"], ready["token"])
+        assert client("GET", "/health", token=None)[0] == 200
+        assert client("GET", "/jobs", token="nope")[0] == 401
+        assert client("POST", "/shutdown")[0] == 200
+        assert proc.wait(timeout=30) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        proc.stdout.close()
+        proc.stderr.close()
+    assert json.loads((workdir / jobs.TABLE_NAME).read_text())["format"] == jobs.TABLE_FORMAT
+
+
+def _serve_args(workdir, **changes):
+    parser = argparse.ArgumentParser()
+    service.add_serve_parser(parser.add_subparsers())
+    args = parser.parse_args(["serve", "--workdir", str(workdir)])
+    vars(args).update(changes)
+    return args
+
+
+def test_non_loopback_host_is_refused_unless_allowed(workdir, capsys):
+    assert service.serve_main(_serve_args(workdir, host="0.0.0.0")) == 2
+    assert "--allow-remote" in capsys.readouterr().err
+    assert service.check_host("127.0.0.1", False) == service.check_host("localhost", False)
+    service.check_host("0.0.0.0", True)
+    assert "WARNING" in capsys.readouterr().err
+
+
+def test_settings_parse_with_types_and_reject_unknown_ones():
+    settings = service.parse_settings([("max_body_bytes", "2048"), ("log_requests", "true")])
+    assert settings["max_body_bytes"] == 2048 and settings["log_requests"] is True
+    assert settings["history_limit"] == service.DEFAULTS["history_limit"]
+    for pair, word in [(("nonsense", "1"), "unknown"), (("max_body_bytes", "big"), "int"),
+                       (("request_timeout_s", "-1"), "positive"), (("log_requests", "maybe"), "true")]:
+        with pytest.raises(ValueError, match=word):
+            service.parse_settings([pair])
+
+
+def test_every_setting_option_job_type_and_parameter_is_documented():
+    doc = (ROOT / "docs" / "service.md").read_text()
+    for setting in service.SETTINGS:
+        assert f"`{setting.name}`" in doc, setting.name
+        assert setting.help in doc, setting.help
+    for option in ("--workdir", "--host", "--port", "--token-file", "--allow-remote", "--setting"):
+        assert f"`{option}" in doc, option
+    for name, job_type in jobs.JOB_TYPES.items():
+        assert f'"type": "{name}"' in doc, name
+        for param in job_type.params:
+            assert f"`{param.name}`" in doc, (name, param.name)
+    for endpoint in ("GET /health", "GET /version", "POST /jobs", "GET /jobs", "GET /jobs/<id>",
+                     "POST /jobs/<id>/cancel", "GET /files", "POST /shutdown"):
+        assert f"## `{endpoint}`" in doc, endpoint
+
+
+# ---- bad requests --------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("raw, expected", [
+    (b"{not json", "malformed JSON"),
+    (b"\xff\xfe", "malformed JSON"),
+    (b"[1, 2]", "must be an object"),
+    (b'{"type": "paint", "params": {}}', "unknown job type 'paint'"),
+    (b'{"params": {}}', "unknown job type None"),
+    (b'{"type": "render", "params": []}', "'params' must be an object"),
+    (b'{"type": "render", "params": {}, "priority": 1}', "unknown key(s) priority"),
+])
+def test_malformed_job_requests_get_400(client, raw, expected):
+    status, _, payload = client("POST", "/jobs", raw=raw)
+    assert status == 400 and expected in payload["error"], payload
+
+
+@pytest.mark.parametrize("change, name, words", [
+    ({"package": None}, "package", "is required"),
+    ({"algorithm": "bdpt"}, "algorithm", "must be one of"),
+    ({"time_s": "fast"}, "time_s", "finite number"),
+    ({"time_s": 0}, "time_s", ">= 0.01"),
+    ({"seed": True}, "seed", "integer"),
+    ({"seed": 1.5}, "seed", "integer"),
+    ({"out": "render.png"}, "out", "must end in .exr"),
+    ({"out": 7}, "out", "path string"),
+    ({"colour": "red"}, "colour", "unknown"),
+    ({"package": "missing"}, "package", "no directory"),
+])
+def test_wrong_render_params_get_400_naming_the_parameter(client, workdir, change, name, words):
+    tiny_scene(workdir)
+    params = {"package": "cornell", "algorithm": "path", "time_s": 0.3, "seed": 0, "out": "r.exr", **change}
+    params = {key: value for key, value in params.items() if value is not None}
+    status, _, payload = client("POST", "/jobs", {"type": "render", "params": params})
+    assert status == 400, payload
+    assert f"parameter {name!r}" in payload["error"] and words in payload["error"], payload
+
+
+def test_cross_parameter_rules_get_400(client, workdir, rng):
+    tiny_scene(workdir)
+    a = write_render(workdir / "a.exr", rng)
+    cases = [
+        ("dataset", {"package": "cornell", "dataset": "ds", "a": "path", "b": "path", "budgets": [1],
+                     "reference_time_s": 1}, "'b'"),
+        ("dataset", {"package": "cornell", "dataset": "ds", "a_files": [a.name], "budgets": [1, 2],
+                     "reference_time_s": 1}, "'a_files'"),
+        ("dataset", {"package": "cornell", "dataset": "ds", "budgets": [], "reference_time_s": 1}, "'budgets'"),
+        ("dataset", {"package": "cornell", "dataset": "ds", "scene": "../x", "budgets": [1],
+                     "reference_time_s": 1}, "'scene'"),
+        ("blend", {"a": a.name, "b": a.name, "model": a.name, "out": "x.exr", "weights": "x.exr"}, "'weights'"),
+        ("features", {"a": a.name, "b": a.name, "out": "f.npz", "feature_names": ["ok", 3]}, "'feature_names'"),
+    ]
+    for job_type, params, name in cases:
+        status, _, payload = client("POST", "/jobs", {"type": job_type, "params": params})
+        assert status == 400 and f"parameter {name}" in payload["error"], (job_type, payload)
+
+
+def test_unknown_ids_endpoints_and_wrong_methods(client):
+    assert client("GET", "/jobs/doesnotexist")[0] == 404
+    assert client("POST", "/jobs/doesnotexist/cancel")[0] == 404
+    assert client("GET", "/nowhere")[0] == 404
+    for method, path, allowed in [("DELETE", "/jobs", "GET, POST"), ("GET", "/shutdown", "POST"),
+                                  ("POST", "/health", "GET"), ("PUT", "/jobs/x", "GET")]:
+        status, answer, payload = client(method, path)
+        assert status == 405 and answer.getheader("Allow") == allowed, (method, path, payload)
+    assert client("GET", "/files")[0] == 400
+    assert client("GET", "/files?path=nothing.exr")[0] == 404
+
+
+def test_body_over_the_limit_gets_413_and_the_service_keeps_working(client):
+    big = json.dumps({"type": "render", "params": {"pad": "x" * (service.DEFAULTS["max_body_bytes"] + 10)}})
+    status, _, payload = client("POST", "/jobs", raw=big.encode())
+    assert status == 413 and "max_body_bytes" in payload["error"]
+    status, _, payload = client("POST", "/jobs", raw=b"{}", headers={"Transfer-Encoding": "chunked"})
+    assert status == 411
+    assert client("GET", "/health")[0] == 200
+
+
+def test_huge_declared_body_is_refused_without_reading_it(running):
+    svc, _ = running
+    request = service.Request("POST", "/jobs", {"authorization": f"Bearer {svc.token}",
+                                                "content-length": str(1 << 40)},
+                              io.BytesIO(b"{}").read)
+    response = svc.app.handle(request)
+    assert response.status == 413 and response.close
+
+
+# ---- paths stay in the work directory ------------------------------------------------------------
+
+def test_paths_leaving_the_workdir_are_refused(client, workdir, tmp_path, rng):
+    outside = tmp_path / "outside"
+    outside.mkdir()
+    secret = write_render(outside / "secret.exr", rng)
+    write_render(workdir / "a.exr", rng)
+    (workdir / "link.exr").symlink_to(secret)
+    (workdir / "link.npz").symlink_to(outside / "dangling.npz")
+    (workdir / "linkdir").symlink_to(outside, target_is_directory=True)
+    escapes = ["../outside/secret.exr", str(secret), "link.exr", "linkdir/secret.exr", "sub/../../outside/secret.exr"]
+    for escape in escapes:
+        for name in ("a", "out"):
+            params = {"a": "a.exr", "b": "a.exr", "out": "f.npz", name: escape}
+            if name == "out":
+                params[name] = escape.replace(".exr", ".npz")
+            status, _, payload = client("POST", "/jobs", {"type": "features", "params": params})
+            assert status == 400 and f"parameter {name!r}" in payload["error"], (escape, payload)
+            assert "outside the work directory" in payload["error"]
+        status, _, payload = client("GET", f"/files?path={escape}")
+        assert status == 400 and "outside the work directory" in payload["error"], (escape, payload)
+    assert client("GET", f"/files?path={workdir / 'a.exr'}")[2] == (workdir / "a.exr").read_bytes()
+    assert not (outside / "f.npz").exists()
+
+
+# ---- jobs ----------------------------------------------------------------------------------------
+
+def test_features_job_writes_an_npz_without_pickles(client, workdir, rng):
+    write_render(workdir / "a.exr", rng, classes=("LDE", "LDSE"))
+    write_render(workdir / "b.exr", rng, classes=("LDE", "LSDE"), scale=2.0)
+    a, b = read_exr(workdir / "a.exr"), read_exr(workdir / "b.exr")
+    columns, valid = path_features(a.channels, b.channels)
+    for names in (None, ["class.LSDE", "class.LSSE", "class.LDE"]):
+        params = {"a": "a.exr", "b": "b.exr", "out": "out/features.npz", "feature_names": names}
+        job = client.wait(client.submit("features", {k: v for k, v in params.items() if v is not None}))
+        assert job["status"] == "done" and job["result"]["out"] == "out/features.npz", job
+        with np.load(workdir / "out" / "features.npz", allow_pickle=False) as data:
+            expected_names = names or used_columns(columns)
+            assert list(data["feature_names"]) == expected_names == job["result"]["feature_names"]
+            assert data["X"].shape == (valid.size, len(expected_names)) and data["X"].dtype == np.float32
+            for j, name in enumerate(expected_names):
+                want = columns[name].ravel() if name in columns else 0.0
+                np.testing.assert_array_equal(data["X"][:, j], want)
+            np.testing.assert_array_equal(data["valid"], valid)
+            np.testing.assert_array_equal(data["a"], rgb(a))
+            np.testing.assert_array_equal(data["b"], rgb(b))
+    assert leftovers(workdir) == []
+
+
+def train_model(workdir, rng):
+    """A real model file, fitted on features of renders like the ones the blend test uses."""
+    from addon.core.features import feature_matrix
+    from addon.core.model import save_model
+    from trainer.forest import BlendForest
+    a = read_exr(write_render(workdir / "train_a.exr", rng, shape=(32, 32)))
+    b = read_exr(write_render(workdir / "train_b.exr", rng, shape=(32, 32)))
+    columns, _ = path_features(a.channels, b.channels)
+    names = used_columns(columns)
+    X = feature_matrix(columns, names)
+    y = np.clip(X[:, 0] * 1.5, 0, 1).astype(np.float32)
+    model = BlendForest(n_trees=3, max_depth=6, random_state=0).fit(X, y).to_model(names, {"test": True})
+    save_model(workdir / "model.npz", model)
+    return model
+
+
+def test_blend_job_blends_with_the_model_weights(client, workdir, rng):
+    from addon.core.blend import blend
+    from addon.core.features import feature_matrix
+    from addon.core.infer import predict
+    model = train_model(workdir, rng)
+    write_render(workdir / "a.exr", rng)
+    b_path = write_render(workdir / "b.exr", rng, scale=3.0)
+    # An all-black pixel in both renders has no features: it must get exactly 0.5.
+    for path in (workdir / "a.exr", b_path):
+        image = read_exr(path)
+        write_exr(path, {name: np.where(np.indices(ch.shape).sum(0) == 0, 0, ch)
+                         for name, ch in image.channels.items()}, image.header)
+    job = client.wait(client.submit("blend", {"a": "a.exr", "b": "b.exr", "model": "model.npz",
+                                              "out": "blend/out.exr", "weights": "blend/w.exr"}))
+    assert job["status"] == "done", job
+    assert job["result"]["out"] == "blend/out.exr" and job["result"]["weights"] == "blend/w.exr"
+    a, b = read_exr(workdir / "a.exr"), read_exr(workdir / "b.exr")
+    w = read_exr(workdir / "blend" / "w.exr").channel("weight")
+    columns, valid = path_features(a.channels, b.channels)
+    assert not valid[0, 0] and w[0, 0] == 0.5
+    expected = predict(model, feature_matrix(columns, model.feature_names)).reshape(w.shape)
+    np.testing.assert_allclose(w[valid], np.clip(expected[valid], 0, 1), rtol=0, atol=1e-6)
+    np.testing.assert_allclose(rgb(read_exr(workdir / "blend" / "out.exr")), blend(w, rgb(a), rgb(b)),
+                               rtol=1e-6, atol=0)
+    assert leftovers(workdir) == []
+
+
+def test_failing_job_reports_its_error_and_leaves_no_output(client, workdir, rng):
+    write_render(workdir / "a.exr", rng)
+    (workdir / "model.npz").write_bytes(b"not a model at all")
+    job = client.wait(client.submit("blend", {"a": "a.exr", "b": "a.exr", "model": "model.npz",
+                                              "out": "out.exr", "weights": "w.exr"}))
+    assert job["status"] == "failed" and "model.npz" in job["error"], job
+    assert not (workdir / "out.exr").exists() and not (workdir / "w.exr").exists()
+    assert leftovers(workdir) == []
+
+
+def test_crash_after_writing_discards_every_staged_output(workdir):
+    """A job whose function writes its outputs and then fails: none of them may appear."""
+    def write_then_crash(ctx, out, weights):
+        ctx.progress(0.5, "half way")
+        pathlib.Path(out).write_bytes(b"partial")
+        pathlib.Path(weights).write_bytes(b"partial")
+        raise RuntimeError("disk on fire")
+
+    crashing = jobs.JobType("crash", "test job", (jobs.Param("out", "out", "file"),
+                                                  jobs.Param("weights", "out", "file")), write_then_crash)
+    runner = jobs.JobRunner(workdir, {"crash": crashing.run}).start()
+    try:
+        params = crashing.validate({"out": "sub/model.npz", "weights": "w.exr"}, workdir)
+        job = runner.wait(runner.submit("crash", params)["id"])
+    finally:
+        runner.stop()
+    assert job["status"] == "failed" and "disk on fire" in job["error"]
+    assert not (workdir / "sub" / "model.npz").exists() and not (workdir / "w.exr").exists()
+    assert leftovers(workdir) == [] and job["staged"] == []
+
+
+def test_restart_keeps_finished_jobs_and_fails_interrupted_ones(workdir, rng):
+    write_render(workdir / "a.exr", rng)
+    release = threading.Event()
+
+    def blocking(ctx, out):
+        pathlib.Path(out).write_bytes(b"half")
+        while not release.wait(0.02):
+            ctx.progress(0.5)
+        return {}
+
+    types = {"features": jobs.JOB_TYPES["features"].run,
+             "block": jobs.JobType("block", "test job", (jobs.Param("out", "out", "file"),), blocking).run}
+    first = jobs.JobRunner(workdir, types).start()
+    params = jobs.JOB_TYPES["features"].validate({"a": "a.exr", "b": "a.exr", "out": "f.npz"}, workdir)
+    done = first.wait(first.submit("features", params)["id"])
+    blocked = first.submit("block", {"out": "b.bin"})["id"]
+    queued = first.submit("features", params)["id"]
+    while first.get(blocked)["progress"] == 0:
+        time.sleep(0.01)  # running, its staged file recorded in the table and written
+    # A second runner reading the table now sees what a killed service would have left behind.
+    second = jobs.JobRunner(workdir, types)
+    assert second.get(done["id"]) == done
+    for job_id in (blocked, queued):
+        job = second.get(job_id)
+        assert job["status"] == "failed" and "submit it again" in job["error"], job
+    assert leftovers(workdir) == []
+    release.set()
+    first.stop()
+    third = jobs.JobRunner(workdir, types)
+    assert third.get(done["id"])["result"] == done["result"]
+
+
+def test_corrupt_job_table_is_an_error_naming_the_file(workdir):
+    (workdir / jobs.TABLE_NAME).write_text('{"format": "autoblend-jobs", "version": 1, "jobs": [{"id": 1}]}')
+    with pytest.raises(jobs.JobTableError, match=jobs.TABLE_NAME):
+        jobs.JobRunner(workdir, {})
+
+
+def test_cancelling_a_finished_job_conflicts(client, workdir, rng):
+    write_render(workdir / "a.exr", rng)
+    params = {"a": "a.exr", "b": "a.exr", "out": "f.npz"}
+    done = client.wait(client.submit("features", params))
+    status, _, payload = client("POST", f"/jobs/{done['id']}/cancel")
+    assert status == 409 and "already done" in payload["error"]
+    status, _, listing = client("GET", "/jobs")
+    assert [job["id"] for job in listing["jobs"]] == [done["id"]]
+
+
+# ---- real renders --------------------------------------------------------------------------------
+
+@pytest.mark.slow
+def test_render_job_writes_an_exr_that_files_serves(client, workdir):
+    tiny_scene(workdir)
+    job = client.wait(client.submit("render", {"package": "cornell", "algorithm": "path", "time_s": 0.3,
+                                               "seed": 3, "out": "renders/path.exr"}), timeout=120)
+    assert job["status"] == "done", job
+    image = read_exr(workdir / "renders" / "path.exr")
+    assert image.size == (16, 16) and rgb(image).mean() > 0
+    assert np.isfinite(rgb(image)).all()
+    status, answer, data = client("GET", "/files?path=renders/path.exr")
+    assert status == 200 and data == (workdir / "renders" / "path.exr").read_bytes()
+    assert answer.getheader("Content-Type") == "application/octet-stream"
+    assert job["progress"] == 1.0 and leftovers(workdir) == []
+
+
+@pytest.mark.slow
+def test_cancel_running_render_runs_the_next_job_and_leaves_no_file(client, workdir, rng):
+    tiny_scene(workdir)
+    write_render(workdir / "a.exr", rng)
+    long_render = client.submit("render", {"package": "cornell", "algorithm": "path", "time_s": 60,
+                                           "out": "long.exr"})
+    after = client.submit("features", {"a": "a.exr", "b": "a.exr", "out": "f.npz"})
+    dropped = client.submit("features", {"a": "a.exr", "b": "a.exr", "out": "never.npz"})
+    running_job = client.wait(long_render, until={"running"}, timeout=60)
+    assert client("GET", f"/jobs/{after}")[2]["status"] == "queued"  # one job at a time
+    status, _, payload = client("POST", f"/jobs/{dropped}/cancel")
+    assert status == 200 and payload["status"] == "cancelled" and "before it started" in payload["error"]
+    while client("GET", f"/jobs/{long_render}")[2]["progress"] == 0:
+        time.sleep(0.05)  # the render loop is reporting: cancel will be seen at the next pass
+    started = time.monotonic()
+    status, _, payload = client("POST", f"/jobs/{long_render}/cancel")
+    assert status == 200 and payload["cancel_requested"]
+    cancelled = client.wait(long_render, timeout=30)
+    assert cancelled["status"] == "cancelled" and time.monotonic() - started < 20
+    assert not (workdir / "long.exr").exists() and leftovers(workdir) == []
+    next_job = client.wait(after)
+    assert next_job["status"] == "done" and next_job["started"] >= cancelled["finished"] > running_job["started"]
+    assert client("GET", f"/jobs/{dropped}")[2]["status"] == "cancelled" and not (workdir / "never.npz").exists()
+
+
+@pytest.mark.slow
+def test_dataset_job_builds_a_loadable_dataset_and_resumes(client, workdir):
+    from trainer.dataset import Dataset
+    tiny_scene(workdir)
+    params = {"package": "cornell", "dataset": "ds", "budgets": [0.3], "runs": 1, "reference_time_s": 0.3,
+              "a": "path", "b": "sppm"}
+    first = client.wait(client.submit("dataset", params), timeout=180)
+    assert first["status"] == "done", first
+    assert len(first["result"]["rendered"]) == 3 and first["result"]["skipped"] == []
+    capture = Dataset.open(workdir / "ds").load("cornell", 0.3, 0)
+    assert capture.reference.shape == (16, 16, 3) and capture.a.header["algorithm"] == "path"
+    # Lose one render (an interrupted job): resubmitting renders only that one.
+    lost = first["result"]["rendered"][-1]
+    (workdir / "ds" / lost).unlink()
+    again = client.wait(client.submit("dataset", params), timeout=180)
+    assert again["status"] == "done", again
+    assert again["result"]["rendered"] == [lost] and len(again["result"]["skipped"]) == 2
+    assert Dataset.open(workdir / "ds").scenes == ["cornell"]

@@ -1,0 +1,806 @@
+"""The service's job runner: a persisted job table, one worker thread, progress, cancel and resume.
+
+Jobs run one at a time, first in first out: the machine has two cores and equal-time render budgets
+mean nothing when two renders share them.  A job's function gets a ``JobContext``; it reports
+progress through ``ctx.progress`` (or a callback made by ``ctx.callback``), and that call is where a
+cancel request takes effect: it raises ``Cancelled`` inside the running function.
+
+Outputs a job must not leave half-written go through ``ctx.stage(path)``: the function writes to the
+returned temporary name beside the target, and the runner renames every staged file onto its target
+only when the function returns; a failed or cancelled job's staged files are deleted.
+
+The job table is a JSON file in the work directory, replaced atomically on every state change, so
+finished jobs and their results survive a restart.  A job that was queued or running when the
+service stopped is marked failed on the next start (its staged files removed); resubmitting it
+resumes, because the dataset job skips renders that are already complete.
+
+The second half of the module defines the job types: each one's parameters (validated when the job
+is submitted, every path confined to the work directory) and the project functions it calls.
+"""
+
+import collections
+import dataclasses
+import json
+import os
+import pathlib
+import re
+import secrets
+import shutil
+import tempfile
+import threading
+import time
+import traceback
+
+import numpy as np
+
+TABLE_NAME = "jobs.json"
+TABLE_FORMAT = "autoblend-jobs"
+TABLE_VERSION = 1
+STATUSES = ("queued", "running", "done", "failed", "cancelled")
+FINISHED = frozenset({"done", "failed", "cancelled"})
+# A progress-only change is written to disk at most this often; status changes always are.
+_PERSIST_INTERVAL_S = 1.0
+
+
+class Cancelled(Exception):
+    """Raised inside a job's progress callback once the job has been asked to stop."""
+
+
+class JobTableError(ValueError):
+    """The persisted job table cannot be read; the message names the file."""
+
+
+class JobStateError(ValueError):
+    """An operation that the job's current status does not allow (e.g. cancelling a finished job)."""
+
+
+@dataclasses.dataclass
+class Job:
+    """One entry of the job table; ``to_dict`` is what the API returns and the table stores."""
+
+    id: str
+    type: str
+    params: dict
+    status: str = "queued"
+    progress: float = 0.0
+    message: str = ""
+    result: dict = None
+    error: str = None
+    created: float = dataclasses.field(default_factory=time.time)
+    started: float = None
+    finished: float = None
+    cancel_requested: bool = False
+    staged: list = dataclasses.field(default_factory=list)
+
+    def to_dict(self):
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data):
+        names = {field.name for field in dataclasses.fields(cls)}
+        unknown = set(data) - names
+        if unknown or "id" not in data or data.get("status") not in STATUSES:
+            raise ValueError(f"bad job entry {data.get('id')!r} (unknown keys {sorted(unknown)} "
+                             f"or status {data.get('status')!r})")
+        return cls(**data)
+
+
+class JobContext:
+    """What a running job's function sees: the work directory, progress, cancel, staged outputs."""
+
+    def __init__(self, runner, job):
+        self._runner = runner
+        self._job = job
+        self.workdir = runner.workdir
+
+    def progress(self, fraction, message=None):
+        """Report progress in 0..1 (clamped); raises ``Cancelled`` when a cancel was requested."""
+        self.check_cancelled()
+        self._runner._set_progress(self._job, fraction, message)
+
+    def check_cancelled(self):
+        if self._job.cancel_requested:
+            raise Cancelled(f"job {self._job.id} cancelled")
+
+    def callback(self, start=0.0, end=1.0, message=None):
+        """A ``progress(fraction)`` callback for one step that spans ``start..end`` of the job.
+
+        Renderers call it with a fraction of their own work; extra positional / keyword arguments
+        (a pass count, a message) are ignored so any of the project's callback styles fit.
+        """
+        def report(fraction=None, *_args, **_kwargs):
+            self.check_cancelled()
+            if fraction is not None:
+                self.progress(start + (end - start) * _clamp(fraction), message)
+        return report
+
+    def stage(self, path):
+        """A temporary name beside ``path`` (same suffix) that becomes ``path`` if the job succeeds."""
+        path = pathlib.Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".part{path.suffix}", dir=path.parent)
+        os.close(fd)
+        # Free the name again so that a function which never writes its output is caught at commit.
+        os.unlink(tmp)
+        self._runner._add_staged(self._job, tmp, path)
+        return pathlib.Path(tmp)
+
+
+class JobRunner:
+    """The job table plus the single worker thread that runs queued jobs in FIFO order.
+
+    ``job_types`` maps a type name to ``function(ctx, **params) -> result dict``.  Parameters are
+    validated before ``submit`` (see ``trainer/job_types.py``): the runner only stores and runs them.
+    """
+
+    def __init__(self, workdir, job_types, history_limit=500):
+        self.workdir = pathlib.Path(workdir).resolve()
+        self.table_path = self.workdir / TABLE_NAME
+        self._job_types = dict(job_types)
+        self._history_limit = int(history_limit)
+        self._lock = threading.RLock()
+        self._wake = threading.Condition(self._lock)
+        self._jobs = collections.OrderedDict()
+        self._queue = collections.deque()
+        self._staged_targets = {}
+        self._stopping = False
+        self._last_persist = 0.0
+        self._load_table()
+        self._worker = threading.Thread(target=self._work, name="autoblend-jobs", daemon=True)
+
+    # ---- public API ---------------------------------------------------------------------------
+
+    def start(self):
+        self._worker.start()
+        return self
+
+    def submit(self, job_type, params):
+        if job_type not in self._job_types:
+            raise KeyError(f"unknown job type {job_type!r}; known: {', '.join(self._job_types)}")
+        job = Job(id=secrets.token_hex(6), type=job_type, params=dict(params))
+        with self._lock:
+            if self._stopping:
+                raise JobStateError("the service is shutting down; no new jobs")
+            self._jobs[job.id] = job
+            self._queue.append(job.id)
+            self._drop_old_history()
+            self._persist()
+            self._wake.notify()
+        return job.to_dict()
+
+    def get(self, job_id):
+        with self._lock:
+            return self._job(job_id).to_dict()
+
+    def list(self):
+        with self._lock:
+            return [job.to_dict() for job in self._jobs.values()]
+
+    def cancel(self, job_id):
+        """Cancel a queued job now, or ask a running one to stop at its next progress report."""
+        with self._lock:
+            job = self._job(job_id)
+            if job.status in ("done", "failed"):
+                raise JobStateError(f"job {job_id} is already {job.status}")
+            if job.status == "queued":
+                self._queue.remove(job.id)
+                self._finish(job, "cancelled", error="cancelled before it started")
+            elif job.status == "running":
+                job.cancel_requested = True
+                job.message = "cancel requested"
+                self._persist()
+            return job.to_dict()
+
+    def stop(self, timeout=30.0):
+        """Stop taking jobs, cancel the running one and wait for the worker (the table is saved)."""
+        with self._lock:
+            self._stopping = True
+            for job in self._jobs.values():
+                if job.status == "running":
+                    job.cancel_requested = True
+            self._wake.notify_all()
+        if self._worker.is_alive():
+            self._worker.join(timeout)
+        with self._lock:
+            self._persist()
+
+    def wait(self, job_id, timeout=60.0):
+        """Block until the job has finished; returns its dict (used by tests and scripts)."""
+        deadline = time.monotonic() + timeout
+        with self._lock:
+            while self._job(job_id).status not in FINISHED:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    raise TimeoutError(f"job {job_id} still {self._job(job_id).status} after {timeout} s")
+                self._wake.wait(remaining)
+            return self._job(job_id).to_dict()
+
+    # ---- the worker ---------------------------------------------------------------------------
+
+    def _work(self):
+        while True:
+            with self._lock:
+                while not self._queue and not self._stopping:
+                    self._wake.wait()
+                if self._stopping:
+                    return
+                job = self._jobs[self._queue.popleft()]
+                job.status, job.started, job.message = "running", time.time(), "started"
+                self._persist()
+            self._run(job)
+
+    def _run(self, job):
+        ctx = JobContext(self, job)
+        try:
+            result = self._job_types[job.type](ctx, **job.params)
+            ctx.check_cancelled()
+            self._commit_staged(job)
+        except Cancelled:
+            self._discard_staged(job)
+            self._finish(job, "cancelled", error="cancelled while running")
+        except Exception as err:  # a failing job must never take the worker down
+            self._discard_staged(job)
+            self._finish(job, "failed", error=_error_text(err))
+        else:
+            self._finish(job, "done", result=result)
+
+    # ---- state changes (all under the lock) ---------------------------------------------------
+
+    def _set_progress(self, job, fraction, message):
+        with self._lock:
+            job.progress = _clamp(fraction)
+            if message is not None:
+                job.message = str(message)
+            if time.monotonic() - self._last_persist >= _PERSIST_INTERVAL_S:
+                self._persist()
+
+    def _finish(self, job, status, result=None, error=None):
+        with self._lock:
+            job.status, job.finished = status, time.time()
+            job.result, job.error = result, error
+            job.message = {"done": "finished", "failed": "failed", "cancelled": "cancelled"}[status]
+            if status == "done":
+                job.progress = 1.0
+            job.staged = []
+            self._persist()
+            self._wake.notify_all()
+
+    def _add_staged(self, job, tmp, target):
+        with self._lock:
+            job.staged.append(str(tmp))
+            self._staged_targets[str(tmp)] = pathlib.Path(target)
+            self._persist()
+
+    def _commit_staged(self, job):
+        with self._lock:
+            missing = [str(self._staged_targets[tmp]) for tmp in job.staged if not os.path.exists(tmp)]
+            if missing:
+                raise FileNotFoundError(f"job {job.id} did not write its output(s) {', '.join(missing)}")
+            for tmp in job.staged:
+                os.replace(tmp, self._staged_targets.pop(tmp))
+
+    def _discard_staged(self, job):
+        with self._lock:
+            for tmp in job.staged:
+                self._staged_targets.pop(tmp, None)
+                _unlink_quietly(tmp)
+
+    def _job(self, job_id):
+        if job_id not in self._jobs:
+            raise KeyError(f"no job {job_id!r}")
+        return self._jobs[job_id]
+
+    def _drop_old_history(self):
+        finished = [job_id for job_id, job in self._jobs.items() if job.status in FINISHED]
+        for job_id in finished[:max(0, len(finished) - self._history_limit)]:
+            del self._jobs[job_id]
+
+    # ---- persistence --------------------------------------------------------------------------
+
+    def _persist(self):
+        data = {"format": TABLE_FORMAT, "version": TABLE_VERSION,
+                "jobs": [job.to_dict() for job in self._jobs.values()]}
+        self.workdir.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{TABLE_NAME}.", suffix=".tmp", dir=self.workdir)
+        try:
+            with os.fdopen(fd, "w", encoding="utf-8") as stream:
+                json.dump(data, stream, indent=1)
+                stream.flush()
+                os.fsync(stream.fileno())
+            os.replace(tmp, self.table_path)
+        except BaseException:
+            _unlink_quietly(tmp)
+            raise
+        self._last_persist = time.monotonic()
+
+    def _load_table(self):
+        if not self.table_path.exists():
+            return
+        try:
+            data = json.loads(self.table_path.read_text(encoding="utf-8"))
+            if data.get("format") != TABLE_FORMAT or data.get("version") != TABLE_VERSION:
+                raise ValueError(f"format {data.get('format')!r} version {data.get('version')!r}, "
+                                 f"expected {TABLE_FORMAT!r} version {TABLE_VERSION}")
+            jobs = [Job.from_dict(entry) for entry in data["jobs"]]
+        except (OSError, ValueError, KeyError, TypeError, AttributeError) as err:
+            raise JobTableError(f"{self.table_path}: unreadable job table ({err}); "
+                                f"move it away to start with an empty one") from err
+        for job in jobs:
+            if job.status not in FINISHED:
+                self._mark_interrupted(job)
+            self._jobs[job.id] = job
+        self._persist()
+
+    def _mark_interrupted(self, job):
+        """A job the previous service process did not finish: its half-made outputs go."""
+        for tmp in job.staged:
+            _unlink_quietly(tmp)
+        job.error = f"the service stopped while the job was {job.status}; submit it again to resume"
+        job.staged = []
+        job.status, job.finished = "failed", time.time()
+        job.message = "interrupted"
+
+
+def _clamp(fraction):
+    fraction = float(fraction)
+    return min(max(fraction, 0.0), 1.0) if fraction == fraction else 0.0
+
+
+def _error_text(err):
+    """The exception's own message, plus where it came from (the innermost frame) for bug reports."""
+    frame = traceback.extract_tb(err.__traceback__)[-1] if err.__traceback__ else None
+    where = f" (at {pathlib.Path(frame.filename).name}:{frame.lineno})" if frame else ""
+    return f"{type(err).__name__}: {err}{where}"
+
+
+def _unlink_quietly(path):
+    try:
+        os.unlink(path)
+    except FileNotFoundError:
+        pass
+
+
+# ==== job types: parameters, validation, and the project functions they call ==========================
+
+REQUIRED = object()
+
+
+class ParamError(ValueError):
+    """A job parameter that is missing, of the wrong type, or a path leaving the work directory."""
+
+    def __init__(self, name, message):
+        super().__init__(f"parameter {name!r}: {message}")
+        self.name = name
+
+
+def confined_path(workdir, value, name):
+    """``value`` (relative to ``workdir``, or absolute) resolved with symlinks; it must stay inside."""
+    if not isinstance(value, str) or not value.strip():
+        raise ParamError(name, f"must be a non-empty path string, got {value!r}")
+    if "\0" in value:
+        raise ParamError(name, "contains a NUL byte")
+    workdir = pathlib.Path(workdir)
+    resolved = pathlib.Path(os.path.realpath(workdir / value))
+    if resolved != workdir and workdir not in resolved.parents:
+        raise ParamError(name, f"{value!r} resolves to {resolved}, outside the work directory {workdir}")
+    return resolved
+
+
+@dataclasses.dataclass(frozen=True)
+class Param:
+    """One job parameter.  ``kind``: file / dir / files (must exist in the work directory), out (a
+    file the job writes, staged), outdir (a directory the job fills), name (a plain file name), strs,
+    choice, choices, int, number, numbers (non-empty lists where plural)."""
+
+    name: str
+    kind: str
+    help: str
+    default: object = REQUIRED
+    choices: tuple = ()
+    minimum: float = None
+    suffix: str = ""
+
+    def check(self, value, workdir):
+        """The JSON value to store for this parameter, or ``ParamError``."""
+        if value is None:
+            if self.default is REQUIRED:
+                raise ParamError(self.name, "is required")
+            return self.default
+        checker = getattr(self, f"_check_{self.kind}")
+        return checker(value, workdir)
+
+    def _check_file(self, value, workdir):
+        path = confined_path(workdir, value, self.name)
+        if not path.is_file():
+            raise ParamError(self.name, f"no file {value!r} in the work directory")
+        return _relative(path, workdir)
+
+    def _check_dir(self, value, workdir):
+        path = confined_path(workdir, value, self.name)
+        if not path.is_dir():
+            raise ParamError(self.name, f"no directory {value!r} in the work directory")
+        return _relative(path, workdir)
+
+    def _check_out(self, value, workdir):
+        path = confined_path(workdir, value, self.name)
+        if self.suffix and path.suffix.lower() != self.suffix:
+            raise ParamError(self.name, f"{value!r} must end in {self.suffix}")
+        if path.is_dir() or path == pathlib.Path(workdir) / TABLE_NAME:
+            raise ParamError(self.name, f"{value!r} is a directory or the job table, not an output file")
+        return _relative(path, workdir)
+
+    def _check_outdir(self, value, workdir):
+        path = confined_path(workdir, value, self.name)
+        if path.exists() and not path.is_dir():
+            raise ParamError(self.name, f"{value!r} exists and is not a directory")
+        return _relative(path, workdir)
+
+    def _check_files(self, value, workdir):
+        if not isinstance(value, list) or not value:
+            raise ParamError(self.name, f"must be a non-empty list of paths, got {value!r}")
+        return [self._check_file(item, workdir) for item in value]
+
+    def _check_name(self, value, workdir):
+        if not isinstance(value, str) or not re.fullmatch(r"[A-Za-z0-9_][A-Za-z0-9_.-]*", value):
+            raise ParamError(self.name, f"must be a plain name (letters, digits, '_', '-', '.'), got {value!r}")
+        return value
+
+    def _check_strs(self, value, workdir):
+        if not isinstance(value, list) or not all(isinstance(item, str) and item for item in value):
+            raise ParamError(self.name, f"must be a list of non-empty strings, got {value!r}")
+        return value
+
+    def _check_choice(self, value, workdir):
+        if value not in self.choices:
+            raise ParamError(self.name, f"must be one of {', '.join(map(repr, self.choices))}, got {value!r}")
+        return value
+
+    def _check_int(self, value, workdir):
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ParamError(self.name, f"must be an integer, got {value!r}")
+        return self._bounded(value)
+
+    def _check_number(self, value, workdir):
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or value != value \
+                or value in (float("inf"), float("-inf")):
+            raise ParamError(self.name, f"must be a finite number, got {value!r}")
+        return self._bounded(float(value))
+
+    def _check_numbers(self, value, workdir):
+        if not isinstance(value, list) or not value:
+            raise ParamError(self.name, f"must be a non-empty list of numbers, got {value!r}")
+        return [self._check_number(item, workdir) for item in value]
+
+    def _check_choices(self, value, workdir):
+        if not isinstance(value, list) or not value:
+            raise ParamError(self.name, f"must be a non-empty list, got {value!r}")
+        return [self._check_choice(item, workdir) for item in value]
+
+    def _bounded(self, value):
+        if self.minimum is not None and value < self.minimum:
+            raise ParamError(self.name, f"must be >= {self.minimum}, got {value!r}")
+        return value
+
+    def resolve(self, value, ctx):
+        """The value the job's function receives: paths made absolute again (and outputs staged)."""
+        if self.kind in ("file", "dir", "outdir") and value is not None:
+            return confined_path(ctx.workdir, value, self.name)
+        if self.kind == "files" and value is not None:
+            return [confined_path(ctx.workdir, item, self.name) for item in value]
+        if self.kind == "out" and value is not None:
+            return ctx.stage(confined_path(ctx.workdir, value, self.name))
+        return value
+
+
+@dataclasses.dataclass(frozen=True)
+class JobType:
+    """A job type: its parameters and ``function(ctx, **params) -> dict`` of extra result fields."""
+
+    name: str
+    help: str
+    params: tuple
+    function: object
+    check: object = None    # check(params) -> None, raises ParamError: rules across parameters
+
+    def validate(self, params, workdir):
+        known = {param.name for param in self.params}
+        unknown = sorted(set(params) - known)
+        if unknown:
+            raise ParamError(unknown[0], f"unknown; {self.name} jobs take {', '.join(sorted(known))}")
+        checked = {param.name: param.check(params.get(param.name), workdir) for param in self.params}
+        if self.check is not None:
+            self.check(checked)
+        return checked
+
+    def run(self, ctx, **params):
+        resolved = {param.name: param.resolve(params[param.name], ctx) for param in self.params}
+        result = {param.name: params[param.name] for param in self.params
+                  if param.kind in ("out", "outdir") and params[param.name] is not None}
+        result.update(self.function(ctx, **resolved) or {})
+        return result
+
+    def describe(self):
+        return {"help": self.help,
+                "params": {param.name: {"kind": param.kind, "help": param.help,
+                                        "required": param.default is REQUIRED,
+                                        **({"default": param.default}
+                                           if param.default not in (REQUIRED, None) else {}),
+                                        **({"choices": list(param.choices)} if param.choices else {})}
+                           for param in self.params}}
+
+
+def _relative(path, workdir):
+    return str(pathlib.Path(path).relative_to(workdir)) if pathlib.Path(path) != pathlib.Path(workdir) else "."
+
+
+# ---- render ---------------------------------------------------------------------------------------
+
+ALGORITHM_NAMES = ("path", "sppm")
+
+
+def _render(package, algorithm, time_s, seed, out, progress, spp_per_pass=None):
+    from trainer.mitsuba.render import render
+    options = {} if spp_per_pass is None else {"spp_per_pass": spp_per_pass}
+    return _plain(render(package, algorithm, time_s, seed, out, progress=progress, **options))
+
+
+def _run_render(ctx, package, algorithm, time_s, out, seed, spp_per_pass):
+    return {"header": _render(package, algorithm, time_s, seed, out, ctx.callback(), spp_per_pass)}
+
+
+# ---- dataset --------------------------------------------------------------------------------------
+
+def _run_dataset(ctx, package, dataset, scene, a, b, a_files, budgets, runs, reference_time_s,
+                 reference_algorithm, seed):
+    """Render the reference and A, B x budgets x runs of one scene into the dataset layout.
+
+    A's images are either rendered with algorithm ``a`` or, when ``a_files`` is given (the add-on's
+    Cycles renders), copied from those files.  A render whose file is already there with the right
+    algorithm in its header is kept (renders are written atomically, so it is complete): resubmitting
+    an interrupted job resumes it.  The scene's index entry is written last and replaces any earlier
+    entry of that scene, so the dataset lists the scene only once all its files exist.
+    """
+    from trainer import dataset as ds
+    scene = scene or re.sub(r"[^A-Za-z0-9_.-]", "_", package.name)
+    a_name = _external_algorithm(a_files) if a_files else a
+    index = _dataset_index(ds, dataset, {"a": a_name, "b": b})
+    plan = _dataset_plan(ds, scene, {"a": a, "b": b}, budgets, runs, reference_time_s, reference_algorithm, seed)
+    copies = dict(zip([step[0] for step in plan if step[4] == "a"], a_files or []))
+    total, done, result = sum(step[2] for step in plan), 0.0, {"rendered": [], "copied": [], "skipped": []}
+    for relative, algorithm, time_s, step_seed, _key in plan:
+        out = dataset / relative
+        out.parent.mkdir(parents=True, exist_ok=True)
+        if relative in copies:
+            ctx.progress(done / total, f"copying {relative}")
+            _copy_atomically(copies[relative], out)
+            result["copied"].append(relative)
+        elif _complete_render(out, algorithm):
+            result["skipped"].append(relative)
+        else:
+            _render(package, algorithm, time_s, step_seed, out,
+                    ctx.callback(done / total, (done + time_s) / total, f"rendering {relative}"))
+            result["rendered"].append(relative)
+        done += time_s
+    ctx.check_cancelled()
+    index["scenes"][scene] = {"reference": plan[0][0], "renders": [
+        {"budget": float(budget), "run": run, **{key: ds.render_path(scene, budget, run, key) for key in "ab"}}
+        for budget in budgets for run in range(runs)]}
+    ds.write_json(dataset / ds.INDEX, index)
+    ds.Dataset.open(dataset)  # the index just written must load: fail the job now if it does not
+    return {"scene": scene, "index": _relative(dataset / ds.INDEX, ctx.workdir), **result}
+
+
+def _external_algorithm(a_files):
+    """The algorithm name the pre-rendered A files carry in their header (all the same)."""
+    from trainer.exr import read_exr
+    names = {str(read_exr(path).header.get("algorithm", "external")) for path in a_files}
+    if len(names) != 1:
+        raise ValueError(f"a_files come from different algorithms {sorted(names)}: one A per dataset")
+    return names.pop()
+
+
+def _copy_atomically(source, target):
+    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+    os.close(fd)
+    try:
+        shutil.copyfile(source, tmp)
+        os.replace(tmp, target)
+    except BaseException:
+        _unlink_quietly(tmp)
+        raise
+
+
+def _dataset_index(ds, root, algorithms):
+    """The dataset's current index (a new one if there is none); its algorithm pair must match."""
+    if not (root / ds.INDEX).exists():
+        return {"format": ds.FORMAT, "version": ds.VERSION, "algorithms": algorithms, "scenes": {}}
+    ds.Dataset.open(root)
+    index = json.loads((root / ds.INDEX).read_text(encoding="utf-8"))
+    if index["algorithms"] != algorithms:
+        raise ValueError(f"{root / ds.INDEX}: the dataset holds algorithms {index['algorithms']}, "
+                         f"this job adds {algorithms}; use another dataset directory")
+    return index
+
+
+def _dataset_plan(ds, scene, algorithms, budgets, runs, reference_time_s, reference_algorithm, seed):
+    """(relative path, algorithm, seconds, seed, "a"/"b"/"reference") of every file, reference first.
+
+    Every render gets its own seed so that runs are independent and A and B never share noise.
+    """
+    plan = [(f"{scene}/reference.exr", reference_algorithm, reference_time_s, seed, "reference")]
+    for budget in budgets:
+        for run in range(runs):
+            for key in ("a", "b"):
+                plan.append((ds.render_path(scene, budget, run, key), algorithms[key], budget,
+                             seed + len(plan), key))
+    return plan
+
+
+def _complete_render(path, algorithm):
+    from trainer.exr import ExrError, read_exr
+    if not path.is_file():
+        return False
+    try:
+        return read_exr(path).header.get("algorithm") == algorithm
+    except ExrError:
+        return False
+
+
+# ---- train ----------------------------------------------------------------------------------------
+
+def _run_train(ctx, dataset, out, max_pixels_per_capture, seed):
+    """The same training as ``python -m trainer train``: every scene of the dataset."""
+    from addon.core.model import save_model
+    from trainer.dataset import Dataset
+    from trainer.evaluate import train_forest
+    opened = Dataset.open(dataset)
+    ctx.progress(0.05, f"training on {len(opened.scenes)} scene(s)")
+    forest, names = train_forest(opened, opened.scenes, max_pixels_per_capture, seed)
+    ctx.progress(0.95, "writing the model")
+    metadata = {"dataset": _relative(dataset, ctx.workdir), "scenes": opened.scenes,
+                "budgets": {scene: opened.budgets(scene) for scene in opened.scenes},
+                "max_pixels_per_capture": max_pixels_per_capture, "seed": seed, "created": time.time()}
+    save_model(out, forest.to_model(names, metadata))
+    return {"features": len(names), "scenes": opened.scenes}
+
+
+# ---- features and blend ---------------------------------------------------------------------------
+
+def _read_pair(a, b):
+    """The two renders of one blend, which must cover the same pixels."""
+    from trainer.exr import read_exr
+    image_a, image_b = read_exr(a), read_exr(b)
+    if image_a.size != image_b.size:
+        raise ValueError(f"{a} is {image_a.size[0]}x{image_a.size[1]} but {b} is "
+                         f"{image_b.size[0]}x{image_b.size[1]}")
+    return image_a, image_b
+
+
+def _features_of(image_a, image_b, names=None):
+    """(feature matrix, valid mask, column names) from both renders' contributions."""
+    from addon.core.features import feature_matrix, path_features, used_columns
+    columns, valid = path_features(image_a.channels, image_b.channels)
+    names = used_columns(columns) if names is None else list(names)
+    return feature_matrix(columns, names), valid, names
+
+
+def _run_features(ctx, a, b, out, feature_names):
+    """The add-on's inference input: it runs the forest itself with numpy (addon/core/infer.py)."""
+    from trainer.exr import rgb
+    image_a, image_b = _read_pair(a, b)
+    X, valid, names = _features_of(image_a, image_b, feature_names)
+    ctx.progress(0.8, "writing features")
+    with open(out, "wb") as stream:
+        np.savez(stream, X=X, valid=valid, feature_names=np.array(names, dtype=np.str_),
+                 a=rgb(image_a), b=rgb(image_b))
+    return {"pixels": int(valid.size), "valid_pixels": int(valid.sum()), "feature_names": names}
+
+
+def _run_blend(ctx, a, b, model, out, weights):
+    from addon.core.blend import blend
+    from addon.core.model import load_model
+    from trainer.exr import rgb, write_exr
+    image_a, image_b = _read_pair(a, b)
+    forest = load_model(model)
+    X, valid, _ = _features_of(image_a, image_b, forest.feature_names)
+    ctx.progress(0.3, f"predicting {int(valid.sum())} pixel weights")
+    w = _predicted_weights(forest, X, valid)
+    mixed = blend(w, rgb(image_a), rgb(image_b))
+    ctx.progress(0.9, "writing the blend")
+    header = {"algorithm": "autoblend", "a": _relative(a, ctx.workdir), "b": _relative(b, ctx.workdir),
+              "model": _relative(model, ctx.workdir)}
+    write_exr(out, {c: mixed[..., i] for i, c in enumerate("RGB")}, header)
+    write_exr(weights, {"weight": w}, header)
+    return {"valid_pixels": int(valid.sum()), "mean_weight": float(w.mean())}
+
+
+def _predicted_weights(forest, X, valid):
+    """Forest weights for the valid pixels only (the others get 0.5 and cost nothing)."""
+    from addon.core.blend import masked_weights
+    from addon.core.infer import predict
+    rows = valid.ravel()
+    predicted = np.full(rows.size, 0.5, dtype=np.float32)
+    if rows.any():
+        predicted[rows] = predict(forest, X[rows])
+    return masked_weights(predicted, valid)
+
+
+def _plain(value):
+    """A JSON-serialisable copy of a result (numpy scalars and paths become numbers and strings)."""
+    if isinstance(value, dict):
+        return {str(key): _plain(item) for key, item in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(item) for item in value]
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, (str, int, float, bool)) or value is None:
+        return value
+    return str(value)
+
+
+def _check_dataset_params(params):
+    if params["a"] == params["b"] and not params["a_files"]:
+        raise ParamError("b", f"A and B are both {params['a']!r}: blending needs two different algorithms")
+    expected = len(params["budgets"]) * params["runs"]
+    if params["a_files"] and len(params["a_files"]) != expected:
+        raise ParamError("a_files", f"needs one file per budget and run ({expected}), "
+                                    f"got {len(params['a_files'])}")
+
+
+def _check_blend_params(params):
+    if params["out"] == params["weights"]:
+        raise ParamError("weights", f"must differ from 'out' ({params['out']!r})")
+
+
+def _seed(meaning):
+    return Param("seed", "int", meaning, 0, minimum=0)
+
+
+
+JOB_TYPES = {job_type.name: job_type for job_type in (
+    JobType("render", "render a scene package with one algorithm for a wall-clock budget -> EXR", (
+        Param("package", "dir", "scene package directory (addon/core/SCENE_PACKAGE.md)"),
+        Param("algorithm", "choice", "Mitsuba algorithm", choices=ALGORITHM_NAMES),
+        Param("time_s", "number", "render time budget in seconds (kernel compilation excluded)",
+              minimum=0.01),
+        Param("out", "out", "EXR file to write", suffix=".exr"),
+        _seed("seed of the render"),
+        Param("spp_per_pass", "int", "samples per pixel of one progressive pass (default: renderer's)",
+              None, minimum=1),
+    ), _run_render),
+    JobType("dataset", "add a scene to a training set: reference + A, B x budgets x runs", (
+        Param("package", "dir", "scene package directory"),
+        Param("dataset", "outdir", "dataset directory (docs/dataset.md); created if missing"),
+        Param("scene", "name", "the scene's name in the dataset (default: the package folder's)", None),
+        Param("a", "choice", "algorithm A (ignored when a_files is given)", "path", choices=ALGORITHM_NAMES),
+        Param("b", "choice", "algorithm B", "sppm", choices=ALGORITHM_NAMES),
+        Param("a_files", "files", "pre-rendered A EXRs (e.g. Cycles), one per budget and run, "
+                                  "budget-major order", None),
+        Param("budgets", "numbers", "render time budgets in seconds", minimum=0.01),
+        Param("runs", "int", "independent runs per budget", 1, minimum=1),
+        Param("reference_time_s", "number", "render time of the reference", minimum=0.01),
+        Param("reference_algorithm", "choice", "algorithm of the reference", "path", choices=ALGORITHM_NAMES),
+        _seed("base seed; every render of the dataset gets its own seed derived from it"),
+    ), _run_dataset, _check_dataset_params),
+    JobType("train", "train a blend forest on a dataset -> model file", (
+        Param("dataset", "dir", "dataset directory"),
+        Param("out", "out", "model file to write", suffix=".npz"),
+        Param("max_pixels_per_capture", "int", "pixels sampled from each (scene, budget, run)", 4096,
+              minimum=1),
+        _seed("seed of the pixel sampling and of the forest"),
+    ), _run_train),
+    JobType("blend", "blend two renders with a model -> blended EXR + weight EXR", (
+        Param("a", "file", "EXR of algorithm A (weight 1 = all A)"),
+        Param("b", "file", "EXR of algorithm B"),
+        Param("model", "file", "model file (addon/core/model.py)"),
+        Param("out", "out", "blended EXR to write", suffix=".exr"),
+        Param("weights", "out", "weight EXR to write (channel 'weight')", suffix=".exr"),
+    ), _run_blend, _check_blend_params),
+    JobType("features", "path features of two renders -> .npz for the add-on's own inference", (
+        Param("a", "file", "EXR of algorithm A"),
+        Param("b", "file", "EXR of algorithm B"),
+        Param("out", "out", ".npz file to write (loads with allow_pickle=False)", suffix=".npz"),
+        Param("feature_names", "strs", "column order, e.g. the model's feature_names "
+                                       "(default: every column carrying energy)", None),
+    ), _run_features),
+)}
