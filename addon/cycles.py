@@ -43,7 +43,7 @@ class CyclesRenderError(RuntimeError):
     """A Cycles render that could not be set up or did not produce its file."""
 
 
-def cycles_settings(max_path_length=DEFAULT_MAX_LENGTH, samples=16, time_s=None, seed=0, guiding=False):
+def cycles_settings(max_path_length=DEFAULT_MAX_LENGTH, samples=None, time_s=None, seed=0, guiding=False):
     """The ``scene.cycles`` values of a comparable render, as a plain dict (attribute -> value).
 
     Cycles counts *bounces* after the first hit: ``max_bounces = 0`` is direct lighting, a path of
@@ -54,7 +54,8 @@ def cycles_settings(max_path_length=DEFAULT_MAX_LENGTH, samples=16, time_s=None,
         raise ValueError(f"Cycles cannot render paths shorter than 2 segments, got max_path_length={max_path_length}")
     bounces = int(max_path_length) - 2
     settings = {
-        "device": "CPU", "samples": int(samples), "time_limit": float(time_s or 0.0),
+        "device": "CPU", "samples": _UNBOUNDED_SAMPLES if samples is None else int(samples),
+        "time_limit": float(time_s or 0.0),
         "seed": int(seed), "use_animated_seed": False,
         "use_adaptive_sampling": False, "use_denoising": False,
         "sample_clamp_direct": 0.0, "sample_clamp_indirect": 0.0,
@@ -66,8 +67,6 @@ def cycles_settings(max_path_length=DEFAULT_MAX_LENGTH, samples=16, time_s=None,
         "min_light_bounces": 0, "min_transparent_bounces": 0,
         "use_guiding": bool(guiding), "use_layer_samples": "IGNORE",
     }
-    if time_s is not None and samples is None:
-        settings["samples"] = _UNBOUNDED_SAMPLES
     return settings
 
 

@@ -9,8 +9,8 @@ environment map) are written into ``tmp_dir``.
 import math
 import pathlib
 
-import bmesh
 import bpy
+import bmesh  # only importable once bpy is
 import numpy as np
 
 
@@ -185,12 +185,17 @@ def scene_textured(scene, tmp_dir):
 
 
 def checker_png(path):
-    """An asymmetric 8x8 pattern (bright top-left quadrant) saved as an sRGB PNG."""
-    size = 8
+    """An asymmetric 64x64 pattern of 8-texel cells saved as an sRGB PNG.
+
+    The cells are large against a texel: Cycles and Mitsuba interpolate 8-bit sRGB texels
+    differently (an 8x8 checker magnified on screen differed by 4.5%), which is not what this
+    scene tests.
+    """
+    size = 64
     image = bpy.data.images.new("checker", size, size, alpha=False)
     rgba = np.zeros((size, size, 4), np.float32)
     yy, xx = np.mgrid[0:size, 0:size]
-    rgba[..., 0] = 0.15 + 0.7 * ((xx + yy) % 2)
+    rgba[..., 0] = 0.15 + 0.7 * ((xx // 8 + yy // 8) % 2)
     rgba[..., 1] = 0.2 + 0.6 * (xx < size // 2)
     rgba[..., 2] = 0.1 + 0.8 * (yy >= size // 2)  # Blender rows go bottom-up: blue on the top half
     rgba[..., 3] = 1.0
@@ -213,11 +218,12 @@ def scene_envmap(scene, tmp_dir):
     tree = world.node_tree
     environment = tree.nodes.new("ShaderNodeTexEnvironment")
     environment.image = bpy.data.images.load(str(path))
+    environment.image.colorspace_settings.name = "Linear Rec.709"
     tree.links.new(environment.outputs["Color"], tree.nodes["Background"].inputs["Color"])
     scene.world = world
 
 
-def sky_exr(path, width=32, height=16):
+def sky_exr(path, width=128, height=64):
     """An equirectangular map with a distinct colour per direction (+X red, +Y green, +Z blue)."""
     image = bpy.data.images.new("sky", width, height, alpha=False, float_buffer=True)
     u = (np.arange(width) + 0.5) / width

@@ -1,0 +1,281 @@
+"""Gather stage: Blender's evaluated depsgraph -> scene package data classes and numpy mesh arrays.
+
+Geometry comes from ``depsgraph.object_instances`` (modifiers and instancing applied), read with
+``foreach_get`` into numpy: one ``MeshData`` per (mesh datablock, material slot), shared by every
+instance of it.  Problems are collected over the whole scene and raised once, as one
+``ExportError`` listing every object, material, light and setting at fault.
+"""
+
+import math
+
+import bpy
+import numpy as np
+
+from ..core.scene_package import Camera, Light, MeshData, ScenePackage, Shape, mesh_path
+from .materials import Unsupported, gather_material, gather_world
+
+_FOV_AXIS = {"AUTO": "larger", "HORIZONTAL": "x", "VERTICAL": "y"}
+_RAY_VISIBILITY = ("visible_camera", "visible_diffuse", "visible_glossy", "visible_transmission",
+                   "visible_shadow")
+_AREA_SHAPES = {"SQUARE": "rectangle", "RECTANGLE": "rectangle", "DISK": "disk", "ELLIPSE": "disk"}
+
+
+class ExportError(ValueError):
+    """A scene that cannot be exported exactly; the message lists every offending item."""
+
+
+def gather_scene(scene, depsgraph, max_path_length):
+    """``(ScenePackage, meshes {name: MeshData}, textures {package path: source file})``."""
+    problems, textures = [], {}
+    camera = _guarded(problems, f"camera of scene {scene.name!r}", _gather_camera, scene, depsgraph)
+    shapes, lights = _Instances(textures, problems), []
+    for instance in depsgraph.object_instances:
+        obj = instance.object
+        if not _renders(instance):
+            continue
+        matrix = np.array(instance.matrix_world, dtype=np.float64)
+        if obj.type == "LIGHT":
+            light = _guarded(problems, f"light {obj.name!r}", gather_light, obj, matrix, shapes.unique_name(obj, instance))
+            lights += [light] if light is not None else []
+        elif obj.type == "MESH":
+            shapes.add(obj, instance, matrix)
+    world = _guarded(problems, "world", gather_world, scene.world, textures)
+    problems += shapes.material_problems()
+    if problems:
+        raise ExportError(f"cannot export scene {scene.name!r} exactly ({len(problems)} problem(s)):\n  - "
+                          + "\n  - ".join(problems))
+    package = ScenePackage(camera=camera, materials=shapes.materials, shapes=shapes.shapes, lights=lights,
+                           world=world, max_path_length=int(max_path_length),
+                           generator=f"Auto-blend / Blender {bpy.app.version_string}",
+                           source=bpy.path.basename(bpy.data.filepath))
+    return package, shapes.meshes, textures
+
+
+def _guarded(problems, what, function, *args):
+    try:
+        return function(*args)
+    except Unsupported as reason:
+        problems.append(f"{what}: {reason}")
+        return None
+
+
+def _renders(instance):
+    """False for objects switched off for rendering (the instancer's switch counts too)."""
+    objects = [instance.object] + ([instance.parent] if instance.is_instance and instance.parent else [])
+    return not any(o.original.hide_render for o in objects)
+
+
+# ---- camera -----------------------------------------------------------------------------------
+
+def _gather_camera(scene, depsgraph):
+    if scene.camera is None:
+        raise Unsupported("the scene has no camera")
+    obj = scene.camera.evaluated_get(depsgraph)
+    data, render = obj.data, scene.render
+    checks = ((data.type == "PERSP", f"type {data.type} (only perspective)"),
+              (data.shift_x == 0 and data.shift_y == 0, "lens shift"),
+              (not data.dof.use_dof, "depth of field"),
+              (render.pixel_aspect_x == render.pixel_aspect_y, "non-square pixels"))
+    unsupported = [what for ok, what in checks if not ok]
+    if unsupported:
+        raise Unsupported(f"camera {obj.name!r} uses {', '.join(unsupported)}")
+    sensor = data.sensor_height if data.sensor_fit == "VERTICAL" else data.sensor_width
+    resolution = tuple(int(r * render.resolution_percentage / 100) for r in
+                       (render.resolution_x, render.resolution_y))
+    return Camera(to_world=_without_scale(np.array(obj.matrix_world, dtype=np.float64)),
+                  fov_deg=math.degrees(2.0 * math.atan(sensor / (2.0 * data.lens))),
+                  resolution=resolution, fov_axis=_FOV_AXIS[data.sensor_fit],
+                  near=data.clip_start, far=data.clip_end)
+
+
+def _without_scale(matrix):
+    out = matrix.copy()
+    out[:3, :3] /= np.linalg.norm(out[:3, :3], axis=0)
+    return out
+
+
+# ---- lights -----------------------------------------------------------------------------------
+
+def gather_light(obj, matrix, name):
+    """A package ``Light`` for a Blender light object at ``matrix``, None when it emits nothing."""
+    light = obj.data
+    _check_light(light)
+    color = np.array(light.color, dtype=np.float64) * light.energy * 2.0 ** light.exposure
+    if not color.max() > 0.0:
+        return None
+    if light.type == "AREA":
+        return _area_light(light, matrix, name, color)
+    if light.type in ("POINT", "SPOT"):
+        if light.shadow_soft_size != 0.0:
+            raise Unsupported(f"{light.type.lower()} light radius is {light.shadow_soft_size:g}; it must be 0 "
+                              "(a sphere light has no exact package equivalent)")
+        intensity = tuple(color / (4.0 * math.pi))  # W/sr of an isotropic point: Power / 4 pi
+        if light.type == "POINT":
+            return Light("point", name, position=tuple(matrix[:3, 3]), intensity=intensity)
+        return _spot_light(light, matrix, name, intensity)
+    raise Unsupported(f"light type {light.type} is not supported (area, point and spot are)")
+
+
+def _check_light(light):
+    factors = [f for f in ("diffuse_factor", "specular_factor", "transmission_factor") if getattr(light, f) != 1.0]
+    if factors:
+        raise Unsupported(f"light {light.name!r} has {', '.join(factors)} != 1")
+    if light.use_temperature:
+        raise Unsupported(f"light {light.name!r} uses a blackbody temperature; set its colour instead")
+    if light.use_nodes:
+        raise Unsupported(f"light {light.name!r} uses shader nodes")
+
+
+def _area_light(light, matrix, name, color):
+    if not math.isclose(light.spread, math.pi, rel_tol=1e-6):
+        raise Unsupported(f"area light {light.name!r} has spread {math.degrees(light.spread):g} deg; 180 is required")
+    if not light.normalize:
+        raise Unsupported(f"area light {light.name!r} has Normalize off; turn it on")
+    shape = _AREA_SHAPES[light.shape]
+    size_y = light.size_y if light.shape in ("RECTANGLE", "ELLIPSE") else light.size
+    if light.shape == "ELLIPSE" and size_y != light.size:
+        raise Unsupported(f"area light {light.name!r} is an ellipse; only disks (equal sizes) are supported")
+    entry = Light("area", name, to_world=tuple(map(tuple, matrix)), shape=shape,
+                  size=(light.size, size_y) if shape == "rectangle" else (light.size,))
+    area = entry.area()
+    if not area > 0.0:
+        raise Unsupported(f"area light {light.name!r} has zero area")
+    entry.radiance = tuple(color / (math.pi * area))  # Lambertian emitter: Power = pi * Area * Radiance
+    return entry
+
+
+def _spot_light(light, matrix, name, intensity):
+    if light.spot_blend != 0.0:
+        raise Unsupported(f"spot light {light.name!r} has blend {light.spot_blend:g}; Cycles' smoothstep edge "
+                          "has no Mitsuba equivalent, set it to 0")
+    scale = np.linalg.norm(matrix[:3, :3], axis=0)
+    if not np.allclose(scale, scale[0], rtol=1e-6):
+        raise Unsupported(f"spot light {light.name!r} is scaled non-uniformly (an elliptic cone)")
+    cutoff = math.degrees(light.spot_size) / 2.0
+    return Light("spot", name, to_world=tuple(map(tuple, _without_scale(matrix))), intensity=intensity,
+                 cutoff_deg=cutoff, beam_width_deg=cutoff)
+
+
+# ---- meshes -----------------------------------------------------------------------------------
+
+class _Instances:
+    """Shapes, their materials and the shared mesh arrays, accumulated over the instances."""
+
+    def __init__(self, textures, problems):
+        self.textures, self.problems = textures, problems
+        self.shapes, self.materials, self.meshes = [], {}, {}
+        self._parts = {}             # mesh pointer -> [(material slot, mesh name)]
+        self._mesh_names = set()
+        self._names = set()
+        self._material_errors = {}   # material name -> (reason, [object names])
+
+    def unique_name(self, obj, instance):
+        base = f"{instance.parent.name}/{obj.name}" if instance.is_instance and instance.parent else obj.name
+        name, count = base, 1
+        while name in self._names:
+            count += 1
+            name = f"{base}.{count}"
+        self._names.add(name)
+        return name
+
+    def add(self, obj, instance, matrix):
+        hidden = [v for v in _RAY_VISIBILITY if not getattr(obj, v)]
+        if hidden:
+            self.problems.append(f"object {obj.name!r}: ray visibility {', '.join(hidden)} off is not supported")
+            return
+        parts = self._mesh_parts(obj.data)
+        if not parts:
+            return
+        name = self.unique_name(obj, instance)
+        for slot, mesh_name in parts:
+            material = obj.material_slots[slot].material if slot < len(obj.material_slots) else None
+            key = self._material(material, obj.name, mesh_name)
+            if key is not None:
+                suffix = f".{slot}" if len(parts) > 1 else ""
+                self.shapes.append(Shape(name + suffix, mesh_path(mesh_name), key, tuple(map(tuple, matrix))))
+
+    def _material(self, material, object_name, mesh_name):
+        key = material.name if material is not None else "<none>"
+        if key in self.materials:
+            return self._textured_needs_uvs(key, object_name, mesh_name)
+        if key in self._material_errors:
+            self._material_errors[key][1].append(object_name)
+            return None
+        try:
+            self.materials[key] = gather_material(material, self.textures)
+        except Unsupported as reason:
+            self._material_errors[key] = (str(reason), [object_name])
+            return None
+        return self._textured_needs_uvs(key, object_name, mesh_name)
+
+    def _textured_needs_uvs(self, key, object_name, mesh_name):
+        if not isinstance(self.materials[key].color, tuple) and self.meshes[mesh_name].uvs is None:
+            self.problems.append(f"object {object_name!r}: material {key!r} is textured but the mesh has no UV map")
+            return None
+        return key
+
+    def material_problems(self):
+        return [f"material {name!r} (objects {', '.join(sorted(set(users)))}): {reason}"
+                for name, (reason, users) in self._material_errors.items()]
+
+    def _mesh_parts(self, mesh):
+        pointer = mesh.as_pointer()
+        if pointer not in self._parts:
+            split = split_by_material(*mesh_arrays(mesh))
+            parts = []
+            for slot, data in split:
+                name = self._mesh_name(f"{mesh.name}.{slot}" if len(split) > 1 else mesh.name)
+                self.meshes[name] = data
+                parts.append((slot, name))
+            self._parts[pointer] = parts
+        return self._parts[pointer]
+
+    def _mesh_name(self, base):
+        name, count = base, 1
+        while mesh_path(name) in self._mesh_names:
+            count += 1
+            name = f"{base}_{count}"
+        self._mesh_names.add(mesh_path(name))
+        return name
+
+
+def _array(collection, attribute, count, dtype, width=1):
+    out = np.empty(count * width, dtype=dtype)
+    collection.foreach_get(attribute, out)
+    return out.reshape(-1, width) if width > 1 else out
+
+
+def mesh_arrays(mesh):
+    """``(MeshData, material index per triangle)`` of an evaluated mesh, all with ``foreach_get``.
+
+    Flat meshes keep Blender's vertices.  Smooth-shaded or UV-mapped ones get one vertex per face
+    corner, carrying Blender's corner normals (sharp edges and flat faces included) and UVs.
+    """
+    triangles = mesh.loop_triangles
+    count = len(triangles)
+    corners = _array(triangles, "loops", count, np.int32, 3)
+    material = _array(triangles, "material_index", count, np.int32)
+    smooth = bool(_array(triangles, "use_smooth", count, bool).any()) if count else False
+    positions = _array(mesh.vertices, "co", len(mesh.vertices), np.float32, 3)
+    corner_vertex = _array(mesh.loops, "vertex_index", len(mesh.loops), np.int32)
+    uv_layer = next((layer for layer in mesh.uv_layers if layer.active_render), None)
+    if not smooth and uv_layer is None:
+        return MeshData(positions, corner_vertex[corners]), material
+    normals = _array(mesh.corner_normals, "vector", len(mesh.loops), np.float32, 3) if smooth else None
+    uvs = _array(uv_layer.data, "uv", len(mesh.loops), np.float32, 2) if uv_layer is not None else None
+    return MeshData(positions[corner_vertex], corners, normals, uvs), material
+
+
+def split_by_material(data, material):
+    """``[(slot, MeshData)]``: one entry per material slot the triangles use (none for no triangles)."""
+    slots = np.unique(material)
+    if len(slots) <= 1:
+        return [(int(slot), data) for slot in slots]
+    return [(int(slot), _subset(data, material == slot)) for slot in slots]
+
+
+def _subset(data, triangles):
+    """The triangles selected by a mask, with only the vertices they use."""
+    used, faces = np.unique(data.faces[triangles], return_inverse=True)
+    rows = [None if a is None else a[used] for a in (data.normals, data.uvs)]
+    return MeshData(data.positions[used], faces.reshape(-1, 3), *rows)

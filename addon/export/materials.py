@@ -1,0 +1,232 @@
+"""Blender shader node trees -> scene package materials and world, or the reason they cannot be.
+
+Only node setups whose Cycles rendering has an exact Mitsuba counterpart are accepted (see
+``docs/conventions.md``).  Every function raises ``Unsupported`` with a short reason; the caller
+collects the reasons of every object / material and reports them together.
+"""
+
+import os
+
+import bpy
+
+from ..core.scene_package import IDENTITY, Material, Texture, World
+
+_OUTPUT_TARGETS = ("ALL", "CYCLES")
+_COLORSPACES = {"sRGB": "srgb", "Linear Rec.709": "linear", "Non-Color": "linear"}
+# Equirectangular lookup: Blender maps a world direction (x, y, z) to u = 0.5 - atan2(y, x) / 2pi,
+# v = acos(z) / pi from the top; Mitsuba's envmap maps a local (x, y, z) to u = atan2(x, -z) / 2pi,
+# v = acos(y) / pi.  Local (y, z, x) = world (x, y, z) makes both the same.
+ENVMAP_TO_WORLD = ((0.0, 0.0, 1.0, 0.0), (1.0, 0.0, 0.0, 0.0), (0.0, 1.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0))
+
+
+class Unsupported(Exception):
+    """A node setup with no exact scene package equivalent; the message says what and why."""
+
+
+def surface_node(tree, what):
+    """The shader node linked to the active output's Surface (Material or World Output)."""
+    outputs = [n for n in tree.nodes if n.bl_idname in ("ShaderNodeOutputMaterial", "ShaderNodeOutputWorld")
+               and n.target in _OUTPUT_TARGETS]
+    active = [n for n in outputs if n.is_active_output] or outputs
+    if not active:
+        raise Unsupported(f"{what} has no output node")
+    output = active[0]
+    for name in ("Volume", "Displacement"):
+        socket = output.inputs.get(name)
+        if socket is not None and socket.is_linked:
+            raise Unsupported(f"{what} uses a {name} shader (not supported)")
+    surface = output.inputs["Surface"]
+    if not surface.is_linked:
+        raise Unsupported(f"{what} has nothing linked to Surface")
+    return _linked_node(surface)
+
+
+def _linked_node(socket):
+    node = socket.links[0].from_node
+    while node.bl_idname == "NodeReroute":
+        node = node.inputs[0].links[0].from_node
+    return node
+
+
+def gather_material(material, textures):
+    """A ``Material`` for a Blender material; image files it needs are added to ``textures``."""
+    if material is None:
+        raise Unsupported("no material (Cycles renders it with its default grey surface)")
+    if material.node_tree is None:
+        return Material("diffuse", color=tuple(material.diffuse_color[:3]))
+    node = surface_node(material.node_tree, f"material {material.name!r}")
+    gather = _BSDFS.get(node.bl_idname)
+    if gather is None:
+        raise Unsupported(f"shader node {node.name!r} ({node.bl_idname}) is not supported; "
+                          f"use one of {', '.join(_BSDFS)}")
+    if "Normal" in node.inputs and node.inputs["Normal"].is_linked:
+        raise Unsupported(f"node {node.name!r} has a Normal input linked (normal maps are not supported)")
+    return gather(node, textures)
+
+
+def _diffuse(node, textures):
+    _require_value(node, "Roughness", 0.0, "Oren-Nayar roughness has no Mitsuba equivalent")
+    return Material("diffuse", color=_color(node.inputs["Color"], textures))
+
+
+def _glossy(node, textures):
+    roughness = _value(node, "Roughness")
+    _require_ggx(node, roughness)
+    _require_value(node, "Anisotropy", 0.0, "anisotropic lobes are not supported")
+    return Material("conductor", color=_color(node.inputs["Color"], textures), roughness=roughness)
+
+
+def _glass(node, textures):
+    roughness = _value(node, "Roughness")
+    _require_ggx(node, roughness)
+    _require_value(node, "Thin Film Thickness", 0.0, "thin film is not supported")
+    ior = _value(node, "IOR")
+    if ior <= 1.0:
+        raise Unsupported(f"node {node.name!r} has IOR {ior}; the package needs IOR > 1")
+    return Material("dielectric", color=_color(node.inputs["Color"], textures), roughness=roughness, ior=ior)
+
+
+def _emission(node, textures):
+    return Material("emission", radiance=_emitted(node, "Color", "Strength"), two_sided=True)
+
+
+# A Principled BSDF is accepted when it is exactly a Lambertian lobe: every other layer off.
+_PRINCIPLED_DIFFUSE = {"Metallic": 0.0, "Specular IOR Level": 0.0, "Transmission Weight": 0.0,
+                       "Coat Weight": 0.0, "Sheen Weight": 0.0, "Subsurface Weight": 0.0,
+                       "Diffuse Roughness": 0.0, "Emission Strength": 0.0, "Thin Film Thickness": 0.0,
+                       "Alpha": 1.0}
+
+
+def _principled(node, textures):
+    wrong = [f"{name} = {_value(node, name):g}" for name, want in _PRINCIPLED_DIFFUSE.items()
+             if _value(node, name) != want]
+    if wrong:
+        raise Unsupported(
+            f"Principled BSDF {node.name!r} is exported only as a pure diffuse lobe "
+            f"({', '.join(f'{k} {v:g}' for k, v in _PRINCIPLED_DIFFUSE.items())}); it has {', '.join(wrong)}. "
+            "Its metallic lobe uses Blender's F82 Fresnel, which no package material reproduces: "
+            "use a Glossy BSDF (GGX) for metals and a Glass BSDF for glass")
+    return Material("diffuse", color=_color(node.inputs["Base Color"], textures))
+
+
+_BSDFS = {
+    "ShaderNodeBsdfDiffuse": _diffuse,
+    "ShaderNodeBsdfGlossy": _glossy,
+    "ShaderNodeBsdfAnisotropic": _glossy,
+    "ShaderNodeBsdfGlass": _glass,
+    "ShaderNodeEmission": _emission,
+    "ShaderNodeBsdfPrincipled": _principled,
+}
+
+
+def _require_ggx(node, roughness):
+    # A zero roughness is a delta lobe whatever the distribution; otherwise only plain GGX matches.
+    if roughness > 0.0 and node.distribution != "GGX":
+        hint = " (Multiscatter GGX is 1-1.5% brighter than GGX)" if node.distribution == "MULTI_GGX" else ""
+        raise Unsupported(f"node {node.name!r} uses the {node.distribution} distribution{hint}; set GGX")
+
+
+def _value(node, name):
+    socket = node.inputs[name]
+    if socket.is_linked:
+        raise Unsupported(f"node {node.name!r} has its {name} input linked (only constants are supported)")
+    return float(socket.default_value)
+
+
+def _require_value(node, name, want, why):
+    if name in node.inputs and _value(node, name) != want:
+        raise Unsupported(f"node {node.name!r} has {name} = {_value(node, name):g}: {why}")
+
+
+def _emitted(node, color_name, strength_name):
+    color = node.inputs[color_name]
+    if color.is_linked:
+        raise Unsupported(f"node {node.name!r} has its {color_name} linked (textured emission is not supported)")
+    strength = _value(node, strength_name)
+    return tuple(float(c) * strength for c in color.default_value[:3])
+
+
+def _color(socket, textures):
+    """An RGB triple, or a ``Texture`` when an Image Texture node drives the socket."""
+    if not socket.is_linked:
+        return tuple(float(c) for c in socket.default_value[:3])
+    node = _linked_node(socket)
+    link = socket.links[0]
+    if node.bl_idname != "ShaderNodeTexImage" or link.from_socket.name != "Color":
+        raise Unsupported(f"socket {socket.name!r} is driven by {node.name!r} ({node.bl_idname}); "
+                          "only an Image Texture's Color output is supported")
+    _check_image_node(node)
+    path = _texture_file(node.image, textures)
+    return Texture(path, _colorspace(node.image))
+
+
+def _check_image_node(node):
+    if node.image is None:
+        raise Unsupported(f"Image Texture {node.name!r} has no image")
+    vector = node.inputs["Vector"]
+    if vector.is_linked:
+        source = vector.links[0]
+        uv_map = source.from_node.bl_idname == "ShaderNodeUVMap" and not source.from_node.uv_map
+        tex_coord_uv = source.from_node.bl_idname == "ShaderNodeTexCoord" and source.from_socket.name == "UV"
+        if not (uv_map or tex_coord_uv):
+            raise Unsupported(f"Image Texture {node.name!r}: only the default UV map is supported as coordinates")
+    checks = (("projection", "FLAT"), ("interpolation", "Linear"), ("extension", "REPEAT"))
+    for prop, want in checks:
+        if getattr(node, prop) != want:
+            raise Unsupported(f"Image Texture {node.name!r} has {prop} {getattr(node, prop)}; {want} is required")
+
+
+def _colorspace(image):
+    name = image.colorspace_settings.name
+    if name not in _COLORSPACES:
+        raise Unsupported(f"image {image.name!r} has colour space {name!r}; "
+                          f"supported: {', '.join(_COLORSPACES)}")
+    return _COLORSPACES[name]
+
+
+def _texture_file(image, textures):
+    """Package-relative path of an image, registering its source file in ``textures``."""
+    if image.packed_file is not None:
+        raise Unsupported(f"image {image.name!r} is packed into the .blend; unpack it to a file")
+    source = bpy.path.abspath(image.filepath, library=image.library)
+    if image.source != "FILE" or not os.path.isfile(source):
+        raise Unsupported(f"image {image.name!r} has no file on disk ({source or 'generated'})")
+    stem = "".join(c if c.isalnum() or c in "._-" else "_" for c in os.path.splitext(image.name)[0])
+    rel = f"textures/{stem}{os.path.splitext(source)[1].lower()}"
+    if textures.get(rel, source) != source:
+        raise Unsupported(f"two images map to the package file {rel}; rename image {image.name!r}")
+    textures[rel] = source
+    return rel
+
+
+def gather_world(world, textures):
+    """A ``World`` (or None for black) for Blender's world: a Background colour or an equirect map."""
+    if world is None:
+        return None
+    if world.node_tree is None:
+        return _constant(tuple(world.color[:3]))
+    background = surface_node(world.node_tree, f"world {world.name!r}")
+    if background.bl_idname != "ShaderNodeBackground":
+        raise Unsupported(f"world {world.name!r}: node {background.name!r} ({background.bl_idname}) "
+                          "is not supported; use a Background node")
+    color = background.inputs["Color"]
+    if not color.is_linked:
+        return _constant(_emitted(background, "Color", "Strength"))
+    node = _linked_node(color)
+    if node.bl_idname != "ShaderNodeTexEnvironment" or node.image is None:
+        raise Unsupported(f"world {world.name!r}: the Background colour must be a constant or an "
+                          f"Environment Texture with an image, not {node.name!r} ({node.bl_idname})")
+    if node.inputs["Vector"].is_linked or node.projection != "EQUIRECTANGULAR":
+        raise Unsupported(f"world {world.name!r}: Environment Texture {node.name!r} must be "
+                          "equirectangular with unlinked Vector")
+    if _colorspace(node.image) != "linear":
+        raise Unsupported(f"world {world.name!r}: environment image {node.image.name!r} must be linear (EXR/HDR)")
+    strength = _value(background, "Strength")
+    if strength == 0.0:
+        return None
+    return World("envmap", texture=_texture_file(node.image, textures), strength=strength,
+                 to_world=ENVMAP_TO_WORLD)
+
+
+def _constant(radiance):
+    return None if max(radiance) <= 0.0 else World("constant", radiance=radiance, to_world=IDENTITY)
