@@ -91,6 +91,7 @@ def _open_scene(bpy, args):
     if scene is None:
         raise LookupError(f"no scene {args.scene!r} in {bpy.data.filepath or 'the open file'}; "
                           f"scenes: {', '.join(s.name for s in bpy.data.scenes)}")
+    bpy.context.window.scene = scene  # export evaluates the window's scene
     return scene
 
 

@@ -65,8 +65,10 @@ class JobSession:
                 self._end("FINISHED", f"{self.label}: done")
         except pipeline.Cancelled as err:
             self._end("CANCELLED", f"{self.label}: {err}")
-        except (pipeline.PipelineError, service_client.ServiceError, ValueError, OSError, RuntimeError) as err:
+        except (pipeline.PipelineError, service_client.ServiceError) as err:
             self._end("FAILED", f"{self.label} failed: {err}")
+        except Exception as err:  # noqa: BLE001 - a modal operator must end and say why, whatever broke
+            self._end("FAILED", f"{self.label} failed: {type(err).__name__}: {err}")
         return self.state
 
     def run(self, poll_s=_TIMER_S):

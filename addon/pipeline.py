@@ -176,6 +176,9 @@ def _export(scene, package_dir):
     from .export import export_scene
 
     depsgraph = bpy.context.evaluated_depsgraph_get()
+    if depsgraph.scene.original != scene:
+        raise PipelineError(f"scene {scene.name!r} is not the window's scene "
+                            f"({depsgraph.scene.original.name!r}): make it active first")
     return pathlib.Path(export_scene(scene, depsgraph, package_dir))
 
 

@@ -159,17 +159,24 @@ class ServiceProcess:
 
     def stop(self, timeout_s=10.0):
         """Ask the service to shut down, then end the process this object started."""
-        if self.popen.poll() is None and self.client is not None:
-            try:
-                self.client.shutdown()
-            except ServiceError:
-                pass
+        if self.popen.poll() is None:
+            if self.client is None:
+                self.popen.terminate()  # never became ready: nothing to shut down cleanly
+            else:
+                self._shutdown_quietly()
         try:
             self.popen.wait(timeout=timeout_s)
         except subprocess.TimeoutExpired:
             self.popen.terminate()
             self.popen.wait(timeout=timeout_s)
         self.popen.stdout.close()
+
+
+    def _shutdown_quietly(self):
+        try:
+            self.client.shutdown()
+        except ServiceError:
+            pass
 
 
 def _client_from_line(line):

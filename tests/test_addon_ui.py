@@ -2,8 +2,11 @@
 the operators' error paths, the modal job session stepped by hand, Show weights and Cancel.
 """
 
+import json
 import os
 import pathlib
+import sys
+import time
 
 import numpy as np
 import pytest
@@ -14,6 +17,8 @@ import addon  # noqa: E402
 from addon import images, operators, pipeline, preferences, properties, ui  # noqa: E402
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "tests"))
+import scenes  # noqa: E402
 
 
 @pytest.fixture
@@ -176,3 +181,45 @@ def test_step_runner_reports_progress_and_cancels_by_closing():
     with pytest.raises(pipeline.Cancelled, match="step 0"):
         runner.run()
     assert closed == [True, True]
+
+
+def _job_table(workdir):
+    return json.loads((pathlib.Path(workdir) / "jobs.json").read_text())
+
+
+def test_failed_service_job_reports_its_error_text(registered, tmp_path):
+    """The modal path: a real service, stepped tick by tick as the timer would."""
+    dataset = tmp_path / "work" / "empty-dataset"
+    dataset.mkdir(parents=True)
+    session = operators.JobSession(
+        registered, _settings(tmp_path),
+        lambda client: pipeline.train_model_steps(dataset, dataset.parent / "m.npz", client), "Train model")
+    statuses = []
+    while session.tick() == "RUNNING":
+        statuses.append(registered.autoblend.status)
+        time.sleep(0.05)
+    assert session.state == "FAILED"
+    assert "train job" in session.message and "no dataset index" in session.message
+    assert "Train model: starting the service" in statuses
+    assert registered.autoblend.status == session.message and registered.autoblend.running_in == 0
+
+
+def test_cancel_cancels_the_service_job(registered, tmp_path):
+    workdir = tmp_path / "work"
+    package = scenes.write(workdir / "package", scenes.cornell, res=16)
+    settings = _settings(tmp_path)
+
+    def steps(client):
+        return pipeline.follow_job(client, "render", {"package": str(package), "algorithm": "path",
+                                                      "time_s": 30.0, "out": str(workdir / "b.exr")}, 0, 1)
+
+    session = operators.JobSession(registered, settings, steps, "Render")
+    while session.tick() == "RUNNING" and not session.runner.step.message.startswith("render:"):
+        time.sleep(0.05)
+    start = time.monotonic()
+    bpy.ops.autoblend.cancel()
+    assert session.run(poll_s=0.05) == "CANCELLED"
+    assert time.monotonic() - start < 20  # far less than the 30 s budget
+    assert "cancelled during: render" in registered.autoblend.status
+    assert [job["status"] for job in _job_table(workdir)["jobs"]] == ["cancelled"]
+    assert not (workdir / "b.exr").exists()
