@@ -530,3 +530,25 @@ def test_dataset_job_builds_a_loadable_dataset_and_resumes(client, workdir):
     assert again["status"] == "done", again
     assert again["result"]["rendered"] == [lost] and len(again["result"]["skipped"]) == 2
     assert Dataset.open(workdir / "ds").scenes == ["cornell"]
+
+
+@pytest.mark.slow
+def test_dataset_job_imports_pre_rendered_a_files(client, workdir, rng):
+    from trainer.dataset import Dataset
+    tiny_scene(workdir)
+    # Like the add-on's Cycles file: group contributions and no header (Blender writes none).
+    groups = {f"group.{g}.{c}": rng.random((16, 16)).astype(np.float32) for g in ("DiffDir", "Emit") for c in "RGB"}
+    write_exr(workdir / "cycles.exr", {**groups, **{c: rng.random((16, 16)).astype(np.float32) for c in "RGB"}})
+    job = client.wait(client.submit("dataset", {
+        "package": "cornell", "dataset": "ds", "a_files": ["cycles.exr"], "b": "path", "budgets": [0.3],
+        "reference_time_s": 0.3}), timeout=120)
+    assert job["status"] == "done", job
+    assert job["result"]["copied"] == ["cornell/budget_0.3/run_0/a.exr"]
+    assert job["result"]["rendered"] == ["cornell/reference.exr", "cornell/budget_0.3/run_0/b.exr"]
+    capture = Dataset.open(workdir / "ds").load("cornell", 0.3, 0)
+    assert capture.a.header["render_time"] == pytest.approx(0.3) and capture.a.header["algorithm"] == jobs.EXTERNAL
+    np.testing.assert_array_equal(capture.a.channels["group.DiffDir.G"], groups["group.DiffDir.G"])
+    assert json.loads((workdir / "ds" / "index.json").read_text())["algorithms"] == {"a": jobs.EXTERNAL, "b": "path"}
+    mixed = client.wait(client.submit("dataset", {"package": "cornell", "dataset": "ds", "budgets": [0.3],
+                                                  "reference_time_s": 0.3}))
+    assert mixed["status"] == "failed" and "use another dataset directory" in mixed["error"], mixed

@@ -25,7 +25,6 @@ import os
 import pathlib
 import re
 import secrets
-import shutil
 import tempfile
 import threading
 import time
@@ -240,7 +239,7 @@ class JobRunner:
             self._finish(job, "cancelled", error="cancelled while running")
         except Exception as err:  # a failing job must never take the worker down
             self._discard_staged(job)
-            self._finish(job, "failed", error=_error_text(err))
+            self._finish(job, "failed", error=error_text(err))
         else:
             self._finish(job, "done", result=result)
 
@@ -346,7 +345,7 @@ def _clamp(fraction):
     return min(max(fraction, 0.0), 1.0) if fraction == fraction else 0.0
 
 
-def _error_text(err):
+def error_text(err):
     """The exception's own message, plus where it came from (the innermost frame) for bug reports."""
     frame = traceback.extract_tb(err.__traceback__)[-1] if err.__traceback__ else None
     where = f" (at {pathlib.Path(frame.filename).name}:{frame.lineno})" if frame else ""
@@ -572,7 +571,7 @@ def _run_dataset(ctx, package, dataset, scene, a, b, a_files, budgets, runs, ref
         out.parent.mkdir(parents=True, exist_ok=True)
         if relative in copies:
             ctx.progress(done / total, f"copying {relative}")
-            _copy_atomically(copies[relative], out)
+            _import_render(copies[relative], out, time_s, a_name)
             result["copied"].append(relative)
         elif _complete_render(out, algorithm):
             result["skipped"].append(relative)
@@ -590,24 +589,28 @@ def _run_dataset(ctx, package, dataset, scene, a, b, a_files, budgets, runs, ref
     return {"scene": scene, "index": _relative(dataset / ds.INDEX, ctx.workdir), **result}
 
 
+EXTERNAL = "external"  # the name of pre-rendered A images whose header names no algorithm
+
+
 def _external_algorithm(a_files):
     """The algorithm name the pre-rendered A files carry in their header (all the same)."""
     from trainer.exr import read_exr
-    names = {str(read_exr(path).header.get("algorithm", "external")) for path in a_files}
+    names = {str(read_exr(path).header.get("algorithm", EXTERNAL)) for path in a_files}
     if len(names) != 1:
         raise ValueError(f"a_files come from different algorithms {sorted(names)}: one A per dataset")
     return names.pop()
 
 
-def _copy_atomically(source, target):
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
-    os.close(fd)
-    try:
-        shutil.copyfile(source, tmp)
-        os.replace(tmp, target)
-    except BaseException:
-        _unlink_quietly(tmp)
-        raise
+def _import_render(source, target, budget, algorithm):
+    """Copy a pre-rendered A image into the dataset with the header the dataset needs.
+
+    Blender's EXRs carry no ``render_time``: the budget the add-on rendered for is written instead.
+    """
+    from trainer.exr import read_exr, write_exr
+    image = read_exr(source)
+    header = {**image.header, "algorithm": algorithm, "source": str(source)}
+    header.setdefault("render_time", float(budget))
+    write_exr(target, image.channels, header)
 
 
 def _dataset_index(ds, root, algorithms):

@@ -110,6 +110,12 @@ class HttpError(Exception):
         self.status, self.headers, self.close = status, headers or {}, close
 
 
+def _error_response(status, message, headers=None, close=False):
+    response = json_response(status, {"error": message, "status": status}, headers)
+    response.close = close
+    return response
+
+
 def json_response(status, payload, headers=None):
     body = (json.dumps(payload, indent=1) + "\n").encode("utf-8")
     return Response(status, body, {"Content-Type": "application/json", **(headers or {})})
@@ -140,9 +146,9 @@ class ServiceApp:
         try:
             return self._dispatch(request)
         except HttpError as err:
-            response = json_response(err.status, {"error": str(err), "status": err.status}, err.headers)
-            response.close = err.close
-            return response
+            return _error_response(err.status, str(err), err.headers, err.close)
+        except Exception as err:  # a bug must still answer, and say what broke
+            return _error_response(500, f"internal error: {jobs.error_text(err)}", close=True)
 
     def _dispatch(self, request):
         url = urllib.parse.urlsplit(request.target)
