@@ -9,7 +9,7 @@ linearly) so that stiff cases are one keyword away:
 - ``cornell``: five diffuse walls, a ceiling area light object (null-BSDF rectangle).
 - ``glass_caustic``: the Cornell box with a glass sphere and a small, bright light: an LSSDE caustic.
 - ``mirror_wall``: a small light over a floor mirror: the back wall gets LSDE beside LDE light.
-- ``enclosed_emitter``: an emissive sphere inside a glass sphere: every path starts L S S.
+- ``enclosed_emitter``: an emissive sphere inside a hollow glass shell: every path starts L S S.
 - ``rough_metal``: GGX conductors with a roughness per object (``roughness=``) under a point light.
 - ``empty``: no shapes, no lights.   ``black``: walls but no light at all.
 """
@@ -125,15 +125,17 @@ def mirror_wall(res=32, roughness=0.0, max_path_length=6):
 
 
 def enclosed_emitter(res=32, max_path_length=8):
-    """An emissive core inside a glass shell in a box: light leaves through two S vertices."""
+    """An emissive core inside a hollow glass shell in a box: light leaves through L S S."""
     materials, shapes, meshes = {}, [], {}
     _box_walls(materials, shapes, meshes)
     materials["Core"] = sp.Material("emission", radiance=(6.0, 6.0, 6.0))
     materials["Glass"] = sp.Material("dielectric", (1, 1, 1), ior=1.5)
     meshes["Core"] = sphere((0, -0.3, 0), 0.2, 1)
     meshes["Shell"] = sphere((0, -0.3, 0), 0.45, 2)
-    shapes += [sp.Shape("Core", sp.mesh_path("Core"), "Core"),
-               sp.Shape("Shell", sp.mesh_path("Shell"), "Glass")]
+    inner = sphere((0, -0.3, 0), 0.4, 2)
+    meshes["ShellInner"] = sp.MeshData(inner.positions, inner.faces[:, ::-1])  # faces the core
+    shapes += [sp.Shape(n, sp.mesh_path(n), "Glass" if "Shell" in n else n)
+               for n in ("Core", "Shell", "ShellInner")]
     return sp.ScenePackage(camera(res), materials, shapes, [], None, max_path_length), meshes
 
 
