@@ -1,0 +1,176 @@
+"""The training side of the forest: exact agreement with scikit-learn, leaf refinement, diversity."""
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose, assert_array_equal
+
+from trainer.bench_forest import synthetic_features
+from trainer.forest import BlendForest, refine_leaves, theta_of, tree_rows
+
+
+def small_data(seed, n=3000):
+    return synthetic_features(n, np.random.default_rng(seed), n_columns=12, n_active=10)
+
+
+def sklearn_mean(forest, X):
+    return np.mean([tree.predict(X) for tree in forest.estimators_], axis=0)
+
+
+def threshold_rows(forest, X_base):
+    """Rows of ``X_base`` with one split column set exactly at, just below and just above a split's
+    float64 threshold, for every split of every tree: the inputs where a wrong rounding shows."""
+    rows = []
+    for estimator in forest.estimators_:
+        tree = estimator.tree_
+        for node in np.flatnonzero(tree.children_left >= 0):
+            t = tree.threshold[node]
+            nearest = np.float32(t)
+            for x in (nearest, np.nextafter(nearest, np.float32(-1)), np.nextafter(nearest, np.float32(2)),
+                      theta_of(t)):
+                row = X_base[len(rows) % len(X_base)].copy()
+                row[tree.feature[node]] = x
+                rows.append(row)
+    return np.array(rows, np.float32)
+
+
+def test_traversal_equals_sklearn_including_threshold_ties(seed):
+    X, y = small_data(seed)
+    forest = BlendForest(random_state=seed, min_samples_leaf=5).fit(X, y)
+    X_test = np.concatenate([small_data(seed + 100)[0], threshold_rows(forest, X)])
+    assert_allclose(forest.predict(X_test), sklearn_mean(forest, X_test), rtol=1e-6, atol=1e-7)
+
+
+def test_one_tree_is_bit_exact_against_sklearn(seed):
+    X, y = small_data(seed)
+    forest = BlendForest(n_trees=1, random_state=seed, min_samples_leaf=3).fit(X, y)
+    X_test = np.concatenate([X, threshold_rows(forest, X)])
+    # The leaf values are float32 on both sides, so any wrong side of a split would show exactly.
+    assert_array_equal(forest.predict(X_test), forest.estimators_[0].predict(X_test).astype(np.float32))
+
+
+def test_theta_sends_exactly_the_values_above_the_threshold_right(rng):
+    t = rng.uniform(-2, 2, 2000)
+    t[:500] = rng.uniform(0, 1, 500).astype(np.float32)  # thresholds that are themselves float32
+    theta = theta_of(t)
+    nearest = t.astype(np.float32)
+    for x in (nearest, np.nextafter(nearest, np.float32(-np.inf)), np.nextafter(nearest, np.float32(np.inf)),
+              theta, np.nextafter(theta, np.float32(-np.inf))):
+        assert_array_equal(x >= theta, x.astype(np.float64) > t)
+
+
+def test_leaf_values_are_means_of_the_disjoint_refinement_half(seed):
+    X, y = small_data(seed, n=1500)
+    forest = BlendForest(n_trees=3, random_state=seed, min_samples_leaf=1).fit(X, y)
+    empty_leaves = 0
+    for seed_t, estimator, tree in zip(forest.tree_seeds_, forest.estimators_, forest.trees_):
+        structure, refinement = tree_rows(seed_t, len(X), refine=True, bootstrap=False)
+        assert len(np.intersect1d(structure, refinement)) == 0
+        assert_array_equal(np.sort(np.concatenate([structure, refinement])), np.arange(len(X)))
+        assert abs(len(structure) - len(refinement)) <= 1
+        leaves = np.flatnonzero(tree.feature < 0)
+        refine_leaf = estimator.apply(X[refinement])
+        structure_leaf = estimator.apply(X[structure])
+        for leaf in leaves:
+            reached = y[refinement][refine_leaf == leaf]
+            if len(reached):
+                expected = reached.mean()
+            else:  # the empty-leaf rule: the structure half's mean
+                empty_leaves += 1
+                expected = y[structure][structure_leaf == leaf].mean()
+            assert tree.value[leaf] == np.float32(expected)
+    assert empty_leaves > 0, "min_samples_leaf=1 should leave some leaves without refinement samples"
+
+
+def test_refine_leaves_counts_and_empty_rule():
+    X, y = small_data(7, n=400)
+    from sklearn.tree import DecisionTreeRegressor
+    estimator = DecisionTreeRegressor(max_depth=4, random_state=0).fit(X, y)
+    structure_mean = estimator.tree_.value[:, 0, 0].copy()
+    values, count = refine_leaves(estimator, X[:0], y[:0])
+    leaf = estimator.tree_.children_left < 0
+    assert count.sum() == 0
+    assert_array_equal(values[leaf], structure_mean[leaf].astype(np.float32))
+    assert np.all(values[~leaf] == 0)
+    values, count = refine_leaves(estimator, X, np.ones(len(X)))
+    assert count[leaf].sum() == len(X)
+    assert np.all(values[leaf & (count > 0)] == 1)
+
+
+def test_trees_differ_with_default_parameters(seed):
+    X, y = small_data(seed)
+    forest = BlendForest(random_state=seed).fit(X, y)
+    per_tree = np.array([tree.predict(X) for tree in forest.estimators_])
+    distinct = {per_tree[i].tobytes() for i in range(len(per_tree))}
+    assert len(distinct) == forest.n_trees
+    # Not just different: the spread between trees is of the order of the noise in y.
+    assert np.mean(np.abs(per_tree - per_tree.mean(axis=0))) > 1e-3
+
+
+def test_random_state_makes_fit_deterministic():
+    X, y = small_data(3)
+    a, b, c = (BlendForest(random_state=s).fit(X, y) for s in (11, 11, 12))
+    for name in ("feature", "threshold", "left", "right", "value"):
+        for ta, tb in zip(a.trees_, b.trees_):
+            assert_array_equal(getattr(ta, name), getattr(tb, name))
+    assert not np.array_equal(a.predict(X), c.predict(X))
+
+
+def test_without_refinement_leaves_keep_sklearn_means():
+    X, y = small_data(4)
+    forest = BlendForest(refine=False, bootstrap=True, random_state=0).fit(X, y)
+    for estimator in forest.estimators_:
+        assert estimator.tree_.n_node_samples[0] == len(X)
+    assert_allclose(forest.predict(X), sklearn_mean(forest, X), rtol=1e-6, atol=1e-7)
+    rows, refinement = tree_rows(forest.tree_seeds_[0], len(X), refine=False, bootstrap=True)
+    assert len(refinement) == 0 and len(np.unique(rows)) < len(X)
+
+
+def test_constant_target_predicts_the_constant():
+    X, _ = small_data(5, n=500)
+    forest = BlendForest(random_state=0).fit(X, np.full(len(X), 0.3))
+    # sklearn may still split on round-off impurity (~1e-16); every leaf must hold the constant.
+    assert all(np.all(tree.value[tree.feature < 0] == np.float32(0.3)) for tree in forest.trees_)
+    assert_allclose(forest.predict(small_data(6, n=50)[0]), 0.3, rtol=1e-6)
+
+
+def test_single_sample_fit():
+    X, _ = small_data(8, n=1)
+    forest = BlendForest(random_state=0).fit(X, [0.75])
+    assert_array_equal(forest.predict(np.zeros((3, X.shape[1]), np.float32)), np.float32(0.75))
+
+
+def test_fraction_min_samples_leaf_bounds_the_leaf_count():
+    X, y = small_data(9, n=8000)
+    forest = BlendForest(min_samples_leaf=0.01, random_state=0).fit(X, y)
+    assert all(np.count_nonzero(tree.feature < 0) <= 100 for tree in forest.trees_)
+
+
+@pytest.mark.parametrize("bad, message", [
+    (lambda X, y: (np.where(np.arange(X.size).reshape(X.shape) == 5, np.nan, X), y), "NaN or Inf in 1 of"),
+    (lambda X, y: (np.where(np.arange(X.size).reshape(X.shape) < 24, np.inf, X), y), "NaN or Inf in 2 of"),
+    (lambda X, y: (X, np.where(np.arange(len(y)) == 3, 1.5, y)), "row 3, value 1.5"),
+    (lambda X, y: (X, np.where(np.arange(len(y)) == 0, np.nan, y)), "must lie in"),
+    (lambda X, y: (X, y[:-1]), "to match the features"),
+    (lambda X, y: (X[:0], y[:0]), "non-empty"),
+])
+def test_fit_rejects_bad_training_data(bad, message):
+    X, y = small_data(10, n=50)
+    with pytest.raises(ValueError, match=message):
+        BlendForest().fit(*bad(X, y))
+
+
+def test_public_methods_need_a_fit():
+    forest = BlendForest()
+    with pytest.raises(RuntimeError, match="not fitted"):
+        forest.predict(np.zeros((1, 3), np.float32))
+    with pytest.raises(RuntimeError, match="not fitted"):
+        forest.to_model(["a"], {})
+
+
+def test_to_model_names_and_metadata():
+    X, y = small_data(11, n=300)
+    forest = BlendForest(n_trees=2, random_state=1).fit(X, y)
+    model = forest.to_model([f"class.c{i}" for i in range(X.shape[1])], {"scenes": ["a"]})
+    assert model.metadata["scenes"] == ["a"] and model.metadata["forest"]["n_trees"] == 2
+    assert model.metadata["forest"]["n_samples"] == 300
+    with pytest.raises(ValueError, match="3 feature names for a forest fitted on 12"):
+        forest.to_model(["a", "b", "c"], {})

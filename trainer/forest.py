@@ -1,0 +1,168 @@
+"""The regression forest of section 4 of the paper: path features -> blend weight w in [0, 1].
+
+Each tree is grown by scikit-learn's ``DecisionTreeRegressor`` (squared error, i.e. variance
+reduction) on one random half of the samples, its *structure* half; then every leaf value is
+replaced by the mean ``w_opt`` of the other, disjoint *refinement* half's samples that reach it
+(section 4.3).  A leaf that no refinement sample reaches keeps its structure-half mean.  Every tree
+draws its own halves, which is where the trees' diversity comes from: with ``bootstrap=False`` and
+every feature tried at every split, trees grown on the same samples are nearly identical.
+
+Predictions go through ``addon.core.infer`` -- the numbers the add-on computes from the model file.
+"""
+
+import math
+
+import numpy as np
+from sklearn.tree import DecisionTreeRegressor
+
+from addon.core.infer import predict as infer_predict
+from addon.core.model import MAX_DEPTH, Model, Tree
+
+
+class BlendForest:
+    """Forest of variance-reduction trees with leaf refinement.
+
+    ================  =========  ==========================================================  =======
+    parameter         type       meaning                                                     default
+    ================  =========  ==========================================================  =======
+    n_trees           int        trees in the forest                                         5
+    max_depth         int        splits on the longest path, at most 20                      15
+    min_samples_leaf  int/float  fewest structure samples in a leaf; a float is a fraction   0.001
+                                 of the structure half.  The fraction bounds a tree to
+                                 ~1/0.001 leaves whatever the sample count, which keeps
+                                 the model file under ~100 KB
+    refine            bool       refine leaves on the disjoint half; False grows each tree   True
+                                 on all samples and keeps its own leaf means
+    bootstrap         bool       grow each tree on a with-replacement resample of its        False
+                                 structure samples
+    max_features      like       features tried per split, as in scikit-learn                None
+                      sklearn    (None = all)
+    random_state      int/None   seed of the halves, resamples and sklearn's feature order   None
+    ================  =========  ==========================================================  =======
+
+    Learned state: ``trees_`` (``addon.core.model.Tree``), ``estimators_`` (the fitted
+    scikit-learn trees, their leaf values overwritten with the refined float32 values so their
+    ``predict`` is a reference), ``tree_seeds_`` (seed of each tree's row draw, see ``tree_rows``),
+    ``n_features_in_``, ``n_samples_``.
+    """
+
+    def __init__(self, n_trees=5, max_depth=15, min_samples_leaf=0.001, refine=True, bootstrap=False,
+                 max_features=None, random_state=None):
+        if int(n_trees) < 1:
+            raise ValueError(f"n_trees must be >= 1, got {n_trees}")
+        if not 1 <= int(max_depth) <= MAX_DEPTH:
+            raise ValueError(f"max_depth must be in 1..{MAX_DEPTH}, got {max_depth}")
+        self.n_trees = int(n_trees)
+        self.max_depth = int(max_depth)
+        self.min_samples_leaf = min_samples_leaf
+        self.refine = bool(refine)
+        self.bootstrap = bool(bootstrap)
+        self.max_features = max_features
+        self.random_state = random_state
+
+    def fit(self, X, y):
+        """Grow and refine the trees on features ``X`` (n, d) and target weights ``y`` in [0, 1]."""
+        X, y = _check_training_data(X, y)
+        seeds = np.random.SeedSequence(self.random_state).generate_state(self.n_trees)
+        self.tree_seeds_ = [int(s) for s in seeds]
+        self.estimators_, self.trees_ = [], []
+        for seed in self.tree_seeds_:
+            structure, refinement = tree_rows(seed, len(X), self.refine, self.bootstrap)
+            estimator = DecisionTreeRegressor(max_depth=self.max_depth, min_samples_leaf=self.min_samples_leaf,
+                                              max_features=self.max_features, random_state=seed)
+            estimator.fit(X[structure], y[structure])
+            values, _ = refine_leaves(estimator, X[refinement], y[refinement])
+            estimator.tree_.value[:, 0, 0] = values  # sklearn's own predict now gives the refined tree
+            self.estimators_.append(estimator)
+            self.trees_.append(tree_from_sklearn(estimator, values))
+        self.n_features_in_ = X.shape[1]
+        self.n_samples_ = len(X)
+        self._model = self.to_model([f"column{i}" for i in range(X.shape[1])], {})
+        return self
+
+    def predict(self, X):
+        """Blend weight of every row of ``X``, float32 (n,), computed by ``addon.core.infer``."""
+        self._check_fitted()
+        return infer_predict(self._model, X)
+
+    def to_model(self, feature_names, metadata):
+        """The fitted forest as a ``Model`` with the given column names; the forest's parameters are
+        added to ``metadata`` under ``"forest"``."""
+        self._check_fitted()
+        if len(feature_names) != self.n_features_in_:
+            raise ValueError(f"{len(feature_names)} feature names for a forest fitted on "
+                             f"{self.n_features_in_} columns")
+        forest = {"n_trees": self.n_trees, "max_depth": self.max_depth,
+                  "min_samples_leaf": self.min_samples_leaf, "refine": self.refine,
+                  "bootstrap": self.bootstrap, "max_features": self.max_features,
+                  "random_state": self.random_state, "n_samples": self.n_samples_}
+        return Model(list(feature_names), self.trees_, {**metadata, "forest": forest})
+
+    def _check_fitted(self):
+        if not hasattr(self, "trees_"):
+            raise RuntimeError("this BlendForest is not fitted yet: call fit(X, y) first")
+
+
+def tree_rows(seed, n, refine, bootstrap):
+    """Row indices (structure, refinement) of one tree: a random split into halves (the structure
+    half gets the odd sample), or all rows and none without refinement; ``bootstrap`` resamples the
+    structure rows with replacement."""
+    rng = np.random.default_rng(seed)
+    order = rng.permutation(n)
+    cut = math.ceil(n / 2) if refine else n
+    structure, refinement = order[:cut], order[cut:]
+    if bootstrap:
+        structure = rng.choice(structure, size=len(structure), replace=True)
+    return structure, refinement
+
+
+def refine_leaves(estimator, X, y):
+    """(value, count) per node of a fitted sklearn tree: at a leaf the mean ``y`` of the rows of
+    ``X`` reaching it, rounded to float32, or the tree's own (structure) mean when none does;
+    internal nodes get 0.  ``count`` is the number of those rows per node."""
+    tree = estimator.tree_
+    reached = estimator.apply(X) if len(X) else np.zeros(0, np.intp)
+    count = np.bincount(reached, minlength=tree.node_count)
+    total = np.bincount(reached, weights=y, minlength=tree.node_count)
+    mean = np.divide(total, count, out=tree.value[:, 0, 0].copy(), where=count > 0)
+    leaf = tree.children_left < 0
+    return np.where(leaf, mean, 0.0).astype(np.float32), count
+
+
+def tree_from_sklearn(estimator, values):
+    """A model ``Tree`` with the structure of a fitted sklearn tree and the given node values.
+
+    sklearn sends ``x <= t`` left, comparing the float32 input with a float64 ``t``; the paper sends
+    ``x >= theta`` right.  For float32 ``x``: ``x <= t`` iff ``x <= t_down`` (``t_down`` the largest
+    float32 not above ``t``) iff not ``x >= theta`` with ``theta`` the next float32 above ``t_down``.
+    """
+    tree = estimator.tree_
+    leaf = tree.children_left < 0
+    return Tree(feature=np.where(leaf, -1, tree.feature), threshold=np.where(leaf, 0, theta_of(tree.threshold)),
+                left=tree.children_left, right=tree.children_right, value=values)
+
+
+def theta_of(threshold):
+    """The float32 ``theta`` with ``x >= theta`` iff ``x > threshold`` for every float32 ``x``."""
+    threshold = np.asarray(threshold, np.float64)
+    nearest = threshold.astype(np.float32)
+    down = np.where(nearest.astype(np.float64) > threshold, np.nextafter(nearest, np.float32(-np.inf)), nearest)
+    return np.nextafter(down, np.float32(np.inf))
+
+
+def _check_training_data(X, y):
+    X = np.asarray(X, dtype=np.float32)
+    y = np.asarray(y, dtype=np.float64)
+    if X.ndim != 2 or X.shape[0] == 0 or X.shape[1] == 0:
+        raise ValueError(f"training features must be a non-empty (n, d) array, got shape {X.shape}")
+    if y.shape != (len(X),):
+        raise ValueError(f"training weights must have shape ({len(X)},) to match the features, got {y.shape}")
+    bad = ~np.isfinite(X).all(axis=1)
+    if bad.any():
+        raise ValueError(f"training features hold NaN or Inf in {int(bad.sum())} of {len(X)} rows "
+                         f"(first: row {int(np.argmax(bad))})")
+    outside = ~((y >= 0) & (y <= 1))
+    if outside.any():
+        raise ValueError(f"training weights must lie in [0, 1]: {int(outside.sum())} of {len(y)} do not "
+                         f"(first: row {int(np.argmax(outside))}, value {y[np.argmax(outside)]})")
+    return X, y
