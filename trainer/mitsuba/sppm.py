@@ -57,7 +57,7 @@ from trainer import mitsuba as _variant  # noqa: F401  (selects llvm_ad_rgb)
 
 # Initial radius as a fraction of the scene's bounding-box diagonal: scale-free, so mm and km
 # scenes get the same number of photons per visible point.
-RADIUS_FRACTION = 0.01
+RADIUS_FRACTION = 0.005
 RR_DEPTH = 5
 _RR_MAX = 0.95
 # Bound on null interfaces crossed by one path: a ray grazing a stack of light rectangles.
@@ -193,6 +193,11 @@ class SPPM:
                 f"alpha={self._alpha:.4g}, initial_radius={self._radius.max():.4g}, "
                 f"resolution={self._width}x{self._height}, iterations={self.samples}]")
 
+    @property
+    def radius(self) -> np.ndarray:
+        """Current gather radius per pixel (H x W, scene units)."""
+        return self._radius.reshape(self._height, self._width)
+
     # ------------------------------------------------------------------ iteration
     def step(self) -> None:
         """One SPPM iteration: eye pass, photon pass, gather, progressive radius update."""
@@ -201,7 +206,8 @@ class SPPM:
         estimate = self._add_emission(vps.emission)
         if vps.found.any() and self._max_depth >= 2:
             photons = self._photon_pass(int(photon_seed))
-            estimate += self._gather(vps, photons)
+            if photons is not None:
+                estimate += self._gather(vps, photons)
         self._sum += estimate
         self._sum_sq += estimate ** 2
         self.samples += 1
@@ -315,6 +321,7 @@ class SPPM:
             active &= dr.any(beta != 0.0)
 
     def _photon_pass(self, seed):
+        """Trace and store one iteration's photons; None when no photon was stored."""
         size = self._photons * (self._max_depth - 1)
         store = {"position": dr.zeros(mi.Float, 3 * size), "power": dr.zeros(mi.Float, 3 * size),
                  "wi": dr.zeros(mi.Float, 3 * size), "code": dr.zeros(mi.UInt32, size),
@@ -323,6 +330,8 @@ class SPPM:
         self._photon_kernel(self._sampler(seed, self._photons), store)
         dr.eval(store)
         index = dr.compress(store["kept"])
+        if dr.width(index) == 0:
+            return None
         return _Photons(
             store=store, index=index, position=_gather3(mi.Point3f, store["position"], index),
             segments=np.asarray(dr.gather(mi.UInt32, store["segments"], index)).astype(np.int64),
@@ -334,8 +343,6 @@ class SPPM:
         """Pair photons with visible points, accumulate per class, shrink radii; per-pixel estimate."""
         npix = self._width * self._height
         estimate = np.zeros((npix, 3))
-        if dr.width(photons.index) == 0:
-            return estimate
         vp, ph = self._grid.pairs(vps.si.p, np.flatnonzero(vps.found), self._radius, photons.position)
         counts = np.bincount(vp, minlength=npix)
         fits = photons.segments[ph] + vps.prefix[vp] + 1 <= self._max_depth
@@ -541,7 +548,7 @@ class SPPMIntegrator(mi.SamplingIntegrator):
     max_depth          int     longest path in segments, 1..24 (10)
     photons_per_iter   int     photons emitted per iteration (100000)
     alpha              float   radius reduction in (0, 1) (2/3)
-    initial_radius     float   starting radius in scene units; <= 0 means 0.01 x the
+    initial_radius     float   starting radius in scene units; <= 0 means 0.005 x the
                                scene's bounding-box diagonal (-1)
     ================== ======= ===========================================================
 
