@@ -161,6 +161,9 @@ def _read_npz(path):
     if header.get("version") != FORMAT_VERSION:
         raise ModelFileError(f"{path}: model file version {header.get('version')!r}; this reader "
                              f"supports version {FORMAT_VERSION}")
+    missing = [key for key in ("feature_names", "metadata", "n_nodes") if key not in header]
+    if missing:
+        raise ModelFileError(f"{path}: model header lacks {', '.join(missing)}")
     return header, arrays
 
 
