@@ -269,6 +269,40 @@ def test_cross_parameter_rules_get_400(client, workdir, rng):
         assert status == 400 and f"parameter {name}" in payload["error"], (job_type, payload)
 
 
+WEIRD_VALUES = [None, [], {}, [[]], [None], "", "x", -1, 0, 2 ** 70, 1.5, True, "\u0000", {"a": 1}, ["a.exr", 3]]
+
+
+def test_no_parameter_value_breaks_validation(workdir, rng):
+    """Any value in any parameter of an otherwise valid job is refused with 400 or accepted; never 500."""
+    write_render(workdir / "a.exr", rng)
+    (workdir / "pkg").mkdir()
+    valid = {
+        "render": {"package": "pkg", "algorithm": "path", "time_s": 1, "out": "o.exr"},
+        "dataset": {"package": "pkg", "dataset": "ds", "budgets": [1], "reference_time_s": 1},
+        "train": {"dataset": "pkg", "out": "m.npz"},
+        "blend": {"a": "a.exr", "b": "a.exr", "model": "a.exr", "out": "o.exr", "weights": "w.exr"},
+        "features": {"a": "a.exr", "b": "a.exr", "out": "f.npz"},
+    }
+    assert set(valid) == set(jobs.JOB_TYPES)
+    runner = jobs.JobRunner(workdir, {name: t.run for name, t in jobs.JOB_TYPES.items()})  # never started
+    app = service.ServiceApp(runner, "t")
+
+    def status(payload):
+        raw = json.dumps(payload).encode()
+        return app.handle(service.Request("POST", "/jobs", {"authorization": "Bearer t",
+                                                            "content-length": str(len(raw))},
+                                          io.BytesIO(raw).read)).status
+
+    for job_type, params in valid.items():
+        assert status({"type": job_type, "params": params}) == 202, job_type
+        for param in jobs.JOB_TYPES[job_type].params:
+            for value in WEIRD_VALUES:
+                assert status({"type": job_type, "params": {**params, param.name: value}}) in (202, 400), \
+                    (job_type, param.name, value)
+    for job_type in WEIRD_VALUES:
+        assert status({"type": job_type, "params": {}}) == 400, job_type
+
+
 def test_unknown_ids_endpoints_and_wrong_methods(client):
     assert client("GET", "/jobs/doesnotexist")[0] == 404
     assert client("POST", "/jobs/doesnotexist/cancel")[0] == 404
@@ -389,6 +423,23 @@ def test_blend_job_blends_with_the_model_weights(client, workdir, rng):
     np.testing.assert_allclose(rgb(read_exr(workdir / "blend" / "out.exr")), blend(w, rgb(a), rgb(b)),
                                rtol=1e-6, atol=0)
     assert leftovers(workdir) == []
+
+
+def test_train_job_writes_a_model_of_the_datasets_features(client, workdir):
+    from addon.core.model import load_model
+    from trainer.dataset import training_set
+    from trainer.synthetic import SyntheticConfig, make_dataset
+    dataset = make_dataset(workdir / "synth", SyntheticConfig(n_scenes=2, size=16, budgets=(1.0,), runs=1))
+    job = client.wait(client.submit("train", {"dataset": "synth", "out": "models/m.npz",
+                                              "max_pixels_per_capture": 256}))
+    assert job["status"] == "done" and job["result"]["out"] == "models/m.npz", job
+    model = load_model(workdir / "models" / "m.npz")
+    assert model.feature_names == training_set(dataset, max_pixels_per_capture=256).feature_names
+    assert model.metadata["scenes"] == dataset.scenes == job["result"]["scenes"]
+    (workdir / "synth" / "index.json").write_text("{}")
+    broken = client.wait(client.submit("train", {"dataset": "synth", "out": "models/broken.npz"}))
+    assert broken["status"] == "failed" and "index.json" in broken["error"], broken
+    assert not (workdir / "models" / "broken.npz").exists() and leftovers(workdir) == []
 
 
 def test_failing_job_reports_its_error_and_leaves_no_output(client, workdir, rng):

@@ -2,7 +2,7 @@
 
 Jobs run one at a time, first in first out: the machine has two cores and equal-time render budgets
 mean nothing when two renders share them.  A job's function gets a ``JobContext``; it reports
-progress through ``ctx.progress`` (or a callback made by ``ctx.callback``), and that call is where a
+progress through ``ctx.progress`` (or the renderer callback ``ctx.render_callback`` makes), and that call is where a
 cancel request takes effect: it raises ``Cancelled`` inside the running function.
 
 Outputs a job must not leave half-written go through ``ctx.stage(path)``: the function writes to the
@@ -101,16 +101,12 @@ class JobContext:
         if self._job.cancel_requested:
             raise Cancelled(f"job {self._job.id} cancelled")
 
-    def callback(self, start=0.0, end=1.0, message=None):
-        """A ``progress(fraction)`` callback for one step that spans ``start..end`` of the job.
-
-        Renderers call it with a fraction of their own work; extra positional / keyword arguments
-        (a pass count, a message) are ignored so any of the project's callback styles fit.
-        """
-        def report(fraction=None, *_args, **_kwargs):
-            self.check_cancelled()
-            if fraction is not None:
-                self.progress(start + (end - start) * _clamp(fraction), message)
+    def render_callback(self, start=0.0, end=1.0, message=None):
+        """The renderer's ``progress(spent_s, budget_s, samples)`` for a render spanning ``start..end``
+        of the job (``trainer.mitsuba.render.run_for`` calls it after every pass)."""
+        def report(spent_s, budget_s, samples):
+            self.progress(start + (end - start) * _clamp(spent_s / budget_s),
+                          message or f"{samples} samples, {spent_s:.1f} of {budget_s:g} s")
         return report
 
     def stage(self, path):
@@ -129,7 +125,7 @@ class JobRunner:
     """The job table plus the single worker thread that runs queued jobs in FIFO order.
 
     ``job_types`` maps a type name to ``function(ctx, **params) -> result dict``.  Parameters are
-    validated before ``submit`` (see ``trainer/job_types.py``): the runner only stores and runs them.
+    validated before ``submit`` (``JobType.validate`` below): the runner only stores and runs them.
     """
 
     def __init__(self, workdir, job_types, history_limit=500):
@@ -197,6 +193,9 @@ class JobRunner:
             for job in self._jobs.values():
                 if job.status == "running":
                     job.cancel_requested = True
+            while self._queue:
+                self._finish(self._jobs[self._queue.popleft()], "cancelled",
+                             error="the service shut down before the job started")
             self._wake.notify_all()
         if self._worker.is_alive():
             self._worker.join(timeout)
@@ -231,7 +230,7 @@ class JobRunner:
     def _run(self, job):
         ctx = JobContext(self, job)
         try:
-            result = self._job_types[job.type](ctx, **job.params)
+            result = _plain(self._job_types[job.type](ctx, **job.params) or {})
             ctx.check_cancelled()
             self._commit_staged(job)
         except Cancelled:
@@ -338,6 +337,19 @@ class JobRunner:
         job.staged = []
         job.status, job.finished = "failed", time.time()
         job.message = "interrupted"
+
+
+def _plain(value):
+    """A JSON-serialisable copy of a result (numpy scalars and paths become numbers and strings)."""
+    if isinstance(value, dict):
+        return {str(key): _plain(item) for key, item in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(item) for item in value]
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, (str, int, float, bool)) or value is None:
+        return value
+    return str(value)
 
 
 def _clamp(fraction):
@@ -540,11 +552,11 @@ ALGORITHM_NAMES = ("path", "sppm")
 def _render(package, algorithm, time_s, seed, out, progress, spp_per_pass=None):
     from trainer.mitsuba.render import render
     options = {} if spp_per_pass is None else {"spp_per_pass": spp_per_pass}
-    return _plain(render(package, algorithm, time_s, seed, out, progress=progress, **options))
+    return render(package, algorithm, time_s, seed, out, progress=progress, **options)
 
 
 def _run_render(ctx, package, algorithm, time_s, out, seed, spp_per_pass):
-    return {"header": _render(package, algorithm, time_s, seed, out, ctx.callback(), spp_per_pass)}
+    return {"header": _render(package, algorithm, time_s, seed, out, ctx.render_callback(), spp_per_pass)}
 
 
 # ---- dataset --------------------------------------------------------------------------------------
@@ -577,7 +589,7 @@ def _run_dataset(ctx, package, dataset, scene, a, b, a_files, budgets, runs, ref
             result["skipped"].append(relative)
         else:
             _render(package, algorithm, time_s, step_seed, out,
-                    ctx.callback(done / total, (done + time_s) / total, f"rendering {relative}"))
+                    ctx.render_callback(done / total, (done + time_s) / total, f"rendering {relative}"))
             result["rendered"].append(relative)
         done += time_s
     ctx.check_cancelled()
@@ -728,19 +740,6 @@ def _predicted_weights(forest, X, valid):
     return masked_weights(predicted, valid)
 
 
-def _plain(value):
-    """A JSON-serialisable copy of a result (numpy scalars and paths become numbers and strings)."""
-    if isinstance(value, dict):
-        return {str(key): _plain(item) for key, item in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_plain(item) for item in value]
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, (str, int, float, bool)) or value is None:
-        return value
-    return str(value)
-
-
 def _check_dataset_params(params):
     if params["a"] == params["b"] and not params["a_files"]:
         raise ParamError("b", f"A and B are both {params['a']!r}: blending needs two different algorithms")
@@ -748,6 +747,11 @@ def _check_dataset_params(params):
     if params["a_files"] and len(params["a_files"]) != expected:
         raise ParamError("a_files", f"needs one file per budget and run ({expected}), "
                                     f"got {len(params['a_files'])}")
+
+
+def _check_render_params(params):
+    if params["spp_per_pass"] is not None and params["algorithm"] != "path":
+        raise ParamError("spp_per_pass", f"only the path tracer takes it, not {params['algorithm']!r}")
 
 
 def _check_blend_params(params):
@@ -770,7 +774,7 @@ JOB_TYPES = {job_type.name: job_type for job_type in (
         _seed("seed of the render"),
         Param("spp_per_pass", "int", "samples per pixel of one progressive pass (default: renderer's)",
               None, minimum=1),
-    ), _run_render),
+    ), _run_render, _check_render_params),
     JobType("dataset", "add a scene to a training set: reference + A, B x budgets x runs", (
         Param("package", "dir", "scene package directory"),
         Param("dataset", "outdir", "dataset directory (docs/dataset.md); created if missing"),

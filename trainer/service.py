@@ -228,7 +228,7 @@ class ServiceApp:
             raise HttpError(400, f"unknown key(s) {', '.join(sorted(unknown))} in job request; "
                                  f"send {{'type': ..., 'params': {{...}}}}")
         job_type, params = payload.get("type"), payload.get("params", {})
-        if job_type not in jobs.JOB_TYPES:
+        if not isinstance(job_type, str) or job_type not in jobs.JOB_TYPES:
             raise HttpError(400, f"unknown job type {job_type!r}; known: {', '.join(jobs.JOB_TYPES)}")
         if not isinstance(params, dict):
             raise HttpError(400, f"'params' must be an object, got {type(params).__name__}")
