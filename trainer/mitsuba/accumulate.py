@@ -178,11 +178,13 @@ class Accumulator:
         return None
 
     def _grow(self):
-        missing = self.slots.n_slots * self.n_pixels * 3 - dr.width(self.class_buffer)
+        n_slots = self.slots.n_slots
+        missing = max(n_slots, 1) * self.n_pixels * 3 - dr.width(self.class_buffer)
         if missing > 0:
             old = self.class_buffer.numpy()
             self.class_buffer = mi.Float(np.concatenate([old, np.zeros(missing, np.float32)]))
-            grown = np.zeros((self.slots.n_slots, self.n_pixels, 3))
+        if n_slots > len(self.classes):
+            grown = np.zeros((n_slots, self.n_pixels, 3))
             grown[:len(self.classes)] = self.classes
             self.classes = grown
 

@@ -1,0 +1,127 @@
+"""Scene package -> Mitsuba scene: conversions checked on renders that have exact answers.
+
+Emitters seen directly (path length 1) need no randomness beyond the pixel position, and a box
+filter over a fully covered pixel gives the radiance exactly, so most checks here are equalities.
+"""
+
+import numpy as np
+import pytest
+
+import mitsuba as mi
+from addon.core import scene_package as sp
+from tests import scenes
+from trainer.mitsuba.scene import load_scene
+from trainer.mitsuba.tagged_path import TaggedPath
+
+
+def _render(loaded, spp=4, depth=None, integrator="path"):
+    depth = depth or loaded.max_depth
+    if integrator == "path":
+        method = mi.load_dict({"type": "path", "max_depth": depth})
+        return np.array(mi.render(loaded.mi_scene, integrator=method, spp=spp, seed=1))
+    algo = TaggedPath(loaded, 1, spp_per_pass=spp)
+    algo.step()
+    r = algo.result()
+    return np.stack([r[c] for c in "RGB"], -1)
+
+
+def _panel_scene(tmp_path, material, camera_z=2.0, extra_shapes=(), lights=(), depth=1):
+    """A 2x2 panel at the origin facing +Z, filling the view of a camera on the Z axis."""
+    materials = {"Panel": material, "Glow": sp.Material("emission", radiance=(0.5, 0.5, 0.5))}
+    meshes = {"Panel": scenes.quad((0, 0, 0), (1, 0, 0), (0, 1, 0))}
+    shapes = [sp.Shape("Panel", sp.mesh_path("Panel"), "Panel")]
+    for name, mesh in extra_shapes:
+        meshes[name] = mesh
+        shapes.append(sp.Shape(name, sp.mesh_path(name), "Glow"))
+    cam = scenes.camera(8, z=camera_z, fov=20.0)
+    if camera_z < 0:
+        cam.to_world = ((-1, 0, 0, 0), (0, 1, 0, 0), (0, 0, -1, camera_z), (0, 0, 0, 1))
+    package = sp.ScenePackage(cam, materials, shapes, list(lights), None, depth)
+    sp.write_package(tmp_path / "p", package, meshes)
+    return load_scene(tmp_path / "p")
+
+
+@pytest.mark.parametrize("camera_z", [2.0, -2.0], ids=["front", "back"])
+def test_mesh_emission_is_two_sided(tmp_path, camera_z):
+    loaded = _panel_scene(tmp_path, sp.Material("emission", radiance=(3.0, 2.0, 1.0)), camera_z)
+    np.testing.assert_allclose(_render(loaded), np.broadcast_to([3.0, 2.0, 1.0], (8, 8, 3)),
+                               rtol=1e-6)
+
+
+def test_one_sided_emission_is_dark_from_behind(tmp_path):
+    front = _panel_scene(tmp_path / "f", sp.Material("emission", radiance=(1, 1, 1),
+                                                      two_sided=False), 2.0)
+    back = _panel_scene(tmp_path / "b", sp.Material("emission", radiance=(1, 1, 1),
+                                                     two_sided=False), -2.0)
+    assert _render(front).min() == pytest.approx(1.0) and _render(back).max() == 0.0
+
+
+@pytest.mark.parametrize("integrator", ["path", "tagged"])
+def test_light_object_does_not_block_and_emits_down(tmp_path, integrator):
+    # A rectangle light between the camera and an emissive panel, emitting towards the camera
+    # (its local -Z is world +Z here): the camera sees both radiances added.
+    facing_camera = ((1, 0, 0, 0), (0, -1, 0, 0), (0, 0, -1, 1), (0, 0, 0, 1))
+    light = sp.Light("area", "Key", to_world=facing_camera, size=(4.0, 4.0),
+                     radiance=(2.0, 2.0, 2.0))
+    loaded = _panel_scene(tmp_path, sp.Material("emission", radiance=(1, 1, 1)), 2.0,
+                          lights=[light], depth=3)
+    np.testing.assert_allclose(_render(loaded, integrator=integrator), 3.0, rtol=1e-5)
+
+
+def test_camera_orientation_and_fov_axis(tmp_path):
+    # Glowing squares left (-X) and up (+Y) of a black panel land left and at the top.
+    left = scenes.quad((-0.3, 0, 0.01), (0.1, 0, 0), (0, 0.1, 0))
+    up = scenes.quad((0, 0.3, 0.01), (0.1, 0, 0), (0, 0.1, 0))
+    loaded = _panel_scene(tmp_path, sp.Material("diffuse", (0, 0, 0)), 3.0,
+                          extra_shapes=[("Left", left), ("Up", up)])
+    img = _render(loaded, spp=16)[..., 0]
+    rows, cols = np.nonzero(img > 0.25)
+    assert set(zip(rows.tolist(), cols.tolist())) >= {(4, 1), (1, 4)}
+    assert img[:, 5:].max() == 0.0 and img[5:, :].max() == 0.0
+
+
+def test_degenerate_triangles_are_dropped_and_change_nothing(tmp_path):
+    package, meshes = scenes.cornell(res=16)
+    clean = {k: sp.MeshData(m.positions, m.faces, uvs=m.uvs) for k, m in meshes.items()}
+    sp.write_package(tmp_path / "clean", package, clean)
+    floor = meshes["Floor"]
+    pos = np.vstack([floor.positions, [[0, -1, 0], [0.5, -1, 0], [0.2, -1, 0]]])
+    uvs = np.vstack([floor.uvs, np.zeros((3, 2))])
+    # A repeated index, three collinear points, and a needle of zero area.
+    faces = np.vstack([floor.faces, [[0, 0, 1], [4, 5, 6], [1, 1, 1]]])
+    meshes["Floor"] = sp.MeshData(pos, faces, uvs=uvs)
+    sp.write_package(tmp_path / "dirty", package, meshes)
+    dirty, ok = load_scene(tmp_path / "dirty"), load_scene(tmp_path / "clean")
+    assert dirty.dropped_triangles["Floor"] == 3 and ok.dropped_triangles["Floor"] == 0
+    np.testing.assert_array_equal(_render(dirty), _render(ok))
+
+
+def test_all_degenerate_shape_is_skipped(tmp_path):
+    package, meshes = scenes.cornell(res=8)
+    meshes["Floor"] = sp.MeshData(np.zeros((3, 3)), [[0, 1, 2]])
+    sp.write_package(tmp_path / "p", package, meshes)
+    loaded = load_scene(tmp_path / "p")
+    assert loaded.dropped_triangles["Floor"] == 1
+    assert np.isfinite(_render(loaded)).all()
+
+
+def test_non_finite_vertex_names_file_and_shape(tmp_path):
+    package, meshes = scenes.cornell(res=8)
+    meshes["Back"].positions[0, 1] = np.nan
+    sp.write_package(tmp_path / "p", package, meshes)
+    with pytest.raises(sp.ScenePackageError, match=r"Back\.ply: shape 'Back': non-finite"):
+        load_scene(tmp_path / "p")
+
+
+@pytest.mark.parametrize("builder", sorted(scenes.ALL))
+def test_every_test_scene_loads(tmp_path, builder):
+    loaded = load_scene(scenes.write(tmp_path / builder, scenes.ALL[builder]))
+    assert loaded.max_depth == loaded.package.max_path_length
+    assert loaded.resolution == tuple(loaded.package.camera.resolution)
+    assert loaded.extent > 0 and np.isfinite(loaded.extent)
+
+
+def test_extent_follows_scale(tmp_path):
+    one = load_scene(scenes.write(tmp_path / "a", scenes.cornell))
+    big = load_scene(scenes.write(tmp_path / "b", scenes.cornell, scale=1000.0))
+    assert big.extent == pytest.approx(1000.0 * one.extent, rel=1e-6)
