@@ -160,8 +160,9 @@ def scene_rough_metal(scene, tmp_dir):
 
 def scene_smooth(scene, tmp_dir):
     white = cornell(scene)
-    # A coarse icosphere (80 faces), smooth shaded: flat and smooth normals differ visibly.
-    sphere(scene, "Ball", 0.55, (0.0, 0.1, 0.55), white, smooth=True, subdivisions=1)
+    # Smooth shading of a 1280-face icosphere.  On a coarse (80-face) one Cycles came out 5-6
+    # standard errors brighter on the ball than Mitsuba (docs/conventions.md).
+    sphere(scene, "Ball", 0.55, (0.0, 0.1, 0.55), white, smooth=True, subdivisions=3)
 
 
 def scene_textured(scene, tmp_dir):
@@ -185,20 +186,19 @@ def scene_textured(scene, tmp_dir):
 
 
 def checker_png(path):
-    """An asymmetric 64x64 pattern of 8-texel cells saved as an sRGB PNG.
+    """A 64x64 sRGB PNG of smooth, asymmetric ramps: red grows along u, blue along v.
 
-    The cells are large against a texel: Cycles and Mitsuba interpolate 8-bit sRGB texels
-    differently (an 8x8 checker magnified on screen differed by 4.5%), which is not what this
-    scene tests.
+    Smooth at the texel scale on purpose: Cycles interpolates 8-bit sRGB texels before decoding
+    them, Mitsuba after, so sharp texel-scale edges differ (an 8x8 checker: -4.5%); a flipped u or
+    v still reverses a ramp.
     """
     size = 64
     image = bpy.data.images.new("checker", size, size, alpha=False)
-    rgba = np.zeros((size, size, 4), np.float32)
-    yy, xx = np.mgrid[0:size, 0:size]
-    rgba[..., 0] = 0.15 + 0.7 * ((xx // 8 + yy // 8) % 2)
-    rgba[..., 1] = 0.2 + 0.6 * (xx < size // 2)
-    rgba[..., 2] = 0.1 + 0.8 * (yy >= size // 2)  # Blender rows go bottom-up: blue on the top half
-    rgba[..., 3] = 1.0
+    ramp = (np.arange(size) + 0.5) / size
+    rgba = np.ones((size, size, 4), np.float32)
+    rgba[..., 0] = 0.1 + 0.8 * ramp[None, :]          # along u (columns)
+    rgba[..., 1] = 0.5
+    rgba[..., 2] = 0.1 + 0.8 * ramp[:, None] ** 2     # along v (Blender rows go bottom-up)
     image.pixels.foreach_set(rgba.ravel())
     image.filepath_raw = str(path)
     image.file_format = "PNG"
@@ -224,17 +224,18 @@ def scene_envmap(scene, tmp_dir):
 
 
 def sky_exr(path, width=128, height=64):
-    """An equirectangular map with a distinct colour per direction (+X red, +Y green, +Z blue)."""
+    """An equirectangular map whose colour depends on the azimuth only (+X red, +Y green).
+
+    Mitsuba's envmap places texel rows at v * (height - 1), Blender at v * height - 0.5: any
+    variation with elevation shifts by half a texel between them (1.1% on this map's first
+    version, docs/conventions.md).  Azimuth alone still exposes a wrong up axis or a mirrored u.
+    """
     image = bpy.data.images.new("sky", width, height, alpha=False, float_buffer=True)
-    u = (np.arange(width) + 0.5) / width
-    v = (np.arange(height) + 0.5) / height
-    phi = (0.5 - u) * 2 * np.pi  # Blender: u = 0.5 - atan2(y, x) / (2 pi), image row 0 at the bottom
-    theta = (1 - v) * np.pi
-    direction = np.stack([np.sin(theta)[:, None] * np.cos(phi)[None, :],
-                          np.sin(theta)[:, None] * np.sin(phi)[None, :],
-                          np.cos(theta)[:, None] * np.ones_like(phi)[None, :]], axis=-1)
+    phi = (0.5 - (np.arange(width) + 0.5) / width) * 2 * np.pi  # Blender: u = 0.5 - atan2(y, x) / 2pi
     rgba = np.ones((height, width, 4), np.float32)
-    rgba[..., :3] = 0.05 + 1.5 * np.clip(direction, 0, None) ** 2
+    rgba[..., 0] = 0.05 + 1.2 * np.clip(np.cos(phi), 0, None)[None, :] ** 2
+    rgba[..., 1] = 0.05 + 1.2 * np.clip(np.sin(phi), 0, None)[None, :] ** 2
+    rgba[..., 2] = 0.3
     image.pixels.foreach_set(rgba.ravel())
     image.filepath_raw = str(path)
     image.file_format = "OPEN_EXR"

@@ -1,0 +1,167 @@
+"""Benchmarks of the Blender side: export speed and Cycles <-> Mitsuba agreement.
+
+``python -m addon.bench [--json]`` prints a table, or JSON lines ``{"name", "value", "unit"}``:
+- ``export_s_per_mtri``: seconds per million triangles to export a ~1M-triangle scene (a subdivided
+  grid, instanced);
+- ``agreement_mean_ratio_<scene>``: the worst channel's Cycles / Mitsuba image-mean ratio, as
+  ``|ratio - 1|`` (0 is perfect), and ``agreement_z_<scene>``: the root-mean-square z-score of the
+  region means (about 1 when the renderers differ by noise only), at 64x64 with equal time.
+The Mitsuba side runs as ``python -m trainer render`` in a subprocess: the add-on never imports it.
+``agreement`` (numpy only) is the statistic the tests use too.
+"""
+
+import argparse
+import json
+import os
+import pathlib
+import runpy
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+BLOCK = 8
+
+
+def region_means(images, block=BLOCK):
+    """(runs, regions, 3) means of ``block`` x ``block`` pixel regions of (runs, H, W, 3) images."""
+    images = np.asarray(images, dtype=np.float64)
+    runs, height, width, _ = images.shape
+    h, w = height // block * block, width // block * block
+    tiles = images[:, :h, :w].reshape(runs, h // block, block, w // block, block, 3)
+    return tiles.mean(axis=(2, 4)).reshape(runs, -1, 3)
+
+
+def _region_variance(images, block):
+    """Variance of each region mean of one run, from the per-pixel spread over independent runs."""
+    per_pixel = np.asarray(images, dtype=np.float64).var(axis=0, ddof=1)[None]
+    return region_means(per_pixel, block)[0] / block ** 2
+
+
+def agreement(cycles_runs, mitsuba_runs, block=BLOCK):
+    """Compare independent runs of two renderers of one scene.
+
+    Returns ``{"mean_ratio": (3,) Cycles / Mitsuba image means, "z": (regions, 3) z-scores of the
+    region means}``.  The standard error of a region mean comes from the per-pixel variance over
+    runs (pixels of one run are independent), pooled over the region's pixels: many degrees of
+    freedom even with few runs.  Regions dark in both renderers get z = 0.
+    """
+    cycles_runs, mitsuba_runs = np.asarray(cycles_runs, np.float64), np.asarray(mitsuba_runs, np.float64)
+    if len(cycles_runs) < 2 or len(mitsuba_runs) < 2:
+        raise ValueError("agreement needs at least two independent runs of each renderer")
+    means = [region_means(r, block).mean(axis=0) for r in (cycles_runs, mitsuba_runs)]
+    variances = [_region_variance(r, block) / len(r) for r in (cycles_runs, mitsuba_runs)]
+    spread = np.sqrt(variances[0] + variances[1])
+    difference = means[0] - means[1]
+    z = np.divide(difference, spread, out=np.zeros_like(difference), where=spread > 0)
+    ratio = cycles_runs.mean(axis=(0, 1, 2)) / mitsuba_runs.mean(axis=(0, 1, 2))
+    return {"mean_ratio": ratio, "z": z}
+
+
+# ---- the benchmark ----------------------------------------------------------------------------
+
+def _export_speed(tmp):
+    import bpy
+
+    from .export import export_scene
+
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    scene = bpy.context.scene
+    bpy.ops.mesh.primitive_grid_add(x_subdivisions=500, y_subdivisions=500, size=2.0)
+    grid = bpy.context.object
+    grid.data.shade_smooth()
+    grid.data.materials.append(_diffuse_material())
+    for i in range(1, 4):  # three more instances: ~2M triangles written once, ~2M referenced
+        copy = bpy.data.objects.new(f"Grid.{i}", grid.data)
+        copy.location = (2.5 * i, 0, 0)
+        scene.collection.objects.link(copy)
+    camera = bpy.data.objects.new("Camera", bpy.data.cameras.new("Camera"))
+    camera.location = (0, 0, 5)
+    scene.collection.objects.link(camera)
+    scene.camera = camera
+    depsgraph = bpy.context.evaluated_depsgraph_get()
+    triangles = sum(len(o.data.loop_triangles) for o in scene.objects if o.type == "MESH")
+    start = time.perf_counter()
+    export_scene(scene, depsgraph, pathlib.Path(tmp) / "grid")
+    return (time.perf_counter() - start) / (triangles / 1e6)
+
+
+def _diffuse_material():
+    import bpy
+
+    material = bpy.data.materials.new("Grey")
+    tree = material.node_tree
+    tree.nodes.clear()
+    bsdf = tree.nodes.new("ShaderNodeBsdfDiffuse")
+    tree.links.new(bsdf.outputs[0], tree.nodes.new("ShaderNodeOutputMaterial").inputs["Surface"])
+    return material
+
+
+def _read_rgb(path):
+    """R, G, B of an EXR through Blender's image API (the add-on has no OpenEXR module)."""
+    import bpy
+
+    image = bpy.data.images.load(str(path))
+    try:
+        width, height = image.size
+        pixels = np.empty(width * height * 4, np.float32)
+        image.pixels.foreach_get(pixels)
+        return pixels.reshape(height, width, 4)[::-1, :, :3].copy()  # Blender rows are bottom-up
+    finally:
+        bpy.data.images.remove(image)
+
+
+def _test_scenes():
+    # The scenes the agreement tests use, run as a script from the source tree: they are test
+    # fixtures, not part of the add-on, and an installed extension has no bench to run.
+    return runpy.run_path(str(pathlib.Path(__file__).resolve().parent.parent / "tests" / "blender_scenes.py"))
+
+
+def _scene_agreement(scene_name, tmp, resolution, time_s, runs, max_path_length):
+    import bpy
+
+    from .cycles import render_cycles
+    from .export import export_scene
+
+    folder = pathlib.Path(tmp) / scene_name
+    scene = _test_scenes()["build"](scene_name, resolution, tmp)
+    package = export_scene(scene, bpy.context.evaluated_depsgraph_get(), folder / "pkg", max_path_length)
+    cycles_runs, mitsuba_runs = [], []
+    for seed in range(runs):
+        render_cycles(scene, folder / f"c{seed}.exr", time_s=time_s, seed=seed, max_path_length=max_path_length)
+        cycles_runs.append(_read_rgb(folder / f"c{seed}.exr"))
+        subprocess.run([sys.executable, "-m", "trainer", "render", "--scene", str(package), "--algorithm", "path",
+                        "--time", str(time_s), "--seed", str(1000 + seed), "--out", str(folder / f"m{seed}.exr")],
+                       check=True, capture_output=True)
+        mitsuba_runs.append(_read_rgb(folder / f"m{seed}.exr"))
+    result = agreement(cycles_runs, mitsuba_runs)
+    return float(np.abs(result["mean_ratio"] - 1).max()), float(np.sqrt(np.mean(result["z"] ** 2)))
+
+
+def measure(scenes, resolution=64, time_s=4.0, runs=3, max_path_length=6):
+    """Yield ``(name, value, unit)`` rows."""
+    with tempfile.TemporaryDirectory(prefix="autoblend-bench-") as tmp:
+        yield "export_s_per_mtri", _export_speed(tmp), "s"
+        for name in scenes:
+            ratio, z = _scene_agreement(name, tmp, resolution, time_s, runs, max_path_length)
+            yield f"agreement_mean_ratio_{name}", ratio, "abs(ratio-1)"
+            yield f"agreement_z_{name}", z, "rms z"
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(prog="python -m addon.bench", description=__doc__.splitlines()[0])
+    parser.add_argument("--json", action="store_true", help="JSON lines instead of a table")
+    parser.add_argument("--scenes", default="cornell,glass,mirror,rough_metal,smooth,textured,envmap,point_spot")
+    parser.add_argument("--time", type=float, default=4.0, help="seconds per render and renderer")
+    parser.add_argument("--runs", type=int, default=3, help="independent runs per renderer")
+    args = parser.parse_args(argv)
+    os.environ.setdefault("BLENDER_USER_RESOURCES", str(pathlib.Path(__file__).resolve().parent.parent / ".blender-user"))
+    for name, value, unit in measure(args.scenes.split(","), time_s=args.time, runs=args.runs):
+        line = json.dumps({"name": name, "value": value, "unit": unit}) if args.json else f"{name:40s} {value:12.5g} {unit}"
+        print(line, flush=True)
+
+
+if __name__ == "__main__":
+    main()
