@@ -89,7 +89,9 @@ def _heap(tree, position):
 
 def _has_nan(chunk):
     # One summation pass is cheap; only a non-finite sum (NaN, Inf or overflow) needs the exact test.
-    return chunk.size and not np.isfinite(chunk.sum(dtype=np.float32)) and np.isnan(chunk).any()
+    with np.errstate(over="ignore"):
+        total = chunk.sum(dtype=np.float32)
+    return chunk.size and not np.isfinite(total) and np.isnan(chunk).any()
 
 
 def _predict_chunk(chunk, heaps):

@@ -1,0 +1,145 @@
+"""Inference: numpy and numba give the same numbers as scikit-learn, and defined results on odd input."""
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose, assert_array_equal
+
+from addon.core import infer
+from addon.core.model import Model, Tree
+from trainer import fastinfer
+from trainer.bench_forest import synthetic_features
+from trainer.forest import BlendForest
+
+PREDICTORS = {"numpy": infer.predict, "numba": fastinfer.predict}
+N_COLUMNS = 16
+
+
+@pytest.fixture(scope="module")
+def fitted():
+    X, y = synthetic_features(4000, np.random.default_rng(0), n_columns=N_COLUMNS, n_active=12)
+    forest = BlendForest(random_state=0, min_samples_leaf=4).fit(X, y)
+    return forest, forest.to_model([f"class.C{i}" for i in range(N_COLUMNS)], {})
+
+
+def sklearn_mean(forest, X):
+    return np.mean([tree.predict(X) for tree in forest.estimators_], axis=0)
+
+
+@pytest.mark.skipif(fastinfer.numba is None, reason="numba not installed")
+def test_numba_is_bit_identical_to_numpy_and_both_match_sklearn(fitted, seed):
+    forest, model = fitted
+    X = synthetic_features(3000, np.random.default_rng(seed), n_columns=N_COLUMNS, n_active=12)[0]
+    # Rows right at split thresholds, where a rounding slip would show.
+    tree = forest.estimators_[seed].tree_
+    inner = np.flatnonzero(tree.children_left >= 0)
+    X[: len(inner), :] = X[0]
+    X[np.arange(len(inner)), tree.feature[inner]] = tree.threshold[inner].astype(np.float32)
+    numpy_w = infer.predict(model, X)
+    assert numpy_w.dtype == np.float32 and numpy_w.shape == (len(X),)
+    assert_array_equal(fastinfer.predict(model, X), numpy_w)
+    assert_allclose(numpy_w, sklearn_mean(forest, X), rtol=1e-6, atol=1e-7)
+
+
+def test_without_numba_the_service_uses_numpy(fitted, monkeypatch):
+    _, model = fitted
+    X = synthetic_features(100, np.random.default_rng(3), n_columns=N_COLUMNS, n_active=12)[0]
+    monkeypatch.setattr(fastinfer, "numba", None)
+    assert_array_equal(fastinfer.predict(model, X), infer.predict(model, X))
+
+
+def test_chunks_do_not_change_results(fitted, monkeypatch):
+    _, model = fitted
+    X = synthetic_features(1000, np.random.default_rng(4), n_columns=N_COLUMNS, n_active=12)[0]
+    whole = infer.predict(model, X)
+    monkeypatch.setattr(infer, "CHUNK_ROWS", 7)
+    assert_array_equal(infer.predict(model, X), whole)
+
+
+def split_tree(threshold=0.5, left=0.2, right=0.8, feature=1):
+    return Tree([feature, -1, -1], [threshold, 0, 0], [1, -1, -1], [2, -1, -1], [0, left, right])
+
+
+@pytest.mark.parametrize("name", sorted(PREDICTORS))
+def test_paper_split_rule_at_the_threshold(name):
+    model = Model(["a", "b", "c"], [split_tree()], {})
+    x = np.float32(0.5)
+    X = np.array([[0, np.nextafter(x, np.float32(0)), 0], [0, x, 0], [9, np.nextafter(x, np.float32(1)), 9]],
+                 np.float32)
+    assert_array_equal(PREDICTORS[name](model, X), np.float32([0.2, 0.8, 0.8]))
+
+
+@pytest.mark.parametrize("name", sorted(PREDICTORS))
+def test_extreme_values_go_where_the_largest_finite_values_go(fitted, name):
+    forest, model = fitted
+    X = synthetic_features(200, np.random.default_rng(5), n_columns=N_COLUMNS, n_active=12)[0]
+    big = np.finfo(np.float32).max
+    for value, finite in ((np.inf, big), (-np.inf, -big), (1e30, 1e30), (-1.0, -1.0), (0.0, 0.0)):
+        X_odd, X_finite = X.copy(), X.copy()
+        X_odd[::3, 2] = value
+        X_finite[::3, 2] = finite
+        assert_array_equal(PREDICTORS[name](model, X_odd), infer.predict(model, X_finite))
+    assert_allclose(infer.predict(model, X_finite), sklearn_mean(forest, X_finite), rtol=1e-6, atol=1e-7)
+
+
+@pytest.mark.parametrize("name", sorted(PREDICTORS))
+def test_nan_in_a_read_column_is_an_error_naming_rows_and_column(fitted, name):
+    _, model = fitted
+    X = synthetic_features(50, np.random.default_rng(6), n_columns=N_COLUMNS, n_active=12)[0]
+    column = model.used_features()[0]
+    X[[4, 9], column] = np.nan
+    with pytest.raises(ValueError, match=rf"NaN in 2 of 50 rows \(first: row 4, column 'class.C{column}'\)"):
+        PREDICTORS[name](model, X)
+
+
+@pytest.mark.parametrize("name", sorted(PREDICTORS))
+def test_nan_in_a_column_no_split_reads_is_ignored(name):
+    model = Model(["a", "b", "c"], [split_tree()], {})
+    X = np.array([[np.nan, 0.7, np.nan], [np.nan, 0.1, 0]], np.float32)
+    assert_array_equal(PREDICTORS[name](model, X), np.float32([0.8, 0.2]))
+
+
+@pytest.mark.parametrize("name", sorted(PREDICTORS))
+def test_zero_rows_and_one_row(fitted, name):
+    forest, model = fitted
+    empty = PREDICTORS[name](model, np.zeros((0, N_COLUMNS), np.float32))
+    assert empty.shape == (0,) and empty.dtype == np.float32
+    row = synthetic_features(1, np.random.default_rng(7), n_columns=N_COLUMNS, n_active=12)[0]
+    assert_allclose(PREDICTORS[name](model, row), sklearn_mean(forest, row), rtol=1e-6)
+
+
+@pytest.mark.parametrize("name", sorted(PREDICTORS))
+def test_all_zero_features_and_all_leaf_forest(name):
+    model = Model(["a", "b"], [split_tree(feature=0), Tree([-1], [0], [-1], [-1], [0.4])], {})
+    assert_array_equal(PREDICTORS[name](model, np.zeros((3, 2), np.float32)), np.float32((0.2 + 0.4) / 2))
+    constant = Model(["a", "b"], [Tree([-1], [0], [-1], [-1], [0.25])], {})
+    assert_array_equal(PREDICTORS[name](constant, np.full((4, 2), np.nan, np.float32)), np.float32(0.25))
+
+
+@pytest.mark.parametrize("name", sorted(PREDICTORS))
+def test_float64_and_strided_input_give_the_float32_result(fitted, name):
+    _, model = fitted
+    X = synthetic_features(300, np.random.default_rng(8), n_columns=N_COLUMNS, n_active=12)[0]
+    expected = infer.predict(model, X)
+    assert_array_equal(PREDICTORS[name](model, X.astype(np.float64)), expected)
+    assert_array_equal(PREDICTORS[name](model, np.asfortranarray(X)), expected)
+    doubled = np.repeat(X, 2, axis=1)[:, ::2]
+    assert_array_equal(PREDICTORS[name](model, doubled), expected)
+
+
+@pytest.mark.parametrize("name", sorted(PREDICTORS))
+def test_wrong_shape_is_an_error(fitted, name):
+    _, model = fitted
+    with pytest.raises(ValueError, match=rf"\(n, {N_COLUMNS}\) array for this model, got shape \(5, 3\)"):
+        PREDICTORS[name](model, np.zeros((5, 3), np.float32))
+    with pytest.raises(ValueError, match="got shape"):
+        PREDICTORS[name](model, np.zeros(N_COLUMNS, np.float32))
+    with pytest.raises(ValueError, match="real numbers"):
+        PREDICTORS[name](model, np.full((1, N_COLUMNS), "x"))
+
+
+def test_heap_form_keeps_every_leaf_value(fitted):
+    _, model = fitted
+    _, heaps = infer.compile_forest(model)
+    for tree, (_, _, value, depth) in zip(model.trees, heaps):
+        assert depth == tree.depth()
+        bottom = value[2 ** depth - 1:]
+        assert set(np.unique(bottom)) == set(np.unique(tree.value[tree.feature < 0]))
