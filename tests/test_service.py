@@ -259,6 +259,7 @@ def test_cross_parameter_rules_get_400(client, workdir, rng):
         ("dataset", {"package": "cornell", "dataset": "ds", "a_files": [a.name], "budgets": [1, 2],
                      "reference_time_s": 1}, "'a_files'"),
         ("dataset", {"package": "cornell", "dataset": "ds", "budgets": [], "reference_time_s": 1}, "'budgets'"),
+        ("dataset", {"package": "cornell", "dataset": "ds", "budgets": [1, 1.0], "reference_time_s": 1}, "'budgets'"),
         ("dataset", {"package": "cornell", "dataset": "ds", "scene": "../x", "budgets": [1],
                      "reference_time_s": 1}, "'scene'"),
         ("blend", {"a": a.name, "b": a.name, "model": a.name, "out": "x.exr", "weights": "x.exr"}, "'weights'"),
@@ -581,6 +582,9 @@ def test_dataset_job_builds_a_loadable_dataset_and_resumes(client, workdir):
     assert again["status"] == "done", again
     assert again["result"]["rendered"] == [lost] and len(again["result"]["skipped"]) == 2
     assert Dataset.open(workdir / "ds").scenes == ["cornell"]
+    # A different reference budget is a different reference: it is rendered again, the rest kept.
+    longer = client.wait(client.submit("dataset", {**params, "reference_time_s": 0.4}), timeout=180)
+    assert longer["result"]["rendered"] == ["cornell/reference.exr"], longer
 
 
 @pytest.mark.slow

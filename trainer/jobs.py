@@ -566,9 +566,9 @@ def _run_dataset(ctx, package, dataset, scene, a, b, a_files, budgets, runs, ref
     """Render the reference and A, B x budgets x runs of one scene into the dataset layout.
 
     A's images are either rendered with algorithm ``a`` or, when ``a_files`` is given (the add-on's
-    Cycles renders), copied from those files.  A render whose file is already there with the right
-    algorithm in its header is kept (renders are written atomically, so it is complete): resubmitting
-    an interrupted job resumes it.  The scene's index entry is written last and replaces any earlier
+    Cycles renders), copied from those files.  A render whose file is already there with the
+    algorithm, budget and seed this job would use is kept (renders are written atomically, so it is
+    complete): resubmitting an interrupted job resumes it.  The scene's index entry is written last and replaces any earlier
     entry of that scene, so the dataset lists the scene only once all its files exist.
     """
     from trainer import dataset as ds
@@ -585,7 +585,7 @@ def _run_dataset(ctx, package, dataset, scene, a, b, a_files, budgets, runs, ref
             ctx.progress(done / total, f"copying {relative}")
             _import_render(copies[relative], out, time_s, a_name)
             result["copied"].append(relative)
-        elif _complete_render(out, algorithm):
+        elif _complete_render(out, algorithm, time_s, step_seed):
             result["skipped"].append(relative)
         else:
             _render(package, algorithm, time_s, step_seed, out,
@@ -651,14 +651,18 @@ def _dataset_plan(ds, scene, algorithms, budgets, runs, reference_time_s, refere
     return plan
 
 
-def _complete_render(path, algorithm):
+def _complete_render(path, algorithm, time_s, seed):
+    """Whether ``path`` is already the render this job would make: same algorithm, budget and seed."""
     from trainer.exr import ExrError, read_exr
     if not path.is_file():
         return False
     try:
-        return read_exr(path).header.get("algorithm") == algorithm
+        header = read_exr(path).header
     except ExrError:
         return False
+    # EXR float attributes are 32-bit: compare the budget at that precision.
+    return (header.get("algorithm") == algorithm and header.get("seed") == seed
+            and np.float32(header.get("budget_s", np.nan)) == np.float32(time_s))
 
 
 # ---- train ----------------------------------------------------------------------------------------
@@ -741,6 +745,9 @@ def _predicted_weights(forest, X, valid):
 
 
 def _check_dataset_params(params):
+    folders = [f"{budget:g}" for budget in params["budgets"]]
+    if len(set(folders)) != len(folders):
+        raise ParamError("budgets", f"must be distinct, got {params['budgets']}")
     if params["a"] == params["b"] and not params["a_files"]:
         raise ParamError("b", f"A and B are both {params['a']!r}: blending needs two different algorithms")
     expected = len(params["budgets"]) * params["runs"]
