@@ -736,7 +736,7 @@ def _run_blend(ctx, a, b, model, out, weights):
 def _predicted_weights(forest, X, valid):
     """Forest weights for the valid pixels only (the others get 0.5 and cost nothing)."""
     from addon.core.blend import masked_weights
-    from addon.core.infer import predict
+    from trainer.fastinfer import predict  # numba when present; the same numbers as addon.core.infer
     rows = valid.ravel()
     predicted = np.full(rows.size, 0.5, dtype=np.float32)
     if rows.any():
