@@ -10,6 +10,7 @@ import io
 import json
 import os
 import pathlib
+import select
 import stat
 import subprocess
 import sys
@@ -150,6 +151,7 @@ def test_subprocess_prints_ready_line_writes_token_file_and_shuts_down(workdir, 
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         env=dict(os.environ, PYTHONPATH=str(ROOT)))
     try:
+        assert select.select([proc.stdout], [], [], 60)[0], "no ready line within 60 s"
         line = proc.stdout.readline()
         assert line, proc.stderr.read()
         ready = json.loads(line)
