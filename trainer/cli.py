@@ -138,6 +138,8 @@ def build_parser():
         for flags, kwargs in options:
             sub.add_argument(*flags, **kwargs)
         sub.set_defaults(handler=handler)
+    from trainer.service import add_serve_parser  # the service's options live beside its settings table
+    add_serve_parser(commands)
     return parser
 
 
