@@ -141,5 +141,5 @@ def test_heap_form_keeps_every_leaf_value(fitted):
     _, heaps = infer.compile_forest(model)
     for tree, (_, _, value, depth) in zip(model.trees, heaps):
         assert depth == tree.depth()
-        bottom = value[2 ** depth - 1:]
+        bottom = value[2 ** depth:]
         assert set(np.unique(bottom)) == set(np.unique(tree.value[tree.feature < 0]))

@@ -2,7 +2,7 @@
 
 Same contract and the same numbers as ``addon.core.infer.predict`` (float32 compares, float32 sum
 in tree order, NaN in a read column -> ``ValueError``), bit for bit, and the same compiled heap
-form of the trees: every step is branch-free (``k = 2k + 1 + (x >= theta)``), and a block of rows
+form of the trees: every step is branch-free (``k = 2k + (x >= theta)``), and a block of rows
 walks a tree level by level together so that the independent rows overlap their memory reads.
 Measured against walking child pointers one row at a time until its leaf (fewer steps, but
 unpredictable branches and one dependent chain), the blocked heap walk was about twice as fast.
@@ -62,18 +62,18 @@ if numba is not None:
         for b in numba.prange(n_blocks):
             start = b * block
             rows = min(n, start + block) - start
-            node = np.zeros(rows, np.int64)
+            node = np.empty(rows, np.int64)
             total = np.zeros(rows, np.float32)
             for i in range(rows):
                 for j in used:
                     if np.isnan(X[start + i, j]):
                         has_nan[b] = True
             for t in range(n_trees):
-                node[:] = 0
+                node[:] = 1
                 for _ in range(depth[t]):
                     for i in range(rows):
                         k = node[i]
-                        node[i] = 2 * k + 1 + (X[start + i, split[t, k]] >= threshold[t, k])
+                        node[i] = 2 * k + (X[start + i, split[t, k]] >= threshold[t, k])
                 for i in range(rows):
                     total[i] += value[t, node[i]]
             for i in range(rows):

@@ -1,7 +1,7 @@
 """Blend weights from a forest with numpy alone: what the add-on runs inside Blender's Python.
 
-Each tree is compiled to a *perfect* binary tree of its depth ``D`` stored in heap order (node ``k``
-has children ``2k+1`` and ``2k+2``): a leaf above the bottom level is copied to every bottom slot
+Each tree is compiled to a *perfect* binary tree of its depth ``D`` stored in heap order (root 1,
+node ``k`` has children ``2k`` and ``2k+1``, the bottom row is slots ``2**D .. 2**(D+1)-1``): a leaf above the bottom level is copied to every bottom slot
 under it, so the split rows below it may route a pixel anywhere and still give the leaf's value.
 Every pixel then takes exactly ``D`` steps and a step is pure arithmetic on index arrays -- no
 child-pointer lookup and no test for "already at a leaf".  Pixels are processed in chunks that fit
@@ -69,21 +69,20 @@ def compile_forest(model):
 
 def _heap(tree, position):
     depth = tree.depth()
-    split = np.zeros(2 ** (depth + 1) - 1, np.intp)
-    threshold = np.zeros(2 ** (depth + 1) - 1, np.float32)
-    value = np.zeros(2 ** (depth + 1) - 1, np.float32)
-    nodes, slots = np.zeros(1, np.intp), np.zeros(1, np.intp)
+    split = np.zeros(2 ** (depth + 1), np.intp)
+    threshold = np.zeros(2 ** (depth + 1), np.float32)
+    value = np.zeros(2 ** (depth + 1), np.float32)
+    nodes, slots = np.zeros(1, np.intp), np.ones(1, np.intp)
     for level in range(depth + 1):
         leaf = tree.feature[nodes] < 0
         # A leaf at this level fills the 2**(depth - level) bottom slots below its heap slot.
         span = 2 ** (depth - level)
-        first = (slots[leaf] - (2 ** level - 1)) * span + (2 ** depth - 1)
-        value[first[:, None] + np.arange(span)] = tree.value[nodes[leaf], None]
+        value[slots[leaf, None] * span + np.arange(span)] = tree.value[nodes[leaf], None]
         inner, inner_slots = nodes[~leaf], slots[~leaf]
         split[inner_slots] = position[tree.feature[inner]]
         threshold[inner_slots] = tree.threshold[inner]
         nodes = np.concatenate([tree.left[inner], tree.right[inner]])
-        slots = np.concatenate([2 * inner_slots + 1, 2 * inner_slots + 2])
+        slots = np.concatenate([2 * inner_slots, 2 * inner_slots + 1])
     return split, threshold, value, depth
 
 
@@ -102,7 +101,7 @@ def _predict_chunk(chunk, heaps):
     x, theta = np.empty(n, np.float32), np.empty(n, np.float32)
     total = np.zeros(n, np.float32)
     for split, threshold, value, depth in heaps:
-        node[:] = 0
+        node[:] = 1
         for _ in range(depth):
             # mode="wrap" skips numpy's slower bounds clipping; indices are in range by construction.
             np.take(split, node, out=index, mode="wrap")
@@ -112,6 +111,5 @@ def _predict_chunk(chunk, heaps):
             np.greater_equal(x, theta, out=bit, casting="unsafe")
             node += node
             node += bit
-            node += 1
         total += np.take(value, node, mode="wrap")
     return total / np.float32(len(heaps))
