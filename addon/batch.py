@@ -77,8 +77,17 @@ def _missing(args):
     return None
 
 
-def _print_progress(fraction, message):
-    print(f"[{fraction * 100:5.1f}%] {message}", flush=True)
+class ProgressPrinter:
+    """Prints each progress line once: a polled service job repeats its status between changes."""
+
+    def __init__(self):
+        self.last = None
+
+    def __call__(self, fraction, message):
+        line = f"[{fraction * 100:5.1f}%] {message}"
+        if line != self.last:
+            print(line, flush=True)
+            self.last = line
 
 
 def _open_scene(bpy, args):
@@ -101,7 +110,7 @@ def _start_service(pkg, args, paths):
     workdir = pathlib.Path(os.path.commonpath([str(pathlib.Path(p).resolve()) for p in paths]))
     process = pkg.service_client.launch(args.interpreter or defaults.default_interpreter(),
                                         args.project_root or defaults.default_project_root(), workdir)
-    _print_progress(0.0, f"starting the service (work directory {workdir})")
+    print(f"starting the service (work directory {workdir})", flush=True)
     for _ in process.ready_steps():
         time.sleep(0.1)
     return process
@@ -111,13 +120,14 @@ def run(pkg, args):
     import bpy
 
     pipeline, props = pkg.pipeline, pkg.properties
+    progress = ProgressPrinter()
     algorithms = args.algorithms or props.DEFAULT_PAIR
     props.pair_settings(algorithms)  # an unknown pair fails before any work
     out = pathlib.Path(args.out).resolve() if args.out else None
     if args.mode == "train":
         process = _start_service(pkg, args, [args.dataset, out.parent])
         try:
-            pipeline.train_model(args.dataset, out, process.client, _print_progress)
+            pipeline.train_model(args.dataset, out, process.client, progress)
         finally:
             process.stop()
         print(f"model written: {out}")
@@ -128,7 +138,7 @@ def run(pkg, args):
         out = out or dataset.parent / "captures" / pipeline.scene_key(scene)
         process = _start_service(pkg, args, [dataset, out])
         try:
-            pipeline.add_to_training_set(scene, out, dataset, args.time, process.client, _print_progress,
+            pipeline.add_to_training_set(scene, out, dataset, args.time, process.client, progress,
                                          algorithms=algorithms, seed=args.seed,
                                          reference_time_s=args.reference_time)
         finally:
@@ -138,9 +148,8 @@ def run(pkg, args):
     model = args.model or pkg.preferences.BUNDLED_MODEL
     process = _start_service(pkg, args, [out])
     try:
-        files = pipeline.render_and_blend(scene, out, args.time, model, process.client, _print_progress,
-                                          algorithms=algorithms, seed=args.seed,
-                                         reference_time_s=args.reference_time)
+        files = pipeline.render_and_blend(scene, out, args.time, model, process.client, progress,
+                                          algorithms=algorithms, seed=args.seed)
     finally:
         process.stop()
     saved = out / f"{pathlib.Path(bpy.data.filepath).stem or 'scene'}_blended.blend"

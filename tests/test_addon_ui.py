@@ -223,3 +223,35 @@ def test_cancel_cancels_the_service_job(registered, tmp_path):
     assert "cancelled during: render" in registered.autoblend.status
     assert [job["status"] for job in _job_table(workdir)["jobs"]] == ["cancelled"]
     assert not (workdir / "b.exr").exists()
+
+
+@pytest.fixture
+def cornell_with_addon(tmp_path):
+    """A tiny scene, then the add-on enabled the way Blender does it, so its preferences exist
+    (a factory reset, as building the scene does, would disable it again)."""
+    import addon_utils
+    import blender_scenes
+
+    scene = blender_scenes.build("cornell", resolution=16)
+    addon_utils.enable("addon", default_set=True)
+    prefs = bpy.context.preferences.addons["addon"].preferences
+    prefs.workdir = str(tmp_path / "work")
+    yield scene, prefs
+    addon_utils.disable("addon", default_set=True)
+
+
+@pytest.mark.slow
+def test_render_and_blend_operator_end_to_end(cornell_with_addon, tmp_path):
+    from test_batch import _one_split_model
+
+    scene, prefs = cornell_with_addon
+    prefs.default_model = str(_one_split_model(tmp_path / "model.npz", "group.DiffDir"))
+    scene.autoblend.time_budget = 0.3
+    assert bpy.ops.autoblend.render_and_blend() == {"FINISHED"}
+    props = scene.autoblend
+    assert props.status == "Render and blend: done" and props.progress == 1.0 and props.running_in == 0
+    results = tmp_path / "work" / "results" / pipeline.scene_key(scene)
+    assert pathlib.Path(props.last_weights) == results / "weights.exr"
+    assert scene.compositing_node_group.name == "Auto-blend"
+    assert json.loads((results / "summary.json").read_text())["time_s"] == pytest.approx(0.3)
+    assert bpy.ops.autoblend.show_weights() == {"FINISHED"}

@@ -93,3 +93,21 @@ def test_blend_mode_writes_every_result(tiny_blend, tmp_path):
     assert group is not None and group.name == "Auto-blend"
     assert {pathlib.Path(bpy.path.abspath(n.image.filepath)).name for n in group.nodes if n.bl_idname == "CompositorNodeImage"} \
         == {"A.exr", "B.exr", "weights.exr"}
+
+
+@pytest.mark.slow
+def test_add_to_training_then_train_gives_a_usable_model(tiny_blend, tmp_path):
+    dataset, model = tmp_path / "dataset", tmp_path / "models" / "m.npz"
+    answer = _batch(tiny_blend, "--mode", "add-to-training", "--dataset", dataset, "--time", "0.3",
+                    "--reference-time", "0.6")
+    assert answer.returncode == 0, answer.stdout[-3000:] + answer.stderr[-3000:]
+    index = json.loads((dataset / "index.json").read_text())
+    (key, entry), = index["scenes"].items()
+    assert key == "cornell-Scene" and index["algorithms"]["b"] == "sppm"
+    assert [(r["budget"], r["run"]) for r in entry["renders"]] == [(0.3, 0)]
+    assert rgb(read_exr(dataset / entry["renders"][0]["a"])).shape == (16, 16, 3)
+    answer = _batch("--mode", "train", "--dataset", dataset, "--out", model)
+    assert answer.returncode == 0, answer.stdout[-3000:] + answer.stderr[-3000:]
+    from addon.core.model import load_model
+    trained = load_model(model)
+    assert trained.feature_names and len(trained.trees) >= 1
