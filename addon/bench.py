@@ -23,6 +23,7 @@ import time
 import numpy as np
 
 BLOCK = 8
+FLOAT_FLOOR = 1e-4
 
 
 def region_means(images, block=BLOCK):
@@ -46,14 +47,18 @@ def agreement(cycles_runs, mitsuba_runs, block=BLOCK):
     Returns ``{"mean_ratio": (3,) Cycles / Mitsuba image means, "z": (regions, 3) z-scores of the
     region means}``.  The standard error of a region mean comes from the per-pixel variance over
     runs (pixels of one run are independent), pooled over the region's pixels: many degrees of
-    freedom even with few runs.  Regions dark in both renderers get z = 0.
+    freedom even with few runs; a relative ``FLOAT_FLOOR`` stands in for noise where there is none.
+    Regions black in both renderers get z = 0.
     """
     cycles_runs, mitsuba_runs = np.asarray(cycles_runs, np.float64), np.asarray(mitsuba_runs, np.float64)
     if len(cycles_runs) < 2 or len(mitsuba_runs) < 2:
         raise ValueError("agreement needs at least two independent runs of each renderer")
     means = [region_means(r, block).mean(axis=0) for r in (cycles_runs, mitsuba_runs)]
     variances = [_region_variance(r, block) / len(r) for r in (cycles_runs, mitsuba_runs)]
-    spread = np.sqrt(variances[0] + variances[1])
+    # Pixels with no noise (the world or a light seen directly) still differ by float32 rounding:
+    # a relative floor keeps such a region from giving an enormous z for a 1e-7 difference.
+    floor = FLOAT_FLOOR * np.maximum(np.abs(means[0]), np.abs(means[1]))
+    spread = np.sqrt(variances[0] + variances[1] + floor ** 2)
     difference = means[0] - means[1]
     z = np.divide(difference, spread, out=np.zeros_like(difference), where=spread > 0)
     ratio = cycles_runs.mean(axis=(0, 1, 2)) / mitsuba_runs.mean(axis=(0, 1, 2))
@@ -99,18 +104,17 @@ def _diffuse_material():
     return material
 
 
-def _read_rgb(path):
-    """R, G, B of an EXR through Blender's image API (the add-on has no OpenEXR module)."""
-    import bpy
+# The add-on has no OpenEXR module and Blender's image API cannot read multi-part files: the
+# trainer's reader converts the renders in a subprocess, as ``python -m trainer render`` renders.
+_TO_NPY = "import sys, numpy as np; from trainer.exr import read_exr, rgb; " \
+          "[np.save(f + '.npy', rgb(read_exr(f))) for f in sys.argv[1:]]"
 
-    image = bpy.data.images.load(str(path))
-    try:
-        width, height = image.size
-        pixels = np.empty(width * height * 4, np.float32)
-        image.pixels.foreach_get(pixels)
-        return pixels.reshape(height, width, 4)[::-1, :, :3].copy()  # Blender rows are bottom-up
-    finally:
-        bpy.data.images.remove(image)
+
+def _read_rgb(paths):
+    """(H, W, 3) float32 R, G, B of each EXR file."""
+    subprocess.run([sys.executable, "-c", _TO_NPY, *map(str, paths)], check=True, capture_output=True,
+                   cwd=pathlib.Path(__file__).resolve().parent.parent)
+    return [np.load(f"{path}.npy") for path in paths]
 
 
 def _test_scenes():
@@ -128,14 +132,15 @@ def _scene_agreement(scene_name, tmp, resolution, time_s, runs, max_path_length)
     folder = pathlib.Path(tmp) / scene_name
     scene = _test_scenes()["build"](scene_name, resolution, tmp)
     package = export_scene(scene, bpy.context.evaluated_depsgraph_get(), folder / "pkg", max_path_length)
-    cycles_runs, mitsuba_runs = [], []
+    cycles_files, mitsuba_files = [], []
     for seed in range(runs):
-        render_cycles(scene, folder / f"c{seed}.exr", time_s=time_s, seed=seed, max_path_length=max_path_length)
-        cycles_runs.append(_read_rgb(folder / f"c{seed}.exr"))
+        cycles_files.append(folder / f"c{seed}.exr")
+        render_cycles(scene, cycles_files[-1], time_s=time_s, seed=seed, max_path_length=max_path_length)
+        mitsuba_files.append(folder / f"m{seed}.exr")
         subprocess.run([sys.executable, "-m", "trainer", "render", "--scene", str(package), "--algorithm", "path",
-                        "--time", str(time_s), "--seed", str(1000 + seed), "--out", str(folder / f"m{seed}.exr")],
-                       check=True, capture_output=True)
-        mitsuba_runs.append(_read_rgb(folder / f"m{seed}.exr"))
+                        "--time", str(time_s), "--seed", str(1000 + seed), "--out", str(mitsuba_files[-1])],
+                       check=True, capture_output=True, cwd=pathlib.Path(__file__).resolve().parent.parent)
+    cycles_runs, mitsuba_runs = _read_rgb(cycles_files), _read_rgb(mitsuba_files)
     result = agreement(cycles_runs, mitsuba_runs)
     return float(np.abs(result["mean_ratio"] - 1).max()), float(np.sqrt(np.mean(result["z"] ** 2)))
 
