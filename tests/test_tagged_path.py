@@ -1,9 +1,9 @@
 """The Heckbert-tagged path tracer: class sums, agreement with Mitsuba's ``path``, stiff cases.
 
 Agreement is statistical: the tagged image carries its own variance of the mean, Mitsuba's is
-estimated from the spread of independent seeds; their difference, summed over the image, must be
-a plausible draw of a zero-mean normal (|z| < 4.5), and per-pixel z-scores must not pile up
-beyond 4.
+estimated from the spread of independent seeds; the per-pixel z-scores of their difference must
+average to zero within the noise (|sqrt(n) mean z| < 6) and must not pile up beyond 4.  A
+negative control shows the check catches a path length off by one.
 """
 
 import numpy as np
@@ -16,7 +16,10 @@ from tests import scenes
 from trainer.mitsuba.scene import load_scene
 from trainer.mitsuba.tagged_path import TaggedPath, TaggedPathIntegrator, pass_seed
 
-Z_IMAGE = 4.5
+# sqrt(n) mean z is not exactly N(0, 1): in skewed pixels a high mean comes with a high variance
+# estimate, which pulls z towards zero unevenly (seen: spread ~1.6 over independent runs).  The
+# negative control below lands near 60, so 6 keeps both kinds of error rare.
+Z_IMAGE = 6.0
 Z_PIXEL = 4.0
 
 
@@ -49,13 +52,15 @@ def _mitsuba_path(loaded, spp, seeds, max_depth=None):
 
 def _assert_agree(a, var_a, b, var_b, per_pixel=True):
     var = var_a + var_b
-    z_image = (a - b).sum((0, 1)) / np.sqrt(var.sum((0, 1)))
-    assert np.all(np.abs(z_image) < Z_IMAGE), f"image-level z = {z_image}"
-    if not per_pixel:
-        return
     lit = var > 0
-    z = np.abs(a - b)[lit] / np.sqrt(var[lit])
-    assert np.mean(z > Z_PIXEL) < 0.01, f"{np.mean(z > Z_PIXEL):.3%} of pixels beyond z={Z_PIXEL}"
+    z = (a - b)[lit] / np.sqrt(var[lit])
+    # Mean of per-pixel z-scores (every pixel weighted alike, so a few noisy pixels on a light's
+    # edge cannot hide a bias elsewhere); sqrt(n) times it is ~N(0, 1) when both are unbiased.
+    z_image = z.mean() * np.sqrt(z.size)
+    assert abs(z_image) < Z_IMAGE, f"image-level z = {z_image:.2f}"
+    if per_pixel:
+        beyond = np.mean(np.abs(z) > Z_PIXEL)
+        assert beyond < 0.01, f"{beyond:.3%} of pixels beyond z={Z_PIXEL}"
 
 
 def _load(tmp_path, builder, **options):
