@@ -7,15 +7,30 @@ weight map w as Image nodes and mixes them with a ``ShaderNodeMix`` (RGBA).  Tha
 ``A_Color``.  The renders are loaded as linear Rec.709 (the working space they were rendered in)
 and the weights as Non-Color, so no colour transform touches the numbers.  The user can re-wire or
 tweak the group afterwards: it is ordinary Blender data, saved with the .blend.
+
+The numpy blend (``addon/core/blend.py``) replaces a non-finite estimate by the other one; a Mix
+node would spread the NaN.  ``finite_inputs`` gives the A and B images to load so that the group
+reproduces the numpy blend at those pixels too.
 """
 
 import pathlib
 
 import bpy
+import numpy as np
 
 GROUP_NAME = "Auto-blend"
 _LINEAR = "Linear Rec.709"
 _DATA = "Non-Color"
+
+
+def finite_inputs(a, b):
+    """(A, B) with each non-finite value replaced by the other image's, per channel.
+
+    ``w*A' + (1-w)*B'`` then equals ``core.blend.blend(w, A, B)`` everywhere; where both are
+    non-finite both stay so, as in the numpy blend.
+    """
+    a, b = np.asarray(a, dtype=np.float32), np.asarray(b, dtype=np.float32)
+    return np.where(np.isfinite(a), a, b), np.where(np.isfinite(b), b, a)
 
 
 def build_blend_group(scene, a_path, b_path, weights_path, name=GROUP_NAME):

@@ -10,6 +10,8 @@ runs in the service.
 Files of a render-and-blend run in its output folder (``FILES``): the scene package, the two full
 renders with their path passes, the features, the four RGB EXRs A / B / weights / blended, a PNG
 preview and ``summary.json``, all written atomically; the scene gets the "Auto-blend" compositor group.
+A.exr / B.exr are the compositor's inputs (``compositor.finite_inputs``: a non-finite value of one
+is the other's) so that the group renders blended.exr; ``summary.json`` counts those pixels.
 """
 
 import collections
@@ -211,6 +213,7 @@ def _write_images(paths, a, b, weights):
     from .core.blend import blend
 
     blended = blend(weights, a, b)
+    a, b = compositor.finite_inputs(a, b)  # the raw renders stay in cycles.exr / mitsuba.exr
     for key, image in (("a", a), ("b", b), ("weights", weights), ("blended", blended)):
         images.write_exr(paths[key], image)
     images.write_png_preview(paths["preview"], blended)

@@ -93,3 +93,15 @@ def test_png_preview_is_srgb_encoded(empty_scene, tmp_path):
     got = pixels.reshape(1, 2, 4)[..., :3] * 255
     expected = np.array([[[0, 188, 255], [255, 0, 10]]])  # sRGB(0.5)=0.7354; sRGB(0.0031308)=0.0404
     np.testing.assert_allclose(got, expected, atol=0.51)
+
+
+def test_group_reproduces_the_numpy_blend_at_non_finite_pixels(empty_scene, tmp_path, rng):
+    from addon.core.blend import blend
+
+    a, b, w = _inputs(rng)
+    a[5, 0], a[5, 1, 1], b[5, 2], b[6, 0] = np.nan, np.inf, -np.inf, np.nan
+    a[6, 0] = np.nan  # both non-finite: stays non-finite, as in the numpy blend
+    expected = blend(w, a, b)
+    out = _composite(empty_scene, tmp_path, *compositor.finite_inputs(a, b), w)
+    np.testing.assert_allclose(out, expected, rtol=1e-6, atol=1e-6, equal_nan=True)
+    assert np.isfinite(out[5, :3]).all() and np.isnan(out[6, 0]).all()
