@@ -135,16 +135,17 @@ def test_roughness_at_the_smooth_threshold(tmp_path):
     np.testing.assert_allclose(_class_sum(rough), _rgb(rough), rtol=1e-5, atol=1e-6)
 
 
-def test_ior_near_one_is_nearly_invisible(tmp_path):
-    glass, _ = _tagged(_load(tmp_path / "g", scenes.glass_caustic, res=16, light_size=0.5,
-                             ior=1.0001), spp=64, passes=2)
-    empty, _ = _tagged(_load(tmp_path / "e", scenes.cornell, res=16), spp=64, passes=2)
-    assert any("S" in c for c in _classes(glass))
+def test_ior_near_one(tmp_path):
+    loaded = _load(tmp_path, scenes.glass_caustic, res=16, light_size=0.5, ior=1.0001)
+    glass, _ = _tagged(loaded, spp=64, passes=2)
+    assert any("S" in c for c in _classes(glass)) and np.isfinite(_rgb(glass)).all()
+    reference, var_ref = _mitsuba_path(loaded, spp=16, seeds=16)
     # Under the ball, direct light arrives only through S vertices (by BSDF sampling): rare,
     # heavy-tailed hits whose per-pixel variance estimates are unreliable at this sample count,
-    # so only the image-level sum is tested.
-    _assert_agree(_rgb(glass), _rgb(glass, paths.VARIANCE_PREFIX),
-                  _rgb(empty), _rgb(empty, paths.VARIANCE_PREFIX), per_pixel=False)
+    # so only the image-level statistic is tested.  (The ball is not invisible: its two S
+    # vertices count towards max_path_length, as transmission bounces do in Cycles.)
+    _assert_agree(_rgb(glass), _rgb(glass, paths.VARIANCE_PREFIX), reference, var_ref,
+                  per_pixel=False)
 
 
 def test_grazing_camera(tmp_path):

@@ -1,0 +1,70 @@
+"""Equal-time driver: budget held, compilation excluded and recorded, EXR written atomically."""
+
+import argparse
+
+import numpy as np
+import pytest
+
+from addon.core import paths
+from tests import scenes
+from trainer.exr import read_exr
+from trainer.mitsuba import render as render_mod
+from trainer.mitsuba.tagged_path import TaggedPath
+
+HEADER_FIELDS = {"algorithm", "budget_s", "time_s", "compile_s", "samples", "seed", "resolution",
+                 "scene", "mitsuba_version"}
+
+
+@pytest.fixture(scope="module")
+def cornell(tmp_path_factory):
+    return scenes.write(tmp_path_factory.mktemp("eq") / "cornell", scenes.cornell, res=16)
+
+
+@pytest.mark.slow
+def test_one_second_budget_is_held_and_recorded(cornell, tmp_path):
+    calls = []
+    out = tmp_path / "path.exr"
+    header = render_mod.render(cornell, "path", 1.0, 3, out, spp_per_pass=4,
+                               progress=lambda *a: calls.append(a))
+    assert abs(header["time_s"] - 1.0) <= 0.1
+    assert header["compile_s"] >= 0.0 and header["samples"] % 4 == 0 and header["samples"] > 0
+    # From the second pass on the compilation estimate is fixed and the time spent only grows.
+    spent = [c[0] for c in calls[1:]]
+    assert spent == sorted(spent) and calls[-1][2] == header["samples"]
+    image = read_exr(out)
+    assert HEADER_FIELDS <= set(image.header)
+    assert image.header["algorithm"] == "path" and image.header["resolution"] == "16x16"
+    assert image.header["samples"] == header["samples"]
+    assert image.size == (16, 16)
+    rgb = np.stack([image.channels[c] for c in "RGB"], -1)
+    classes = sum(np.stack([image.channels[f"{paths.CLASS_PREFIX}{n}.{c}"] for c in "RGB"], -1)
+                  for n in {k.split(".")[1] for k in image.channels if k.startswith("class.")})
+    np.testing.assert_allclose(classes, rgb, rtol=1e-5, atol=1e-6)
+    assert {f"variance.{c}" for c in "RGB"} <= set(image.channels)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["path.exr"]
+
+
+def test_short_budget_still_measures_compilation_separately(cornell):
+    algo = TaggedPath(render_mod.load_scene(cornell), 0, spp_per_pass=4)
+    spent, compile_s = render_mod.run_for(algo, 0.05)
+    assert algo.accumulator.passes >= 2 and spent > 0.0 and compile_s >= 0.0
+
+
+def test_render_cli_writes_the_file(cornell, tmp_path):
+    args = argparse.Namespace(scene=cornell, algorithm="path", time=0.2, seed=1,
+                              out=tmp_path / "cli.exr", spp_per_pass=2)
+    assert render_mod.render_cli(args) == 0
+    assert read_exr(tmp_path / "cli.exr").header["seed"] == 1
+
+
+def test_bad_requests_fail_before_rendering(cornell, tmp_path):
+    with pytest.raises(ValueError, match="unknown algorithm 'bdpt'"):
+        render_mod.render(cornell, "bdpt", 1.0, 0, tmp_path / "x.exr")
+    with pytest.raises(ValueError, match="time budget"):
+        render_mod.render(cornell, "path", 0.0, 0, tmp_path / "x.exr")
+    assert not list(tmp_path.iterdir())
+
+
+def test_sppm_is_registered_lazily():
+    cls = render_mod.algorithm_class("sppm")
+    assert cls.name == "sppm" and isinstance(render_mod.ALGORITHMS["sppm"], str)
