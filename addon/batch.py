@@ -14,6 +14,10 @@ With the bpy module (the .blend is the first argument)::
 ``<name>_blended.blend`` (the scene with its "Auto-blend" compositor group).  The service is started
 with its work directory at the folder that holds every path of the run (it reads and writes only
 inside it) and stopped at the end.  Progress goes to stdout, errors to stderr.
+
+Exit codes: 0 done; 2 bad arguments or inputs (missing file, no camera, unknown scene or algorithm
+pair, unreadable model); 3 the service is missing, failed to start or failed a job; 4 another
+failure (a render or export error); 130 cancelled.
 """
 
 import argparse

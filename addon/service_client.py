@@ -21,7 +21,6 @@ import time
 import urllib.error
 import urllib.request
 
-TERMINAL_STATES = ("done", "failed", "cancelled")
 _LOG_TAIL_CHARS = 2000
 
 
