@@ -1,11 +1,15 @@
 """Blend weights from a forest with numpy alone: what the add-on runs inside Blender's Python.
 
 Each tree is compiled to a *perfect* binary tree of its depth ``D`` stored in heap order (root 1,
-node ``k`` has children ``2k`` and ``2k+1``, the bottom row is slots ``2**D .. 2**(D+1)-1``): a leaf above the bottom level is copied to every bottom slot
-under it, so the split rows below it may route a pixel anywhere and still give the leaf's value.
-Every pixel then takes exactly ``D`` steps and a step is pure arithmetic on index arrays -- no
-child-pointer lookup and no test for "already at a leaf".  Pixels are processed in chunks that fit
-in the CPU cache, reading only the columns some split uses.
+node ``k`` has children ``2k`` and ``2k+1``, the bottom row is slots ``2**D .. 2**(D+1)-1``).  A
+leaf above the bottom row is copied to every bottom slot under it, so the splits below it may route
+a pixel anywhere and still give the leaf's value.  Every pixel then takes exactly ``D`` steps of
+pure index arithmetic -- no child-pointer lookup, no test for "already at a leaf" -- over chunks of
+rows that fit in the CPU cache, reading only the columns some split uses.
+
+Speed: a step is ~7 numpy passes (3 gathers) over a chunk, so the cost is set by depth x trees x
+pixels, not by node count: a 5 x depth-15 forest at 1280x720 is ~69 M pixel-steps, a few hundred
+ms in numpy.  ``trainer.fastinfer`` runs the same heaps compiled with numba.
 
 Numerics: X is compared as float32 (any real dtype is cast to float32, as scikit-learn does), a
 pixel goes right when ``x >= threshold``; +-Inf compares like the largest / smallest finite value
