@@ -25,6 +25,7 @@ demo: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) -m trainer bench
+	$(PY) -m addon.bench
 
 clean:
 	rm -rf $(VENV) .blender-user .pytest_cache build
