@@ -1,8 +1,8 @@
 """SPPM (trainer/mitsuba/sppm.py) against path tracing, on real Mitsuba renders of tiny scene packages.
 
 Convergence is judged against the noise of independent runs: the image is cut into 4x4 blocks,
-each block's mean over ``RUNS`` SPPM runs is compared with its mean over ``RUNS`` path-traced
-renders, and the difference is expressed in standard errors from both run-to-run spreads (Welch's
+each block's mean over ``RUNS`` SPPM runs is compared with its mean over ``RUNS`` renders of the
+tagged path tracer (``trainer/mitsuba/tagged_path.py``), and the difference is expressed in standard errors from both run-to-run spreads (Welch's
 t statistic), with SPPM's density-estimation bias allowed for as ``BIAS`` of the block mean.  The path tracer needs the spread too: on the mirror scene its caustic-lit blocks stay
 noisy at thousands of samples.  Seeds are fixed, so every test is deterministic.
 """
@@ -16,6 +16,7 @@ import scenes
 from addon.core import paths
 from trainer.mitsuba.scene import load_scene
 from trainer.mitsuba.sppm import SPPM, combined_class_id
+from trainer.mitsuba.tagged_path import TaggedPath
 
 RES = 16
 RUNS = 6
@@ -96,26 +97,33 @@ def sppm_runs(loaded_scenes):
 
 
 @pytest.fixture(scope="module")
-def reference(loaded_scenes):
+def tagged_runs(loaded_scenes):
     cache = {}
 
     def get(name):
         if name not in cache:
-            loaded = loaded_scenes(name)
-            integrator = mi.load_dict({"type": "path", "max_depth": loaded.max_depth})
-            cache[name] = [np.asarray(mi.render(loaded.mi_scene, integrator=integrator,
-                                                spp=REFERENCE_SPP, seed=1000 + seed), np.float64)
-                           for seed in range(RUNS)]
+            runs = []
+            for seed in range(RUNS):
+                tracer = TaggedPath(loaded_scenes(name), 1000 + seed, spp_per_pass=REFERENCE_SPP)
+                tracer.step()
+                runs.append(tracer.result())
+            cache[name] = runs
         return cache[name]
     return get
 
 
-CONVERGENCE_SCENES = ["cornell", "glass_caustic", "mirror_wall"]
+@pytest.fixture(scope="module")
+def reference(tagged_runs):
+    return lambda name: [_rgb(run) for run in tagged_runs(name)]
+
+
+# diffuse box; glass caustic; mirror-lit wall; point light + world + GGX metal; emitter in glass
+CONVERGENCE_SCENES = ["cornell", "glass_caustic", "mirror_wall", "rough_metal", "enclosed_emitter"]
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("name", CONVERGENCE_SCENES)
-def test_converges_to_path_tracing(name, sppm_runs, reference):
+def test_converges_to_tagged_path_tracing(name, sppm_runs, reference):
     t = _t_statistics(sppm_runs(name), reference(name))
     assert len(t) >= 4, f"{name}: too few lit blocks to compare"
     assert np.mean(t ** 2) <= MAX_MEAN_T2, f"{name}: block t statistics {np.round(t, 2)}"
@@ -130,6 +138,29 @@ def test_classes_sum_to_image(name, sppm_runs):
         total = sum(_classes(run).values())
         assert np.abs(total - image).max() <= 1e-5 * image.max()
         assert all(np.isfinite(v).all() for v in run.values())
+
+
+def _class_means(runs):
+    """Class name -> per-run image means (missing class = 0)."""
+    per_run = [{n: img.mean() for n, img in _classes(r).items()} for r in runs]
+    names = set().union(*per_run)
+    return {n: np.array([p.get(n, 0.0) for p in per_run]) for n in names}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["glass_caustic", "mirror_wall"])
+def test_class_shares_match_tagged_path_tracing(name, sppm_runs, tagged_runs):
+    ours, theirs = _class_means(sppm_runs(name)), _class_means(tagged_runs(name))
+    total = np.mean([_rgb(r).mean() for r in tagged_runs(name)])
+    major = [n for n in theirs if theirs[n].mean() >= 0.01 * total]
+    assert len(major) >= 3
+    for n in major:
+        mine = ours.get(n, np.zeros(RUNS))
+        noise = np.sqrt((mine.var(ddof=1) + theirs[n].var(ddof=1)) / RUNS
+                        + (BIAS * theirs[n].mean()) ** 2)
+        t = (mine.mean() - theirs[n].mean()) / noise
+        assert abs(t) <= MAX_ABS_T, f"{name} {n}: share {mine.mean() / total:.4f} vs " \
+                                    f"{theirs[n].mean() / total:.4f} (t = {t:.2f})"
 
 
 @pytest.mark.slow
@@ -182,8 +213,8 @@ def test_mm_scale_keeps_the_image_mean(scaled_runs, sppm_runs):
 
 
 @pytest.mark.slow
-def test_emitter_inside_glass_paths_start_with_two_specular_vertices(loaded_scenes):
-    run = _sppm(loaded_scenes("enclosed_emitter"), 0, iterations=3).result()
+def test_emitter_inside_glass_paths_start_with_two_specular_vertices(sppm_runs):
+    run = sppm_runs("enclosed_emitter")[0]
     classes = _classes(run)
     lit = {n for n, img in classes.items() if img.sum() > 0}
     assert lit and all(n.startswith("LSS") for n in lit), sorted(lit)
