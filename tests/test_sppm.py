@@ -222,6 +222,24 @@ def test_emitter_inside_glass_paths_start_with_two_specular_vertices(sppm_runs):
     assert _rgb(run).sum() > 0
 
 
+@pytest.mark.parametrize("power", [1e30, 1e-20])  # 1e-30 photons reach float32 denormals
+def test_image_is_linear_in_emitter_power(power, loaded_scenes):
+    """Same seed, emitters times p: every decision is the same, so every channel scales by p."""
+    unit = _sppm(loaded_scenes("glass_caustic"), 3, iterations=2).result()
+    scaled = _sppm(loaded_scenes("glass_caustic", power=power), 3, iterations=2).result()
+    assert set(scaled) == set(unit)
+    for channel in unit:
+        if channel.startswith(paths.VARIANCE_PREFIX):
+            expected = np.minimum(unit[channel].astype(np.float64) * power ** 2,
+                                  np.finfo(np.float32).max)
+        else:
+            expected = unit[channel].astype(np.float64) * power
+        expected = expected.astype(np.float32)  # 1e-60 variances underflow to 0 like the output
+        assert np.all(np.isfinite(scaled[channel])), channel
+        np.testing.assert_allclose(scaled[channel], expected, rtol=1e-4,
+                                   atol=1e-6 * np.abs(expected).max(), err_msg=channel)
+
+
 @pytest.mark.parametrize("name", ["empty", "black"])
 def test_dark_scene_gives_zeros(name, loaded_scenes):
     run = _sppm(loaded_scenes(name), 0, iterations=2).result()

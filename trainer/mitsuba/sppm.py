@@ -42,7 +42,7 @@ Variance (``variance.R/G/B``): the estimate is the mean of per-iteration terms
 ``x_t = E_t + Phi_t / (pi R_t^2)``; the reported value is the sample variance of ``x_t`` divided by
 the number of iterations.  Limits: the terms are not iid (the radius shrinks, so their bias and
 spread drift, and they are correlated through the radius schedule); it measures noise only, never
-the density-estimation bias; below two iterations it is +inf.
+the density-estimation bias; below two iterations it is +inf; beyond float32 it saturates.
 """
 
 import dataclasses
@@ -420,6 +420,9 @@ class SPPM:
         mean = self._sum / n
         if n >= 2:
             variance = np.maximum(self._sum_sq / n - mean ** 2, 0.0) * (n / (n - 1)) / n
+            # 1e30 emitters give variances beyond float32: saturate rather than report +inf,
+            # which is reserved for "unknown" (fewer than two iterations).
+            variance = np.minimum(variance, np.finfo(np.float32).max)
         else:
             variance = np.full_like(mean, np.inf)
         for i, comp in enumerate("RGB"):
