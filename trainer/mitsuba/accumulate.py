@@ -81,6 +81,29 @@ class PassBuffers:
         self.over_class = dr.empty(mi.UInt32, self.capacity * sites)
         self.over_value = dr.empty(mi.Float, self.capacity * sites * 3)
 
+    # The Dr.Jit arrays of a pass, and the plain values that shape its kernels: what a frozen
+    # (``dr.freeze``) trace function takes as input and gives back.
+    ARRAYS = ("table", "classes", "first_slot", "total", "total_sq", "counts", "over_pixel",
+              "over_class", "over_value")
+    STATIC = ("n_pixels", "capacity", "count_samples")
+
+    def state(self):
+        return ({k: getattr(self, k) for k in self.ARRAYS},
+                tuple(getattr(self, k) for k in self.STATIC))
+
+    @classmethod
+    def view(cls, arrays, static):
+        """PassBuffers over given arrays (inside a frozen function)."""
+        buffers = cls.__new__(cls)
+        buffers.update(arrays)
+        for key, value in zip(cls.STATIC, static):
+            setattr(buffers, key, value)
+        return buffers
+
+    def update(self, arrays):
+        for key in self.ARRAYS:
+            setattr(self, key, arrays[key])
+
     def add(self, pixel, class_id, value, active, site=0):
         """Scatter one class-tagged contribution (usable inside a symbolic loop)."""
         active = mi.Bool(active) & (dr.max(value) > 0.0)
@@ -138,11 +161,16 @@ class Accumulator:
         self.passes = 0
 
     def run_pass(self, trace, capacity, sites, samples_per_pixel):
-        """Run ``trace(buffers)`` until its pass is fully accounted for; return the re-traces."""
+        """Run ``trace(buffers)`` until its pass is fully accounted for; return the re-traces.
+
+        ``trace`` scatters into the PassBuffers it is given (or replaces its arrays with
+        ``update``, as a frozen function's outputs).
+        """
         retraces, first_slot = 0, 0
         while True:
             buffers = PassBuffers(self, capacity, sites, first_slot, retraces == 0)
             trace(buffers)
+            self.class_buffer = buffers.classes   # a frozen trace hands back new variables
             if retraces == 0:
                 self._add_totals(buffers)
             first_slot = self._commit(buffers)

@@ -12,7 +12,7 @@ import mitsuba as mi
 from mitsuba.ad.integrators.common import mis_weight
 
 from trainer import mitsuba as _variant  # noqa: F401  (selects llvm_ad_rgb)
-from trainer.mitsuba.accumulate import Accumulator
+from trainer.mitsuba.accumulate import Accumulator, PassBuffers
 
 SITES = 3  # buffers.add call sites in one trace (each needs its own overflow counter)
 
@@ -64,12 +64,17 @@ class TaggedPathIntegrator(mi.SamplingIntegrator):
 
     # -----------------------------------------------------------------------------------------
     def trace(self, scene, sensor, seed, spp, buffers):
-        """Trace one wavefront of ``spp`` samples per pixel into ``buffers`` (PassBuffers)."""
+        """Trace one wavefront of ``spp`` samples per pixel into ``buffers`` (PassBuffers).
+
+        ``seed``: an int, or a ``mi.UInt32`` (what a frozen caller passes, so that a new seed
+        does not mean a new trace).
+        """
         width, height = sensor.film().crop_size()
         sampler = sensor.sampler().clone()
         sampler.set_sample_count(spp)
         sampler.set_samples_per_wavefront(spp)
-        sampler.seed(dr.opaque(mi.UInt32, seed), width * height * spp)
+        sampler.seed(seed if isinstance(seed, mi.UInt32) else dr.opaque(mi.UInt32, seed),
+                     width * height * spp)
         pixel = dr.arange(mi.UInt32, width * height * spp) // dr.opaque(mi.UInt32, spp)
         pos = mi.Vector2f(mi.Float(pixel % width), mi.Float(pixel // width)) + sampler.next_2d()
         ray, weight = sensor.sample_ray(0.0, 0.0, pos / mi.ScalarVector2f(width, height),
@@ -199,11 +204,13 @@ class TaggedPath:
 
     def step(self):
         """One pass of ``spp_per_pass`` samples per pixel with a fresh seed."""
-        seed = pass_seed(self.seed, self.accumulator.passes)
+        seed = mi.UInt32(pass_seed(self.seed, self.accumulator.passes))
         scene = self.loaded.mi_scene
 
         def trace(buffers):
-            self.integrator.trace(scene, scene.sensors()[0], seed, self.spp_per_pass, buffers)
+            arrays, static = buffers.state()
+            buffers.update(_frozen_trace(self.integrator, scene, seed, self.spp_per_pass,
+                                         arrays, static))
 
         self.reruns += self.accumulator.run_pass(trace, self.overflow_capacity, SITES,
                                                  self.spp_per_pass)
@@ -211,6 +218,18 @@ class TaggedPath:
     def result(self):
         width, height = self.loaded.resolution
         return self.accumulator.channels(width, height)
+
+
+# One recording per (scene, resolution, spp, slot-buffer size): keep the recent ones only, and
+# do not warn about re-recording, which every new scene or class-slot growth legitimately causes.
+@dr.freeze(limit=16, warn_after=1 << 30)
+def _frozen_trace(integrator, scene, seed, spp, arrays, static):
+    """One pass, traced in Python once and replayed afterwards: Python tracing of the loop
+    body cost more than the kernel itself on small passes (32x32 px, 16 spp: 66 ms -> 30 ms
+    per pass, measured on the shared machine)."""
+    buffers = PassBuffers.view(arrays, static)
+    integrator.trace(scene, scene.sensors()[0], seed, spp, buffers)
+    return buffers.state()[0]
 
 
 def pass_seed(seed, index):
