@@ -10,6 +10,7 @@ Mitsuba ``area`` emitter emits from its front side only.
 """
 
 import dataclasses
+import itertools
 import pathlib
 
 import mitsuba as mi
@@ -26,6 +27,7 @@ EMITTER_OFFSET = 2e-5
 DEGENERATE = 1e-10
 # Local -Z (Blender's emitting direction) onto Mitsuba's local +Z.
 FLIP_Z = np.diag([1.0, -1.0, -1.0, 1.0])
+_SERIALS = itertools.count()
 
 
 @dataclasses.dataclass
@@ -37,6 +39,9 @@ class LoadedScene:
     extent: float             # bounding-box diagonal of the geometry (1.0 for an empty scene)
     package_dir: pathlib.Path
     dropped_triangles: dict   # shape name -> degenerate triangles dropped
+    # Unique per load in this process: keys recorded kernels (dr.freeze) to this very scene,
+    # where id() could be reused by a later scene once this one is freed.
+    serial: int = dataclasses.field(default_factory=lambda: next(_SERIALS))
 
 
 @dataclasses.dataclass

@@ -210,7 +210,7 @@ class TaggedPath:
         def trace(buffers):
             arrays, static = buffers.state()
             buffers.update(_frozen_trace(self.integrator, scene, seed, self.spp_per_pass,
-                                         arrays, static))
+                                         arrays, static + (self.loaded.serial,)))
 
         self.reruns += self.accumulator.run_pass(trace, self.overflow_capacity, SITES,
                                                  self.spp_per_pass)
@@ -227,7 +227,7 @@ def _frozen_trace(integrator, scene, seed, spp, arrays, static):
     """One pass, traced in Python once and replayed afterwards: Python tracing of the loop
     body cost more than the kernel itself on small passes (32x32 px, 16 spp: 66 ms -> 30 ms
     per pass, measured on the shared machine)."""
-    buffers = PassBuffers.view(arrays, static)
+    buffers = PassBuffers.view(arrays, static[:-1])   # the last entry only keys the scene
     integrator.trace(scene, scene.sensors()[0], seed, spp, buffers)
     return buffers.state()[0]
 
