@@ -1,0 +1,66 @@
+"""The Blender half of a training-set capture: export a .blend to a scene package, render Cycles.
+
+    python blend_files/cycles_capture.py SCENE.blend --package DIR --resolution 64 \
+        --max-path-length 10 [--plan PLAN.json]
+
+``trainer/trainset.py`` runs this in a subprocess (the trainer never imports bpy).  The scene is
+rendered at ``--resolution`` x ``--resolution`` pixels; the package is exported at that resolution
+so that Mitsuba renders the same pixels.  ``PLAN.json`` lists the Cycles renders to make, one at a
+time, as ``[{"out": "x.exr", "time_s": 0.5, "seed": 3}, ...]``; each EXR (addon/cycles.py) is written
+atomically, then its sidecar ``x.exr.json`` (what ``render_cycles`` returned plus the budget):
+a file with its sidecar is complete.  One line per render goes to stdout.
+"""
+
+import argparse
+import json
+import os
+import pathlib
+import sys
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+
+
+def parse_args(argv):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("blend_file", type=pathlib.Path)
+    parser.add_argument("--package", type=pathlib.Path, required=True, help="scene package folder to write")
+    parser.add_argument("--resolution", type=int, required=True, help="width and height in pixels")
+    parser.add_argument("--max-path-length", type=int, required=True, help="segments, as Mitsuba's max_depth")
+    parser.add_argument("--plan", type=pathlib.Path, help="JSON list of Cycles renders to make")
+    return parser.parse_args(argv)
+
+
+def write_sidecar(out, info):
+    sidecar = pathlib.Path(f"{out}.json")
+    tmp = sidecar.with_name(f".{sidecar.name}.tmp")
+    tmp.write_text(json.dumps(info, indent=1), "utf-8")
+    os.replace(tmp, sidecar)
+
+
+def main(argv):
+    args = parse_args(argv)
+    if not args.blend_file.is_file():
+        print(f"error: blend file not found: {args.blend_file}", file=sys.stderr)
+        return 2
+    sys.path.insert(0, str(ROOT))
+    import bpy
+    from addon.cycles import render_cycles
+    from addon.export import export_scene
+
+    bpy.ops.wm.open_mainfile(filepath=str(args.blend_file.resolve()))
+    scene = bpy.context.scene
+    scene.render.resolution_x = scene.render.resolution_y = args.resolution
+    scene.render.resolution_percentage = 100
+    export_scene(scene, bpy.context.evaluated_depsgraph_get(), args.package, args.max_path_length)
+    plan = json.loads(args.plan.read_text("utf-8")) if args.plan else []
+    for i, step in enumerate(plan):
+        info = render_cycles(scene, step["out"], time_s=step["time_s"], seed=step["seed"],
+                             max_path_length=args.max_path_length)
+        write_sidecar(step["out"], {**info, "time_s": step["time_s"]})
+        print(f"cycles {i + 1}/{len(plan)} {step['time_s']:g} s seed {step['seed']}: "
+              f"{info['samples']} samples in {info['render_s']:.2f} s", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else sys.argv[1:]))
