@@ -269,6 +269,23 @@ def test_plugin_renders_the_same_image(loaded_scenes):
     np.testing.assert_allclose(image, _rgb(direct), rtol=1e-6, atol=1e-7)
 
 
+def test_later_iterations_compile_no_kernel(loaded_scenes, capfd):
+    """Seeds and grid constants are opaque: iteration 3 reuses the kernels of iterations 1-2."""
+    import drjit as dr
+    sppm = _sppm(loaded_scenes("glass_caustic"), 11, iterations=2)
+    capfd.readouterr()
+    level = dr.log_level()
+    dr.set_log_level(dr.LogLevel.Debug)
+    try:
+        sppm.step()
+    finally:
+        dr.set_log_level(level)
+    captured = capfd.readouterr()
+    log = captured.out + captured.err
+    assert "launching" in log  # the log was captured at all
+    assert "cache miss" not in log
+
+
 def test_radius_shrinks_where_photons_arrive(loaded_scenes):
     sppm = _sppm(loaded_scenes("cornell"), 0, iterations=2)
     first = sppm.radius.copy()
