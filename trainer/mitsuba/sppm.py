@@ -43,6 +43,10 @@ Variance (``variance.R/G/B``): the estimate is the mean of per-iteration terms
 the number of iterations.  Limits: the terms are not iid (the radius shrinks, so their bias and
 spread drift, and they are correlated through the radius schedule); it measures noise only, never
 the density-estimation bias; below two iterations it is +inf; beyond float32 it saturates.
+Measured on the 16x16 Cornell box over 6 runs of 8 iterations: its pixel mean was 0.7-0.9 of the
+variance between the runs' images (median per-pixel ratio ~1.1).
+
+Contributions that come out NaN or Inf are dropped and counted in ``SPPM.nonfinite``.
 """
 
 import dataclasses
@@ -140,7 +144,8 @@ class SPPM:
     Limitations: one eye path per pixel per iteration, so specular surfaces seen by the camera
     converge slowly; the density estimate is biased at any finite radius (corners, edges, thin
     features), consistently vanishing as iterations grow; mixed delta/non-delta BSDFs lose their
-    delta lobes (warning).
+    delta lobes (warning).  Below ~1e-2 scene units Mitsuba's ray offsets (~1e-4 absolute) move
+    light around corners in every integrator; the radius itself is scale-free.
     """
 
     name = "sppm"
