@@ -1,7 +1,9 @@
 """Benchmark figures of the Mitsuba side (``python -m trainer bench``).
 
 - ``tagged_overhead_vs_path``: time per sample of the tagged path tracer over Mitsuba's built-in
-  ``path`` at equal settings (same scene, spp, max_depth), passes interleaved in one run, medians.
+  ``path`` at equal settings (same scene, spp, max_depth), passes interleaved in one run; the
+  ratio of the fastest passes, because other renders on the shared cores only ever add time
+  (medians swung between 1.2 and 2.2 from one call to the next under load).
 - ``class_sum_rel_err``: worst |sum of class images - RGB| / max(RGB) on the glass scene
   (``bench_sppm.complementary_scene``: glass ball, mirror, small bright light).
 - ``jit_compile_s``: the first pass's excess over the second (kernel compilation; a warm Dr.Jit
@@ -41,7 +43,7 @@ def _glass_scene(folder, res):
 
 
 def _overhead(loaded, spp, repeats):
-    """Median time per pass, tagged over built-in path, interleaved so load hits both alike."""
+    """Fastest pass, tagged over built-in path, interleaved so load hits both alike."""
     tagged = TaggedPath(loaded, 0, spp_per_pass=spp)
     builtin = mi.load_dict({"type": "path", "max_depth": loaded.max_depth})
     first = time.perf_counter()
@@ -58,7 +60,7 @@ def _overhead(loaded, spp, repeats):
         dr.eval(image)
         dr.sync_thread()
         t_path.append(time.perf_counter() - start)
-    ratio = statistics.median(t_tagged) / statistics.median(t_path)
+    ratio = min(t_tagged) / min(t_path)
     return ratio, compile_tagged - statistics.median(t_tagged), tagged.result()
 
 

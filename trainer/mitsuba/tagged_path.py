@@ -2,9 +2,12 @@
 
 One wavefront of pixels x spp camera paths per pass, traced in a single symbolic Dr.Jit loop;
 each contribution (emission found by a BSDF-sampled ray, or next-event estimation) is
-scatter-added into a (pixel, class slot) buffer from ``trainer.mitsuba.accumulate``, so the cost
-per sample does not depend on how many classes occur.  ``TaggedPath`` is the progressive
-``Algorithm`` of the equal-time driver (``trainer.mitsuba.render``).
+scatter-added into a (class slot, pixel) buffer from ``trainer.mitsuba.accumulate``, so the cost
+per sample does not depend on how many classes occur.  A next-event estimate and the emission
+found by the non-delta BSDF sample leaving the same vertex share a class and are scattered
+together, about one scatter per bounce.  The pass is frozen (``dr.freeze``): Python traces it
+once per scene and configuration.  ``TaggedPath`` is the progressive ``Algorithm`` of the
+equal-time driver (``trainer.mitsuba.render``).
 """
 
 import drjit as dr
