@@ -1,13 +1,13 @@
 """Tiny test scene packages built in Python with ``addon.core.scene_package``.
 
-Every builder returns ``(ScenePackage, meshes)``; ``write(folder, builder, **options)`` writes one to
-disk and returns its folder.  The scenes live in a unit-ish box around the origin (camera on +Z
+Every builder returns ``(ScenePackage, meshes)``; ``write(folder, builder, **options)`` writes
+one to disk and returns its folder.  The scenes live in a unit-ish box around the origin (camera on +Z
 looking down -Z, Blender's convention) and take ``scale`` (multiplies every length: the image
 must not change with area lights) and ``power`` (multiplies every emitter: the image scales
 linearly) so that stiff cases are one keyword away:
 
 - ``cornell``: five diffuse walls, a ceiling area light object (null-BSDF rectangle).
-- ``glass_caustic``: the Cornell box with a glass sphere and a small, bright light: an LSSDE caustic.
+- ``glass_caustic``: the Cornell box, a glass sphere and a small, bright light: an LSSDE caustic.
 - ``mirror_wall``: a small light over a floor mirror: the back wall gets LSDE beside LDE light.
 - ``enclosed_emitter``: an emissive sphere inside a hollow glass shell: every path starts L S S.
 - ``rough_metal``: GGX conductors with a roughness per object (``roughness=``) under a point light.
@@ -92,7 +92,7 @@ def _box_walls(materials, shapes, meshes, open_front=True):
 
 
 def cornell(res=32, light_size=0.5, radiance=None, max_path_length=8):
-    """Five walls and a ceiling rectangle light of edge ``light_size`` (default power ~ constant)."""
+    """Five walls and a ceiling rectangle light of edge ``light_size`` (power kept constant)."""
     materials, shapes, meshes = {}, [], {}
     _box_walls(materials, shapes, meshes)
     radiance = radiance or tuple(c * (0.5 / light_size) ** 2 for c in (12.0, 10.0, 8.0))

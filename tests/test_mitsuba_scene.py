@@ -125,3 +125,19 @@ def test_extent_follows_scale(tmp_path):
     one = load_scene(scenes.write(tmp_path / "a", scenes.cornell))
     big = load_scene(scenes.write(tmp_path / "b", scenes.cornell, scale=1000.0))
     assert big.extent == pytest.approx(1000.0 * one.extent, rel=1e-6)
+
+
+def test_texture_orientation_follows_blender_uvs(tmp_path):
+    # Image row 0 is the top; Blender's v points up, so texel (row 0, col 0) lands top-left.
+    tex = np.zeros((2, 2, 3), np.float32)
+    tex[0, 0], tex[0, 1], tex[1, 0] = (1, 0, 0), (0, 1, 0), (0, 0, 1)
+    mi.Bitmap(tex).write(str(tmp_path / "t.exr"))
+    material = sp.Material("diffuse", sp.Texture("textures/t.exr", "linear"))
+    package = sp.ScenePackage(scenes.camera(8, z=2.0, fov=20.0), {"P": material},
+                              [sp.Shape("Panel", sp.mesh_path("Panel"), "P")], [],
+                              sp.World("constant", radiance=(1, 1, 1)), 2)
+    sp.write_package(tmp_path / "p", package,
+                     {"Panel": scenes.quad((0, 0, 0), (1, 0, 0), (0, 1, 0))},
+                     textures={"textures/t.exr": tmp_path / "t.exr"})
+    img = _render(load_scene(tmp_path / "p"), spp=16, depth=2)
+    assert np.argmax(img[1, 1]) == 0 and np.argmax(img[1, 6]) == 1 and np.argmax(img[6, 1]) == 2

@@ -103,7 +103,8 @@ BAD_CASES = {
     "unknown top key": (_set("extra", 1), "top level: unknown key"),
     "unknown material key": (_set("materials", "Glass", "sheen", 1), "material 'Glass'"),
     "material type": (_set("materials", "Glass", {"type": "principled"}),
-                      "material 'Glass': unsupported material type 'principled'"),
+                      "material 'Glass': unsupported material type 'principled' .*used by "
+                      "shape 'Ball'"),
     "ior 1": (_set("materials", "Glass", "ior", 1.0), "material 'Glass'.ior"),
     "roughness": (_set("materials", "Glass", "roughness", 2.0), "'Glass'.roughness"),
     "unknown material": (_set("shapes", 0, "material", "Nope"), "shape 'Floor'"),
@@ -127,7 +128,7 @@ BAD_CASES = {
 def test_validation_errors_name_file_and_entry(package_dir, case):
     change, message = BAD_CASES[case]
     _edit(package_dir, change)
-    with pytest.raises(sp.ScenePackageError, match=message.replace("(", r"\(")) as err:
+    with pytest.raises(sp.ScenePackageError, match=message) as err:
         sp.load_package(package_dir)
     assert str(package_dir / sp.SCENE_FILE) in str(err.value)
 

@@ -314,11 +314,13 @@ class _Reader:
 
     def package(self, data):
         self.obj(data, "top level", ("format", "version", "camera"),
-                 ("generator", "source", "film", "render", "materials", "shapes", "lights", "world"))
+                 ("generator", "source", "film", "render", "materials", "shapes", "lights",
+                  "world"))
         if data["format"] != FORMAT:
             self.fail("format", f"expected {FORMAT!r}, got {data['format']!r}")
         if data["version"] != VERSION:
-            self.fail("version", f"unsupported version {data['version']!r} (this reader: {VERSION})")
+            self.fail("version",
+                      f"unsupported version {data['version']!r} (this reader: {VERSION})")
         film = data.get("film") or {}
         self.obj(film, "film", (), ("filter", "filter_width"))
         if film.get("filter", "box") != "box" or self.number(film.get("filter_width", 1.0),
@@ -328,8 +330,9 @@ class _Reader:
         self.obj(render, "render", (), ("max_path_length",))
         max_len = self.integer(render.get("max_path_length", 10), "render.max_path_length",
                                *MAX_PATH_LENGTH_RANGE)
-        materials = self.obj(data.get("materials", {}), "materials", (), None)
-        materials = {name: self.material(m, f"material {name!r}") for name, m in materials.items()}
+        raw_materials = self.obj(data.get("materials", {}), "materials", (), None)
+        materials = {name: self.material_used(m, name, data.get("shapes"))
+                     for name, m in raw_materials.items()}
         shapes = [self.shape(s, i, materials) for i, s in enumerate(self.array(
             data.get("shapes", []), "shapes"))]
         self.unique([s.name for s in shapes], "shape")
@@ -358,6 +361,18 @@ class _Reader:
         if not 0.0 < near < far:
             self.fail("camera", f"need 0 < near < far, got near={near}, far={far}")
         return Camera(m, fov, res, axis, near, far)
+
+    def material_used(self, d, name, shapes):
+        """A material; its error also names the shapes that use it."""
+        try:
+            return self.material(d, f"material {name!r}")
+        except ScenePackageError as err:
+            users = [s.get("name") for s in shapes or () if isinstance(s, dict)
+                     and s.get("material") == name]
+            if not users:
+                raise
+            used = ", ".join(map(repr, users))
+            raise ScenePackageError(f"{err} (used by shape {used})") from None
 
     def material(self, d, where):
         self.obj(d, where, ("type",), None)

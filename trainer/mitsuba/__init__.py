@@ -1,7 +1,7 @@
-"""Mitsuba 3 side of the trainer: scene packages -> mi.Scene, the class-tagged path tracer, equal-time renders.
+"""Mitsuba 3 side of the trainer: scene package -> mi.Scene, tagged integrators, equal-time renders.
 
-Importing this package selects the ``llvm_ad_rgb`` variant once for the whole process (scalar variants
-are too slow for Python integrators, see NOTES.md); every module here relies on it.
+Importing this package selects the ``llvm_ad_rgb`` variant once for the whole process (scalar
+variants are too slow for Python integrators, see NOTES.md); every module here relies on it.
 """
 
 import mitsuba as mi
