@@ -174,14 +174,14 @@ def cornell_box(scene, light_power=None, light_size=0.5):
 
 # ---- the ten scenes ---------------------------------------------------------------------------
 
-def cornell_diffuse(scene):
+def cornell_diffuse(scene, assets):
     """Diffuse only, one large ceiling light: path tracing's home ground."""
     white = cornell_box(scene, light_power=60.0, light_size=1.0)
     box(scene, "Tall", (0.55, 0.55, 1.2), (-0.4, 0.35, 0.6), white, (0, 0, 20))
     box(scene, "Short", (0.55, 0.55, 0.55), (0.4, -0.3, 0.275), diffuse("Blue", (0.2, 0.3, 0.8)), (0, 0, -15))
 
 
-def mirror_glass_box(scene):
+def mirror_glass_box(scene, assets):
     """Mirror side walls, a glass block and a glass ball: specular-dominated, a small light."""
     white = diffuse("White", (0.8, 0.8, 0.8))
     mirror = metal("Mirror", (0.92, 0.92, 0.92), 0.0)
@@ -194,7 +194,7 @@ def mirror_glass_box(scene):
     sphere(scene, "Ball", 0.35, (0.45, -0.2, 0.35), clear)
 
 
-def caustic_sphere(scene):
+def caustic_sphere(scene, assets):
     """A glass ball on a diffuse floor under a small bright light: a sharp LSSDE caustic."""
     white = diffuse("Floor", (0.75, 0.75, 0.7))
     room(scene, "Stage", (4, 4, 3), {"floor": white, "ceiling": white, "back": diffuse("Back", (0.5, 0.6, 0.7)),
@@ -205,7 +205,7 @@ def caustic_sphere(scene):
     world_color(scene, (0.0, 0.0, 0.0))
 
 
-def water_pool(scene):
+def water_pool(scene, assets):
     """A wavy water surface over a tiled pool floor: caustics seen through water (LSDSE)."""
     tiles, rim = diffuse("Tiles", (0.35, 0.65, 0.75)), diffuse("Rim", (0.8, 0.78, 0.7))
     room(scene, "Pool", (2.4, 2.4, 0.8), {"floor": tiles, "back": tiles, "left": tiles, "right": tiles,
@@ -219,14 +219,14 @@ def water_pool(scene):
     world_color(scene, (0.03, 0.035, 0.05))
 
 
-def glass_torus(scene):
+def glass_torus(scene, assets):
     """A tilted glass torus on a diffuse floor: caustics through a curved, doubly connected solid."""
     white = cornell_box(scene, light_power=30.0, light_size=0.3)
     torus(scene, "Torus", 0.5, 0.17, (0.0, 0.1, 0.45), glass("Glass", 1.5), rotation_deg=(60, 0, 25))
     box(scene, "Plinth", (0.4, 0.4, 0.1), (0.0, 0.1, 0.05), white)
 
 
-def door_gap(scene):
+def door_gap(scene, assets):
     """A dark room lit only through a narrow gap of a door from a bright room next door."""
     white, warm = diffuse("White", (0.8, 0.8, 0.8)), diffuse("Warm", (0.8, 0.6, 0.4))
     room(scene, "Rooms", (4, 2, 2), {"floor": warm, "ceiling": white, "back": white, "left": white,
@@ -242,7 +242,7 @@ def door_gap(scene):
     scene.world = None
 
 
-def glossy_metals(scene):
+def glossy_metals(scene, assets):
     """Rough and smooth metals under one small area light: glossy interreflections."""
     cornell_box(scene, light_power=20.0, light_size=0.2)
     sphere(scene, "Gold", 0.35, (-0.45, 0.2, 0.35), metal("Gold", (0.95, 0.7, 0.3), 0.25))
@@ -250,7 +250,7 @@ def glossy_metals(scene):
     box(scene, "Copper", (0.4, 0.4, 0.8), (0.3, 0.55, 0.4), metal("Copper", (0.95, 0.5, 0.35), 0.45), (0, 0, 25))
 
 
-def window_envmap(scene):
+def window_envmap(scene, assets):
     """A room lit by an environment map through a glazed window in its back wall."""
     white, floor = diffuse("White", (0.8, 0.8, 0.8)), diffuse("Floor", (0.6, 0.45, 0.3))
     room(scene, "Room", (3, 3, 2.2), {"floor": floor, "ceiling": white, "left": white, "right": white,
@@ -262,10 +262,10 @@ def window_envmap(scene):
     box(scene, "Pane", (1.0, 0.02, 0.8), (0, 1.5, 1.3), glass("Glass", 1.5))
     box(scene, "Cube", (0.5, 0.5, 0.5), (0.3, 0.2, 0.25), white, (0, 0, 30))
     camera(scene, (-0.6, -1.3, 1.3), (80, 0, -20), lens=22.0)
-    sky_world(scene)
+    sky_world(scene, assets / SKY_FILE)
 
 
-def glass_enclosure(scene):
+def glass_enclosure(scene, assets):
     """A small light inside a hollow glass globe: every light path leaves through two interfaces."""
     white = cornell_box(scene, light_power=None)
     shell = glass("Glass", 1.5)
@@ -276,7 +276,7 @@ def glass_enclosure(scene):
     box(scene, "Block", (0.5, 0.5, 0.5), (0.4, 0.2, 0.25), white, (0, 0, 20))
 
 
-def mixed(scene):
+def mixed(scene, assets):
     """A bit of everything: a big dim light and a small bright one, glass, mirror, rough metal."""
     white = cornell_box(scene, light_power=20.0, light_size=1.2)
     area_light(scene, "Hot", (-0.6, -0.3, 1.6), 12.0, 0.08, disk=True)
@@ -286,13 +286,14 @@ def mixed(scene):
     box(scene, "Crate", (0.35, 0.35, 0.35), (-0.2, 0.55, 0.175), white, (0, 0, 40))
 
 
-def sky_world(scene, path=None):
+def sky_world(scene, path):
     """An equirectangular sky that varies with azimuth only, bright towards +Y (the window).
 
     Azimuth only: Mitsuba and Blender place envmap texel rows half a texel apart, so variation with
     elevation would differ between them (tests/blender_scenes.py, docs/conventions.md).
     """
-    path = pathlib.Path(path or HERE / SKY_FILE)
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
     width, height = 64, 32
     image = bpy.data.images.new("sky", width, height, alpha=False, float_buffer=True)
     phi = (0.5 - (np.arange(width) + 0.5) / width) * 2 * np.pi  # Blender: u = 0.5 - atan2(y, x) / 2pi
@@ -328,13 +329,14 @@ SCENES = {
 }
 
 
-def build(name, resolution=DEFAULT_RESOLUTION):
-    """Reset Blender and build scene ``name``; returns the scene."""
+def build(name, resolution=DEFAULT_RESOLUTION, assets=HERE):
+    """Reset Blender and build scene ``name``; files it needs (the sky map) go into ``assets``,
+    which must be the folder the .blend is saved in (it refers to them by relative path)."""
     if name not in SCENES:
         raise ValueError(f"unknown scene {name!r}; known: {', '.join(SCENES)}")
     scene = new_scene(resolution)
     scene.name = name
-    SCENES[name](scene)
+    SCENES[name](scene, pathlib.Path(assets))
     return scene
 
 
@@ -354,7 +356,7 @@ def main(argv):
     parser.add_argument("--resolution", type=int, default=DEFAULT_RESOLUTION)
     args = parser.parse_args(argv)
     for name in args.names or SCENES:
-        build(name, args.resolution)
+        build(name, args.resolution, args.out)
         print(f"{save(args.out / f'{name}.blend')}", flush=True)
 
 

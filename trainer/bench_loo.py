@@ -1,0 +1,170 @@
+"""Issue 6 figures: leave-one-scene-out on the real training set of ``blend_files/``.
+
+A suite of ``python -m trainer bench`` (``run(quick=False) -> list[dict]``): builds the training set
+(or resumes it: ``AUTOBLEND_TRAINSET`` names the folder, default ``build/trainset``, quick runs use
+``build/trainset-quick`` with three scenes at 16x16), trains one forest per held-out scene, prints
+the error table and writes ``results/`` beside the set (trainer/evaluate.py's CSV/JSON/plots, plus
+``weights_<scene>.png``: optimal against predicted weights).
+
+Figures (one ratio per held-out scene: the geometric mean over its budgets of relMSE ratios):
+- ``loo_scenes_blend_lt_average``: fraction of scenes where the forest blend beats the average;
+- ``loo_scenes_blend_le_worse``: ... where it is no worse than the worse of A, B given the full time;
+- ``loo_scenes_blend_lt_better_fulltime``: ... where it beats the better of A, B given the full time
+  (budgets with a render at 2T only);
+- ``loo_median_blend_over_average``, ``loo_median_blend_over_expected_optimal``: medians over scenes;
+- ``train_s``: mean seconds to train one leave-one-out forest.
+
+The expected-optimal weight is the per-pixel weight minimising the squared luminance error summed
+over the runs of a budget, ``w* = clamp(sum_r (I - Ib_r)(Ia_r - Ib_r) / sum_r (Ia_r - Ib_r)^2, 0, 1)``:
+no weight map that is the same for every run does better, so it is the ceiling of any per-pixel
+blend.  Pixels where every run has Ia == Ib (or a non-finite value) get 0.5.
+"""
+
+import io
+import json
+import os
+import pathlib
+import time
+
+import numpy as np
+
+from addon.core.blend import blend, optimal_weights
+from addon.core.features import luminance
+from trainer import trainset
+from trainer.evaluate import _atomic_bytes, errors, format_table, forest_weights, scene_errors, train_forest, write_results
+
+QUICK_SCENES = ("cornell_diffuse", "caustic_sphere", "glossy_metals")
+QUICK = trainset.Config(resolution=16, budgets=(0.1, 0.2, 0.4), runs=2, reference_time_s=1.0)
+MAX_PIXELS = 4096
+
+
+def expected_optimal_weights(I, a_runs, b_runs):
+    """(H, W) w* of a reference (H, W, 3) and the runs (R, H, W, 3) of A and B, on luminance."""
+    I = luminance(I)[None]
+    a, b = luminance(a_runs), luminance(b_runs)
+    with np.errstate(invalid="ignore", over="ignore"):
+        ok = np.isfinite(a) & np.isfinite(b) & np.isfinite(I)
+        d = np.where(ok, a - b, 0.0)
+        numerator = np.sum(np.where(ok, (I - b) * d, 0.0), axis=0)
+        denominator = np.sum(d * d, axis=0)
+    defined = (denominator > 0) & np.isfinite(denominator) & np.isfinite(numerator)
+    ratio = np.divide(numerator, denominator, out=np.full(denominator.shape, 0.5), where=defined)
+    return np.clip(ratio, 0.0, 1.0)
+
+
+def expected_optimal_records(dataset, scene):
+    """Error records of the expected-optimal blend (method ``expected_optimal``) at every budget."""
+    records = []
+    for budget in dataset.budgets(scene):
+        captures = [dataset.load(scene, budget, run) for run in dataset.runs(scene, budget)]
+        reference = captures[0].reference
+        w = expected_optimal_weights(reference, np.array([c.rgb_a for c in captures]),
+                                     np.array([c.rgb_b for c in captures]))
+        pairs = np.array([errors(blend(w, c.rgb_a, c.rgb_b), reference) for c in captures])
+        records.append({"scene": scene, "budget": budget, "total_time": 2 * budget, "method": "expected_optimal",
+                        "rmse": float(pairs[:, 0].mean()), "relmse": float(pairs[:, 1].mean()), "runs": len(pairs)})
+    return records
+
+
+def leave_one_out(dataset, out_dir, max_pixels=MAX_PIXELS, seed=0):
+    """(records, seconds per forest): every scene held out in turn, with weight-map PNGs."""
+    records, train_times = [], []
+    for held_out in dataset.scenes:
+        start = time.perf_counter()
+        forest, names = train_forest(dataset, [s for s in dataset.scenes if s != held_out], max_pixels, seed)
+        train_times.append(time.perf_counter() - start)
+        records += scene_errors(dataset, held_out, forest, names) + expected_optimal_records(dataset, held_out)
+        capture = dataset.load(held_out, dataset.budgets(held_out)[0], 0)
+        _weight_png(pathlib.Path(out_dir) / f"weights_{held_out}.png", capture, forest_weights(forest, names, capture))
+    return records, float(np.mean(train_times))
+
+
+def _weight_png(path, capture, predicted):
+    """Optimal (left) and predicted (right) weights of one capture, 0 black .. 1 white (A)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    optimal = optimal_weights(capture.reference, capture.rgb_a, capture.rgb_b)
+    buffer = io.BytesIO()
+    plt.imsave(buffer, np.concatenate([optimal, np.ones((optimal.shape[0], 2)), predicted], axis=1),
+               cmap="gray", vmin=0, vmax=1, format="png")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    _atomic_bytes(path, buffer.getvalue())
+
+
+def per_scene_ratios(records, numerator, denominator, full_time_only=False):
+    """{scene: geometric mean over budgets of relMSE(numerator) / relMSE(denominator)}.
+
+    ``denominator`` may be ``"worse"`` or ``"better"``: the worse / better of a_full and b_full.
+    """
+    rows = {}
+    for r in records:
+        rows.setdefault((r["scene"], r["budget"]), {})[r["method"]] = r["relmse"]
+    logs = {}
+    for (scene, _), row in rows.items():
+        full = [row[m] for m in ("a_full", "b_full") if m in row]
+        if denominator in ("worse", "better"):
+            if len(full) < 2:
+                continue
+            base = max(full) if denominator == "worse" else min(full)
+        elif denominator in row and (len(full) == 2 or not full_time_only):
+            base = row[denominator]
+        else:
+            continue
+        logs.setdefault(scene, []).append(np.log(row[numerator] / base) if base > 0 else np.inf)
+    return {scene: float(np.exp(np.mean(values))) for scene, values in logs.items()}
+
+
+def figures(records, train_s):
+    def fraction(ratios, test):
+        return float(np.mean([test(v) for v in ratios.values()])) if ratios else float("nan")
+
+    over_average = per_scene_ratios(records, "forest", "average")
+    over_worse = per_scene_ratios(records, "forest", "worse")
+    over_better = per_scene_ratios(records, "forest", "better")
+    over_expected = per_scene_ratios(records, "forest", "expected_optimal")
+    return [
+        {"name": "loo_scenes_blend_lt_average", "value": fraction(over_average, lambda v: v < 1), "unit": "fraction"},
+        {"name": "loo_scenes_blend_le_worse", "value": fraction(over_worse, lambda v: v <= 1), "unit": "fraction"},
+        {"name": "loo_scenes_blend_lt_better_fulltime", "value": fraction(over_better, lambda v: v < 1),
+         "unit": "fraction"},
+        {"name": "loo_median_blend_over_average", "value": float(np.median(list(over_average.values()))),
+         "unit": "relMSE ratio"},
+        {"name": "loo_median_blend_over_expected_optimal", "value": float(np.median(list(over_expected.values()))),
+         "unit": "relMSE ratio"},
+        {"name": "train_s", "value": train_s, "unit": "s"},
+    ]
+
+
+def scene_table(records):
+    """Per held-out scene: the forest's relMSE over average, worse, better (full time), w*."""
+    columns = {"average": per_scene_ratios(records, "forest", "average"),
+               "worse": per_scene_ratios(records, "forest", "worse"),
+               "better": per_scene_ratios(records, "forest", "better"),
+               "expected_optimal": per_scene_ratios(records, "forest", "expected_optimal")}
+    lines = ["forest relMSE / ... (geometric mean over budgets)",
+             f"{'scene':<18}" + "".join(f"{name:>18}" for name in columns)]
+    for scene in sorted(columns["average"]):
+        lines.append(f"{scene:<18}" + "".join(f"{columns[n].get(scene, float('nan')):>18.3f}" for n in columns))
+    return "\n".join(lines)
+
+
+def dataset_dir(quick):
+    default = trainset.ROOT / "build" / ("trainset-quick" if quick else "trainset")
+    return pathlib.Path(os.environ.get("AUTOBLEND_TRAINSET", default))
+
+
+def run(quick=False):
+    files = trainset.blend_scenes()
+    if quick:
+        files = {name: files[name] for name in QUICK_SCENES}
+    root = dataset_dir(quick)
+    dataset = trainset.build(root, files, QUICK if quick else trainset.Config())
+    records, train_s = leave_one_out(dataset, root / "results", MAX_PIXELS)
+    write_results(records, root / "results")
+    print(format_table(records))
+    print(scene_table(records))
+    result = figures(records, train_s)
+    for figure in result:
+        print(json.dumps(figure))
+    return result
