@@ -109,10 +109,12 @@ def test_class_letters_follow_the_scene(tmp_path):
 
 def test_light_power_scales_linearly(tmp_path):
     base, _ = _tagged(_load(tmp_path / "1", scenes.cornell, res=16), spp=8)
-    for power in (1e-3, 1e6):
+    for power in (1e-3, 1e6, 1e30):
         scaled, _ = _tagged(_load(tmp_path / f"{power:g}", scenes.cornell, res=16, power=power),
                             spp=8)
         np.testing.assert_allclose(_rgb(scaled) / power, _rgb(base), rtol=1e-4, atol=1e-7)
+        variance = _rgb(scaled, paths.VARIANCE_PREFIX)
+        assert np.isfinite(variance).all() and (variance >= 0).all()  # saturates, never inf
 
 
 @pytest.mark.parametrize("scale", [1e-3, 1e3], ids=["mm", "km"])

@@ -23,6 +23,7 @@ from trainer import mitsuba as _variant  # noqa: F401  (selects llvm_ad_rgb)
 UNMAPPED = 0xFFFFFFFF
 COMPONENTS = ("R", "G", "B")
 FLUSH_PASSES = 64
+F32_MAX = float(np.finfo(np.float32).max)
 # The automatic mode picks a per-thread expanded copy for small targets and bakes the target
 # size into the kernel: every growth of the slot table would then recompile the tracer.
 REDUCE_MODE = dr.ReduceMode.Local
@@ -73,8 +74,9 @@ class PassBuffers:
         self.classes = accumulator.class_buffer
         self.first_slot = dr.opaque(mi.UInt32, first_slot)
         self.count_samples = count_samples
-        self.total = dr.zeros(mi.Float, n_pixels * 3)
-        self.total_sq = dr.zeros(mi.Float, n_pixels * 3)
+        # float64: the square of a 1e30 sample overflows float32 (and a float32 variance is inf).
+        self.total = dr.zeros(mi.Float64, n_pixels * 3)
+        self.total_sq = dr.zeros(mi.Float64, n_pixels * 3)
         self.capacity = int(capacity)
         self.counts = [dr.zeros(mi.UInt32, 1) for _ in range(sites)]
         self.over_pixel = dr.empty(mi.UInt32, self.capacity * sites)
@@ -123,6 +125,7 @@ class PassBuffers:
     def add_sample(self, pixel, value):
         """Scatter a whole sample's value (the image and its second moment)."""
         if self.count_samples:
+            value = mi.Vector3d(value)
             dr.scatter_reduce(dr.ReduceOp.Add, self.total, value, pixel, mode=REDUCE_MODE)
             dr.scatter_reduce(dr.ReduceOp.Add, self.total_sq, value * value, pixel,
                               mode=REDUCE_MODE)
@@ -232,6 +235,7 @@ class Accumulator:
         mean = self.total / n
         if self.samples >= 2:
             var = np.maximum(self.total_sq / n - mean * mean, 0.0) / (n - 1)
+            var = np.minimum(var, F32_MAX)   # a 1e30 image has a variance float32 cannot hold
         else:  # one sample says nothing about the spread
             var = np.full_like(mean, np.inf)
         out = {}
