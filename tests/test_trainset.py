@@ -1,0 +1,150 @@
+"""The training-set builder end to end on two tiny real scenes (Cycles in a bpy subprocess, Mitsuba
+reference and SPPM here, through Dask), resume, refused resumes, leave-one-scene-out to result files,
+and the expected-optimal weight."""
+
+import json
+import pathlib
+
+import numpy as np
+import pytest
+
+from trainer import bench_loo, trainset
+from trainer.dataset import Dataset
+from trainer.exr import read_exr
+
+SCENES = ("cornell_diffuse", "caustic_sphere")
+TINY = trainset.Config(resolution=12, budgets=(0.1, 0.2), runs=2, reference_time_s=0.4)
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    root = tmp_path_factory.mktemp("trainset")
+    files = {name: trainset.blend_scenes()[name] for name in SCENES}
+    return root, files, trainset.build(root, files, TINY)
+
+
+def _files(root):
+    return {p: p.stat().st_mtime_ns for p in sorted(pathlib.Path(root).glob("**/*.exr")) if ".work" not in p.parts}
+
+
+@pytest.mark.slow
+def test_set_has_every_render_in_the_dataset_layout(built):
+    root, _, dataset = built
+    assert dataset.scenes == sorted(SCENES) and dataset.algorithms == trainset.ALGORITHMS
+    for scene in SCENES:
+        assert dataset.budgets(scene) == list(TINY.budgets)
+        assert read_exr(root / scene / "reference.exr").header["algorithm"] == trainset.REFERENCE_ALGORITHM
+        for budget in TINY.budgets:
+            assert dataset.runs(scene, budget) == list(range(TINY.runs))
+            for run in range(TINY.runs):
+                capture = dataset.load(scene, budget, run)
+                assert capture.a.header["algorithm"] == "cycles" and capture.b.header["algorithm"] == "sppm"
+                assert capture.a.size == (TINY.resolution, TINY.resolution)
+                # Cycles ran for its budget (plus its start-up), not for a sample count.
+                assert capture.a.header["render_time"] >= 0.5 * budget
+                assert any(name.startswith("group.") for name in capture.a.channels)
+                assert any(name.startswith("class.") for name in capture.b.channels)
+        seeds = [read_exr(p).header["seed"] for p in _files(root / scene)]
+        assert len(set(seeds)) == len(seeds) == 1 + 2 * TINY.runs * len(TINY.budgets), "one seed per render"
+
+
+@pytest.mark.slow
+def test_resume_keeps_finished_renders_and_redoes_a_missing_one(built):
+    root, files, _ = built
+    before = _files(root)
+    missing_b = root / "caustic_sphere" / "budget_0.2" / "run_1" / "b.exr"
+    missing_a = root / "cornell_diffuse" / "budget_0.1" / "run_0" / "a.exr"
+    missing_b.unlink()
+    missing_a.unlink()
+    trainset.build(root, files, TINY)
+    after = _files(root)
+    assert set(after) == set(before)
+    changed = {p for p in after if after[p] != before[p]}
+    assert changed == {missing_a, missing_b}
+
+
+@pytest.mark.slow
+def test_resume_with_other_settings_is_refused(built):
+    root, files, _ = built
+    with pytest.raises(trainset.TrainsetError, match="trainset.json"):
+        trainset.build(root, files, trainset.Config(resolution=16, budgets=(0.1, 0.2), runs=2, reference_time_s=0.4))
+
+
+def test_failed_capture_names_the_blend_file(tmp_path):
+    bad = tmp_path / "missing.blend"
+    with pytest.raises(trainset.TrainsetError, match="missing.blend"):
+        trainset.build(tmp_path / "set", {"missing": bad}, TINY)
+
+
+def test_config_rejects_nonsense():
+    for bad in ({"budgets": ()}, {"budgets": (0.0, 1.0)}, {"runs": 0}, {"reference_time_s": -1}):
+        with pytest.raises(ValueError):
+            trainset.Config(**bad)
+
+
+@pytest.mark.slow
+def test_leave_one_out_writes_results_and_figures(built, tmp_path):
+    root, _, dataset = built
+    records, train_s = bench_loo.leave_one_out(dataset, tmp_path, max_pixels=256)
+    methods = {r["method"] for r in records}
+    assert {"average", "forest", "oracle", "expected_optimal", "a_full", "b_full"} <= methods
+    figures = {f["name"]: f["value"] for f in bench_loo.figures(records, train_s)}
+    assert set(figures) == {"loo_scenes_blend_lt_average", "loo_scenes_blend_le_worse",
+                            "loo_scenes_blend_lt_better_fulltime", "loo_median_blend_over_average",
+                            "loo_median_blend_over_expected_optimal", "train_s"}
+    assert all(0 <= figures[k] <= 1 for k in figures if k.startswith("loo_scenes"))
+    assert train_s > 0
+    for scene in SCENES:
+        assert (tmp_path / f"weights_{scene}.png").stat().st_size > 0
+
+
+@pytest.mark.slow
+def test_expected_optimal_beats_every_shared_weight_on_real_runs(built):
+    """On luminance, summed over the runs, w* is no worse than a constant weight such as the average's."""
+    from addon.core.features import luminance
+    _, _, dataset = built
+    for scene in SCENES:
+        for budget in TINY.budgets:
+            captures = [dataset.load(scene, budget, run) for run in dataset.runs(scene, budget)]
+            I = luminance(captures[0].reference)
+            a = luminance(np.array([c.rgb_a for c in captures]))
+            b = luminance(np.array([c.rgb_b for c in captures]))
+            w = bench_loo.expected_optimal_weights(captures[0].reference, np.array([c.rgb_a for c in captures]),
+                                                   np.array([c.rgb_b for c in captures]))
+            sse = lambda weights: (((weights * a + (1 - weights) * b) - I) ** 2).sum(axis=0)
+            for constant in (0.0, 0.5, 1.0):
+                assert np.all(sse(w) <= sse(np.full_like(w, constant)) * (1 + 1e-9) + 1e-12)
+
+
+# ---- expected-optimal weights ------------------------------------------------------------------
+
+def _grey(values):
+    return np.repeat(np.asarray(values, dtype=np.float64)[..., None], 3, axis=-1)
+
+
+def test_expected_optimal_minimises_the_error_over_runs(rng):
+    I = _grey(rng.uniform(0, 2, (5, 7)))
+    a = I[None] + _grey(rng.normal(0, 0.3, (5, 5, 7)))
+    b = I[None] + 0.2 + _grey(rng.normal(0, 0.1, (5, 5, 7)))
+    w = bench_loo.expected_optimal_weights(I, a, b)
+    assert w.shape == (5, 7) and np.all((0 <= w) & (w <= 1))
+
+    def error(weights):
+        return ((weights[None, :, :, None] * a + (1 - weights[None, :, :, None]) * b - I[None]) ** 2).sum(axis=(0, 3))
+
+    for other in (np.zeros_like(w), np.full_like(w, 0.5), np.ones_like(w), np.clip(w + 0.05, 0, 1)):
+        assert np.all(error(w) <= error(other) + 1e-9)
+
+
+def test_expected_optimal_of_one_run_is_w_opt():
+    from addon.core.blend import optimal_weights
+    I, a, b = _grey([[1.0, 2.0, 0.5]]), _grey([[[2.0, 1.0, 0.0]]]), _grey([[[0.0, 3.0, 4.0]]])
+    np.testing.assert_allclose(bench_loo.expected_optimal_weights(I, a, b), optimal_weights(I, a[0], b[0]))
+
+
+def test_expected_optimal_of_undefined_pixels_is_half():
+    I = _grey([[1.0, 1.0, 1.0, np.nan]])
+    a = _grey([[[1.0, np.nan, 1e30, 1.0]], [[2.0, np.inf, 1e30, 1.0]]])
+    b = _grey([[[1.0, 1.0, 1e30, 0.0]], [[2.0, 1.0, 1e30, 0.0]]])
+    w = bench_loo.expected_optimal_weights(I, a, b)
+    np.testing.assert_array_equal(w, [[0.5, 0.5, 0.5, 0.5]])
