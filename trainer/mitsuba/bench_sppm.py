@@ -35,7 +35,7 @@ EPS = 1e-2
 REGION_SHARE = 0.5
 SETTINGS = {  # quick: about a minute in all
     True: {"res": 32, "budget_s": 4.0, "reference_spp": 4096},
-    False: {"res": 64, "budget_s": 20.0, "reference_spp": 16384},
+    False: {"res": 64, "budget_s": 20.0, "reference_spp": 8192},
 }
 _REFERENCE_SPP_PER_PASS = 256
 BALL_RADIUS = 0.38
