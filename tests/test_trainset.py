@@ -148,3 +148,14 @@ def test_expected_optimal_of_undefined_pixels_is_half():
     b = _grey([[[1.0, 1.0, 1e30, 0.0]], [[2.0, 1.0, 1e30, 0.0]]])
     w = bench_loo.expected_optimal_weights(I, a, b)
     np.testing.assert_array_equal(w, [[0.5, 0.5, 0.5, 0.5]])
+
+
+@pytest.mark.slow
+def test_model_trained_on_the_set_records_what_it_was_trained_on(built, tmp_path):
+    from addon.core.model import load_model
+    root, _, dataset = built
+    trainset.train_model(root, tmp_path / "model.npz", max_pixels_per_capture=256)
+    model = load_model(tmp_path / "model.npz")
+    assert model.metadata["scenes"] == sorted(SCENES)
+    assert model.metadata["trainset"] == TINY.as_dict()
+    assert (tmp_path / "model.npz").stat().st_size < 100_000

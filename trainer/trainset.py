@@ -196,6 +196,23 @@ def _index(dataset):
     return index
 
 
+def train_model(dataset, out, max_pixels_per_capture=4096, seed=0):
+    """Train the blend forest on every scene of a set built here and save it with what it was
+    trained on (scenes, budgets, runs, resolution, reference time) in its metadata."""
+    from addon.core.model import save_model
+    from trainer.evaluate import train_forest
+    dataset = pathlib.Path(dataset)
+    opened = ds.Dataset.open(dataset)
+    start = time.perf_counter()
+    forest, names = train_forest(opened, opened.scenes, max_pixels_per_capture, seed)
+    metadata = {"scenes": opened.scenes, "algorithms": opened.algorithms,
+                "trainset": json.loads((dataset / CONFIG_FILE).read_text("utf-8")),
+                "max_pixels_per_capture": max_pixels_per_capture, "seed": seed,
+                "train_s": time.perf_counter() - start}
+    save_model(out, forest.to_model(names, metadata))
+    return metadata
+
+
 def main(argv=None):
     import argparse
     parser = argparse.ArgumentParser(prog="python -m trainer.trainset", description=__doc__.splitlines()[0])
@@ -208,6 +225,7 @@ def main(argv=None):
     parser.add_argument("--reference-time", type=float, default=Config.reference_time_s)
     parser.add_argument("--max-path-length", type=int, default=Config.max_path_length)
     parser.add_argument("--seed", type=int, default=Config.seed)
+    parser.add_argument("--model", type=pathlib.Path, help="then train on the whole set and write this model")
     parser.add_argument("--scheduler", help="address of a Dask scheduler (default: a local one-worker cluster)")
     args = parser.parse_args(argv)
     files = blend_scenes(args.blend_files)
@@ -225,6 +243,9 @@ def main(argv=None):
     built = build(args.out, chosen, config, client)
     print(f"{len(built.scenes)} scene(s) in {args.out}; {time.perf_counter() - start:.0f} s "
           f"({config.render_seconds(len(chosen)):.0f} s of render budgets)")
+    if args.model:
+        trained = train_model(args.out, args.model, seed=args.seed)
+        print(f"model {args.model}: {args.model.stat().st_size} bytes, trained in {trained['train_s']:.1f} s")
 
 
 if __name__ == "__main__":
