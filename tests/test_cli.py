@@ -27,7 +27,7 @@ def _subparsers():
 
 def test_every_subcommand_and_option_has_help():
     subparsers = _subparsers()
-    assert set(subparsers) == {"train", "blend", "evaluate", "synth", "demo", "bench", "render"}
+    assert set(subparsers) == {"train", "blend", "evaluate", "synth", "demo", "bench", "render", "serve"}
     for name, sub in subparsers.items():
         assert sub.description, name
         for action in sub._actions:
