@@ -26,6 +26,7 @@ import os
 import pathlib
 import subprocess
 import sys
+import tempfile
 import time
 
 from trainer import dataset as ds
@@ -119,13 +120,16 @@ def _capture(python, blend, work, config, steps):
                "--plan", str(plan)]
     env = {**os.environ, "BLENDER_USER_RESOURCES": os.environ.get("BLENDER_USER_RESOURCES",
                                                                    str(ROOT / ".blender-user"))}
-    result = subprocess.run(command, env=env, capture_output=True, text=True)
-    for line in result.stdout.splitlines():
-        if line.startswith("cycles "):
-            _log(f"{pathlib.Path(blend).stem}: {line}")
-    if result.returncode != 0:
-        tail = "\n".join(result.stderr.strip().splitlines()[-15:])
-        raise TrainsetError(f"Cycles capture of {blend} failed (exit {result.returncode}):\n{tail}")
+    with tempfile.TemporaryFile("w+") as errors:
+        # stdout is read as it comes (one line per render: the progress); stderr only on failure.
+        process = subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=errors, text=True)
+        for line in process.stdout:
+            if line.startswith("cycles "):
+                _log(f"{pathlib.Path(blend).stem}: {line.rstrip()}")
+        if process.wait() != 0:
+            errors.seek(0)
+            tail = "\n".join(errors.read().strip().splitlines()[-15:])
+            raise TrainsetError(f"Cycles capture of {blend} failed (exit {process.returncode}):\n{tail}")
 
 
 def _file_cycles(raw, target, step):
@@ -171,7 +175,8 @@ def build(dataset, blend_files, config=Config(), client=None):
 def _local_client():
     from dask.distributed import Client, LocalCluster
     # One worker, one thread, in this process: one render at a time (see the module docstring).
-    cluster = LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None)
+    # Port 0: the scheduler's HTTP server always starts; a fixed port would clash between builds.
+    cluster = LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=":0")
     return Client(cluster)
 
 
