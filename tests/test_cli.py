@@ -96,7 +96,8 @@ def test_demo_prints_the_error_table(tmp_path, capsys):
 
 
 def test_bench_json_lines_have_stable_names(capsys):
-    assert main(["bench", "--json", "--quick"]) == 0
+    # The core suite only: the render and leave-one-out suites belong to make bench, not make test.
+    assert main(["bench", "--json", "--quick", "--suite", "trainer.bench_core"]) == 0
     captured = capsys.readouterr()
     figures = [json.loads(line) for line in captured.out.splitlines()]
     assert all(set(f) == {"name", "value", "unit"} for f in figures)

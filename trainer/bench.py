@@ -41,8 +41,11 @@ def format_table(figures):
     return "\n".join(f"{f['name']:<{width}}  {f['value']:>14.6g}  {f['unit']}" for f in figures)
 
 
-def main(json_lines=False, quick=False):
-    figures = collect(quick=quick)
+def main(json_lines=False, quick=False, suites=None):
+    unknown = sorted(set(suites or ()) - set(SUITES))
+    if unknown:
+        raise SystemExit(f"error: unknown bench suite(s) {', '.join(unknown)}; known: {', '.join(SUITES)}")
+    figures = collect(quick=quick, suites=suites or SUITES)
     if json_lines:
         for figure in figures:
             print(json.dumps(figure))

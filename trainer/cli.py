@@ -79,7 +79,7 @@ def _demo(args):
 
 def _bench(args):
     from trainer.bench import main
-    main(json_lines=args.json, quick=args.quick)
+    main(json_lines=args.json, quick=args.quick, suites=args.suite)
 
 
 def _render(args):
@@ -118,7 +118,9 @@ COMMANDS = [
         _MAX_PIXELS, _SEED]),
     ("bench", _bench, "print the benchmark figures", [
         (("--json",), dict(action="store_true", help="one JSON object per line: name, value, unit")),
-        (("--quick",), dict(action="store_true", help="smaller workloads (for tests)"))]),
+        (("--quick",), dict(action="store_true", help="smaller workloads (for tests)")),
+        (("--suite",), dict(action="append", metavar="MODULE",
+                            help="run only this suite module (repeatable; default: every suite)"))]),
     ("render", _render, "render a scene package with Mitsuba 3 for a time budget", [
         (("--scene",), dict(required=True, type=pathlib.Path, help="scene package folder (scene.json)")),
         (("--algorithm",), dict(required=True, choices=["path", "sppm"], help="rendering algorithm")),
