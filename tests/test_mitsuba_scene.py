@@ -121,10 +121,48 @@ def test_every_test_scene_loads(tmp_path, builder):
     assert loaded.extent > 0 and np.isfinite(loaded.extent)
 
 
-def test_extent_follows_scale(tmp_path):
-    one = load_scene(scenes.write(tmp_path / "a", scenes.cornell))
-    big = load_scene(scenes.write(tmp_path / "b", scenes.cornell, scale=1000.0))
-    assert big.extent == pytest.approx(1000.0 * one.extent, rel=1e-6)
+@pytest.mark.parametrize("scale", [1e-3, 1.0, 1e3], ids=["mm", "unit", "km"])
+def test_scene_is_loaded_at_unit_size(tmp_path, scale):
+    package, meshes = scenes.cornell(res=8)
+    for shape in package.shapes:  # off the origin, so that the centring shows
+        shape.to_world = scenes.translate(5.0, 0.0, 0.0)
+    package.camera.to_world = scenes.translate(5.0, 0.0, 3.6)
+    package.lights[0].to_world = tuple(map(tuple, np.asarray(scenes.translate(5.0, 0.0, 0.0))
+                                           @ np.asarray(scenes.CEILING_LIGHT_DOWN, float)))
+    sp.write_package(tmp_path / "p", scenes.scaled(package, scale), meshes)
+    loaded = load_scene(tmp_path / "p")
+    boxes = [shape.bbox() for shape in loaded.mi_scene.shapes()]  # the scene's bbox has the camera
+    lo = np.min([np.array(b.min) for b in boxes], 0)
+    hi = np.max([np.array(b.max) for b in boxes], 0)
+    assert loaded.extent == 1.0 and np.linalg.norm(hi - lo) == pytest.approx(1.0, rel=1e-5)
+    np.testing.assert_allclose((lo + hi) / 2, 0.0, atol=1e-5)
+    assert loaded.scale == pytest.approx(1.0 / (scale * 2 * np.sqrt(3)), rel=1e-6)
+    np.testing.assert_allclose(loaded.center, (5.0 * scale, 0.0, 0.0), atol=1e-9 * scale)
+
+
+def _in_units(builder, s):
+    """``builder``'s scene with lengths times ``s`` and point intensities times s^2: the same
+    physical scene in other units (irradiance I / d^2 stays), so it must render the same image."""
+    package, meshes = builder(res=16)
+    scenes.scaled(package, s)
+    for light in package.lights:
+        light.intensity = tuple(c * s * s for c in light.intensity)
+    return package, meshes
+
+
+@pytest.mark.parametrize("name", ["cornell", "rough_metal", "glass_caustic"])
+@pytest.mark.parametrize("scale", [1e-3, 1e3], ids=["mm", "km"])
+def test_image_does_not_depend_on_units(tmp_path, name, scale):
+    # Area lights, a point light with a world, glass: at unit size on load, the Mitsuba scenes
+    # differ by float rounding only, so with one seed the images agree far below their noise.
+    images = []
+    for s in (1.0, scale):
+        sp.write_package(tmp_path / str(s), *_in_units(scenes.ALL[name], s))
+        images.append(_render(load_scene(tmp_path / str(s)), spp=16))
+    unit, scaled = images
+    assert unit.mean() > 0
+    assert scaled.mean() == pytest.approx(unit.mean(), rel=2e-3)
+    assert np.mean(np.abs(scaled - unit) <= 1e-3 * unit.max()) >= 0.9
 
 
 def test_texture_orientation_follows_blender_uvs(tmp_path):

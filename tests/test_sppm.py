@@ -193,23 +193,13 @@ def scaled_runs(loaded_scenes):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("scale", [1e-2, 1e3], ids=["cm", "km"])
+@pytest.mark.parametrize("scale", [1e-3, 1e-2, 1e3], ids=["mm", "cm", "km"])
 def test_scale_does_not_change_the_image(scale, scaled_runs, reference):
-    """An area-lit scene scaled by s renders the same image; the radius follows the extent."""
+    """An area-lit scene scaled by s renders the same image: the loader brings every scene to
+    unit size (Mitsuba's absolute ray offsets once moved light around a mm box's corners)."""
     t = _t_statistics(scaled_runs(scale), reference("cornell"))
     assert np.mean(t ** 2) <= MAX_MEAN_T2, f"scale {scale}: block t statistics {np.round(t, 2)}"
     assert np.abs(t).max() <= MAX_ABS_T, f"scale {scale}: block t statistics {np.round(t, 2)}"
-
-
-@pytest.mark.slow
-def test_mm_scale_keeps_the_image_mean(scaled_runs, sppm_runs):
-    """At 1e-3 only the image mean is compared: Mitsuba's ray offsets (~1e-4 absolute below unit
-    coordinates) move light around the mm box's corners in every integrator (its ``path`` loses
-    half the image there); what SPPM controls, photons per radius, does not change with scale."""
-    scaled = np.array([_rgb(r).mean() for r in scaled_runs(1e-3)])
-    unit = np.array([_rgb(r).mean() for r in sppm_runs("cornell")])
-    t = (scaled.mean() - unit.mean()) / np.hypot(scaled.std(ddof=1), unit.std(ddof=1)) * RUNS ** 0.5
-    assert abs(t) <= MAX_ABS_T, t
 
 
 @pytest.mark.slow

@@ -7,6 +7,15 @@ opaque BSDFs inside ``twosided``; GGX with ``alpha = roughness**2`` and smooth b
 camera or BSDF rays; see the tracer for shadow rays); an emissive mesh emits from both sides as
 two copies, the second flipped and moved behind the first by a tiny world-space offset, because a
 Mitsuba ``area`` emitter emits from its front side only.
+
+Unit size: the Mitsuba scene is the package's scene moved and scaled so that its geometry's
+bounding box is centred on the origin with a diagonal of 1 (``p_mi = (p - center) * scale``).
+Mitsuba offsets spawned rays by ~1e-4 x (1 + |p|), an absolute amount below unit coordinates, so a
+mm-sized scene leaked light around every corner (its ``path`` lost half a 1e-3 Cornell box); at
+unit size every scene gets the same relative precision.  The image does not change: radiance
+(area lights, emissive meshes, the world) is scale-free, and point / spot intensities (W/sr, whose
+irradiance falls as I / d^2) are multiplied by ``scale**2``.  Camera positions and clip distances
+are scaled too; directions (camera axes, envmap rotation) are unchanged.
 """
 
 import dataclasses
@@ -36,9 +45,13 @@ class LoadedScene:
     package: sp.ScenePackage
     resolution: tuple         # (W, H)
     max_depth: int            # Mitsuba max_depth = scene package max_path_length (segments)
-    extent: float             # bounding-box diagonal of the geometry (1.0 for an empty scene)
+    # Bounding-box diagonal of the geometry in Mitsuba units: what SPPM's radius is relative to.
+    # 1.0 after normalisation (and for a scene without geometry).
+    extent: float
     package_dir: pathlib.Path
     dropped_triangles: dict   # shape name -> degenerate triangles dropped
+    scale: float = 1.0        # Mitsuba units per package unit (1 / the package's diagonal)
+    center: tuple = (0.0, 0.0, 0.0)  # package point at the Mitsuba origin
     # Unique per load in this process: keys recorded kernels (dr.freeze) to this very scene,
     # where id() could be reused by a later scene once this one is freed.
     serial: int = dataclasses.field(default_factory=lambda: next(_SERIALS))
@@ -63,18 +76,53 @@ def load_scene(package_dir):
         dropped[shape.name] = n_dropped
         if len(mesh.faces):
             meshes.append((shape, mesh))
-    extent = _extent([m.positions for _, m in meshes])
-    scene = {"type": "scene", "sensor": _sensor(package.camera)}
+    unit = _UnitSize.of([m.positions for _, m in meshes])
+    scene = {"type": "scene", "sensor": _sensor(package.camera, unit)}
     for i, (shape, mesh) in enumerate(meshes):
         material = package.materials[shape.material]
-        for j, obj in enumerate(_shape_objects(shape, mesh, material, root, extent)):
+        mesh = dataclasses.replace(mesh, positions=unit.points(mesh.positions))
+        for j, obj in enumerate(_shape_objects(shape, mesh, material, root)):
             scene[f"shape{i}_{j}"] = obj
     for i, light in enumerate(package.lights):
-        scene[f"light{i}"] = _light(light)
+        scene[f"light{i}"] = _light(light, unit)
     if package.world is not None:
         scene["world"] = _world(package.world, root)
     return LoadedScene(mi.load_dict(scene), package, tuple(package.camera.resolution),
-                       package.max_path_length, extent, package_dir, dropped)
+                       package.max_path_length, unit.extent, package_dir, dropped,
+                       unit.scale, tuple(unit.center))
+
+
+@dataclasses.dataclass
+class _UnitSize:
+    """The similarity p -> (p - center) * scale that gives the geometry a unit diagonal."""
+
+    center: np.ndarray
+    scale: float
+    extent: float  # the geometry's diagonal after the transform
+
+    @classmethod
+    def of(cls, position_sets):
+        if not position_sets:
+            return cls(np.zeros(3), 1.0, 1.0)
+        allp = np.concatenate(position_sets)
+        lo, hi = allp.min(0), allp.max(0)
+        diag = float(np.linalg.norm(hi - lo))
+        if not diag > 0.0:  # a single point: move it to the origin, keep the units
+            return cls(lo, 1.0, 1.0)
+        return cls((lo + hi) / 2.0, 1.0 / diag, 1.0)
+
+    def points(self, p):
+        return (np.asarray(p, dtype=np.float64) - self.center) * self.scale
+
+    def matrix(self, to_world):
+        """A package to_world (4x4) followed by this transform."""
+        m = np.diag([self.scale, self.scale, self.scale, 1.0])
+        m[:3, 3] = -self.center * self.scale
+        return m @ np.asarray(to_world, dtype=np.float64)
+
+    def intensity(self, rgb):
+        """Point / spot intensity (W/sr) that keeps the irradiance I / d^2 at scaled distances."""
+        return tuple(float(c) * self.scale ** 2 for c in rgb)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -145,15 +193,7 @@ def _flipped_behind(mesh, offset):
     return _Mesh(mesh.positions - offset * vertex_n, mesh.faces[:, ::-1].copy(), normals, mesh.uvs)
 
 
-def _extent(position_sets):
-    if not position_sets:
-        return 1.0
-    allp = np.concatenate(position_sets)
-    diag = float(np.linalg.norm(allp.max(0) - allp.min(0)))
-    return diag if diag > 0.0 else 1.0
-
-
-def _shape_objects(shape, mesh, material, root, extent):
+def _shape_objects(shape, mesh, material, root):
     """The Mitsuba meshes of one package shape (two for a two-sided emitter)."""
     if material.type != "emission":
         return [_mi_mesh(shape.name, mesh, mi.load_dict(_bsdf(material, root)))]
@@ -161,7 +201,7 @@ def _shape_objects(shape, mesh, material, root, extent):
     front = _mi_mesh(shape.name, mesh, black, _area(material.radiance))
     if not material.two_sided:
         return [front]
-    back = _flipped_behind(mesh, EMITTER_OFFSET * extent)
+    back = _flipped_behind(mesh, EMITTER_OFFSET)  # the mesh is at unit size
     return [front, _mi_mesh(f"{shape.name}.back", back, black, _area(material.radiance))]
 
 
@@ -200,14 +240,14 @@ def _area(radiance):
     return mi.load_dict({"type": "area", "radiance": _rgb(radiance)})
 
 
-def _light(light):
-    m = np.asarray(light.to_world, dtype=np.float64)
+def _light(light, unit):
+    m = unit.matrix(light.to_world)
     if light.type == "point":
-        return {"type": "point", "position": list(light.position),
-                "intensity": _rgb(light.intensity)}
+        return {"type": "point", "position": unit.points(light.position).tolist(),
+                "intensity": _rgb(unit.intensity(light.intensity))}
     if light.type == "spot":
         origin, forward, up = m[:3, 3], -m[:3, 2], m[:3, 1]
-        return {"type": "spot", "intensity": _rgb(light.intensity),
+        return {"type": "spot", "intensity": _rgb(unit.intensity(light.intensity)),
                 "cutoff_angle": light.cutoff_deg, "beam_width": light.beam_width_deg,
                 "to_world": mi.ScalarTransform4f().look_at(origin, origin + forward, up)}
     half = np.array(light.size, dtype=np.float64) / 2.0
@@ -217,12 +257,12 @@ def _light(light):
             "bsdf": {"type": "null"}, "emitter": {"type": "area", "radiance": _rgb(light.radiance)}}
 
 
-def _sensor(cam):
-    m = np.asarray(cam.to_world, dtype=np.float64)
+def _sensor(cam, unit):
+    m = unit.matrix(cam.to_world)
     origin, forward, up = m[:3, 3], -m[:3, 2], m[:3, 1]
     width, height = cam.resolution
     return {"type": "perspective", "fov": cam.fov_deg, "fov_axis": cam.fov_axis,
-            "near_clip": cam.near, "far_clip": cam.far,
+            "near_clip": cam.near * unit.scale, "far_clip": cam.far * unit.scale,
             "to_world": mi.ScalarTransform4f().look_at(origin, origin + forward, up),
             "film": {"type": "hdrfilm", "width": width, "height": height,
                      "rfilter": {"type": "box"}, "pixel_format": "rgb"},
