@@ -7,6 +7,7 @@ filter over a fully covered pixel gives the radiance exactly, so most checks her
 import numpy as np
 import pytest
 
+import drjit as dr
 import mitsuba as mi
 from addon.core import scene_package as sp
 from tests import scenes
@@ -179,3 +180,20 @@ def test_texture_orientation_follows_blender_uvs(tmp_path):
                      textures={"textures/t.exr": tmp_path / "t.exr"})
     img = _render(load_scene(tmp_path / "p"), spp=16, depth=2)
     assert np.argmax(img[1, 1]) == 0 and np.argmax(img[1, 6]) == 1 and np.argmax(img[6, 1]) == 2
+
+
+def test_envmap_rows_are_looked_up_where_blender_puts_them(tmp_path):
+    # Blender interpolates an equirectangular map's rows at v H - 0.5 (v = polar angle / pi,
+    # clamped at the poles); Mitsuba's own envmap at v (H - 1), half a texel off.
+    height, width = 8, 16
+    rows = np.random.default_rng(3).uniform(0.1, 2.0, height).astype(np.float32)
+    mi.Bitmap(np.repeat(rows[:, None, None], width, 1).repeat(3, 2)).write(str(tmp_path / "s.exr"))
+    package = sp.ScenePackage(scenes.camera(8), world=sp.World("envmap", texture="textures/s.exr"))
+    sp.write_package(tmp_path / "p", package, {}, textures={"textures/s.exr": tmp_path / "s.exr"})
+    environment = load_scene(tmp_path / "p").mi_scene.environment()
+    theta = np.linspace(1e-3, np.pi - 1e-3, 41)
+    si = dr.zeros(mi.SurfaceInteraction3f, len(theta))
+    si.wi = -mi.Vector3f(np.sin(theta) * 0.6, np.cos(theta), np.sin(theta) * 0.8)  # local +Y up
+    looked_up = np.asarray(environment.eval(si)[0])
+    expected = np.interp(theta / np.pi * height - 0.5, np.arange(height), rows)
+    np.testing.assert_allclose(looked_up, expected, rtol=1e-5)
