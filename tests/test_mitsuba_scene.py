@@ -183,8 +183,8 @@ def test_texture_orientation_follows_blender_uvs(tmp_path):
 
 
 def test_envmap_rows_are_looked_up_where_blender_puts_them(tmp_path):
-    # Blender interpolates an equirectangular map's rows at v H - 0.5 (v = polar angle / pi,
-    # clamped at the poles); Mitsuba's own envmap at v (H - 1), half a texel off.
+    # Cycles interpolates an equirectangular map's rows at v H - 0.5 (v = polar angle / pi),
+    # wrapping across the poles; Mitsuba's own envmap at v (H - 1), half a texel off.
     height, width = 8, 16
     rows = np.random.default_rng(3).uniform(0.1, 2.0, height).astype(np.float32)
     mi.Bitmap(np.repeat(rows[:, None, None], width, 1).repeat(3, 2)).write(str(tmp_path / "s.exr"))
@@ -195,5 +195,6 @@ def test_envmap_rows_are_looked_up_where_blender_puts_them(tmp_path):
     si = dr.zeros(mi.SurfaceInteraction3f, len(theta))
     si.wi = -mi.Vector3f(np.sin(theta) * 0.6, np.cos(theta), np.sin(theta) * 0.8)  # local +Y up
     looked_up = np.asarray(environment.eval(si)[0])
-    expected = np.interp(theta / np.pi * height - 0.5, np.arange(height), rows)
-    np.testing.assert_allclose(looked_up, expected, rtol=1e-5)
+    periodic = np.concatenate([rows[-1:], rows, rows[:1]])
+    expected = np.interp(theta / np.pi * height - 0.5, np.arange(-1, height + 1), periodic)
+    np.testing.assert_allclose(looked_up, expected, rtol=1e-4)  # float32 acos near the poles

@@ -280,11 +280,12 @@ def _world(world, root):
 def _blender_rows(path):
     """The equirectangular map resampled so that Mitsuba's row lookup gives Blender's.
 
-    Blender interpolates rows centred at ``v H - 0.5`` (``v`` from the top, clamped at the
-    poles), Mitsuba's envmap at ``v (H' - 1)``.  With H' = 2H + 1 rows, Mitsuba's rows fall at
+    Cycles interpolates rows centred at ``v H - 0.5`` (``v`` from the top) and wraps across the
+    poles (within half a texel of a pole it blends the first and the last row: measured with a
+    ramp map), Mitsuba's envmap at ``v (H' - 1)``.  With H' = 2H + 1 rows, Mitsuba's rows fall at
     v = j / 2H: the odd ones on Blender's texel centres (the texels themselves), the even ones
-    half-way between (the mean of the two neighbours), the first and last on the poles (the
-    clamped first and last texels).  Both are linear between those points, so the lookups agree
+    half-way between (the mean of the two neighbours), the first and last on the poles (the mean
+    of the first and last texel).  Both are linear between those points, so the lookups agree
     exactly; columns already agree ((i + 0.5) / W in both) and are kept.
     """
     rgb = mi.Bitmap(str(path)).convert(mi.Bitmap.PixelFormat.RGB, mi.Struct.Type.Float32,
@@ -294,5 +295,5 @@ def _blender_rows(path):
     out = np.empty((2 * height + 1,) + rows.shape[1:], np.float32)
     out[1::2] = rows
     out[2:-1:2] = 0.5 * (rows[:-1] + rows[1:])
-    out[0], out[-1] = rows[0], rows[-1]
+    out[0] = out[-1] = 0.5 * (rows[0] + rows[-1])
     return mi.Bitmap(out)
