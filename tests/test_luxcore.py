@@ -1,0 +1,241 @@
+"""LuxCore backend: per-pixel agreement with Mitsuba's tagged path tracer, budgets, headers, errors.
+
+Agreement is a z-test per pixel and channel: ``z = (lux - mitsuba) / sqrt(var_lux + var_mitsuba)``
+with both variances from the renders themselves (LuxCore: the spread of 16 independent chunks,
+15 degrees of freedom; Mitsuba: its per-sample variance over thousands of samples).  Agreeing
+renders give mean z^2 ~ 1 (t_15: 1.15) and a bounded max |z|; the same images moved by one row
+(LuxCore's uncorrected camera offset) or one column must fail the same test.
+"""
+
+import numpy as np
+import pytest
+
+import scenes
+from addon.core import scene_package as sp
+from trainer.exr import read_exr, rgb
+from trainer.luxcore import render as lux
+from trainer.luxcore.scene import convert, luxcore_fov, screen_window
+from trainer.mitsuba.render import render as render_any
+
+RES = 16
+CHUNKS = 16
+# Metropolis chains restart in every chunk, and each chunk normalises its image by its own few
+# large steps (a ratio estimator): short chunks bias it upwards (measured +5% in 0.1 s chunks).
+CHUNKS_MLT = 2
+LUX_S = 1.6
+MITSUBA_S = 2.0
+HEADER = ("algorithm", "budget_s", "time_s", "render_time", "compile_s", "samples", "seed",
+          "resolution", "scene", "luxcore_version")
+
+
+def edge(res=RES, fx=0.3, fy=0.6):
+    """A lit white card whose left and top edges cut pixels at fractions ``fx`` and ``fy``."""
+    half = 3.6 * np.tan(np.radians(20.0))
+    px = 2 * half / res
+    x0, y1 = -half + (res // 2 + fx) * px, half - (res // 2 + fy) * px
+    x1, y0 = 3.0, -3.0
+    meshes = {"Card": scenes.quad(((x0 + x1) / 2, (y0 + y1) / 2, 0), ((x1 - x0) / 2, 0, 0),
+                                  (0, (y1 - y0) / 2, 0))}
+    light = sp.Light("area", "Key", to_world=scenes.translate(0.0, 0.0, 2.0), shape="rectangle",
+                     size=(0.4, 0.4), radiance=(20.0, 20.0, 20.0))
+    return sp.ScenePackage(scenes.camera(res), {"White": sp.Material("diffuse", (0.8, 0.8, 0.8))},
+                           [sp.Shape("Card", sp.mesh_path("Card"), "White")], [light], None, 4), meshes
+
+
+def caustic(res=RES):
+    """The glass sphere under the 0.5 light: a path-traced reference converges in seconds."""
+    return scenes.glass_caustic(res, light_size=0.5)
+
+
+SCENES = {"cornell": scenes.cornell, "edge": edge, "glass_caustic": caustic}
+
+
+@pytest.fixture(scope="module")
+def packages(tmp_path_factory):
+    root = tmp_path_factory.mktemp("lux")
+    return {name: scenes.write(root / name, builder, res=RES) for name, builder in SCENES.items()}
+
+
+@pytest.fixture(scope="module")
+def reference(packages):
+    """Mitsuba tagged path tracing of every scene: (image, variance)."""
+    out = {}
+    for name, folder in packages.items():
+        exr = folder.parent / f"{name}_mitsuba.exr"
+        render_any(folder, "path", MITSUBA_S, 7, exr, spp_per_pass=16)
+        image = read_exr(exr)
+        out[name] = rgb(image), rgb(image, "variance.")
+    return out
+
+
+@pytest.fixture(scope="module")
+def lux_renders(packages):
+    """(algorithm, scene) -> (image, variance, header, channel names), rendered on first use."""
+    cache = {}
+
+    def get(algorithm, name):
+        if (algorithm, name) not in cache:
+            exr = packages[name].parent / f"{name}_{algorithm}.exr"
+            chunks = CHUNKS_MLT if algorithm == "lux_mlt" else CHUNKS
+            header = render_any(packages[name], algorithm, LUX_S, 3, exr, chunks=chunks)
+            image = read_exr(exr)
+            cache[algorithm, name] = rgb(image), rgb(image, "variance."), header, set(image.channels)
+        return cache[algorithm, name]
+    return get
+
+
+def z_scores(a, var_a, b, var_b, shift=(0, 0)):
+    """Per-pixel, per-channel z of ``a`` (moved by ``shift`` rows, columns) against ``b``, on the
+    pixels where either image has light (pixels black in both carry no test)."""
+    a, var_a = (np.roll(x, shift, (0, 1))[1:-1, 1:-1] for x in (a, var_a))
+    b, var_b = b[1:-1, 1:-1], var_b[1:-1, 1:-1]
+    lit = (a > 0) | (b > 0)
+    return ((a - b) / np.sqrt(var_a + var_b + 1e-30))[lit]
+
+
+@pytest.mark.parametrize("name", list(SCENES))
+def test_bdpt_agrees_per_pixel_with_mitsuba(name, reference, lux_renders):
+    image, var, _, _ = lux_renders("lux_bdpt", name)
+    ref, ref_var = reference[name]
+    z = z_scores(image, var, ref, ref_var)
+    assert z.size > 100
+    assert 0.5 < np.mean(z ** 2) < 2.0, f"{name}: mean z^2 {np.mean(z ** 2):.2f}"
+    assert np.abs(z).max() < 7.0, f"{name}: max |z| {np.abs(z).max():.1f}"
+    assert abs(np.mean(z)) < 0.5, f"{name}: mean z {np.mean(z):+.2f} (a bias)"
+    for shift in ((1, 0), (-1, 0), (0, 1)):   # negative controls: one row / column off
+        moved = z_scores(image, var, ref, ref_var, shift)
+        assert np.mean(moved ** 2) > 4.0, f"{name}: shift {shift} not detected"
+
+
+def test_bdpt_sees_fractional_pixel_edges(reference, lux_renders):
+    """The card's edges cut pixels at 0.3 (columns) and 0.6 (rows): the partly covered pixels
+    must hold the same fraction of the light in both renderers (no sub-pixel shift)."""
+    image, var, _, _ = lux_renders("lux_bdpt", "edge")
+    ref, ref_var = reference["edge"]
+    column, row = RES // 2, RES // 2
+    for lux_px, ref_px, full in ((image[row + 3, column], ref[row + 3, column], ref[row + 3, column + 1]),
+                                 (image[row, column + 3], ref[row, column + 3], ref[row + 1, column + 3])):
+        assert 0.05 * full[1] < ref_px[1] < 0.95 * full[1]  # really a partial pixel
+        assert abs(lux_px[1] - ref_px[1]) < 0.05 * full[1]
+
+
+def test_metropolis_agrees_on_regions(reference, lux_renders):
+    image, var, header, _ = lux_renders("lux_mlt", "cornell")
+    ref, ref_var = reference["cornell"]
+    assert header["sampler"] == "METROPOLIS"
+    block = 4   # 4x4 pixel regions
+    shape = (RES // block, block, RES // block, block, 3)
+    means = [x.reshape(shape).mean(axis=(1, 3)) for x in (image, ref)]
+    variances = [v.reshape(shape).sum(axis=(1, 3)) / block ** 4 for v in (var, ref_var)]
+    z = (means[0] - means[1]) / np.sqrt(variances[0] + variances[1])
+    assert np.mean(z ** 2) < 3.0 and np.abs(z).max() < 6.0, z[..., 1]
+    # Measured +1% (0.125 s chunks, 3 s reference) to +5% (0.8 s chunks, 2 s reference): not
+    # understood yet (docs/luxcore.md), hence the loose bound on the whole image.
+    assert 0.9 < image.mean() / ref.mean() < 1.1
+
+
+def test_budget_header_and_channels(lux_renders, packages):
+    for algorithm in ("lux_bdpt", "lux_mlt"):
+        _, var, header, channels = lux_renders(algorithm, "cornell")
+        assert set(HEADER) <= set(header)
+        assert header["algorithm"] == algorithm and header["seed"] == 3
+        assert header["budget_s"] == pytest.approx(LUX_S)
+        assert header["render_time"] == header["time_s"]
+        # halttime per chunk: stops within ~0.03 s of it, plus our 5 ms polling
+        assert 0.9 * LUX_S < header["time_s"] < LUX_S + CHUNKS * 0.05
+        assert header["samples"] > 0 and header["compile_s"] >= 0
+        assert header["resolution"] == f"{RES}x{RES}"
+        assert {"R", "G", "B", "variance.R", "variance.G", "variance.B"} <= channels
+        assert not any(c.startswith(("class.", "group.")) for c in channels)  # BIDIR fills no AOV
+        assert np.isfinite(var).all() and (var >= 0).all()
+
+
+def test_one_chunk_has_infinite_variance(packages, tmp_path):
+    header = lux.render(packages["cornell"], "lux_bdpt", 0.2, 1, tmp_path / "one.exr", chunks=1)
+    image = read_exr(tmp_path / "one.exr")
+    assert np.isinf(rgb(image, "variance.")).all()
+    assert image.header["samples"] == header["samples"] > 0
+
+
+def test_refused_and_unknown_algorithms(packages, tmp_path):
+    with pytest.raises(ValueError, match="lux_vcm: LuxCore 2.11.2 BIDIRVMCPU"):
+        lux.render(packages["cornell"], "lux_vcm", 0.5, 0, tmp_path / "x.exr")
+    with pytest.raises(ValueError, match="unknown LuxCore algorithm 'lux_nope'"):
+        lux.render(packages["cornell"], "lux_nope", 0.5, 0, tmp_path / "x.exr")
+    with pytest.raises(ValueError, match="budget"):
+        lux.render(packages["cornell"], "lux_bdpt", 0.0, 0, tmp_path / "x.exr")
+    assert not (tmp_path / "x.exr").exists()
+
+
+# ---- unsupported features: each a ScenePackageError naming the entry, before any render ----------
+
+def _package(tmp_path, change, builder=scenes.cornell):
+    package, meshes = builder(res=RES)
+    textures = change(package) or {}
+    sp.write_package(tmp_path / "pkg", package, meshes, textures)
+    return tmp_path / "pkg"
+
+
+def _texture(tmp_path):
+    source = tmp_path / "t.png"
+    source.write_bytes(b"\x89PNG not really")
+    return {"textures/t.png": source}
+
+
+UNSUPPORTED = {
+    "rough conductor": (lambda p, t: p.materials.__setitem__(
+        "White", sp.Material("conductor", (0.9, 0.9, 0.9), roughness=0.5)),
+        r"material 'White' \(used by shape 'Floor'\): rough conductor"),
+    "rough dielectric": (lambda p, t: p.materials.__setitem__(
+        "Red", sp.Material("dielectric", (1, 1, 1), roughness=0.4)), r"material 'Red'.*rough dielectric"),
+    "texture": (lambda p, t: (p.materials.__setitem__(
+        "Green", sp.Material("diffuse", sp.Texture("textures/t.png"))), _texture(t))[1],
+        r"material 'Green'.*image texture 'textures/t.png'"),
+    "point light": (lambda p, t: p.lights.append(sp.Light("point", "Bulb")), r"light 'Bulb': point light"),
+    "spot light": (lambda p, t: p.lights.append(sp.Light("spot", "Spot")), r"light 'Spot': spot light"),
+    "envmap": (lambda p, t: (setattr(p, "world", sp.World("envmap", texture="textures/t.png")),
+                             _texture(t))[1], r"world: envmap world"),
+}
+
+
+@pytest.mark.parametrize("feature", list(UNSUPPORTED))
+def test_unsupported_feature_is_a_clear_error(feature, tmp_path):
+    change, message = UNSUPPORTED[feature]
+    folder = _package(tmp_path, lambda p: change(p, tmp_path))
+    with pytest.raises(sp.ScenePackageError, match=message) as err:
+        convert(folder)
+    assert "not supported by the LuxCore backend" in str(err.value)
+    with pytest.raises(sp.ScenePackageError):
+        lux.render(folder, "lux_bdpt", 0.5, 0, tmp_path / "x.exr")
+    assert not (tmp_path / "x.exr").exists()
+
+
+# ---- conversions that need no render ------------------------------------------------------------
+
+def test_supported_scene_description(packages):
+    scene = convert(packages["glass_caustic"])
+    props = scene.props
+    assert props["scene.camera.fieldofview"] == pytest.approx(40.0)   # square: every axis alike
+    ball = next(k for k, v in props.items() if k.endswith(".type") and v == "glass"
+                and props[k.replace(".type", ".interiorior")] == 1.5)
+    assert props[ball.replace(".type", ".kt")] == [1.0, 1.0, 1.0]
+    light = [k for k in props if k.endswith(".emission")]
+    assert len(light) == 1 and props[light[0].replace(".emission", ".interiorior")] == 1.0
+    # Unit size, as the Mitsuba loader: every vertex within a unit-diagonal box around the origin.
+    allp = np.concatenate([p for p, _ in scene.meshes.values()])
+    assert np.linalg.norm(allp.max(0) - allp.min(0)) == pytest.approx(1.0, rel=1e-5)
+
+
+@pytest.mark.parametrize("axis,res,expected", [
+    ("x", (64, 32), 2 * np.degrees(np.arctan(np.tan(np.radians(25)) / 2))),
+    ("y", (64, 32), 50.0), ("larger", (32, 64), 2 * np.degrees(np.arctan(np.tan(np.radians(25)) / 2))),
+    ("larger", (32, 32), 50.0)])
+def test_field_of_view_spans_the_smaller_axis(axis, res, expected):
+    cam = sp.Camera(scenes.translate(0, 0, 3), 50.0, res, axis)
+    assert luxcore_fov(cam) == pytest.approx(expected)
+
+
+def test_screen_window_moves_down_one_pixel():
+    x0, x1, y0, y1 = screen_window((64, 32))
+    assert (x1 - x0) / 64 == pytest.approx((y1 - y0) / 32)        # square pixels
+    assert (y0 + y1) / 2 == pytest.approx(-(y1 - y0) / 32)        # centre one pixel down

@@ -1,0 +1,204 @@
+"""Scene package -> LuxCore scene description (plain data; ``pyluxcore`` is never imported here).
+
+``convert(package_dir)`` returns a ``LuxScene``: the ``scene.*`` properties LuxCore parses and the
+world-space triangle meshes to define, built with the same mesh reading, degenerate-triangle rule
+and two-sided-emitter copy as the Mitsuba loader (``trainer.mitsuba.scene``), so both renderers see
+the same triangles, and with its unit size (geometry centred, diagonal 1; point intensities
+times ``scale**2``), so both renderers get the same relative ray-offset precision.  The LuxCore process itself runs in a child process (``trainer.luxcore.render``).
+
+Conversions, each checked against Mitsuba's tagged path tracer (``docs/luxcore.md``):
+
+- camera: ``lookat`` from Blender's -Z / +Y; ``fieldofview`` spans the *smaller* image axis, so
+  ``fov_axis`` x / y / larger is converted exactly with ``tan``; ``screenwindow`` is the default
+  one moved down by one pixel, which undoes LuxCore's one-row offset (its perspective camera maps
+  film row ``y`` to raster ``H - y - 1`` instead of ``H - y``);
+- ``diffuse`` -> ``matte``; smooth ``conductor`` -> ``mirror`` (``kr`` = color: Fresnel 1, as
+  Mitsuba's ``conductor`` with ``material='none'``); smooth ``dielectric`` -> ``glass``
+  (``kr`` = ``kt`` = color, exterior IOR 1);
+- emissive meshes and area lights -> ``emission`` (gain 1, radiance as given), one-sided along the
+  triangle normal; two-sided emissive meshes get the flipped copy of the Mitsuba loader.  A light
+  object (which must not block camera or BSDF rays) is an IOR-1 ``glass`` with ``kr`` 0: rays go
+  straight through it, shadow rays stop at it (as in the package spec), but LuxCore counts the
+  crossing as a specular bounce towards the path depth (the Mitsuba tracer does not);
+- disk lights -> a ``DISK_SEGMENTS``-gon of the same area (the only geometric approximation);
+- constant world -> ``constantinfinite`` (color = radiance, gain 1).
+
+Refused with a ``ScenePackageError`` naming the entry (LuxCore has no matching model, or its
+match was not verified): image textures, rough conductors and rough dielectrics (LuxCore's
+``metal2`` / ``roughglass`` use other Fresnel and microfacet terms), point lights (LuxCore's
+bidirectional engines are biased with them), spot lights (another falloff curve), environment maps (orientation not verified), and shapes without a usable triangle.
+"""
+
+import dataclasses
+import math
+import pathlib
+
+import numpy as np
+
+from addon.core import scene_package as sp
+from trainer.mitsuba.scene import EMITTER_OFFSET, _flipped_behind, _Mesh, _UnitSize, _world_mesh
+
+DISK_SEGMENTS = 256
+# The LuxCore material of a light object: a pass-through interface (IOR 1 on both sides, no
+# reflection) that carries the emission.
+LIGHT_OBJECT = {"type": "glass", "kr": [0.0, 0.0, 0.0], "kt": [1.0, 1.0, 1.0],
+                "interiorior": 1.0, "exteriorior": 1.0}
+
+
+@dataclasses.dataclass
+class LuxScene:
+    props: dict              # LuxCore property name -> value (str, float or list of floats)
+    meshes: dict             # mesh name -> (positions float32 (N, 3), faces int32 (M, 3)), world space
+    resolution: tuple        # (W, H)
+    max_path_length: int     # segments (Mitsuba max_depth)
+    package_dir: pathlib.Path
+    dropped_triangles: dict  # shape name -> degenerate triangles dropped
+
+
+def convert(package_dir):
+    """Load and validate a package and describe it for LuxCore; unsupported features raise."""
+    package_dir = pathlib.Path(package_dir)
+    package = sp.load_package(package_dir)
+    meshes, dropped, loaded = {}, {}, []
+    for shape in package.shapes:
+        material = package.materials[shape.material]
+        _check_material(shape.material, material, shape.name)
+        mesh, dropped[shape.name] = _world_mesh(package.root / shape.mesh, shape)
+        if len(mesh.faces):
+            loaded.append((shape, mesh, material))
+    unit = _UnitSize.of([mesh.positions for _, mesh, _ in loaded])
+    props = _camera(package.camera, unit)
+    for i, (shape, mesh, material) in enumerate(loaded):
+        parts = [dataclasses.replace(mesh, positions=unit.points(mesh.positions))]
+        if material.type == "emission" and material.two_sided:
+            parts.append(_flipped_behind(parts[0], EMITTER_OFFSET))  # at unit size
+        for j, part in enumerate(parts):
+            _add_object(props, meshes, f"s{i}_{j}", part, f"shape{i}", _material(material))
+    for i, light in enumerate(package.lights):
+        _add_light(props, meshes, f"l{i}", light, unit)
+    if package.world is not None:
+        props.update(_world(package.world))
+    return LuxScene(props, meshes, tuple(package.camera.resolution), package.max_path_length,
+                    package_dir, dropped)
+
+
+def _fail(what, message):
+    raise sp.ScenePackageError(f"{what}: {message} (not supported by the LuxCore backend)")
+
+
+# ---------------------------------------------------------------------------------------------
+# Camera
+# ---------------------------------------------------------------------------------------------
+def luxcore_fov(cam):
+    """LuxCore's ``fieldofview`` (degrees, across the smaller image axis) of a package camera."""
+    width, height = cam.resolution
+    axis = cam.fov_axis
+    if axis == "larger":
+        axis = "x" if width >= height else "y"
+    spanned, smaller = (width if axis == "x" else height), min(width, height)
+    half = math.tan(math.radians(cam.fov_deg) / 2.0) * smaller / spanned
+    return math.degrees(2.0 * math.atan(half))
+
+
+def screen_window(resolution):
+    """LuxCore's default screen window moved down by one pixel (see the module docstring)."""
+    width, height = resolution
+    aspect = width / height
+    x, y = (aspect, 1.0) if aspect >= 1.0 else (1.0, 1.0 / aspect)
+    dy = 2.0 * y / height
+    return [-x, x, -y - dy, y - dy]
+
+
+def _camera(cam, unit):
+    m = unit.matrix(cam.to_world)
+    origin, forward, up = m[:3, 3], -m[:3, 2], m[:3, 1]
+    return {
+        "scene.camera.type": "perspective",
+        "scene.camera.lookat.orig": _floats(origin),
+        "scene.camera.lookat.target": _floats(origin + forward),
+        "scene.camera.up": _floats(up),
+        "scene.camera.fieldofview": luxcore_fov(cam),
+        "scene.camera.screenwindow": screen_window(cam.resolution),
+        "scene.camera.cliphither": float(cam.near * unit.scale),
+        "scene.camera.clipyon": float(cam.far * unit.scale),
+    }
+
+
+# ---------------------------------------------------------------------------------------------
+# Materials and objects
+# ---------------------------------------------------------------------------------------------
+def _check_material(name, material, shape_name):
+    what = f"material {name!r} (used by shape {shape_name!r})"
+    if material.type != "emission" and isinstance(material.color, sp.Texture):
+        _fail(what, f"image texture {material.color.path!r}")
+    if material.type in ("conductor", "dielectric") and material.alpha() > 0.0:
+        _fail(what, f"rough {material.type} (roughness {material.roughness:g})")
+
+
+def _material(material):
+    if material.type == "diffuse":
+        return {"type": "matte", "kd": _floats(material.color)}
+    if material.type == "conductor":
+        return {"type": "mirror", "kr": _floats(material.color)}
+    if material.type == "dielectric":
+        return {"type": "glass", "kr": _floats(material.color), "kt": _floats(material.color),
+                "interiorior": float(material.ior), "exteriorior": 1.0}
+    return _emitter({"type": "matte", "kd": [0.0, 0.0, 0.0]}, material.radiance)
+
+
+def _emitter(base, radiance):
+    return {**base, "emission": _floats(radiance), "emission.gain": [1.0, 1.0, 1.0],
+            "emission.power": 0.0, "emission.efficency": 0.0}
+
+
+def _add_object(props, meshes, name, mesh, material_name, material):
+    meshes[name] = (np.asarray(mesh.positions, dtype=np.float32),
+                    np.asarray(mesh.faces, dtype=np.int32))
+    for key, value in material.items():
+        props[f"scene.materials.{material_name}.{key}"] = value
+    props[f"scene.objects.{name}.shape"] = name
+    props[f"scene.objects.{name}.material"] = material_name
+
+
+# ---------------------------------------------------------------------------------------------
+# Lights and world
+# ---------------------------------------------------------------------------------------------
+def _add_light(props, meshes, name, light, unit):
+    what = f"light {light.name!r}"
+    if light.type == "point":
+        _fail(what, "point light: LuxCore's BIDIR engines came out 7-10% brighter than Mitsuba "
+                    "with one (docs/luxcore.md)")
+    if light.type != "area":
+        _fail(what, f"{light.type} light")
+    _add_object(props, meshes, name, _light_mesh(light, unit), f"{name}_m",
+                _emitter(LIGHT_OBJECT, light.radiance))
+
+
+def _light_mesh(light, unit):
+    """World-space triangles of an area light, wound so that their normal is the local -Z."""
+    if light.shape == "rectangle":
+        sx, sy = (float(s) / 2.0 for s in light.size)
+        local = np.array([[-sx, -sy], [sx, -sy], [sx, sy], [-sx, sy]])
+        faces = np.array([[0, 2, 1], [0, 3, 2]])
+    else:
+        n = DISK_SEGMENTS
+        # Radius of the n-gon with the disk's area: same power as the exact disk.
+        r = float(light.size[0]) / 2.0 * math.sqrt(2.0 * math.pi / (n * math.sin(2.0 * math.pi / n)))
+        phi = 2.0 * math.pi * np.arange(n) / n
+        local = np.concatenate([[[0.0, 0.0]], np.stack([r * np.cos(phi), r * np.sin(phi)], 1)])
+        faces = np.stack([np.zeros(n, int), (np.arange(n) + 1) % n + 1, np.arange(n) + 1], 1)
+    m = unit.matrix(light.to_world)
+    positions = np.column_stack([local, np.zeros(len(local))]) @ m[:3, :3].T + m[:3, 3]
+    return _Mesh(positions, faces, None, None)
+
+
+def _world(world):
+    if world.type != "constant":
+        _fail("world", f"{world.type} world")
+    return {"scene.lights.world.type": "constantinfinite",
+            "scene.lights.world.color": _floats(world.radiance),
+            "scene.lights.world.gain": [1.0, 1.0, 1.0]}
+
+
+def _floats(values):
+    return [float(v) for v in values]
