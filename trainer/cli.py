@@ -121,9 +121,10 @@ COMMANDS = [
         (("--quick",), dict(action="store_true", help="smaller workloads (for tests)")),
         (("--suite",), dict(action="append", metavar="MODULE",
                             help="run only this suite module (repeatable; default: every suite)"))]),
-    ("render", _render, "render a scene package with Mitsuba 3 for a time budget", [
+    ("render", _render, "render a scene package with Mitsuba 3 or LuxCore for a time budget", [
         (("--scene",), dict(required=True, type=pathlib.Path, help="scene package folder (scene.json)")),
-        (("--algorithm",), dict(required=True, choices=["path", "sppm"], help="rendering algorithm")),
+        (("--algorithm",), dict(required=True, choices=["path", "sppm", "lux_bdpt", "lux_mlt", "lux_vcm"],
+                                       help="rendering algorithm (lux_*: LuxCore)")),
         (("--time",), dict(required=True, type=float, help="time budget in seconds")),
         (("--seed",), dict(type=int, default=0, help="seed of the first pass")),
         (("--out",), dict(required=True, type=pathlib.Path, help="EXR file to write")),

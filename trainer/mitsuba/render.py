@@ -21,6 +21,8 @@ from trainer.progress import progress as progress_bar
 
 # name -> class, or "module:Class" imported on first use (SPPM is heavy and optional here).
 ALGORITHMS = {"path": TaggedPath, "sppm": "trainer.mitsuba.sppm:SPPM"}
+# Rendered by LuxCore in a child process (trainer/luxcore/render.py), not by an Algorithm here.
+LUXCORE = ("lux_bdpt", "lux_mlt", "lux_vcm")
 
 
 def algorithm_class(name):
@@ -56,7 +58,13 @@ def run_for(algo, time_s, progress=None):
 
 
 def render(package_dir, algorithm, time_s, seed, out_exr, progress=None, **opts):
-    """Render a scene package for ``time_s`` seconds and write ``out_exr``; return the header."""
+    """Render a scene package for ``time_s`` seconds and write ``out_exr``; return the header.
+
+    LuxCore algorithms (``LUXCORE``) are handed to ``trainer.luxcore.render`` (same file layout).
+    """
+    if algorithm in LUXCORE:
+        from trainer.luxcore.render import render as render_luxcore
+        return render_luxcore(package_dir, algorithm, time_s, seed, out_exr, progress, **opts)
     package_dir = pathlib.Path(package_dir)
     loaded = load_scene(package_dir)
     algo = algorithm_class(algorithm)(loaded, int(seed), **opts)
