@@ -35,7 +35,7 @@ from trainer.evaluate import _atomic_bytes, errors, format_table, forest_weights
 
 QUICK_SCENES = ("cornell_diffuse", "caustic_sphere", "glossy_metals")
 QUICK = trainset.Config(resolution=16, budgets=(0.1, 0.2, 0.4), runs=2, reference_time_s=1.0)
-MAX_PIXELS = 4096
+MAX_PIXELS = 1024  # per capture: 4096 took ~200 s per forest on the full set here
 
 
 def expected_optimal_weights(I, a_runs, b_runs):
