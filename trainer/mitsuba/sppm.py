@@ -136,16 +136,16 @@ class SPPM:
     seed                          int       base seed; iteration ``t`` uses a seed derived from both
     photons_per_iter              int       photons emitted per iteration (100000)
     alpha                         float     radius reduction in (0, 1) (2/3)
-    initial_radius                float     starting radius in scene units (``RADIUS_FRACTION`` x
-                                            ``extent``)
+    initial_radius                float     starting radius in Mitsuba units, i.e. package units x
+                                            ``loaded.scale`` (``RADIUS_FRACTION`` x ``extent``)
     sensor                        Sensor    camera to render (the scene's first)
     ============================= ========= ==========================================================
 
     Limitations: one eye path per pixel per iteration, so specular surfaces seen by the camera
     converge slowly; the density estimate is biased at any finite radius (corners, edges, thin
     features), consistently vanishing as iterations grow; mixed delta/non-delta BSDFs lose their
-    delta lobes (warning).  Below ~1e-2 scene units Mitsuba's ray offsets (~1e-4 absolute) move
-    light around corners in every integrator; the radius itself is scale-free.
+    delta lobes (warning).  Scenes are loaded at unit size (``trainer/mitsuba/scene.py``), so
+    neither the radius nor Mitsuba's absolute ray offsets depend on the package's units.
     """
 
     name = "sppm"
