@@ -280,12 +280,4 @@ class AUTOBLEND_OT_cancel(bpy.types.Operator):
 classes = (AUTOBLEND_OT_render_and_blend, AUTOBLEND_OT_add_to_training, AUTOBLEND_OT_train_model,
            AUTOBLEND_OT_show_weights, AUTOBLEND_OT_cancel)
 
-
-def register():
-    for cls in classes:
-        bpy.utils.register_class(cls)
-
-
-def unregister():
-    for cls in reversed(classes):
-        bpy.utils.unregister_class(cls)
+register, unregister = bpy.utils.register_classes_factory(classes)

@@ -38,12 +38,4 @@ class AUTOBLEND_PT_render(bpy.types.Panel):
 
 classes = (AUTOBLEND_PT_render,)
 
-
-def register():
-    for cls in classes:
-        bpy.utils.register_class(cls)
-
-
-def unregister():
-    for cls in reversed(classes):
-        bpy.utils.unregister_class(cls)
+register, unregister = bpy.utils.register_classes_factory(classes)
