@@ -549,14 +549,15 @@ def _relative(path, workdir):
 ALGORITHM_NAMES = ("path", "sppm")
 
 
-def _render(package, algorithm, time_s, seed, out, progress, spp_per_pass=None):
+def render_package(package, algorithm, time_s, seed, out, progress, spp_per_pass=None):
+    """Equal-time render of a scene package to ``out`` (``trainer.mitsuba.render.render``): its header."""
     from trainer.mitsuba.render import render
     options = {} if spp_per_pass is None else {"spp_per_pass": spp_per_pass}
     return render(package, algorithm, time_s, seed, out, progress=progress, **options)
 
 
 def _run_render(ctx, package, algorithm, time_s, out, seed, spp_per_pass):
-    return {"header": _render(package, algorithm, time_s, seed, out, ctx.render_callback(), spp_per_pass)}
+    return {"header": render_package(package, algorithm, time_s, seed, out, ctx.render_callback(), spp_per_pass)}
 
 
 # ---- dataset --------------------------------------------------------------------------------------
@@ -575,7 +576,7 @@ def _run_dataset(ctx, package, dataset, scene, a, b, a_files, budgets, runs, ref
     scene = scene or re.sub(r"[^A-Za-z0-9_.-]", "_", package.name)
     a_name = _external_algorithm(a_files) if a_files else a
     index = _dataset_index(ds, dataset, {"a": a_name, "b": b})
-    plan = _dataset_plan(ds, scene, {"a": a, "b": b}, budgets, runs, reference_time_s, reference_algorithm, seed)
+    plan = dataset_plan(ds, scene, {"a": a, "b": b}, budgets, runs, reference_time_s, reference_algorithm, seed)
     copies = dict(zip([step[0] for step in plan if step[4] == "a"], a_files or []))
     total, done, result = sum(step[2] for step in plan), 0.0, {"rendered": [], "copied": [], "skipped": []}
     for relative, algorithm, time_s, step_seed, _key in plan:
@@ -585,10 +586,10 @@ def _run_dataset(ctx, package, dataset, scene, a, b, a_files, budgets, runs, ref
             ctx.progress(done / total, f"copying {relative}")
             _import_render(copies[relative], out, time_s, a_name)
             result["copied"].append(relative)
-        elif _complete_render(out, algorithm, time_s, step_seed):
+        elif complete_render(out, algorithm, time_s, step_seed):
             result["skipped"].append(relative)
         else:
-            _render(package, algorithm, time_s, step_seed, out,
+            render_package(package, algorithm, time_s, step_seed, out,
                     ctx.render_callback(done / total, (done + time_s) / total, f"rendering {relative}"))
             result["rendered"].append(relative)
         done += time_s
@@ -637,7 +638,7 @@ def _dataset_index(ds, root, algorithms):
     return index
 
 
-def _dataset_plan(ds, scene, algorithms, budgets, runs, reference_time_s, reference_algorithm, seed):
+def dataset_plan(ds, scene, algorithms, budgets, runs, reference_time_s, reference_algorithm, seed):
     """(relative path, algorithm, seconds, seed, "a"/"b"/"reference") of every file, reference first.
 
     Every render gets its own seed so that runs are independent and A and B never share noise.
@@ -651,7 +652,7 @@ def _dataset_plan(ds, scene, algorithms, budgets, runs, reference_time_s, refere
     return plan
 
 
-def _complete_render(path, algorithm, time_s, seed):
+def complete_render(path, algorithm, time_s, seed):
     """Whether ``path`` is already the render this job would make: same algorithm, budget and seed."""
     from trainer.exr import ExrError, read_exr
     if not path.is_file():

@@ -31,7 +31,7 @@ import time
 
 from trainer import dataset as ds
 from trainer.exr import read_exr, write_exr
-from trainer.jobs import _complete_render, _dataset_plan, _render
+from trainer.jobs import complete_render, dataset_plan, render_package
 from trainer.progress import progress
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
@@ -88,9 +88,9 @@ def _log(message):
 def build_scene(blend, dataset, scene, config, python=sys.executable):
     """Render every missing file of one scene; return its index entry and what was done."""
     dataset, start = pathlib.Path(dataset), time.perf_counter()
-    plan = _dataset_plan(ds, scene, ALGORITHMS, config.budgets, config.runs, config.reference_time_s,
+    plan = dataset_plan(ds, scene, ALGORITHMS, config.budgets, config.runs, config.reference_time_s,
                          REFERENCE_ALGORITHM, config.seed)
-    todo = [step for step in plan if not _complete_render(dataset / step[0], step[1], step[2], step[3])]
+    todo = [step for step in plan if not complete_render(dataset / step[0], step[1], step[2], step[3])]
     work = dataset / WORK / scene
     cycles = [step for step in todo if step[4] == "a"]
     _capture(python, blend, work, config, [_raw_step(work, step) for step in cycles])
@@ -98,7 +98,7 @@ def build_scene(blend, dataset, scene, config, python=sys.executable):
         _file_cycles(_raw_step(work, step)["out"], dataset / step[0], step)
     for relative, algorithm, time_s, seed, _ in (step for step in todo if step[4] != "a"):
         _log(f"{scene}: {algorithm} {time_s:g} s -> {relative}")
-        _render(work / "package", algorithm, time_s, seed, dataset / relative, progress=None)
+        render_package(work / "package", algorithm, time_s, seed, dataset / relative, progress=None)
     renders = [{"budget": budget, "run": run, **{key: ds.render_path(scene, budget, run, key) for key in "ab"}}
                for budget in config.budgets for run in range(config.runs)]
     return {"scene": scene, "entry": {"reference": plan[0][0], "renders": renders},
