@@ -20,12 +20,16 @@ $(STAMP): requirements.lock .ci/system-packages
 test: $(STAMP)
 	$(PY) -m pytest
 
+# The main job: headless render-and-blend of a bundled scene with the bundled default model.
+DEMO_SCENE ?= blend_files/caustic_sphere.blend
+DEMO_TIME  ?= 4
+DEMO_OUT   ?= out/demo
 demo: $(STAMP)
-	$(PY) -m trainer demo
+	$(PY) addon/batch.py $(DEMO_SCENE) --time $(DEMO_TIME) --model addon/models/default.npz --out $(DEMO_OUT)
 
 bench: $(STAMP)
 	$(PY) -m trainer bench
 	$(PY) -m addon.bench
 
 clean:
-	rm -rf $(VENV) .blender-user .pytest_cache build
+	rm -rf $(VENV) .blender-user .pytest_cache build out bench-out

@@ -8,7 +8,7 @@ import importlib
 import json
 import sys
 
-SUITES = ("trainer.bench_core", "trainer.bench_forest", "trainer.mitsuba.bench")
+SUITES = ("trainer.bench_core", "trainer.bench_forest", "trainer.mitsuba.bench", "trainer.bench_loo")
 
 
 def _load(module_name):
