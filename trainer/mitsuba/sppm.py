@@ -13,6 +13,9 @@ One iteration (``SPPM.step``):
 2. *Photon pass* (one Dr.Jit loop, ``mi.TransportMode.Importance``, Russian roulette): photons
    leave the emitters and are stored at every non-delta vertex in a preallocated buffer (one slot
    per photon and path length) with position, power, incoming direction and class bits.
+   Photons of an ``envmap`` start on a disk rebuilt perpendicular to their direction
+   (``SPPM._envmap_origins``): Mitsuba 3.9.1 tilts that disk by the map's ``to_world``, which
+   made a rotated map's photons start inside closed rooms (window_envmap: 6x too bright).
 3. *Gather*: photons within the radius of each visible point, ``bsdf.eval / |cos|`` times power.
 4. *Progressive update*, per pixel: ``N' = N + alpha M``, ``R' = R sqrt(N' / (N + M))``, and the
    flux scaled by ``R'^2 / R^2``.  Dividing the flux by ``pi R^2`` shows that the estimate is the
@@ -174,6 +177,8 @@ class SPPM:
         self.nonfinite = 0  # contributions dropped because they were NaN or Inf
         self._grid = HashGrid()
         _warn_mixed_bsdfs(self._scene)
+        self._envmaps = [e for e in self._scene.emitters()
+                         if e.class_name() == "EnvironmentMapEmitter"]
 
     def _first_sensor(self):
         sensors = self._scene.sensors()
@@ -281,9 +286,11 @@ class SPPM:
     def _photon_kernel(self, sampler, store):
         scene, max_depth, slots = self._scene, self._max_depth, self._max_depth - 1
         lane = dr.arange(mi.UInt32, self._photons)
-        ray, flux, _ = scene.sample_emitter_ray(0.0, sampler.next_1d(), sampler.next_2d(),
-                                                sampler.next_2d(), True)
-        ray = mi.Ray3f(ray)
+        # --- emission: a photon ray from an emitter chosen by Mitsuba (flux includes its pdf)
+        disk_sample = sampler.next_2d()
+        ray, flux, emitter = scene.sample_emitter_ray(0.0, sampler.next_1d(), disk_sample,
+                                                      sampler.next_2d(), True)
+        ray = self._envmap_origins(mi.Ray3f(ray), emitter, disk_sample)
         power = mi.Spectrum(flux) / self._photons
         beta = mi.Spectrum(1.0)
         segments = mi.UInt32(1)  # path length from the light to the next hit
@@ -324,6 +331,30 @@ class SPPM:
             active &= ~roulette | (sampler.next_1d(active) < q)
             active &= (segments + 1 <= max_depth) & (nulls <= _MAX_NULL_CROSSINGS)
             active &= dr.any(beta != 0.0)
+
+    def _envmap_origins(self, ray, emitter, disk_sample):
+        """Photon rays of ``envmap`` emitters moved onto the disk perpendicular to their direction.
+
+        Mitsuba 3.9.1's ``envmap.sample_ray`` builds the origin disk perpendicular to the direction
+        *before* ``to_world`` (``Frame3f(d)`` with the local ``d``, the ray along the world one):
+        with any rotation the disk is tilted, so the photons' cross-section shrinks by the cosine
+        between the two (the flux per photon assumes the full ``pi r^2``) and origins fall inside
+        the bounding sphere, inside closed rooms.  The origin is rebuilt from the same sample on the
+        same disk as Mitsuba's (``set_scene``: the scene's bounding sphere, radius x (1 + eps)), now
+        perpendicular to the world direction, which is the distribution the weight is for.
+        """
+        if not self._envmaps:
+            return ray
+        bsphere = self._scene.bbox().bounding_sphere()
+        radius = max(float(mi.math.RayEpsilon), bsphere.radius * (1 + float(mi.math.RayEpsilon)))
+        offset = mi.warp.square_to_uniform_disk_concentric(disk_sample)
+        origin = mi.Point3f(bsphere.center) + (mi.Frame3f(ray.d).to_world(
+            mi.Vector3f(offset.x, offset.y, 0.0)) - ray.d) * radius
+        is_envmap = mi.Bool(False)
+        for envmap in self._envmaps:
+            is_envmap |= emitter == mi.EmitterPtr(envmap)
+        ray.o = dr.select(is_envmap, origin, ray.o)
+        return ray
 
     def _photon_pass(self, seed):
         """Trace and store one iteration's photons; None when no photon was stored."""
