@@ -1,6 +1,7 @@
 """Tiny test scene packages built in Python with ``addon.core.scene_package``.
 
-Every builder returns ``(ScenePackage, meshes)``; ``write(folder, builder, **options)`` writes
+Every builder returns ``(ScenePackage, meshes)`` or ``(ScenePackage, meshes, textures)`` with
+``textures`` mapping package paths to H x W x 3 float images; ``write(folder, builder, **options)`` writes
 one to disk and returns its folder.  The scenes live in a unit-ish box around the origin (camera on +Z
 looking down -Z, Blender's convention) and take ``scale`` (multiplies every length: the image
 must not change with area lights) and ``power`` (multiplies every emitter: the image scales
@@ -11,14 +12,20 @@ linearly) so that stiff cases are one keyword away:
 - ``mirror_wall``: a small light over a floor mirror: the back wall gets LSDE beside LDE light.
 - ``enclosed_emitter``: an emissive sphere inside a hollow glass shell: every path starts L S S.
 - ``rough_metal``: GGX conductors with a roughness per object (``roughness=``) under a point light.
+- ``two_lights``: the Cornell box lit by a large dim ceiling light and a small light of ~6x its
+  power and ~400x its radiance, turned away from the camera (no directly seen speck).
+- ``sky_room``: a room lit only by a rotated environment map (a sun lobe + sky) through a glazed
+  window (``window=False``: through the open top and side instead).
 - ``empty``: no shapes, no lights.   ``black``: walls but no light at all.
 """
 
 import pathlib
+import tempfile
 
 import numpy as np
 
 from addon.core import scene_package as sp
+from trainer.exr import write_exr
 
 WHITE = (0.75, 0.75, 0.75)
 RED = (0.7, 0.1, 0.1)
@@ -152,6 +159,61 @@ def rough_metal(res=32, roughness=0.3, max_path_length=6):
     return sp.ScenePackage(camera(res), materials, shapes, [light], world, max_path_length), meshes
 
 
+def two_lights(res=32, max_path_length=8):
+    """The Cornell box under a large dim light and a small bright one facing the back wall."""
+    package, meshes = cornell(res, light_size=0.8, radiance=(2.0, 2.0, 2.0),
+                              max_path_length=max_path_length)
+    facing_back = ((1, 0, 0, 0.3), (0, 1, 0, 0.55), (0, 0, 1, 0.4), (0, 0, 0, 1))  # emits along -Z
+    package.lights.append(sp.Light("area", "Spot", to_world=facing_back, shape="rectangle",
+                                   size=(0.1, 0.1), radiance=(900.0, 800.0, 700.0)))
+    return package, meshes
+
+
+# The training scenes' Blender orientation: the map's local +Y (Mitsuba's up) is the world's +Z.
+BLENDER_ENVMAP = ((0, 0, 1, 0), (1, 0, 0, 0), (0, 1, 0, 0), (0, 0, 0, 1))
+
+
+def sky_texture(to_world, sun=(-0.8, 0.5, 0.3), height=16):
+    """Equirectangular sky (2H x H): 0.3 + a lobe 40 cos^16 around the world direction ``sun``.
+
+    Texel directions follow Mitsuba's envmap convention (``v`` = polar angle from local +Y) turned
+    by ``to_world``, so that the lobe shines from ``sun`` whatever the rotation."""
+    v = (np.arange(height) + 0.5) / height
+    u = (np.arange(2 * height) + 0.5) / (2 * height)
+    theta, phi = np.meshgrid(v * np.pi, u * 2 * np.pi, indexing="ij")
+    local = np.stack([np.sin(phi) * np.sin(theta), np.cos(theta), -np.cos(phi) * np.sin(theta)], -1)
+    world = local @ np.asarray(to_world, float)[:3, :3].T
+    s = np.asarray(sun, float) / np.linalg.norm(sun)
+    lum = 0.3 + 40.0 * np.maximum(world @ s, 0.0) ** 16
+    return np.repeat(lum[..., None], 3, -1) * np.array([1.0, 0.9, 0.8])
+
+
+def sky_room(res=32, window=True, max_path_length=8):
+    """A closed room seen from inside, lit by the sky through a glass pane in its left wall;
+    ``window=False`` leaves the ceiling and the left wall out (the sky lights the room directly)."""
+    materials = {"White": sp.Material("diffuse", WHITE), "Floor": sp.Material("diffuse", RED),
+                 "Glass": sp.Material("dielectric", (1, 1, 1), ior=1.5)}
+    walls = {"Floor": ((0, -1, 0), (1, 0, 0), (0, 0, 1)), "Back": ((0, 0, -1), (1, 0, 0), (0, 1, 0)),
+             "Right": ((1, 0, 0), (0, 0, 1), (0, 1, 0)), "Front": ((0, 0, 1), (1, 0, 0), (0, 1, 0))}
+    if window:
+        walls["Ceiling"] = ((0, 1, 0), (1, 0, 0), (0, 0, 1))
+        # the left wall around an opening y in [-0.3, 0.5], z in [-0.6, 0.2]
+        walls.update({"LeftLow": ((-1, -0.65, 0), (0, 0, 1), (0, 0.35, 0)),
+                      "LeftHigh": ((-1, 0.75, 0), (0, 0, 1), (0, 0.25, 0)),
+                      "LeftBack": ((-1, 0.1, -0.8), (0, 0, 0.2), (0, 0.4, 0)),
+                      "LeftFront": ((-1, 0.1, 0.6), (0, 0, 0.4), (0, 0.4, 0))})
+    meshes = {name: quad(*axes) for name, axes in walls.items()}
+    shapes = [sp.Shape(n, sp.mesh_path(n), "Floor" if n == "Floor" else "White") for n in walls]
+    if window:  # a pane of glass 0.02 thick: two quads facing out of the slab
+        meshes["PaneOut"] = quad((-1.01, 0.1, -0.2), (0, 0, 0.4), (0, 0.4, 0))
+        meshes["PaneIn"] = quad((-0.99, 0.1, -0.2), (0, 0.4, 0), (0, 0, 0.4))
+        shapes += [sp.Shape(n, sp.mesh_path(n), "Glass") for n in ("PaneOut", "PaneIn")]
+    cam = camera(res, fov=80.0, to_world=translate(0, 0, 0.95))
+    world = sp.World("envmap", texture="textures/sky.exr", to_world=BLENDER_ENVMAP)
+    package = sp.ScenePackage(cam, materials, shapes, [], world, max_path_length)
+    return package, meshes, {"textures/sky.exr": sky_texture(BLENDER_ENVMAP)}
+
+
 def empty(res=16):
     return sp.ScenePackage(camera(res)), {}
 
@@ -192,20 +254,27 @@ def powered(package, p):
         mat.radiance = tuple(p * c for c in mat.radiance)
     if package.world is not None:
         package.world.radiance = tuple(p * c for c in package.world.radiance)
+        package.world.strength *= p
     return package
 
 
 def write(folder, builder, scale=1.0, power=1.0, **options):
     """Build a scene, apply ``scale`` / ``power``, write it to ``folder``; return the folder."""
-    package, meshes = builder(**options)
+    package, meshes, *textures = builder(**options)
     if scale != 1.0:
         scaled(package, scale)
     if power != 1.0:
         powered(package, power)
     folder = pathlib.Path(folder)
-    sp.write_package(folder, package, meshes)
+    images = textures[0] if textures else {}
+    with tempfile.TemporaryDirectory() as tmp:
+        files = {}
+        for i, (name, image) in enumerate(images.items()):
+            files[name] = pathlib.Path(tmp) / f"{i}{pathlib.Path(name).suffix}"
+            write_exr(files[name], {c: image[..., k] for k, c in enumerate("RGB")})
+        sp.write_package(folder, package, meshes, textures=files)
     return folder
 
 
 ALL = {f.__name__: f for f in (cornell, glass_caustic, mirror_wall, enclosed_emitter, rough_metal,
-                               empty, black)}
+                               two_lights, sky_room, empty, black)}

@@ -117,8 +117,11 @@ def reference(tagged_runs):
     return lambda name: [_rgb(run) for run in tagged_runs(name)]
 
 
-# diffuse box; glass caustic; mirror-lit wall; point light + world + GGX metal; emitter in glass
-CONVERGENCE_SCENES = ["cornell", "glass_caustic", "mirror_wall", "rough_metal", "enclosed_emitter"]
+# diffuse box; glass caustic; mirror-lit wall; point light + world + GGX metal; emitter in glass;
+# two lights of unequal power; a rotated envmap through a glazed window (Mitsuba's envmap photon
+# disk was tilted by the rotation: 4x too bright, block t up to 30 before the fix)
+CONVERGENCE_SCENES = ["cornell", "glass_caustic", "mirror_wall", "rough_metal", "enclosed_emitter",
+                      "two_lights", "sky_room"]
 
 
 @pytest.mark.slow

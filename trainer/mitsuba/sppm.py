@@ -287,8 +287,8 @@ class SPPM:
         scene, max_depth, slots = self._scene, self._max_depth, self._max_depth - 1
         lane = dr.arange(mi.UInt32, self._photons)
         # --- emission: a photon ray from an emitter chosen by Mitsuba (flux includes its pdf)
-        disk_sample = sampler.next_2d()
-        ray, flux, emitter = scene.sample_emitter_ray(0.0, sampler.next_1d(), disk_sample,
+        emitter_sample, disk_sample = sampler.next_1d(), sampler.next_2d()
+        ray, flux, emitter = scene.sample_emitter_ray(0.0, emitter_sample, disk_sample,
                                                       sampler.next_2d(), True)
         ray = self._envmap_origins(mi.Ray3f(ray), emitter, disk_sample)
         power = mi.Spectrum(flux) / self._photons
