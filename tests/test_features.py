@@ -1,13 +1,18 @@
-"""Path features: shares sum to one, stiff pixels have defined results, column selection and order."""
+"""Path features: shares sum to one, stiff pixels have defined results, aggregates and pair contrast,
+column selection and order."""
 import numpy as np
 import pytest
 
-from addon.core.features import (feature_bytes, feature_matrix, luminance, path_features,
-                                 used_columns)
+from addon.core.features import (aggregate_keys, feature_bytes, feature_matrix, luminance, pair_columns,
+                                 path_features, used_columns)
 
 
 def _contribution(name, rgb_image):
     return {f"{name}.{c}": rgb_image[..., i].astype(np.float32) for i, c in enumerate("RGB")}
+
+
+def _classes(columns):
+    return {name: values for name, values in columns.items() if name.startswith("class.")}
 
 
 def _render(rng, classes=("LDE", "LSDE", "LDSE"), shape=(6, 5)):
@@ -32,8 +37,8 @@ def test_class_shares_sum_to_one_and_follow_the_luminance(rng):
     render = _render(rng)
     columns, valid = path_features(render)
     assert valid.all()
-    assert set(columns) == {"class.LDE", "class.LSDE", "class.LDSE"}
-    np.testing.assert_allclose(sum(columns.values()), 1.0, rtol=1e-6)
+    assert set(_classes(columns)) == {"class.LDE", "class.LSDE", "class.LDSE"}
+    np.testing.assert_allclose(sum(_classes(columns).values()), 1.0, rtol=1e-6)
     lum = {n: luminance(np.stack([render[f"class.{n}.{c}"] for c in "RGB"], -1)) for n in ("LDE", "LSDE")}
     np.testing.assert_allclose(columns["class.LDE"] / columns["class.LSDE"], lum["LDE"] / lum["LSDE"], rtol=1e-5)
 
@@ -48,6 +53,7 @@ def test_stiff_pixels_have_defined_features(rng):
             render[f"class.{name}.{c}"][1, 1] = np.inf  # nothing finite
             render[f"class.{name}.{c}"][1, 2] = 1e30  # huge but finite
     columns, valid = path_features(render)
+    columns = _classes(columns)
     assert valid[0, 0] and valid[0, 1] and valid[1, 2]
     assert not valid[1, 0] and not valid[1, 1]
     assert columns["class.LDE"][0, 0] == 0 and columns["class.LSDE"][0, 1] == 0
@@ -61,7 +67,7 @@ def test_stiff_pixels_have_defined_features(rng):
 def test_two_renders_sum_their_contributions(rng):
     a, b = _render(rng), _render(rng, classes=("LDE", "LDDE"))
     columns, _ = path_features(a, b)
-    assert set(columns) == {"class.LDE", "class.LSDE", "class.LDSE", "class.LDDE"}
+    assert set(_classes(columns)) == {"class.LDE", "class.LSDE", "class.LDSE", "class.LDDE"}
     lum = lambda r, n: luminance(np.stack([r[f"class.{n}.{c}"] for c in "RGB"], -1))
     total = sum(lum(a, n) for n in ("LDE", "LSDE", "LDSE")) + sum(lum(b, n) for n in ("LDE", "LDDE"))
     np.testing.assert_allclose(columns["class.LDE"], (lum(a, "LDE") + lum(b, "LDE")) / total, rtol=1e-5)
@@ -95,7 +101,8 @@ def test_unused_columns_are_left_out_and_the_model_sets_the_order(rng):
     render.update(_contribution("class.LSSE", np.zeros((6, 5, 3))))
     columns, _ = path_features(render)
     names = used_columns(columns)
-    assert names == ["class.LDE", "class.LDSE", "class.LSDE"]
+    assert [n for n in names if n.startswith("class.")] == ["class.LDE", "class.LDSE", "class.LSDE"]
+    assert "agg.specular.2" not in names  # only the empty LSSE has two S vertices
     order = ["class.LSDE", "class.LE", "class.LDE"]
     matrix = feature_matrix(columns, order)
     assert matrix.dtype == np.float32 and matrix.shape == (30, 3)
@@ -109,3 +116,64 @@ def test_unused_columns_are_left_out_and_the_model_sets_the_order(rng):
 def test_feature_bytes_scale_with_columns():
     assert feature_bytes(1280, 720, 512) == 1280 * 720 * 512 * 4   # the paper's dense 1.9 GB
     assert feature_bytes(1280, 720, 40) * 512 == feature_bytes(1280, 720, 512) * 40
+
+
+@pytest.mark.parametrize("name, keys", [
+    ("LE", ["length.1", "specular.0"]),
+    ("LDE", ["length.2", "specular.0", "diffuse_only"]),
+    ("LSDE", ["length.3", "specular.1", "caustic"]),
+    ("LDSE", ["length.3", "specular.1", "specular_seen"]),
+    ("LSDSE", ["length.4", "specular.2", "caustic", "specular_seen"]),
+])
+def test_aggregate_keys(name, keys):
+    assert aggregate_keys(name) == [f"agg.{k}" for k in keys]
+
+
+def test_aggregates_sum_the_class_shares(rng):
+    classes = ("LE", "LDE", "LSDE", "LDSE", "LSSE", "LDDDE")
+    columns, _ = path_features(_render(rng, classes))
+    for key in {k for name in classes for k in aggregate_keys(name)}:
+        members = [columns[f"class.{n}"].astype(np.float64) for n in classes if key in aggregate_keys(n)]
+        np.testing.assert_allclose(columns[key], sum(members), rtol=1e-6)
+    lengths = [v for k, v in columns.items() if k.startswith("agg.length.")]
+    np.testing.assert_allclose(sum(lengths), 1.0, rtol=1e-6)
+
+
+def _rgb(y):
+    """An (H, W, 3) grey image of luminance y."""
+    return np.repeat(np.asarray(y, dtype=np.float64)[..., None], 3, axis=-1)
+
+
+def test_pair_contrast_of_stiff_pixels():
+    ya = np.array([[2.0, 1.0, 0.0, np.nan, np.inf, 1e30, -1.0]])
+    yb = np.array([[1.0, 1.0, 0.0, 1.0, 1.0, 1.0, 1.0]])
+    contrast = pair_columns(_rgb(ya), _rgb(yb))["pair.contrast"]
+    assert contrast.dtype == np.float32
+    # non-finite counts as 0, 0 / 0 is 0, a negative estimate keeps its sign
+    np.testing.assert_allclose(contrast[0], [1 / 3, 0, 0, -1, -1, 1, -1], rtol=1e-6)
+
+
+def test_pair_contrast3x3_uses_box_means_with_repeated_edges(rng):
+    ya, yb = rng.random((4, 5)), rng.random((4, 5))
+    columns = pair_columns(_rgb(ya), _rgb(yb))
+    pad = lambda y: np.pad(y, 1, mode="edge")
+    box = lambda y, i, j: pad(y)[i:i + 3, j:j + 3].mean()
+    for i, j in ((0, 0), (2, 3), (3, 4)):
+        expected = (box(ya, i, j) - box(yb, i, j)) / (box(ya, i, j) + box(yb, i, j))
+        assert columns["pair.contrast3x3"][i, j] == pytest.approx(expected, rel=1e-6)
+    with pytest.raises(ValueError, match="same"):
+        pair_columns(_rgb(ya), _rgb(yb[:3]))
+
+
+def test_pair_columns_only_for_two_renders_with_rgb(rng):
+    a, b = _render(rng), _render(rng)
+    assert not any(n.startswith("pair.") for n in path_features(a, b)[0])
+    for render in (a, b):
+        render.update({c: rng.random((6, 5)).astype(np.float32) for c in "RGB"})
+    columns, valid = path_features(a, b)
+    expected = pair_columns(*(np.stack([r[c] for c in "RGB"], -1) for r in (a, b)))
+    np.testing.assert_array_equal(columns["pair.contrast"], expected["pair.contrast"])
+    assert not any(n.startswith("pair.") for n in path_features(a)[0])
+    black = {f"{n}.{c}": np.zeros((6, 5), np.float32) for n in ("class.LDE",) for c in "RGB"}
+    columns, valid = path_features({**black, "R": a["R"], "G": a["G"], "B": a["B"]}, {**black, **{c: b[c] for c in "RGB"}})
+    assert not valid.any() and "pair.contrast" in columns  # contrast alone does not make a pixel valid

@@ -1,5 +1,7 @@
-"""Per-pixel path features (eq. 5 of the paper): the share of a pixel's luminance carried by each
-Heckbert path class (``class.<CLASS>``) or coarse class group (``group.<NAME>``).
+"""Per-pixel features of a pair of renders: the path features of eq. 5 of the paper -- the share of a
+pixel's luminance carried by each Heckbert path class (``class.<CLASS>``) or coarse class group
+(``group.<NAME>``) -- plus aggregate shares over classes (``agg.*``) and, for the pair (A, B), how
+much the two renders disagree (``pair.*``).
 
 Rules, each tested:
 - A contribution's luminance (Rec.709) is computed in float64 from its R, G, B channels.  A
@@ -11,16 +13,34 @@ Rules, each tested:
   Invalid pixels (all black, or only NaN / Inf contributions) get the blend weight 0.5 downstream.
 - When several renders provide the same column (both algorithms output per-class images), the
   features come from the sum of their contributions: twice the samples, so less noisy shares.
+- Aggregates (derived from the class shares, so they sum what the individual columns split):
+  ``agg.length.<n>`` (classes of path length n), ``agg.specular.<k>`` (k S vertices),
+  ``agg.caustic`` (an S vertex before a later D: the light was focused, then scattered),
+  ``agg.specular_seen`` (the vertex seen from the eye is S), ``agg.diffuse_only`` (only D
+  vertices).  Rare classes that no single column represents well still count in these: columns
+  that carry the same kind of transport across scenes transfer better than 1000 sparse classes.
+- Disagreement (a deviation from the paper, which uses path features only): called with exactly
+  two renders (A, B) that both have R, G, B, ``pair.contrast = (Ya - Yb) / (|Ya| + |Yb|)`` of their
+  luminances, in [-1, 1], and ``pair.contrast3x3``, the same of the 3x3 box means (edges repeated).
+  Path features cannot tell where A's or B's noise or bias is large in a scene never seen (a room
+  lit through a gap looks like any diffuse room); how far the two estimates are apart can.  A
+  non-finite luminance counts as 0 here, and 0 / 0 gives 0.  These columns do not make a pixel
+  valid: validity stays defined by the path families.
 - Only columns carrying energy somewhere become features ("leave out what a scene does not need");
   the model's ``feature_names`` fix the column order, and an absent name is a column of zeros.
 """
 
 import numpy as np
 
+import re
+
 from .paths import CLASS_PREFIX, GROUP_PREFIX, GROUPS, class_id
 
 REC709 = np.array([0.2126, 0.7152, 0.0722])
 FAMILIES = (CLASS_PREFIX, GROUP_PREFIX)
+AGGREGATE_PREFIX = "agg."
+PAIR_PREFIX = "pair."
+_CAUSTIC = re.compile("S.*D")
 _COMPONENTS = ("R", "G", "B")
 
 
@@ -82,7 +102,58 @@ def path_features(*renders):
         safe_total = np.where(has_energy, total, 1.0)
         for name in names:
             columns[name] = np.where(has_energy, summed[name] / safe_total, 0.0).astype(np.float32)
+    columns.update(aggregate_columns(columns))
+    if len(renders) == 2 and all(c in r for r in renders for c in _COMPONENTS):
+        columns.update(pair_columns(*(np.stack([r[c] for c in _COMPONENTS], axis=-1) for r in renders)))
     return columns, valid
+
+
+def aggregate_keys(name):
+    """The ``agg.*`` columns a class (``"LDSE"``) counts in, see the module docstring."""
+    vertices = name[1:-1]
+    keys = [f"{AGGREGATE_PREFIX}length.{len(vertices) + 1}", f"{AGGREGATE_PREFIX}specular.{vertices.count('S')}"]
+    if _CAUSTIC.search(vertices):
+        keys.append(f"{AGGREGATE_PREFIX}caustic")
+    if vertices.endswith("S"):
+        keys.append(f"{AGGREGATE_PREFIX}specular_seen")
+    if vertices and "S" not in vertices:
+        keys.append(f"{AGGREGATE_PREFIX}diffuse_only")
+    return keys
+
+
+def aggregate_columns(columns):
+    """Sums of the ``class.*`` share columns by ``aggregate_keys``, float32."""
+    sums = {}
+    for column, share in columns.items():
+        if column.startswith(CLASS_PREFIX):
+            for key in aggregate_keys(column[len(CLASS_PREFIX):]):
+                sums[key] = sums.get(key, 0.0) + share.astype(np.float64)
+    return {key: total.astype(np.float32) for key, total in sums.items()}
+
+
+def pair_columns(rgb_a, rgb_b):
+    """``pair.contrast`` and ``pair.contrast3x3`` of two (H, W, 3) renders, float32 (H, W)."""
+    ya, yb = (_finite_or_zero(luminance(x)) for x in (rgb_a, rgb_b))
+    if ya.shape != yb.shape or ya.ndim != 2:
+        raise ValueError(f"pair features need two renders of the same (H, W) size, got {ya.shape} and {yb.shape}")
+    return {f"{PAIR_PREFIX}contrast": _contrast(ya, yb),
+            f"{PAIR_PREFIX}contrast3x3": _contrast(_box3(ya), _box3(yb))}
+
+
+def _finite_or_zero(values):
+    return np.where(np.isfinite(values), values, 0.0)
+
+
+def _contrast(x, y):
+    scale = np.abs(x) + np.abs(y)
+    return np.divide(x - y, scale, out=np.zeros_like(scale), where=scale > 0).astype(np.float32)
+
+
+def _box3(image):
+    """3x3 box mean with the edge pixels repeated; float64 keeps 1e30 finite."""
+    padded = np.pad(image, 1, mode="edge")
+    h, w = image.shape
+    return sum(padded[i:i + h, j:j + w] for i in range(3) for j in range(3)) / 9.0
 
 
 def used_columns(columns):
