@@ -1,4 +1,4 @@
-"""The training side of the forest: exact agreement with scikit-learn, leaf refinement, diversity."""
+"""The training side of the forest: exact agreement with scikit-learn, (weighted) leaf refinement, diversity."""
 import numpy as np
 import pytest
 from numpy.testing import assert_allclose, assert_array_equal
@@ -78,6 +78,64 @@ def test_leaf_values_are_means_of_the_disjoint_refinement_half(seed):
                 expected = y[structure][structure_leaf == leaf].mean()
             assert tree.value[leaf] == np.float32(expected)
     assert empty_leaves > 0, "min_samples_leaf=1 should leave some leaves without refinement samples"
+
+
+def test_weighted_leaf_values_are_weighted_means_of_the_refinement_half(seed):
+    X, y = small_data(seed, n=1500)
+    weight = np.random.default_rng(seed).exponential(size=len(y))
+    weight[::7] = 0.0  # rows of weight 0 must not move a leaf
+    forest = BlendForest(n_trees=2, random_state=seed, min_samples_leaf=1).fit(X, y, sample_weight=weight)
+    kept_structure_mean = 0
+    for seed_t, estimator, tree in zip(forest.tree_seeds_, forest.estimators_, forest.trees_):
+        structure, refinement = tree_rows(seed_t, len(X), refine=True, bootstrap=False)
+        refine_leaf, structure_leaf = estimator.apply(X[refinement]), estimator.apply(X[structure])
+        for leaf in np.flatnonzero(tree.feature < 0):
+            w, t = weight[refinement][refine_leaf == leaf], y[refinement][refine_leaf == leaf]
+            if w.sum() > 0:
+                expected = np.sum(w * t) / np.sum(w)
+            else:  # no refinement mass: the structure half's weighted mean
+                kept_structure_mean += 1
+                ws, ts = weight[structure][structure_leaf == leaf], y[structure][structure_leaf == leaf]
+                expected = np.sum(ws * ts) / np.sum(ws)
+            assert tree.value[leaf] == np.float32(expected)
+    assert kept_structure_mean > 0
+
+
+def test_unit_weights_give_the_unweighted_forest(seed):
+    X, y = small_data(seed, n=800)
+    plain = BlendForest(n_trees=2, random_state=seed).fit(X, y)
+    unit = BlendForest(n_trees=2, random_state=seed).fit(X, y, sample_weight=np.ones(len(y)))
+    for a, b in zip(plain.trees_, unit.trees_):
+        assert_array_equal(a.value, b.value)
+        assert_array_equal(a.feature, b.feature)
+
+
+def test_weights_lower_the_blend_error_when_targets_of_agreeing_pixels_are_noise(seed):
+    """Pixels where Ia and Ib nearly agree have a random w_opt; the weighted forest ignores them."""
+    rng = np.random.default_rng(seed)
+    n = 6000
+    X = rng.random((n, 3)).astype(np.float32)
+    informative = rng.random(n) < 0.2                 # where A and B disagree, unseen by the features
+    d = np.where(informative, 1.0, 1e-3)              # Ia - Ib
+    w_true = np.where(X[:, 0] > 0.5, 0.9, 0.1)
+    y = np.where(informative, w_true, rng.random(n))  # noise where the choice costs nothing
+    train, test = slice(0, n // 2), slice(n // 2, None)
+    blend_error = lambda forest: np.sum((d[test] * (forest.predict(X[test]) - w_true[test])) ** 2)
+    plain = BlendForest(max_depth=3, random_state=seed).fit(X[train], y[train])
+    weighted = BlendForest(max_depth=3, random_state=seed).fit(X[train], y[train], sample_weight=d[train] ** 2)
+    assert blend_error(weighted) < 0.5 * blend_error(plain)
+
+
+@pytest.mark.parametrize("weight, message", [
+    (lambda n: -np.ones(n), "row 0, value -1"),
+    (lambda n: np.where(np.arange(n) == 4, np.inf, 1.0), "row 4"),
+    (lambda n: np.ones(n - 1), "to match the features"),
+    (lambda n: np.zeros(n), "all 0"),
+])
+def test_fit_rejects_bad_sample_weights(weight, message):
+    X, y = small_data(12, n=50)
+    with pytest.raises(ValueError, match=message):
+        BlendForest().fit(X, y, sample_weight=weight(len(y)))
 
 
 def test_refine_leaves_counts_and_empty_rule():

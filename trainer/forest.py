@@ -7,6 +7,14 @@ replaced by the mean ``w_opt`` of the other, disjoint *refinement* half's sample
 draws its own halves, which is where the trees' diversity comes from: with ``bootstrap=False`` and
 every feature tried at every split, trees grown on the same samples are nearly identical.
 
+Weighted regression (a deviation from the paper, which weighs every sample alike): ``fit`` takes
+per-sample weights, and the trainer passes ``(Ya - Yb)^2 / (Y^2 + 1e-2)`` (``trainer.dataset``).  The
+blend's squared error at a pixel is ``(Ia - Ib)^2 (w - w_unclamped)^2``, so a leaf should minimise
+the weighted squared error of ``w``: where A and B nearly agree the target is noise in [0, 1] and
+the choice costs nothing, and unweighted those pixels drown the ones where it matters.  The
+structure half is grown with scikit-learn's ``sample_weight`` (weighted variance reduction) and
+the refinement half's leaf values are weighted means.
+
 Predictions go through ``addon.core.infer`` -- the numbers the add-on computes from the model file.
 """
 
@@ -60,9 +68,11 @@ class BlendForest:
         self.max_features = max_features
         self.random_state = random_state
 
-    def fit(self, X, y):
-        """Grow and refine the trees on features ``X`` (n, d) and target weights ``y`` in [0, 1]."""
+    def fit(self, X, y, sample_weight=None):
+        """Grow and refine the trees on features ``X`` (n, d), target weights ``y`` in [0, 1] and
+        optional non-negative ``sample_weight`` (n,) (default: all 1)."""
         X, y = _check_training_data(X, y)
+        sample_weight = _check_sample_weight(sample_weight, len(y))
         seeds = np.random.SeedSequence(self.random_state).generate_state(self.n_trees)
         self.tree_seeds_ = [int(s) for s in seeds]
         self.estimators_, self.trees_ = [], []
@@ -70,8 +80,8 @@ class BlendForest:
             structure, refinement = tree_rows(seed, len(X), self.refine, self.bootstrap)
             estimator = DecisionTreeRegressor(max_depth=self.max_depth, min_samples_leaf=self.min_samples_leaf,
                                               max_features=self.max_features, random_state=seed)
-            estimator.fit(X[structure], y[structure])
-            values, _ = refine_leaves(estimator, X[refinement], y[refinement])
+            estimator.fit(X[structure], y[structure], sample_weight=sample_weight[structure])
+            values, _ = refine_leaves(estimator, X[refinement], y[refinement], sample_weight[refinement])
             estimator.tree_.value[:, 0, 0] = values  # sklearn's own predict now gives the refined tree
             self.estimators_.append(estimator)
             self.trees_.append(tree_from_sklearn(estimator, values))
@@ -116,15 +126,18 @@ def tree_rows(seed, n, refine, bootstrap):
     return structure, refinement
 
 
-def refine_leaves(estimator, X, y):
+def refine_leaves(estimator, X, y, sample_weight=None):
     """(value, count) per node of a fitted sklearn tree: at a leaf the mean ``y`` of the rows of
-    ``X`` reaching it, rounded to float32, or the tree's own (structure) mean when none does;
-    internal nodes get 0.  ``count`` is the number of those rows per node."""
+    ``X`` reaching it, weighted by ``sample_weight`` (default all 1), rounded to float32, or the
+    tree's own (structure) mean when no row of positive weight does; internal nodes get 0.
+    ``count`` is the number of those rows per node."""
     tree = estimator.tree_
     reached = estimator.apply(X) if len(X) else np.zeros(0, np.intp)
+    weight = np.ones(len(reached)) if sample_weight is None else np.asarray(sample_weight, np.float64)
     count = np.bincount(reached, minlength=tree.node_count)
-    total = np.bincount(reached, weights=y, minlength=tree.node_count)
-    mean = np.divide(total, count, out=tree.value[:, 0, 0].copy(), where=count > 0)
+    mass = np.bincount(reached, weights=weight, minlength=tree.node_count)
+    total = np.bincount(reached, weights=weight * y, minlength=tree.node_count)
+    mean = np.divide(total, mass, out=tree.value[:, 0, 0].copy(), where=mass > 0)
     leaf = tree.children_left < 0
     return np.where(leaf, mean, 0.0).astype(np.float32), count
 
@@ -148,6 +161,21 @@ def theta_of(threshold):
     nearest = threshold.astype(np.float32)
     down = np.where(nearest.astype(np.float64) > threshold, np.nextafter(nearest, np.float32(-np.inf)), nearest)
     return np.nextafter(down, np.float32(np.inf))
+
+
+def _check_sample_weight(sample_weight, n):
+    if sample_weight is None:
+        return np.ones(n)
+    weight = np.asarray(sample_weight, dtype=np.float64)
+    if weight.shape != (n,):
+        raise ValueError(f"sample weights must have shape ({n},) to match the features, got {weight.shape}")
+    bad = ~(np.isfinite(weight) & (weight >= 0))
+    if bad.any():
+        raise ValueError(f"sample weights must be finite and >= 0: {int(bad.sum())} of {n} are not "
+                         f"(first: row {int(np.argmax(bad))}, value {weight[np.argmax(bad)]})")
+    if not weight.sum() > 0:
+        raise ValueError(f"sample weights are all 0 ({n} rows): nothing to fit")
+    return weight
 
 
 def _check_training_data(X, y):
