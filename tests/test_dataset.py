@@ -4,7 +4,10 @@ import json
 import numpy as np
 import pytest
 
-from trainer.dataset import INDEX, Dataset, DatasetError, DatasetWriter, training_set
+from addon.core.blend import weight_defined
+from addon.core.features import luminance
+from trainer.dataset import (INDEX, RELMSE_EPSILON, Dataset, DatasetError, DatasetWriter, _training_columns,
+                             sample_weights, training_set)
 from trainer.exr import read_exr, write_exr
 from trainer.synthetic import SyntheticConfig, make_dataset
 
@@ -34,11 +37,43 @@ def test_training_set_samples_valid_pixels_with_a_cap(tiny):
     assert full.X.shape[0] > capped.X.shape[0]
     assert full.X.dtype == np.float32 and full.y.dtype == np.float32
     assert np.all((full.y >= 0) & (full.y <= 1))
-    np.testing.assert_allclose(full.X.sum(axis=1), 1.0, rtol=1e-5)    # only pixels with features
+    classes = [i for i, name in enumerate(full.feature_names) if name.startswith("class.")]
+    np.testing.assert_allclose(full.X[:, classes].sum(axis=1), 1.0, rtol=1e-5)    # only pixels with features
     assert full.feature_names == sorted(full.feature_names)
-    assert all(name.startswith("class.") for name in full.feature_names)
+    assert {name.split(".")[0] for name in full.feature_names} == {"class", "agg", "pair"}
     one = training_set(tiny, ["synthetic00"], max_pixels_per_capture=20)
     assert one.X.shape[0] == 4 * 20
+
+
+def test_training_weights_are_the_relmse_cost_of_a_wrong_weight(tiny):
+    samples = training_set(tiny, max_pixels_per_capture=10 ** 6)
+    expected = []
+    for capture in tiny.captures():
+        _, valid = capture.features()
+        usable = valid & weight_defined(capture.reference, capture.rgb_a, capture.rgb_b)
+        ya, yb, y = (luminance(x)[usable] for x in (capture.rgb_a, capture.rgb_b, capture.reference))
+        expected.append((ya - yb) ** 2 / (y ** 2 + RELMSE_EPSILON))
+    np.testing.assert_allclose(samples.weight, np.concatenate(expected), rtol=1e-9)
+    assert samples.weight.shape == samples.y.shape and np.all(samples.weight > 0)
+
+
+def test_sample_weights_of_stiff_pixels():
+    grey = lambda *y: np.repeat(np.array(y, dtype=np.float64)[:, None], 3, axis=1)
+    I, a, b = grey(1.0, 0.0, 1e30, 1.0), grey(3.0, 0.5, 2e30, 1e200), grey(1.0, 0.5, 1e30, 0.0)
+    weight = sample_weights(I, a, b)
+    assert weight[0] == pytest.approx(4 / (1 + RELMSE_EPSILON))
+    assert weight[1] == 0.0                         # Ia == Ib: the choice costs nothing
+    assert weight[2] == pytest.approx(1.0)          # 1e30 stays finite
+    assert weight[3] == np.inf                      # overflow: training_set leaves the pixel out
+
+
+def test_rare_classes_are_dropped_but_other_families_kept():
+    rare, common = np.zeros(1000, np.float32), np.full(1000, 0.5, np.float32)
+    rare[0] = 0.05                                   # mean share 5e-5 < 1e-4
+    columns = [{"class.LDE": common, "class.LSDSE": rare, "agg.caustic": rare, "pair.contrast": rare,
+                "class.LSE": np.zeros(1000, np.float32)}]
+    assert _training_columns(columns, 1e-4) == ["agg.caustic", "class.LDE", "pair.contrast"]
+    assert _training_columns(columns, 1e-5) == ["agg.caustic", "class.LDE", "class.LSDSE", "pair.contrast"]
 
 
 def _copy(tiny, tmp_path):

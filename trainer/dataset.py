@@ -11,13 +11,18 @@ import tempfile
 import numpy as np
 
 from addon.core.blend import optimal_weights, weight_defined
-from addon.core.features import feature_matrix, path_features, used_columns
+from addon.core.features import feature_matrix, luminance, path_features, used_columns
+from addon.core.paths import CLASS_PREFIX
 from trainer.exr import ExrError, read_exr, rgb, write_exr
 
 FORMAT = "autoblend-dataset"
 VERSION = 1
 INDEX = "index.json"
 ALGORITHMS = ("a", "b")
+# The relMSE denominator's epsilon, I^2 + 1e-2 (trainer/evaluate.py reports with it).
+RELMSE_EPSILON = 1e-2
+# Fewest mean share of a class over the training samples for it to become a feature column.
+MIN_CLASS_SHARE = 1e-4
 
 
 class DatasetError(ValueError):
@@ -201,30 +206,65 @@ def write_json(path, data):
 
 @dataclasses.dataclass
 class TrainingSet:
-    """Feature matrix, target weights and the column names (the model's feature order)."""
+    """Feature matrix, target weights, per-sample weights and the column names (the model's order)."""
 
     X: np.ndarray
     y: np.ndarray
     feature_names: list
+    weight: np.ndarray
 
 
-def training_set(dataset, scenes=None, max_pixels_per_capture=4096, seed=0):
-    """Samples from every capture of ``scenes``: valid pixels with a defined w_opt, at most
-    ``max_pixels_per_capture`` from each (uniformly at random) so training stays fast."""
+def sample_weights(I, Ia, Ib):
+    """Per-pixel training weight ``(Ya - Yb)^2 / (Y^2 + RELMSE_EPSILON)`` on luminance, float64.
+
+    A blend with weight w has the squared error ``(Ya - Yb)^2 (w - w_unclamped)^2`` at a pixel; divided
+    like the reported relMSE, this weighs each sample by what a wrong w costs there (see
+    ``trainer/forest.py``).  Overflow (|Ya - Yb| beyond ~1e154) gives inf.
+    """
+    y, ya, yb = (luminance(x) for x in (I, Ia, Ib))
+    with np.errstate(over="ignore", invalid="ignore"):
+        return ((ya - yb) / np.sqrt(y * y + RELMSE_EPSILON)) ** 2
+
+
+def training_set(dataset, scenes=None, max_pixels_per_capture=4096, seed=0, min_class_share=MIN_CLASS_SHARE):
+    """Samples from every capture of ``scenes``: valid pixels with a defined w_opt and a finite
+    sample weight, at most ``max_pixels_per_capture`` from each (uniformly at random) so training
+    stays fast.
+
+    Columns: every non-class column used somewhere (groups, aggregates, pair contrast), and the
+    ``class.*`` columns whose mean share over the samples is at least ``min_class_share``: a class
+    that rare cannot be learned from and only slows the fit; its energy still counts in the
+    ``agg.*`` columns.
+    """
     rng = np.random.default_rng(seed)
     picked = []
     for capture in dataset.captures(scenes):
         columns, valid = capture.features()
         w = optimal_weights(capture.reference, capture.rgb_a, capture.rgb_b)
-        keep = np.flatnonzero((valid & weight_defined(capture.reference, capture.rgb_a, capture.rgb_b)).ravel())
+        weight = sample_weights(capture.reference, capture.rgb_a, capture.rgb_b)
+        usable = valid & weight_defined(capture.reference, capture.rgb_a, capture.rgb_b) & np.isfinite(weight)
+        keep = np.flatnonzero(usable.ravel())
         if keep.size > max_pixels_per_capture:
             keep = np.sort(rng.choice(keep, max_pixels_per_capture, replace=False))
-        picked.append(({name: col.ravel()[keep] for name, col in columns.items()}, w.ravel()[keep]))
+        picked.append(({name: col.ravel()[keep] for name, col in columns.items()}, w.ravel()[keep],
+                       weight.ravel()[keep]))
     if not picked:
         raise DatasetError(f"{dataset.root / INDEX}: no captures in scenes {scenes}")
-    names = sorted(set().union(*(used_columns(cols) for cols, _ in picked)))
+    names = _training_columns([cols for cols, _, _ in picked], min_class_share)
     if not names:
         raise DatasetError(f"{dataset.root / INDEX}: no pixel carries any class or group contribution")
-    X = np.concatenate([feature_matrix(cols, names) for cols, _ in picked])
-    y = np.concatenate([w for _, w in picked]).astype(np.float32)
-    return TrainingSet(X, y, names)
+    X = np.concatenate([feature_matrix(cols, names) for cols, _, _ in picked])
+    y = np.concatenate([w for _, w, _ in picked]).astype(np.float32)
+    weight = np.concatenate([weight for _, _, weight in picked])
+    return TrainingSet(X, y, names, weight)
+
+
+def _training_columns(picked_columns, min_class_share):
+    """Sorted used column names, rare classes dropped (see ``training_set``)."""
+    totals, n = {}, sum(len(next(iter(cols.values()))) for cols in picked_columns)
+    for cols in picked_columns:
+        for name, values in cols.items():
+            totals[name] = totals.get(name, 0.0) + float(np.sum(values, dtype=np.float64))
+    used = set().union(*(used_columns(cols) for cols in picked_columns))
+    return sorted(name for name in used
+                  if not name.startswith(CLASS_PREFIX) or n and totals[name] / n >= min_class_share)

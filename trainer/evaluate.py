@@ -29,11 +29,10 @@ import numpy as np
 
 from addon.core.blend import blend, inverse_variance_weights, masked_weights, optimal_weights
 from addon.core.features import feature_matrix
-from trainer.dataset import DatasetError, training_set, write_json
+from trainer.dataset import RELMSE_EPSILON, DatasetError, training_set, write_json
 from trainer.progress import progress
 
 METHODS = ("a_full", "b_full", "average", "inverse_variance", "forest", "oracle")
-RELMSE_EPSILON = 1e-2
 FIELDS = ("scene", "budget", "total_time", "method", "rmse", "relmse", "runs")
 
 
@@ -48,10 +47,11 @@ def errors(x, I):
 
 
 def train_forest(dataset, scenes, max_pixels_per_capture=4096, seed=0):
-    """A fitted ``BlendForest`` and its feature names, from the captures of ``scenes``."""
+    """A fitted ``BlendForest`` and its feature names, from the captures of ``scenes``; samples are
+    weighted by what a wrong weight costs there (``trainer.dataset.sample_weights``)."""
     from trainer.forest import BlendForest
     samples = training_set(dataset, scenes, max_pixels_per_capture, seed)
-    forest = BlendForest(n_trees=5, max_depth=15, random_state=seed).fit(samples.X, samples.y)
+    forest = BlendForest(n_trees=5, max_depth=15, random_state=seed).fit(samples.X, samples.y, samples.weight)
     return forest, samples.feature_names
 
 
