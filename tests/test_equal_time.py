@@ -11,7 +11,7 @@ from trainer.exr import read_exr
 from trainer.mitsuba import render as render_mod
 from trainer.mitsuba.tagged_path import TaggedPath
 
-HEADER_FIELDS = {"algorithm", "budget_s", "time_s", "compile_s", "samples", "seed", "resolution",
+HEADER_FIELDS = {"algorithm", "algorithm_version", "budget_s", "time_s", "compile_s", "samples", "seed", "resolution",
                  "scene", "mitsuba_version"}
 
 

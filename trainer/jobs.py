@@ -653,8 +653,10 @@ def dataset_plan(ds, scene, algorithms, budgets, runs, reference_time_s, referen
 
 
 def complete_render(path, algorithm, time_s, seed):
-    """Whether ``path`` is already the render this job would make: same algorithm, budget and seed."""
+    """Whether ``path`` is already the render this job would make: same algorithm, budget and seed,
+    and for the trainer's own algorithms the same ``algorithm_version`` (``trainer/versions.py``)."""
     from trainer.exr import ExrError, read_exr
+    from trainer.versions import algorithm_version
     if not path.is_file():
         return False
     try:
@@ -662,8 +664,10 @@ def complete_render(path, algorithm, time_s, seed):
     except ExrError:
         return False
     # EXR float attributes are 32-bit: compare the budget at that precision.
+    version = algorithm_version(algorithm)
     return (header.get("algorithm") == algorithm and header.get("seed") == seed
-            and np.float32(header.get("budget_s", np.nan)) == np.float32(time_s))
+            and np.float32(header.get("budget_s", np.nan)) == np.float32(time_s)
+            and (version is None or header.get("algorithm_version") == version))
 
 
 # ---- train ----------------------------------------------------------------------------------------

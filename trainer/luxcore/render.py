@@ -30,6 +30,8 @@ import time
 
 import numpy as np
 
+from trainer.versions import algorithm_version
+
 ROOT = pathlib.Path(__file__).resolve().parents[2]
 _SOBOL = {"sampler.type": "SOBOL"}
 # name -> engine properties.
@@ -133,6 +135,7 @@ def render(package_dir, algorithm, time_s, seed, out_exr, progress=None, chunks=
     spp = np.array([s["spp"] for s in stats])
     header = {
         "algorithm": algorithm,
+        "algorithm_version": algorithm_version(algorithm),
         "budget_s": float(time_s),
         "time_s": sum(s["time_s"] for s in stats),
         "render_time": sum(s["time_s"] for s in stats),

@@ -18,6 +18,7 @@ from trainer.exr import write_exr
 from trainer.mitsuba.scene import load_scene
 from trainer.mitsuba.tagged_path import TaggedPath
 from trainer.progress import progress as progress_bar
+from trainer.versions import algorithm_version
 
 # name -> class, or "module:Class" imported on first use (SPPM is heavy and optional here).
 ALGORITHMS = {"path": TaggedPath, "sppm": "trainer.mitsuba.sppm:SPPM"}
@@ -72,6 +73,7 @@ def render(package_dir, algorithm, time_s, seed, out_exr, progress=None, **opts)
     width, height = loaded.resolution
     header = {
         "algorithm": algorithm,
+        "algorithm_version": algorithm_version(algorithm),
         "budget_s": float(time_s),
         "time_s": spent,
         "render_time": spent,          # the name trainer/dataset.py reads
