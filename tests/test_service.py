@@ -560,9 +560,15 @@ def test_cancel_running_render_runs_the_next_job_and_leaves_no_file(client, work
     assert status == 200 and payload["cancel_requested"]
     cancelled = client.wait(long_render, timeout=30)
     assert cancelled["status"] == "cancelled" and time.monotonic() - started < 20
-    assert not (workdir / "long.exr").exists() and leftovers(workdir) == []
+    assert not (workdir / "long.exr").exists()
     next_job = client.wait(after)
     assert next_job["status"] == "done" and next_job["started"] >= cancelled["finished"] > running_job["started"]
+    # Only now: while the next job runs, its own staged output and the job table's write are in
+    # flight; a file left behind by the cancelled render would stay, so a short wait cannot hide it.
+    deadline = time.monotonic() + 5
+    while leftovers(workdir) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert leftovers(workdir) == []
     assert client("GET", f"/jobs/{dropped}")[2]["status"] == "cancelled" and not (workdir / "never.npz").exists()
 
 
