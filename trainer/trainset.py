@@ -1,12 +1,19 @@
-"""The training-set builder: per scene a reference, Cycles (A) and SPPM (B) at budgets x runs.
+"""The training-set builder: per scene a reference and the pair's A and B at budgets x runs.
 
 ``build(dataset, blend_files, config)`` fills a dataset folder in the layout of docs/dataset.md from
-``.blend`` files (``blend_files/make_scenes.py`` makes the bundled ten).  Per scene, one Dask task:
+``.blend`` files (``blend_files/make_scenes.py`` makes the bundled ten) for ``config.pair``
+(``trainer/pairs.py``, default Cycles path tracing + SPPM).  Per scene, one Dask task:
 
 1. a bpy subprocess (``blend_files/cycles_capture.py``; the trainer never imports bpy) exports the
-   scene package at ``config.resolution`` and renders the Cycles runs that are not complete yet;
-2. each Cycles file is filed as ``a.exr`` with a header naming its algorithm, budget and seed;
-3. the Mitsuba reference (``path``, ``reference_time_s``) and the SPPM runs are rendered here.
+   scene package at ``config.resolution`` and renders the Cycles runs of the pair's Cycles members
+   (``cycles_path``, ``cycles_guiding``) that are not complete yet; a pair without Cycles only
+   exports the package;
+2. each Cycles file is filed as ``a.exr`` / ``b.exr`` with a header naming its algorithm, budget and seed;
+3. the Mitsuba reference (``path``, ``reference_time_s``) and every non-Cycles member's runs are
+   rendered here (``trainer.jobs.render_package``: Mitsuba, or LuxCore for ``lux_*``).
+A scene a member's renderer refuses (LuxCore: textures, rough lobes, point / spot lights,
+environment maps; a ``ScenePackageError``, checked before any render) is skipped for that pair with
+a note naming the scene and the reason; ``skipped.json`` in the set lists them.
 Seeds and file names come from the dataset job's plan (``trainer/jobs.py``), so a set built here and
 one filled by the service's ``dataset`` job number their renders the same way.
 
@@ -29,17 +36,23 @@ import sys
 import tempfile
 import time
 
+from addon.core.scene_package import ScenePackageError
 from trainer import dataset as ds
 from trainer.exr import read_exr, write_exr
 from trainer.jobs import complete_render, dataset_plan, render_package
+from trainer.pairs import ALGORITHMS as PAIR_ALGORITHMS
+from trainer.pairs import DEFAULT_PAIR, parse_pair
 from trainer.progress import progress
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 BLEND_FILES = ROOT / "blend_files"
 CAPTURE_SCRIPT = BLEND_FILES / "cycles_capture.py"
-ALGORITHMS = {"a": "cycles", "b": "sppm"}
+# The header / index name of a pair member where it is not the member's own name: sets built
+# before pairs were configurable call Cycles path tracing "cycles"; keeping it lets them resume.
+FILE_NAMES = {"cycles_path": "cycles"}
 REFERENCE_ALGORITHM = "path"
 CONFIG_FILE = "trainset.json"
+SKIPPED_FILE = "skipped.json"
 WORK = ".work"  # per-scene package and raw Cycles files, inside the dataset folder
 
 
@@ -58,8 +71,10 @@ class Config:
     reference_time_s: float = 60.0
     max_path_length: int = 10
     seed: int = 0
+    pair: str = DEFAULT_PAIR.name
 
     def __post_init__(self):
+        parse_pair(self.pair)  # a PairError (a ValueError) names a bad pair
         if self.resolution < 1 or self.runs < 1 or self.max_path_length < 2:
             raise ValueError(f"resolution and runs must be >= 1, max_path_length >= 2: {self}")
         if not self.budgets or min(self.budgets) <= 0 or self.reference_time_s <= 0:
@@ -74,6 +89,18 @@ class Config:
         return n_scenes * (self.reference_time_s + 2 * self.runs * sum(self.budgets))
 
 
+def algorithms(pair):
+    """{"a": name, "b": name} a pair's files carry in their header and the index lists."""
+    pair = parse_pair(pair)
+    return {key: FILE_NAMES.get(member, member) for key, member in (("a", pair.a), ("b", pair.b))}
+
+
+def skipped(dataset):
+    """{scene: reason} of the scenes a set's pair refused (empty when none, or nothing built)."""
+    path = pathlib.Path(dataset) / SKIPPED_FILE
+    return json.loads(path.read_text("utf-8")) if path.exists() else {}
+
+
 def blend_scenes(folder=BLEND_FILES):
     """{scene name: .blend path} of every .blend in ``folder``."""
     return {path.stem: path for path in sorted(pathlib.Path(folder).glob("*.blend"))}
@@ -86,32 +113,57 @@ def _log(message):
 # ---- one scene (one Dask task) ------------------------------------------------------------------
 
 def build_scene(blend, dataset, scene, config, python=sys.executable):
-    """Render every missing file of one scene; return its index entry and what was done."""
+    """Render every missing file of one scene; return its index entry (None when the pair refuses
+    the scene, with the reason in ``refused``) and what was done."""
     dataset, start = pathlib.Path(dataset), time.perf_counter()
-    plan = dataset_plan(ds, scene, ALGORITHMS, config.budgets, config.runs, config.reference_time_s,
-                         REFERENCE_ALGORITHM, config.seed)
+    pair = parse_pair(config.pair)
+    members = {"a": pair.a, "b": pair.b}
+    plan = dataset_plan(ds, scene, algorithms(pair.name), config.budgets, config.runs, config.reference_time_s,
+                        REFERENCE_ALGORITHM, config.seed)
     todo = [step for step in plan if not complete_render(dataset / step[0], step[1], step[2], step[3])]
     work = dataset / WORK / scene
-    cycles = [step for step in todo if step[4] == "a"]
-    _capture(python, blend, work, config, [_raw_step(work, step) for step in cycles])
+    cycles = [step for step in todo if step[4] in members and _renderer(members[step[4]]) == "blender"]
+    _capture(python, blend, work, config, [_raw_step(work, step, members[step[4]]) for step in cycles])
+    result = {"scene": scene, "refused": _refusal(work / "package", members.values()), "entry": None,
+              "rendered": 0, "skipped": len(plan) - len(todo)}
+    if result["refused"]:
+        return {**result, "seconds": time.perf_counter() - start}
     for step in cycles:
-        _file_cycles(_raw_step(work, step)["out"], dataset / step[0], step)
-    for relative, algorithm, time_s, seed, _ in (step for step in todo if step[4] != "a"):
+        _file_cycles(_raw_step(work, step, members[step[4]]), dataset / step[0], step)
+    for relative, algorithm, time_s, seed, _ in (step for step in todo if step not in cycles):
         _log(f"{scene}: {algorithm} {time_s:g} s -> {relative}")
         render_package(work / "package", algorithm, time_s, seed, dataset / relative, progress=None)
     renders = [{"budget": budget, "run": run, **{key: ds.render_path(scene, budget, run, key) for key in "ab"}}
                for budget in config.budgets for run in range(config.runs)]
-    return {"scene": scene, "entry": {"reference": plan[0][0], "renders": renders},
-            "rendered": len(todo), "skipped": len(plan) - len(todo), "seconds": time.perf_counter() - start}
+    return {**result, "entry": {"reference": plan[0][0], "renders": renders}, "rendered": len(todo),
+            "seconds": time.perf_counter() - start}
 
 
-def _raw_step(work, step):
+def _renderer(member):
+    return PAIR_ALGORITHMS[member]["renderer"]
+
+
+def _refusal(package, members):
+    """Why a LuxCore member cannot render ``package`` (its ScenePackageError), or None; checked
+    before any render so that a refused scene costs no render time."""
+    if "luxcore" not in {_renderer(member) for member in members}:
+        return None
+    from trainer.luxcore.scene import convert
+    try:
+        convert(package)
+    except ScenePackageError as err:
+        return str(err)
+    return None
+
+
+def _raw_step(work, step, member):
     relative, _, time_s, seed, _ = step
-    return {"out": str(work / "cycles" / relative.replace("/", "_")), "time_s": time_s, "seed": seed}
+    return {"out": str(work / "cycles" / relative.replace("/", "_")), "time_s": time_s, "seed": seed,
+            "guiding": member == "cycles_guiding"}
 
 
 def _capture(python, blend, work, config, steps):
-    """Export the package and render ``steps`` with Cycles in a bpy subprocess."""
+    """Export the package and render ``steps`` (none: export only) with Cycles in a bpy subprocess."""
     (work / "cycles").mkdir(parents=True, exist_ok=True)
     plan = work / "cycles_plan.json"
     ds.write_json(plan, steps)
@@ -134,24 +186,31 @@ def _capture(python, blend, work, config, steps):
 
 def _file_cycles(raw, target, step):
     """Write a Cycles render into the dataset with the header the dataset and resume need."""
-    info = json.loads(pathlib.Path(f"{raw}.json").read_text("utf-8"))
-    image = read_exr(raw)
-    header = {**image.header, "algorithm": ALGORITHMS["a"], "budget_s": float(step[2]), "seed": int(step[3]),
+    info = json.loads(pathlib.Path(f"{raw['out']}.json").read_text("utf-8"))
+    if bool(info.get("guiding")) != raw["guiding"]:
+        # The render must be what its header will say: a guiding render filed as plain path
+        # tracing (or the reverse) would poison the set silently.
+        raise TrainsetError(f"{raw['out']}: Cycles rendered with guiding={info.get('guiding')}, the plan asked for "
+                            f"guiding={raw['guiding']} ({CAPTURE_SCRIPT.name} must pass the plan's 'guiding')")
+    image = read_exr(raw["out"])
+    header = {**image.header, "algorithm": step[1], "budget_s": float(step[2]), "seed": int(step[3]),
               "render_time": float(info["render_s"]), "samples": int(info["samples"]), "source": "cycles"}
     target.parent.mkdir(parents=True, exist_ok=True)
     write_exr(target, image.channels, header)
-    os.unlink(raw)
-    os.unlink(f"{raw}.json")
+    os.unlink(raw["out"])
+    os.unlink(f"{raw['out']}.json")
 
 
 # ---- the whole set ------------------------------------------------------------------------------
 
 def build(dataset, blend_files, config=Config(), client=None):
-    """Build (or resume) the set of ``blend_files`` ({scene: path}) in ``dataset``; return it opened."""
+    """Build (or resume) the set of ``blend_files`` ({scene: path}) in ``dataset``; return it opened.
+    Scenes the pair refuses are left out of it and listed in ``skipped.json`` (``skipped()``)."""
     dataset = pathlib.Path(dataset)
     dataset.mkdir(parents=True, exist_ok=True)
     _check_config(dataset, config)
-    index = _index(dataset)
+    index = _index(dataset, config)
+    refused = {}
     own_client = client is None
     if own_client:
         client = _local_client()
@@ -161,6 +220,10 @@ def build(dataset, blend_files, config=Config(), client=None):
         from dask.distributed import as_completed
         for future in progress(as_completed(futures), desc="training set", total=len(futures)):
             done = future.result()
+            if done["refused"]:
+                refused[done["scene"]] = done["refused"]
+                print(f"note: {done['scene']} skipped for {config.pair}: {done['refused']}", flush=True)
+                continue
             index["scenes"][done["scene"]] = done["entry"]
             ds.write_json(dataset / ds.INDEX, index)
             _log(f"{done['scene']}: {done['rendered']} rendered, {done['skipped']} kept, "
@@ -169,6 +232,10 @@ def build(dataset, blend_files, config=Config(), client=None):
         if own_client:
             client.close()
             client.cluster.close()
+    ds.write_json(dataset / SKIPPED_FILE, dict(sorted(refused.items())))
+    if not index["scenes"]:
+        raise TrainsetError(f"{dataset}: no scene could be built for {config.pair} (skipped: {refused})")
+    ds.write_json(dataset / ds.INDEX, index)
     return ds.Dataset.open(dataset)
 
 
@@ -183,7 +250,8 @@ def _local_client():
 def _check_config(dataset, config):
     path = dataset / CONFIG_FILE
     if path.exists():
-        previous = json.loads(path.read_text("utf-8"))
+        # Sets started before pairs were configurable are the default pair.
+        previous = {"pair": DEFAULT_PAIR.name, **json.loads(path.read_text("utf-8"))}
         if previous != config.as_dict():
             raise TrainsetError(f"{path}: the set was started with {previous}; this build asks for "
                                 f"{config.as_dict()}; use another folder or the same settings")
@@ -191,14 +259,17 @@ def _check_config(dataset, config):
         ds.write_json(path, config.as_dict())
 
 
-def _index(dataset):
+def _index(dataset, config):
+    wanted = algorithms(config.pair)
     if not (dataset / ds.INDEX).exists():
-        return {"format": ds.FORMAT, "version": ds.VERSION, "algorithms": dict(ALGORITHMS), "scenes": {}}
+        return {"format": ds.FORMAT, "version": ds.VERSION, "algorithms": wanted, "pair": config.pair,
+                "scenes": {}}
     ds.Dataset.open(dataset)
     index = json.loads((dataset / ds.INDEX).read_text("utf-8"))
-    if index["algorithms"] != ALGORITHMS:
-        raise TrainsetError(f"{dataset / ds.INDEX}: holds algorithms {index['algorithms']}, not {ALGORITHMS}")
-    return index
+    if index["algorithms"] != wanted:
+        raise TrainsetError(f"{dataset / ds.INDEX}: holds algorithms {index['algorithms']}, not {wanted} "
+                            f"({config.pair})")
+    return {**index, "pair": config.pair}
 
 
 def train_model(dataset, out, max_pixels_per_capture=4096, seed=0):
@@ -230,6 +301,8 @@ def main(argv=None):
     parser.add_argument("--reference-time", type=float, default=Config.reference_time_s)
     parser.add_argument("--max-path-length", type=int, default=Config.max_path_length)
     parser.add_argument("--seed", type=int, default=Config.seed)
+    parser.add_argument("--pair", default=Config.pair,
+                        help="algorithms A+B (trainer/pairs.py), e.g. sppm+lux_bdpt")
     parser.add_argument("--model", type=pathlib.Path, help="then train on the whole set and write this model")
     parser.add_argument("--scheduler", help="address of a Dask scheduler (default: a local one-worker cluster)")
     args = parser.parse_args(argv)
@@ -237,8 +310,11 @@ def main(argv=None):
     unknown = sorted(set(args.scenes or []) - set(files))
     if unknown:
         parser.error(f"no .blend for scene(s) {', '.join(unknown)} in {args.blend_files}")
-    config = Config(args.resolution, tuple(args.budgets), args.runs, args.reference_time, args.max_path_length,
-                    args.seed)
+    try:
+        config = Config(args.resolution, tuple(args.budgets), args.runs, args.reference_time, args.max_path_length,
+                        args.seed, args.pair)
+    except ValueError as err:
+        parser.error(str(err))
     client = None
     if args.scheduler:
         from dask.distributed import Client
@@ -246,7 +322,8 @@ def main(argv=None):
     start = time.perf_counter()
     chosen = {name: files[name] for name in args.scenes} if args.scenes else files
     built = build(args.out, chosen, config, client)
-    print(f"{len(built.scenes)} scene(s) in {args.out}; {time.perf_counter() - start:.0f} s "
+    print(f"{len(built.scenes)} scene(s) in {args.out} ({len(skipped(args.out))} skipped); "
+          f"{time.perf_counter() - start:.0f} s "
           f"({config.render_seconds(len(chosen)):.0f} s of render budgets)")
     if args.model:
         trained = train_model(args.out, args.model, seed=args.seed)
