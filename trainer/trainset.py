@@ -123,15 +123,21 @@ def build_scene(blend, dataset, scene, config, python=sys.executable):
     todo = [step for step in plan if not complete_render(dataset / step[0], step[1], step[2], step[3])]
     work = dataset / WORK / scene
     cycles = [step for step in todo if step[4] in members and _renderer(members[step[4]]) == "blender"]
-    _capture(python, blend, work, config, [_raw_step(work, step, members[step[4]]) for step in cycles])
-    result = {"scene": scene, "refused": _refusal(work / "package", members.values()), "entry": None,
+    raw = [_raw_step(work, step, members[step[4]]) for step in cycles]
+    checked = "luxcore" in {_renderer(member) for member in members.values()}
+    if checked or not raw:
+        _capture(python, blend, work, config, [])  # the package alone: checked before Cycles renders
+    result = {"scene": scene, "refused": _refusal(work / "package") if checked else None, "entry": None,
               "rendered": 0, "skipped": len(plan) - len(todo)}
     if result["refused"]:
         return {**result, "seconds": time.perf_counter() - start}
-    for step in cycles:
-        _file_cycles(_raw_step(work, step, members[step[4]]), dataset / step[0], step)
+    if raw:
+        _capture(python, blend, work, config, raw)
+    for step, raw_step in zip(cycles, raw):
+        _file_cycles(raw_step, dataset / step[0], step)
     for relative, algorithm, time_s, seed, _ in (step for step in todo if step not in cycles):
         _log(f"{scene}: {algorithm} {time_s:g} s -> {relative}")
+        (dataset / relative).parent.mkdir(parents=True, exist_ok=True)
         render_package(work / "package", algorithm, time_s, seed, dataset / relative, progress=None)
     renders = [{"budget": budget, "run": run, **{key: ds.render_path(scene, budget, run, key) for key in "ab"}}
                for budget in config.budgets for run in range(config.runs)]
@@ -143,11 +149,9 @@ def _renderer(member):
     return PAIR_ALGORITHMS[member]["renderer"]
 
 
-def _refusal(package, members):
-    """Why a LuxCore member cannot render ``package`` (its ScenePackageError), or None; checked
-    before any render so that a refused scene costs no render time."""
-    if "luxcore" not in {_renderer(member) for member in members}:
-        return None
+def _refusal(package):
+    """Why LuxCore cannot render ``package`` (its ScenePackageError), or None; checked before any
+    render so that a refused scene costs no render time."""
     from trainer.luxcore.scene import convert
     try:
         convert(package)
