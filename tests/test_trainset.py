@@ -1,7 +1,9 @@
 """The training-set builder end to end on two tiny real scenes (Cycles in a bpy subprocess, Mitsuba
 reference and SPPM here, through Dask), resume, refused resumes, leave-one-scene-out to result files,
-and the expected-optimal weight."""
+the paper's SPPM + LuxCore BDPT pair (no Cycles; a scene LuxCore refuses is skipped), and the
+expected-optimal weight."""
 
+import dataclasses
 import json
 import pathlib
 
@@ -30,7 +32,8 @@ def _files(root):
 @pytest.mark.slow
 def test_set_has_every_render_in_the_dataset_layout(built):
     root, _, dataset = built
-    assert dataset.scenes == sorted(SCENES) and dataset.algorithms == trainset.ALGORITHMS
+    assert dataset.scenes == sorted(SCENES) and dataset.algorithms == {"a": "cycles", "b": "sppm"}
+    assert json.loads((root / "index.json").read_text())["pair"] == "cycles_path+sppm" == TINY.pair
     for scene in SCENES:
         assert dataset.budgets(scene) == list(TINY.budgets)
         assert read_exr(root / scene / "reference.exr").header["algorithm"] == trainset.REFERENCE_ALGORITHM
@@ -77,25 +80,35 @@ def test_failed_capture_names_the_blend_file(tmp_path):
 
 
 def test_config_rejects_nonsense():
-    for bad in ({"budgets": ()}, {"budgets": (0.0, 1.0)}, {"runs": 0}, {"reference_time_s": -1}):
+    for bad in ({"budgets": ()}, {"budgets": (0.0, 1.0)}, {"runs": 0}, {"reference_time_s": -1},
+                {"pair": "sppm+sppm"}, {"pair": "sppm"}, {"pair": "lux_bdpt+lux_mlt"}):
         with pytest.raises(ValueError):
             trainset.Config(**bad)
 
 
+OWN_FIGURES = {"loo_scenes_blend_lt_average", "loo_scenes_blend_le_worse", "loo_scenes_blend_lt_better_fulltime",
+               "loo_median_blend_over_average", "loo_median_blend_over_expected_optimal", "train_s"}
+
+
+def _methods(results):
+    return {r["method"] for r in json.loads((results / "errors.json").read_text())["records"]}
+
+
 @pytest.mark.slow
-def test_leave_one_out_writes_results_and_figures(built, tmp_path):
-    root, _, dataset = built
-    records, train_s = bench_loo.leave_one_out(dataset, tmp_path, max_pixels=256)
-    methods = {r["method"] for r in records}
-    assert {"average", "forest", "oracle", "expected_optimal", "a_full", "b_full"} <= methods
-    figures = {f["name"]: f["value"] for f in bench_loo.figures(records, train_s)}
-    assert set(figures) == {"loo_scenes_blend_lt_average", "loo_scenes_blend_le_worse",
-                            "loo_scenes_blend_lt_better_fulltime", "loo_median_blend_over_average",
-                            "loo_median_blend_over_expected_optimal", "train_s"}
-    assert all(0 <= figures[k] <= 1 for k in figures if k.startswith("loo_scenes"))
-    assert train_s > 0
+def test_leave_one_out_writes_results_and_figures(built, capsys):
+    root, files, _ = built
+    figures = {f["name"]: f["value"] for f in bench_loo.run_pair(files, root, TINY)}
+    # The default pair keeps the issue 6 names and gives them with its tag as well.
+    tagged = {f"{name}_cycles_path_sppm" for name in OWN_FIGURES}
+    assert set(figures) == OWN_FIGURES | tagged | {"loo_scenes_skipped_cycles_path_sppm"}
+    np.testing.assert_array_equal([figures[f"{n}_cycles_path_sppm"] for n in sorted(OWN_FIGURES - {"train_s"})],
+                                  [figures[n] for n in sorted(OWN_FIGURES - {"train_s"})])
+    assert all(0 <= figures[k] <= 1 for k in figures if k.startswith("loo_scenes_blend"))
+    assert figures["train_s"] > 0 and figures["loo_scenes_skipped_cycles_path_sppm"] == 0
+    assert {"average", "forest", "oracle", "expected_optimal", "a_full", "b_full"} <= _methods(root / "results")
     for scene in SCENES:
-        assert (tmp_path / f"weights_{scene}.png").stat().st_size > 0
+        assert (root / "results" / f"weights_{scene}.png").stat().st_size > 0
+    assert "forest relMSE" in capsys.readouterr().out
 
 
 @pytest.mark.slow
@@ -159,3 +172,80 @@ def test_model_trained_on_the_set_records_what_it_was_trained_on(built, tmp_path
     assert model.metadata["scenes"] == sorted(SCENES)
     assert model.metadata["trainset"] == TINY.as_dict()
     assert (tmp_path / "model.npz").stat().st_size < 100_000
+
+
+# ---- another pair: SPPM + LuxCore BDPT --------------------------------------------------------
+
+LUX_SCENES = ("cornell_diffuse", "caustic_sphere", "glossy_metals")  # glossy_metals: a rough conductor
+LUX = dataclasses.replace(TINY, budgets=(0.1,), pair="sppm+lux_bdpt")
+
+
+@pytest.fixture(scope="module")
+def lux_run(tmp_path_factory):
+    """The set of the SPPM + BDPT pair built and evaluated by the bench's per-pair step."""
+    import contextlib
+    import io
+    root = tmp_path_factory.mktemp("trainset-lux")
+    files = {name: trainset.blend_scenes()[name] for name in LUX_SCENES}
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        figures = {f["name"]: f["value"] for f in bench_loo.run_pair(files, root, LUX)}
+    return root, files, figures, printed.getvalue()
+
+
+@pytest.mark.slow
+def test_pair_set_has_the_pairs_renders_and_no_cycles(lux_run):
+    root, _, _, _ = lux_run
+    dataset = Dataset.open(root)
+    assert dataset.scenes == sorted(SCENES) and dataset.algorithms == {"a": "sppm", "b": "lux_bdpt"}
+    assert json.loads((root / "index.json").read_text())["pair"] == LUX.pair
+    assert json.loads((root / "trainset.json").read_text()) == LUX.as_dict()
+    for scene in SCENES:
+        for run in range(LUX.runs):
+            capture = dataset.load(scene, LUX.budgets[0], run)
+            assert capture.a.header["algorithm"] == "sppm" and capture.b.header["algorithm"] == "lux_bdpt"
+            assert capture.b.header["budget_s"] == pytest.approx(LUX.budgets[0])
+            assert any(name.startswith("class.") for name in capture.a.channels)
+        # The capture only exported the package: its plan of Cycles renders was empty.
+        assert (root / ".work" / scene / "package" / "scene.json").is_file()
+        assert json.loads((root / ".work" / scene / "cycles_plan.json").read_text()) == []
+        assert all(read_exr(p).header.get("source") != "cycles" for p in _files(root / scene))
+
+
+@pytest.mark.slow
+def test_scene_the_pair_refuses_is_skipped_with_its_reason(lux_run):
+    root, _, figures, printed = lux_run
+    reasons = trainset.skipped(root)
+    assert set(reasons) == {"glossy_metals"} and "rough conductor" in reasons["glossy_metals"]
+    assert json.loads((root / "results" / "skipped.json").read_text()) == reasons
+    assert "glossy_metals" in printed and "rough conductor" in printed
+    assert not _files(root / "glossy_metals"), "no render of a refused scene"
+    assert figures["loo_scenes_skipped_sppm_lux_bdpt"] == 1
+
+
+@pytest.mark.slow
+def test_pair_leave_one_out_gives_the_suffixed_figures(lux_run):
+    root, _, figures, printed = lux_run
+    assert 0 <= figures["loo_scenes_blend_lt_average_sppm_lux_bdpt"] <= 1
+    assert figures["loo_median_blend_over_average_sppm_lux_bdpt"] > 0
+    assert not OWN_FIGURES & set(figures), "only the default pair has the unsuffixed names"
+    assert {"average", "forest", "expected_optimal"} <= _methods(root / "results")
+    assert "== sppm+lux_bdpt ==" in printed and "forest relMSE" in printed
+
+
+@pytest.mark.slow
+def test_resuming_with_another_pair_is_refused(lux_run):
+    root, files, _, _ = lux_run
+    with pytest.raises(trainset.TrainsetError, match="trainset.json"):
+        trainset.build(root, files, dataclasses.replace(LUX, pair="sppm+lux_mlt"))
+
+
+def test_a_set_started_before_pairs_resumes_as_the_default_pair(tmp_path):
+    legacy = {k: v for k, v in TINY.as_dict().items() if k != "pair"}
+    (tmp_path / "trainset.json").write_text(json.dumps(legacy))
+    bad = {"missing": tmp_path / "missing.blend"}
+    with pytest.raises(trainset.TrainsetError, match="trainset.json"):
+        trainset.build(tmp_path, bad, dataclasses.replace(TINY, pair="sppm+lux_bdpt"))
+    # The default pair gets past the settings check, to the capture of the (missing) file.
+    with pytest.raises(trainset.TrainsetError, match="missing.blend"):
+        trainset.build(tmp_path, bad, TINY)

@@ -1,10 +1,13 @@
-"""Issue 6 figures: leave-one-scene-out on the real training set of ``blend_files/``.
+"""Issue 6 and 7 figures: leave-one-scene-out on the real training sets of ``blend_files/``, per pair.
 
-A suite of ``python -m trainer bench`` (``run(quick=False) -> list[dict]``): builds the training set
-(or resumes it: ``AUTOBLEND_TRAINSET`` names the folder, default ``build/trainset``, quick runs use
-``build/trainset-quick`` with three scenes at 16x16), trains one forest per held-out scene, prints
-the error table and writes ``results/`` beside the set (trainer/evaluate.py's CSV/JSON/plots, plus
-``weights_<scene>.png``: optimal against predicted weights).
+A suite of ``python -m trainer bench`` (``run(quick=False, pairs=...) -> list[dict]``): for each
+algorithm pair (default: Cycles + SPPM and the paper's SPPM + BDPT, SPPM + Metropolis BDPT) builds
+its training set (or resumes it: ``AUTOBLEND_TRAINSET`` names the default pair's folder, default
+``build/trainset``; other pairs use that name + ``-<pair tag>``, e.g. ``build/trainset-sppm_lux_bdpt``;
+quick runs use ``build/trainset-quick...`` with three scenes at 16x16), trains one forest per
+held-out scene, prints the error table and writes ``results/`` beside the set (trainer/evaluate.py's
+CSV/JSON/plots, ``weights_<scene>.png``: optimal against predicted weights, and ``skipped.json``:
+the scenes the pair's renderers refused, with the reason).
 
 Figures (one ratio per held-out scene: the geometric mean over its budgets of relMSE ratios):
 - ``loo_scenes_blend_lt_average``: fraction of scenes where the forest blend beats the average;
@@ -13,6 +16,8 @@ Figures (one ratio per held-out scene: the geometric mean over its budgets of re
   (budgets with a render at 2T only);
 - ``loo_median_blend_over_average``, ``loo_median_blend_over_expected_optimal``: medians over scenes;
 - ``train_s``: mean seconds to train one leave-one-out forest.
+Every pair gives each figure with its tag appended (``loo_scenes_blend_lt_average_sppm_lux_bdpt``),
+plus ``loo_scenes_skipped_<tag>``; the default pair also gives them under the names above.
 
 The expected-optimal weight is the per-pixel weight minimising the squared luminance error summed
 over the runs of a budget, ``w* = clamp(sum_r (I - Ib_r)(Ia_r - Ib_r) / sum_r (Ia_r - Ib_r)^2, 0, 1)``:
@@ -20,6 +25,7 @@ no weight map that is the same for every run does better, so it is the ceiling o
 blend.  Pixels where every run has Ia == Ib (or a non-finite value) get 0.5.
 """
 
+import dataclasses
 import io
 import json
 import os
@@ -31,6 +37,7 @@ import numpy as np
 from addon.core.blend import blend, optimal_weights
 from addon.core.features import luminance
 from trainer import trainset
+from trainer.pairs import DEFAULT_PAIR, PAPER_PAIRS, SEPARATOR, parse_pair
 from trainer.evaluate import _atomic_bytes, errors, format_table, forest_weights, scene_errors, train_forest, write_results
 
 QUICK_SCENES = ("cornell_diffuse", "caustic_sphere", "glossy_metals")
@@ -149,22 +156,49 @@ def scene_table(records):
     return "\n".join(lines)
 
 
-def dataset_dir(quick):
+def pair_tag(pair):
+    """The suffix of a pair's figure names and set folder: ``sppm+lux_bdpt`` -> ``sppm_lux_bdpt``."""
+    return parse_pair(pair).name.replace(SEPARATOR, "_")
+
+
+def dataset_dir(quick, pair=DEFAULT_PAIR.name):
+    """The set folder of a pair: ``build/trainset`` (or ``AUTOBLEND_TRAINSET``) for the default
+    pair, with ``-quick`` for quick runs, and ``-<pair tag>`` after it for any other pair."""
     default = trainset.ROOT / "build" / ("trainset-quick" if quick else "trainset")
-    return pathlib.Path(os.environ.get("AUTOBLEND_TRAINSET", default))
+    root = pathlib.Path(os.environ.get("AUTOBLEND_TRAINSET", default))
+    return root if parse_pair(pair) == DEFAULT_PAIR else root.with_name(f"{root.name}-{pair_tag(pair)}")
 
 
-def run(quick=False):
+def run_pair(files, root, config):
+    """Build or resume one pair's set in ``root``, run the leave-one-out and print its tables;
+    return its figures: every figure suffixed with the pair's tag, and for the default pair the
+    unsuffixed names too, plus ``loo_scenes_skipped_<tag>`` (scenes the pair refused)."""
+    tag = pair_tag(config.pair)
+    dataset = trainset.build(root, files, config)
+    refused = trainset.skipped(root)
+    if len(dataset.scenes) < 2:
+        raise trainset.TrainsetError(f"{root}: leave-one-out needs two scenes, {config.pair} has "
+                                     f"{dataset.scenes} (skipped: {refused})")
+    records, train_s = leave_one_out(dataset, root / "results", MAX_PIXELS)
+    write_results(records, root / "results")
+    _atomic_bytes(root / "results" / trainset.SKIPPED_FILE, json.dumps(refused, indent=1).encode("utf-8"))
+    print(f"== {config.pair} ==")
+    print(format_table(records))
+    print(scene_table(records))
+    own = figures(records, train_s)
+    result = own if parse_pair(config.pair) == DEFAULT_PAIR else []
+    result += [{**figure, "name": f"{figure['name']}_{tag}"} for figure in own]
+    return result + [{"name": f"loo_scenes_skipped_{tag}", "value": len(refused), "unit": "scenes"}]
+
+
+def run(quick=False, pairs=(DEFAULT_PAIR.name, *(pair.name for pair in PAPER_PAIRS))):
     files = trainset.blend_scenes()
     if quick:
         files = {name: files[name] for name in QUICK_SCENES}
-    root = dataset_dir(quick)
-    dataset = trainset.build(root, files, QUICK if quick else trainset.Config())
-    records, train_s = leave_one_out(dataset, root / "results", MAX_PIXELS)
-    write_results(records, root / "results")
-    print(format_table(records))
-    print(scene_table(records))
-    result = figures(records, train_s)
+    result = []
+    for pair in pairs:
+        config = dataclasses.replace(QUICK if quick else trainset.Config(), pair=pair)
+        result += run_pair(files, dataset_dir(quick, pair), config)
     for figure in result:
         print(json.dumps(figure))
     return result
