@@ -55,7 +55,7 @@ def main(argv):
     plan = json.loads(args.plan.read_text("utf-8")) if args.plan else []
     for i, step in enumerate(plan):
         info = render_cycles(scene, step["out"], time_s=step["time_s"], seed=step["seed"],
-                             max_path_length=args.max_path_length)
+                             max_path_length=args.max_path_length, guiding=step.get("guiding", False))
         write_sidecar(step["out"], {**info, "time_s": step["time_s"]})
         print(f"cycles {i + 1}/{len(plan)} {step['time_s']:g} s seed {step['seed']}: "
               f"{info['samples']} samples in {info['render_s']:.2f} s", flush=True)
