@@ -16,7 +16,6 @@ is the other's) so that the group renders blended.exr; ``summary.json`` counts t
 
 import collections
 import json
-import os
 import pathlib
 import time
 
@@ -24,6 +23,7 @@ import bpy
 import numpy as np
 
 from . import compositor, images
+from .core.atomic import write_text
 from .properties import DEFAULT_PAIR, pair_settings
 
 Step = collections.namedtuple("Step", "fraction message waiting")
@@ -239,10 +239,7 @@ def _summary(scene, time_s, algorithms, model_path, cycles, mitsuba, a, b, weigh
 
 
 def _write_json(path, data):
-    path = pathlib.Path(path)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(data, indent=2, default=str), "utf-8")
-    os.replace(tmp, path)
+    write_text(path, json.dumps(data, indent=2, default=str))
 
 
 # ------------------------------------------------------------------------------------------------

@@ -160,4 +160,4 @@ def test_package_is_importable_without_trainer_modules():
     imports = {line.split()[1] for line in source.splitlines()
                if line.startswith(("import ", "from "))}
     assert imports <= {"json", "math", "os", "pathlib", "re", "shutil", "tempfile",
-                       "dataclasses", "numpy"}
+                       "dataclasses", "numpy", ".atomic"}  # .atomic: addon/core, stdlib only

@@ -34,11 +34,12 @@ import time
 
 import numpy as np
 
+from addon.core.atomic import write_bytes
 from addon.core.blend import blend, optimal_weights
 from addon.core.features import luminance
 from trainer import trainset
 from trainer.pairs import DEFAULT_PAIR, PAPER_PAIRS, SEPARATOR, parse_pair
-from trainer.evaluate import _atomic_bytes, errors, format_table, forest_weights, scene_errors, train_forest, write_results
+from trainer.evaluate import errors, format_table, forest_weights, scene_errors, train_forest, write_results
 
 QUICK_SCENES = ("cornell_diffuse", "caustic_sphere", "glossy_metals")
 QUICK = trainset.Config(resolution=16, budgets=(0.1, 0.2, 0.4), runs=2, reference_time_s=1.0)
@@ -96,7 +97,7 @@ def _weight_png(path, capture, predicted):
     plt.imsave(buffer, np.concatenate([optimal, np.ones((optimal.shape[0], 2)), predicted], axis=1),
                cmap="gray", vmin=0, vmax=1, format="png")
     path.parent.mkdir(parents=True, exist_ok=True)
-    _atomic_bytes(path, buffer.getvalue())
+    write_bytes(path, buffer.getvalue())
 
 
 def per_scene_ratios(records, numerator, denominator, full_time_only=False):
@@ -181,7 +182,7 @@ def run_pair(files, root, config):
                                      f"{dataset.scenes} (skipped: {refused})")
     records, train_s = leave_one_out(dataset, root / "results", MAX_PIXELS)
     write_results(records, root / "results")
-    _atomic_bytes(root / "results" / trainset.SKIPPED_FILE, json.dumps(refused, indent=1).encode("utf-8"))
+    write_bytes(root / "results" / trainset.SKIPPED_FILE, json.dumps(refused, indent=1).encode("utf-8"))
     print(f"== {config.pair} ==")
     print(format_table(records))
     print(scene_table(records))

@@ -4,12 +4,11 @@ per (budget, run) the two algorithms' EXRs; loading with checks, and training sa
 
 import dataclasses
 import json
-import os
 import pathlib
-import tempfile
 
 import numpy as np
 
+from addon.core.atomic import write_text
 from addon.core.blend import optimal_weights, weight_defined
 from addon.core.features import feature_matrix, luminance, path_features, used_columns
 from addon.core.paths import CLASS_PREFIX
@@ -191,17 +190,8 @@ class DatasetWriter:
 
 
 def write_json(path, data):
-    """Write JSON atomically (temp file in the same folder + os.replace)."""
-    path = pathlib.Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(data, f, indent=1, sort_keys=True)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    """Write JSON atomically (`addon.core.atomic`)."""
+    write_text(path, json.dumps(data, indent=1, sort_keys=True))
 
 
 @dataclasses.dataclass

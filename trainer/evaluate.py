@@ -21,12 +21,11 @@ Each figure is the mean over the runs at that budget.
 
 import csv
 import io
-import os
 import pathlib
-import tempfile
 
 import numpy as np
 
+from addon.core.atomic import write_bytes
 from addon.core.blend import blend, inverse_variance_weights, masked_weights, optimal_weights
 from addon.core.features import feature_matrix
 from trainer.dataset import RELMSE_EPSILON, DatasetError, training_set, write_json
@@ -146,24 +145,17 @@ def write_results(records, out_dir):
     writer = csv.DictWriter(buffer, fieldnames=FIELDS, lineterminator="\n")
     writer.writeheader()
     writer.writerows(records)
-    _atomic_bytes(out / "errors.csv", buffer.getvalue().encode())
+    write_bytes(out / "errors.csv", buffer.getvalue().encode())
     write_json(out / "errors.json", {"methods": list(METHODS), "relmse_epsilon": RELMSE_EPSILON,
                                      "records": records})
     _plot_errors(records, out / "errors.png")
     _plot_scaled(records, out / "scaled.png")
 
 
-def _atomic_bytes(path, data):
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    with os.fdopen(fd, "wb") as f:
-        f.write(data)
-    os.replace(tmp, path)
-
-
 def _save_figure(figure, path):
     buffer = io.BytesIO()
     figure.savefig(buffer, format="png", dpi=100)
-    _atomic_bytes(path, buffer.getvalue())
+    write_bytes(path, buffer.getvalue())
 
 
 def _pyplot():

@@ -7,12 +7,12 @@ naming of the project is in ``addon/core/paths.py``; the file rules are in ``doc
 """
 
 import dataclasses
-import os
 import pathlib
-import tempfile
 
 import numpy as np
 import OpenEXR
+
+from addon.core.atomic import atomic_path
 
 # OpenEXR stores a Python int as a 32-bit attribute and silently wraps larger ones.
 _INT32 = (-(2 ** 31), 2 ** 31 - 1)
@@ -81,15 +81,8 @@ def write_exr(path, channels, header=None):
     pixels = _checked_channels(path, channels)
     attributes = {"compression": OpenEXR.ZIP_COMPRESSION}
     attributes.update(_checked_header(path, header or {}))
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        OpenEXR.File(attributes, pixels).write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_path(path) as tmp:
+        OpenEXR.File(attributes, pixels).write(str(tmp))
 
 
 def _checked_channels(path, channels):

@@ -32,6 +32,8 @@ import traceback
 
 import numpy as np
 
+from addon.core.atomic import atomic_path
+
 TABLE_NAME = "jobs.json"
 TABLE_FORMAT = "autoblend-jobs"
 TABLE_VERSION = 1
@@ -299,16 +301,10 @@ class JobRunner:
         data = {"format": TABLE_FORMAT, "version": TABLE_VERSION,
                 "jobs": [job.to_dict() for job in self._jobs.values()]}
         self.workdir.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{TABLE_NAME}.", suffix=".tmp", dir=self.workdir)
-        try:
-            with os.fdopen(fd, "w", encoding="utf-8") as stream:
-                json.dump(data, stream, indent=1)
-                stream.flush()
-                os.fsync(stream.fileno())
-            os.replace(tmp, self.table_path)
-        except BaseException:
-            _unlink_quietly(tmp)
-            raise
+        with atomic_path(self.table_path) as tmp, open(tmp, "w", encoding="utf-8") as stream:
+            json.dump(data, stream, indent=1)
+            stream.flush()
+            os.fsync(stream.fileno())
         self._last_persist = time.monotonic()
 
     def _load_table(self):

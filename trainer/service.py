@@ -25,11 +25,11 @@ import shutil
 import signal
 import socket
 import sys
-import tempfile
 import threading
 import urllib.parse
 from importlib import metadata
 
+from addon.core.atomic import atomic_path
 from trainer import jobs
 
 API_VERSION = 1
@@ -395,16 +395,9 @@ def write_token_file(path, info):
     """Write the ready line to ``path`` atomically, readable by the owner only (mode 0600)."""
     path = pathlib.Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        os.fchmod(fd, 0o600)
-        with os.fdopen(fd, "w", encoding="utf-8") as stream:
-            stream.write(json.dumps(info) + "\n")
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_path(path) as tmp:
+        os.chmod(tmp, 0o600)  # mkstemp's mode already; said here because the token depends on it
+        tmp.write_text(json.dumps(info) + "\n", "utf-8")
 
 
 # ---- command line ---------------------------------------------------------------------------------

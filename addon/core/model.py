@@ -22,13 +22,13 @@ truncated, another program's npz, another version, arrays that disagree -- raise
 """
 
 import json
-import os
-import tempfile
 import zipfile
 import zlib
 from dataclasses import dataclass, field
 
 import numpy as np
+
+from .atomic import atomic_path
 
 FORMAT_NAME = "autoblend.forest"
 FORMAT_VERSION = 1
@@ -122,15 +122,8 @@ def save_model(path, model):
     for name in _ARRAYS:
         joined = np.concatenate([getattr(tree, name) for tree in model.trees])
         arrays[name] = _smallest_int(joined) if name in _INTEGER_ARRAYS else joined
-    path = os.fspath(path)
-    fd, tmp = tempfile.mkstemp(prefix=".model-", suffix=".npz.tmp", dir=os.path.dirname(path) or ".")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez_compressed(f, **arrays)
-        os.replace(tmp, path)
-    except BaseException:
-        os.unlink(tmp)
-        raise
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        np.savez_compressed(f, **arrays)
 
 
 def load_model(path):

@@ -19,6 +19,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .atomic import atomic_path
+
 FORMAT = "autoblend-scene"
 VERSION = 1
 SCENE_FILE = "scene.json"
@@ -277,12 +279,10 @@ def write_ply(path, positions, faces, normals=None, uvs=None):
     header += [f"element face {len(faces)}", "property list uchar int vertex_indices",
                "end_header"]
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "wb") as f:
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
         f.write(("\n".join(header) + "\n").encode("ascii"))
         f.write(vertex.tobytes())
         f.write(face.tobytes())
-    os.replace(tmp, path)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -42,7 +42,6 @@ one path run in four had a firefly there.
 """
 
 import hashlib
-import os
 import pathlib
 import re
 import sys
@@ -53,6 +52,7 @@ import numpy as np
 import trimesh
 
 from addon.core import paths
+from addon.core.atomic import atomic_path
 from addon.core import scene_package as sp
 from trainer.mitsuba.render import run_for
 from trainer.mitsuba.scene import load_scene
@@ -169,9 +169,8 @@ def cached_reference(loaded, folder, spp, runs=REFERENCE_RUNS, cache=REFERENCE_C
             return channels, stored["variance"]
     channels, variance = reference_render(loaded, spp, runs)
     path.parent.mkdir(parents=True, exist_ok=True)
-    partial = path.with_suffix(f".{os.getpid()}.partial.npz")
-    np.savez(partial, variance=variance, **channels)
-    os.replace(partial, path)
+    with atomic_path(path, suffix=".npz") as partial:  # np.savez appends .npz to any other name
+        np.savez(partial, variance=variance, **channels)
     return channels, variance
 
 
