@@ -192,8 +192,7 @@ def _render_cycles(scene, out_exr, time_s, seed, guiding):
 
 def _predict(model, features_path):
     """A, B (H, W, 3), weights (H, W) with 0.5 where a pixel has no feature information, valid mask."""
-    from .core.blend import masked_weights
-    from .core.infer import predict
+    from .core.infer import predict_pixels
 
     with np.load(features_path, allow_pickle=False) as data:
         try:
@@ -203,10 +202,7 @@ def _predict(model, features_path):
     valid = valid.astype(bool)
     if X.shape[0] != valid.size:
         raise PipelineError(f"{features_path}: {X.shape[0]} feature rows for {valid.size} pixels")
-    predicted = np.full(valid.size, 0.5)
-    if valid.any():
-        predicted[valid.ravel()] = predict(model, X[valid.ravel()])
-    return a, b, masked_weights(predicted, valid), valid
+    return a, b, predict_pixels(model, X, valid), valid
 
 
 def _write_images(paths, a, b, weights):

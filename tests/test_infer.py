@@ -143,3 +143,15 @@ def test_heap_form_keeps_every_leaf_value(fitted):
         assert depth == tree.depth()
         bottom = value[2 ** depth:]
         assert set(np.unique(bottom)) == set(np.unique(tree.value[tree.feature < 0]))
+
+
+@pytest.mark.parametrize("name", sorted(PREDICTORS))
+def test_pixels_without_features_get_half_and_are_never_evaluated(fitted, name):
+    _, model = fitted
+    X = synthetic_features(12, np.random.default_rng(5), n_columns=N_COLUMNS, n_active=12)[0]
+    valid = np.array([[True, False, True], [False, True, True], [True, True, False], [False, False, True]])
+    X[~valid.ravel()] = np.nan  # would raise if those rows reached the forest
+    w = infer.predict_pixels(model, X, valid, PREDICTORS[name])
+    assert w.shape == valid.shape and w.dtype == np.float32
+    assert_array_equal(w[~valid], 0.5)
+    assert_array_equal(w[valid], infer.predict(model, X[valid.ravel()]))

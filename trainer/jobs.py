@@ -718,13 +718,15 @@ def _run_features(ctx, a, b, out, feature_names):
 
 def _run_blend(ctx, a, b, model, out, weights):
     from addon.core.blend import blend
+    from addon.core.infer import predict_pixels
     from addon.core.model import load_model
+    from trainer import fastinfer
     from trainer.exr import rgb, write_exr
     image_a, image_b = _read_pair(a, b)
     forest = load_model(model)
     X, valid, _ = _features_of(image_a, image_b, forest.feature_names)
     ctx.progress(0.3, f"predicting {int(valid.sum())} pixel weights")
-    w = _predicted_weights(forest, X, valid)
+    w = predict_pixels(forest, X, valid, fastinfer.predict)  # numba when present, same numbers
     mixed = blend(w, rgb(image_a), rgb(image_b))
     ctx.progress(0.9, "writing the blend")
     header = {"algorithm": "autoblend", "a": _relative(a, ctx.workdir), "b": _relative(b, ctx.workdir),
@@ -732,17 +734,6 @@ def _run_blend(ctx, a, b, model, out, weights):
     write_exr(out, {c: mixed[..., i] for i, c in enumerate("RGB")}, header)
     write_exr(weights, {"weight": w}, header)
     return {"valid_pixels": int(valid.sum()), "mean_weight": float(w.mean())}
-
-
-def _predicted_weights(forest, X, valid):
-    """Forest weights for the valid pixels only (the others get 0.5 and cost nothing)."""
-    from addon.core.blend import masked_weights
-    from trainer.fastinfer import predict  # numba when present; the same numbers as addon.core.infer
-    rows = valid.ravel()
-    predicted = np.full(rows.size, 0.5, dtype=np.float32)
-    if rows.any():
-        predicted[rows] = predict(forest, X[rows])
-    return masked_weights(predicted, valid)
 
 
 def _check_dataset_params(params):

@@ -20,6 +20,8 @@ and divided by the tree count, so ``trainer.fastinfer`` reproduces the result bi
 
 import numpy as np
 
+from .blend import masked_weights
+
 CHUNK_ROWS = 8192
 
 
@@ -35,6 +37,20 @@ def predict(model, X):
             raise nan_error(model, X)
         out[start:start + len(rows)] = _predict_chunk(np.ascontiguousarray(chunk), heaps)
     return out
+
+
+def predict_pixels(model, X, valid, predict_rows=None):
+    """Blend weights shaped like ``valid``: the forest on the rows of valid pixels, 0.5 elsewhere.
+
+    Rows of pixels without feature information are never evaluated (a black background costs
+    nothing).  ``predict_rows(model, rows)`` swaps in a faster predictor giving the same numbers
+    (``trainer.fastinfer.predict``); the default is ``predict``.
+    """
+    rows = np.asarray(valid, dtype=bool).ravel()
+    predicted = np.full(rows.size, 0.5, dtype=np.float32)
+    if rows.any():
+        predicted[rows] = (predict_rows or predict)(model, X[rows])
+    return masked_weights(predicted, valid)
 
 
 def check_input(model, X):
