@@ -185,8 +185,7 @@ class AUTOBLEND_OT_render_and_blend(_JobOperator, bpy.types.Operator):
     def make_steps(self, context, prefs):
         scene, props = context.scene, context.scene.autoblend
         model, out = model_path(prefs, props), _scene_folder(prefs, scene, "results")
-        if scene.camera is None:
-            raise pipeline.PipelineError(f"scene {scene.name!r} has no active camera")
+        pipeline.check_camera(scene)  # before any work, not when the first step runs
         return lambda client: pipeline.render_and_blend_steps(
             scene, out, props.time_budget, model, client, props.algorithms)
 
@@ -204,8 +203,7 @@ class AUTOBLEND_OT_add_to_training(_JobOperator, bpy.types.Operator):
     def make_steps(self, context, prefs):
         scene, props = context.scene, context.scene.autoblend
         out, dataset = _scene_folder(prefs, scene, "captures"), _dataset_dir(prefs, props)
-        if scene.camera is None:
-            raise pipeline.PipelineError(f"scene {scene.name!r} has no active camera")
+        pipeline.check_camera(scene)  # before any work, not when the first step runs
         return lambda client: pipeline.add_to_training_set_steps(
             scene, out, dataset, props.time_budget, client, props.algorithms)
 

@@ -126,7 +126,7 @@ def render_and_blend_steps(scene, workdir, time_s, model_path, service, algorith
 
     guiding, integrator = pair_settings(algorithms)
     _check_budget(time_s)
-    _check_camera(scene)
+    check_camera(scene)
     model = _load_model(load_model, model_path)
     out = pathlib.Path(workdir)
     out.mkdir(parents=True, exist_ok=True)
@@ -159,7 +159,8 @@ def _check_budget(time_s):
         raise PipelineError(f"time budget must be a positive number of seconds, got {time_s!r}")
 
 
-def _check_camera(scene):
+def check_camera(scene):
+    """A clear error for a scene without an active camera (nothing can be rendered)."""
     if scene.camera is None:
         raise PipelineError(f"scene {scene.name!r} has no active camera")
 
@@ -259,7 +260,7 @@ def add_to_training_set_steps(scene, workdir, dataset_dir, time_s, service, algo
     _check_budget(time_s)
     reference_time_s = REFERENCE_FACTOR * time_s if reference_time_s is None else reference_time_s
     _check_budget(reference_time_s)
-    _check_camera(scene)
+    check_camera(scene)
     out = pathlib.Path(workdir)
     out.mkdir(parents=True, exist_ok=True)
     yield Step(0.02, f"exporting scene {scene.name!r}", False)
