@@ -1,10 +1,10 @@
 """LuxCore backend: per-pixel agreement with Mitsuba's tagged path tracer, budgets, headers, errors.
 
 Agreement is a z-test per pixel and channel: ``z = (lux - mitsuba) / sqrt(var_lux + var_mitsuba)``
-with both variances from the renders themselves (LuxCore: the spread of 16 independent chunks,
-15 degrees of freedom; Mitsuba: its per-sample variance over thousands of samples).  Agreeing
+with both variances from the renders themselves (LuxCore BDPT and vertex merging: the spread of
+16 independent chunks, 15 degrees of freedom; Mitsuba: its per-sample variance over thousands of samples).  Agreeing
 renders give mean z^2 ~ 1 (t_15: 1.15) and a bounded max |z|; the same images moved by one row
-(LuxCore's uncorrected camera offset) or one column must fail the same test.
+(LuxCore's uncorrected camera offset) or one column, or made ``DARKER``, must fail the same test.
 """
 
 import numpy as np
@@ -18,12 +18,17 @@ from trainer.luxcore.scene import convert, luxcore_fov, screen_window
 from trainer.mitsuba.render import render as render_any
 
 RES = 16
-CHUNKS = 16
-# Metropolis chains restart in every chunk, and each chunk normalises its image by its own few
-# large steps (a ratio estimator): short chunks bias it upwards (measured +5% in 0.1 s chunks).
-CHUNKS_MLT = 2
-LUX_S = 1.6
+# algorithm -> (budget s, chunks).  Metropolis chains restart in every chunk, and each chunk
+# normalises its image by its own mean-luminance estimate (docs/luxcore.md): short chunks bias it
+# upwards (measured +5% in 0.1 s chunks).  Vertex merging's first pass in a session takes ~0.2 s:
+# chunks of 0.3 s.
+RUNS = {"lux_bdpt": (1.6, 16), "lux_mlt": (1.6, 2), "lux_vcm": (4.8, 16)}
+# How far past its budget a render may stop: per chunk LuxCore's halt check (~0.03 s) and our
+# 5 ms polling; vertex merging also finishes its pass of 1024 light + eye paths per thread
+# (measured 0.03-0.1 s on these scenes, 2 threads).
+OVERRUN_S = {"lux_bdpt": 16 * 0.05, "lux_mlt": 16 * 0.05, "lux_vcm": 16 * 0.1}
 MITSUBA_S = 2.0
+DARKER = 0.95
 HEADER = ("algorithm", "budget_s", "time_s", "render_time", "compile_s", "samples", "seed",
           "resolution", "scene", "luxcore_version")
 
@@ -76,8 +81,8 @@ def lux_renders(packages):
     def get(algorithm, name):
         if (algorithm, name) not in cache:
             exr = packages[name].parent / f"{name}_{algorithm}.exr"
-            chunks = CHUNKS_MLT if algorithm == "lux_mlt" else CHUNKS
-            header = render_any(packages[name], algorithm, LUX_S, 3, exr, chunks=chunks)
+            budget, chunks = RUNS[algorithm]
+            header = render_any(packages[name], algorithm, budget, 3, exr, chunks=chunks)
             image = read_exr(exr)
             cache[algorithm, name] = rgb(image), rgb(image, "variance."), header, set(image.channels)
         return cache[algorithm, name]
@@ -93,18 +98,45 @@ def z_scores(a, var_a, b, var_b, shift=(0, 0)):
     return ((a - b) / np.sqrt(var_a + var_b + 1e-30))[lit]
 
 
+@pytest.mark.parametrize("algorithm", ["lux_bdpt", "lux_vcm"])
 @pytest.mark.parametrize("name", list(SCENES))
-def test_bdpt_agrees_per_pixel_with_mitsuba(name, reference, lux_renders):
-    image, var, _, _ = lux_renders("lux_bdpt", name)
+def test_agrees_per_pixel_with_mitsuba(algorithm, name, reference, lux_renders):
+    image, var, _, _ = lux_renders(algorithm, name)
     ref, ref_var = reference[name]
     z = z_scores(image, var, ref, ref_var)
     assert z.size > 100
-    assert 0.5 < np.mean(z ** 2) < 2.0, f"{name}: mean z^2 {np.mean(z ** 2):.2f}"
-    assert np.abs(z).max() < 7.0, f"{name}: max |z| {np.abs(z).max():.1f}"
-    assert abs(np.mean(z)) < 0.5, f"{name}: mean z {np.mean(z):+.2f} (a bias)"
+    assert 0.5 < np.mean(z ** 2) < 2.0, f"{algorithm} {name}: mean z^2 {np.mean(z ** 2):.2f}"
+    assert np.abs(z).max() < 7.0, f"{algorithm} {name}: max |z| {np.abs(z).max():.1f}"
+    assert abs(np.mean(z)) < 0.5, f"{algorithm} {name}: mean z {np.mean(z):+.2f} (a bias)"
     for shift in ((1, 0), (-1, 0), (0, 1)):   # negative controls: one row / column off
         moved = z_scores(image, var, ref, ref_var, shift)
-        assert np.mean(moved ** 2) > 4.0, f"{name}: shift {shift} not detected"
+        assert np.mean(moved ** 2) > 4.0, f"{algorithm} {name}: shift {shift} not detected"
+    darker = z_scores(image * DARKER, var * DARKER ** 2, ref, ref_var)   # negative control: a bias
+    assert np.mean(darker) < -0.5, f"{algorithm} {name}: {DARKER}x not detected"
+
+
+@pytest.mark.parametrize("bucket,covered", [(1, True), (16, False)])
+def test_vcm_pass_covers_the_image(bucket, covered, packages, reference, tmp_path, monkeypatch):
+    """One pass (the shortest halt): with one-pixel Sobol buckets every pixel has eye samples and
+    the image is right on average; LuxCore's default 16-pixel buckets (the negative control) leave
+    15 pixels in 16 without one, far too dark."""
+    monkeypatch.setitem(lux.ALGORITHMS, "lux_vcm",
+                        {**lux.ALGORITHMS["lux_vcm"], "sampler.sobol.bucketsize": bucket})
+    lux.render(packages["cornell"], "lux_vcm", 0.02, 5, tmp_path / "pass.exr", chunks=1)
+    ratio = rgb(read_exr(tmp_path / "pass.exr")).mean() / reference["cornell"][0].mean()
+    assert (0.9 < ratio < 1.1) if covered else (ratio < 0.6), ratio
+
+
+def test_vcm_needs_the_scene_scale(packages, reference, tmp_path, monkeypatch):
+    """Negative control for lux.SCENE_SCALE: at the converter's unit size LuxCore's spurious
+    camera-vertex MIS term darkens what is seen through the pass-through light of the edge scene
+    (measured mean z -14).  If this fails, LuxCore fixed it and the scale can go."""
+    monkeypatch.setitem(lux.SCENE_SCALE, "lux_vcm", 1.0)
+    budget, chunks = RUNS["lux_vcm"]
+    lux.render(packages["edge"], "lux_vcm", budget / 4, 5, tmp_path / "unit.exr", chunks=chunks // 4)
+    image = read_exr(tmp_path / "unit.exr")
+    z = z_scores(rgb(image), rgb(image, "variance."), *reference["edge"])
+    assert np.mean(z) < -3.0, np.mean(z)
 
 
 def test_bdpt_sees_fractional_pixel_edges(reference, lux_renders):
@@ -135,19 +167,21 @@ def test_metropolis_agrees_on_regions(reference, lux_renders):
 
 
 def test_budget_header_and_channels(lux_renders, packages):
-    for algorithm in ("lux_bdpt", "lux_mlt"):
+    for algorithm in ("lux_bdpt", "lux_mlt", "lux_vcm"):
         _, var, header, channels = lux_renders(algorithm, "cornell")
         assert set(HEADER) <= set(header)
         assert header["algorithm"] == algorithm and header["seed"] == 3
-        assert header["budget_s"] == pytest.approx(LUX_S)
+        budget = RUNS[algorithm][0]
+        assert header["budget_s"] == pytest.approx(budget)
         assert header["render_time"] == header["time_s"]
-        # halttime per chunk: stops within ~0.03 s of it, plus our 5 ms polling
-        assert 0.9 * LUX_S < header["time_s"] < LUX_S + CHUNKS * 0.05
+        assert 0.9 * budget < header["time_s"] < budget + OVERRUN_S[algorithm], (algorithm, header)
         assert header["samples"] > 0 and header["compile_s"] >= 0
         assert header["resolution"] == f"{RES}x{RES}"
         assert {"R", "G", "B", "variance.R", "variance.G", "variance.B"} <= channels
         assert not any(c.startswith(("class.", "group.")) for c in channels)  # BIDIR fills no AOV
         assert np.isfinite(var).all() and (var >= 0).all()
+        scale = lux.SCENE_SCALE.get(algorithm, 1.0)
+        assert header["options"] == f"chunks={RUNS[algorithm][1]}, scene_scale={scale:g}"
 
 
 def test_one_chunk_has_infinite_variance(packages, tmp_path):
@@ -157,9 +191,7 @@ def test_one_chunk_has_infinite_variance(packages, tmp_path):
     assert image.header["samples"] == header["samples"] > 0
 
 
-def test_refused_and_unknown_algorithms(packages, tmp_path):
-    with pytest.raises(ValueError, match="lux_vcm: LuxCore 2.11.2 BIDIRVMCPU"):
-        lux.render(packages["cornell"], "lux_vcm", 0.5, 0, tmp_path / "x.exr")
+def test_unknown_algorithm_and_bad_budget(packages, tmp_path):
     with pytest.raises(ValueError, match="unknown LuxCore algorithm 'lux_nope'"):
         lux.render(packages["cornell"], "lux_nope", 0.5, 0, tmp_path / "x.exr")
     with pytest.raises(ValueError, match="budget"):
@@ -233,6 +265,19 @@ def test_supported_scene_description(packages):
 def test_field_of_view_spans_the_smaller_axis(axis, res, expected):
     cam = sp.Camera(scenes.translate(0, 0, 3), 50.0, res, axis)
     assert luxcore_fov(cam) == pytest.approx(expected)
+
+
+def test_at_scale_multiplies_every_length(packages):
+    scene = convert(packages["glass_caustic"])
+    big = lux.at_scale(scene, 1000.0)
+    for key in lux.LENGTH_PROPERTIES:
+        np.testing.assert_allclose(big.props[key], np.asarray(scene.props[key]) * 1000.0, rtol=1e-6)
+    others = set(scene.props) - set(lux.LENGTH_PROPERTIES)
+    assert {k: big.props[k] for k in others} == {k: scene.props[k] for k in others}
+    for name, (positions, faces) in scene.meshes.items():
+        np.testing.assert_allclose(big.meshes[name][0], positions * 1000.0, rtol=1e-6)
+        np.testing.assert_array_equal(big.meshes[name][1], faces)
+    assert lux.at_scale(scene, 1.0) is scene
 
 
 def test_screen_window_moves_down_one_pixel():

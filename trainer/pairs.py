@@ -34,8 +34,7 @@ ALGORITHMS = {
     "lux_mlt": {"renderer": "luxcore", "info": "none",
                 "what": "LuxCore BIDIRCPU with the METROPOLIS sampler"},
     "lux_vcm": {"renderer": "luxcore", "info": "none",
-                "what": "LuxCore BIDIRVMCPU (vertex merging; refused at render time, "
-                        "trainer/luxcore/render.py REFUSED)"},
+                "what": "LuxCore BIDIRVMCPU (BDPT with vertex merging)"},
 }
 SEPARATOR = "+"
 

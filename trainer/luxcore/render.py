@@ -14,12 +14,16 @@ images; the parent writes the EXR atomically.
 The budget is split into ``chunks`` independent sessions (``batch.halttime`` each, seeds derived
 from ``seed``): their spread gives ``variance.R/G/B`` (the variance of the chunk-weighted mean,
 ``chunks - 1`` degrees of freedom, +inf with one chunk).  ``time_s`` is the measured rendering
-time (session start to halt, summed); ``compile_s`` the session set-up (scene preprocessing), not
-charged to the budget.  Unbiased settings for every engine: Russian roulette starts beyond the
-longest path (LuxCore's BIDIR engines weight roulette inconsistently, NOTES.md), no clamping, the
-linear ``RGB`` output (no image pipeline), path depth = ``max_path_length - 1`` bounces.
+time (session start to the render threads joined, summed; an engine stops at the end of its
+current pass, ``ALGORITHMS``); ``compile_s`` the session set-up (scene preprocessing), not charged
+to the budget.  Unbiased settings for every engine: Russian roulette starts beyond the longest
+path (LuxCore's BIDIR engines weight roulette inconsistently, NOTES.md), no clamping, the linear
+``RGB`` output (no image pipeline), path depth = ``max_path_length - 1`` bounces.  Vertex
+merging renders the scene ``SCENE_SCALE`` times larger (``at_scale``): that makes a LuxCore MIS
+defect negligible.
 """
 
+import dataclasses
 import json
 import os
 import pathlib
@@ -38,14 +42,25 @@ _SOBOL = {"sampler.type": "SOBOL"}
 ALGORITHMS = {
     "lux_bdpt": {"renderengine.type": "BIDIRCPU", **_SOBOL},
     "lux_mlt": {"renderengine.type": "BIDIRCPU", "sampler.type": "METROPOLIS"},
-    "lux_vcm": {"renderengine.type": "BIDIRVMCPU", **_SOBOL},
+    # BIDIRVMCPU runs in passes of bidirvm.lightpath.count light paths and as many eye paths per
+    # thread, one SOBOL sampler per path, and checks for a halt only between passes: LuxCore's
+    # minimum, 1024, keeps a pass short.  Every sampler of a pass takes the same offset inside
+    # its own bucket of sampler.sobol.bucketsize pixels, so with the default 16 a pass sees one
+    # pixel in 16 and a short chunk leaves most pixels with no eye sample (black, not noisy):
+    # buckets of one pixel spread every pass over the image.  The merge radius is LuxCore's
+    # default, 0.003 of the scene's bounding-sphere radius (docs/luxcore.md: what larger ones do).
+    "lux_vcm": {"renderengine.type": "BIDIRVMCPU", **_SOBOL, "sampler.sobol.bucketsize": 1,
+                "bidirvm.lightpath.count": 1024, "bidirvm.startradius.scale": 0.003,
+                "bidirvm.alpha": 0.95},
 }
-# Algorithms whose output was measured wrong: rendering them is an error, never a wrong image.
-REFUSED = {
-    "lux_vcm": "LuxCore 2.11.2 BIDIRVMCPU came out 0.2-0.4x the Mitsuba reference on the 16x16 "
-               "Cornell box (depending on bidirvm.lightpath.count) and overran a 2 s budget to 91 s "
-               "in 0.125 s chunks; not understood (docs/luxcore.md)",
-}
+# LuxCore's BIDIRVMCPU starts every camera subpath with the MIS quantities dVC = dVM = 1
+# (bidirvmcputhread.cpp, BiDirVMCPURenderThread::RenderFuncVM) where SmallVCM, which it follows,
+# and LuxCore's own BIDIRCPU start with 0: the weights then give a share to a technique that does
+# not exist (a light subpath reaching the pinhole), through a constant that stands where a term
+# with units of area belongs.  The real terms grow with the square of the scene's size and the
+# constant does not: rendering the scene this many times larger makes the share negligible
+# (measured at unit size: 6.5% too dark behind a pass-through light, mean z -14).
+SCENE_SCALE = {"lux_vcm": 1000.0}
 # LuxCore AOV -> project group (addon/core/paths.py GROUPS); docs/luxcore.md has the reasoning.
 AOV_GROUPS = {
     "DIRECT_DIFFUSE": "DiffDir",
@@ -68,8 +83,6 @@ def algorithm_config(algorithm):
     """Engine properties of a LuxCore algorithm name."""
     if algorithm not in ALGORITHMS:
         raise ValueError(f"unknown LuxCore algorithm {algorithm!r}; known: {', '.join(ALGORITHMS)}")
-    if algorithm in REFUSED:
-        raise ValueError(f"{algorithm}: {REFUSED[algorithm]}")
     return dict(ALGORITHMS[algorithm])
 
 
@@ -99,6 +112,25 @@ def render_config(algorithm, resolution, max_path_length, halt_s, seed):
     return config
 
 
+# The scene properties trainer.luxcore.scene writes that are lengths (the others are directions,
+# angles, colours, IORs); the meshes hold the other lengths.
+LENGTH_PROPERTIES = ("scene.camera.lookat.orig", "scene.camera.lookat.target",
+                     "scene.camera.cliphither", "scene.camera.clipyon")
+
+
+def at_scale(scene, factor):
+    """``scene`` (a ``LuxScene``) with every length times ``factor``: the same image with area
+    lights and a constant world, the only lights the converter passes."""
+    if factor == 1.0:
+        return scene
+    props = dict(scene.props)
+    for key in LENGTH_PROPERTIES:
+        props[key] = (np.asarray(props[key], dtype=np.float64) * factor).tolist()
+    meshes = {name: (positions * np.float32(factor), faces)
+              for name, (positions, faces) in scene.meshes.items()}
+    return dataclasses.replace(scene, props=props, meshes=meshes)
+
+
 def chunk_seed(seed, index):
     """A well-mixed seed for chunk ``index`` of a render seeded ``seed``."""
     return (int(seed) * 0x9E3779B1 + int(index) * 0x85EBCA77 + 1) & 0x7FFFFFFF
@@ -120,7 +152,8 @@ def render(package_dir, algorithm, time_s, seed, out_exr, progress=None, chunks=
     if int(chunks) < 1:
         raise ValueError(f"chunks must be >= 1, got {chunks}")
     package_dir = pathlib.Path(package_dir)
-    scene = convert(package_dir)
+    scale = SCENE_SCALE.get(algorithm, 1.0)
+    scene = at_scale(convert(package_dir), scale)
     configs = [render_config(algorithm, scene.resolution, scene.max_path_length,
                              float(time_s) / int(chunks), chunk_seed(seed, k)) for k in range(int(chunks))]
     with tempfile.TemporaryDirectory(prefix="autoblend-lux-") as job:
@@ -147,7 +180,7 @@ def render(package_dir, algorithm, time_s, seed, out_exr, progress=None, chunks=
         "luxcore_version": stats[0]["version"],
         "engine": configs[0]["renderengine.type"],
         "sampler": configs[0]["sampler.type"],
-        "options": f"chunks={int(chunks)}",
+        "options": f"chunks={int(chunks)}, scene_scale={scale:g}",
     }
     write_exr(out_exr, _channels(images, spp), header)
     return header
@@ -253,8 +286,8 @@ def _render_chunk(pyluxcore, scene, config):
     while not session.HasDone():
         time.sleep(POLL_S)
         session.UpdateStats()
+    session.Stop()   # joins the render threads, which finish their pass first: charged too
     rendered = time.perf_counter()
-    session.Stop()
     film = session.GetFilm()
     images = {}
     outputs = ["RGB"] + [name for name in AOV_GROUPS]
