@@ -20,13 +20,13 @@ from trainer.mitsuba.render import render as render_any
 RES = 16
 # algorithm -> (budget s, chunks).  Metropolis chains restart in every chunk, and each chunk
 # normalises its image by its own mean-luminance estimate (docs/luxcore.md): short chunks bias it
-# upwards (measured +5% in 0.1 s chunks).  Vertex merging's first pass in a session takes ~0.2 s:
-# chunks of 0.3 s.
-RUNS = {"lux_bdpt": (1.6, 16), "lux_mlt": (1.6, 2), "lux_vcm": (4.8, 16)}
-# How far past its budget a render may stop: per chunk LuxCore's halt check (~0.03 s) and our
-# 5 ms polling; vertex merging also finishes its pass of 1024 light + eye paths per thread
-# (measured 0.03-0.1 s on these scenes, 2 threads).
-OVERRUN_S = {"lux_bdpt": 16 * 0.05, "lux_mlt": 16 * 0.05, "lux_vcm": 16 * 0.1}
+# upwards (measured +5% in 0.1 s chunks).  Vertex merging cannot stop before its first pass in a
+# session is done (measured 0.2-0.45 s here, the later ones 0.03-0.1 s): chunks of 0.5 s.
+RUNS = {"lux_bdpt": (1.6, 16), "lux_mlt": (1.6, 2), "lux_vcm": (8.0, 16)}
+# How far past its budget a render may stop: LuxCore's halt check (~0.03 s) and our 5 ms polling
+# per chunk; an engine's overrun past its halt time (vertex merging: the rest of its pass) is
+# taken off the later chunks (lux.halt_time).
+OVERRUN_S = {"lux_bdpt": 16 * 0.05, "lux_mlt": 16 * 0.05, "lux_vcm": 16 * 0.05}
 MITSUBA_S = 2.0
 DARKER = 0.95
 HEADER = ("algorithm", "budget_s", "time_s", "render_time", "compile_s", "samples", "seed",
@@ -278,6 +278,12 @@ def test_at_scale_multiplies_every_length(packages):
         np.testing.assert_allclose(big.meshes[name][0], positions * 1000.0, rtol=1e-6)
         np.testing.assert_array_equal(big.meshes[name][1], faces)
     assert lux.at_scale(scene, 1.0) is scene
+
+
+def test_halt_time_keeps_the_budget():
+    assert lux.halt_time(4.0, 4, []) == pytest.approx(1.0)                 # no overrun yet: a share
+    assert lux.halt_time(3.0, 3, [0.1, 0.3]) == pytest.approx(0.8)         # less the mean overrun
+    assert lux.halt_time(0.1, 2, [0.5]) == lux.MIN_HALT_S > 0              # never 0 (= no halt)
 
 
 def test_screen_window_moves_down_one_pixel():

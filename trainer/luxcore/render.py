@@ -11,8 +11,9 @@ process imports it.  The parent converts the package (``trainer.luxcore.scene``;
 features fail there, before any render), the child defines the meshes, renders and returns the
 images; the parent writes the EXR atomically.
 
-The budget is split into ``chunks`` independent sessions (``batch.halttime`` each, seeds derived
-from ``seed``): their spread gives ``variance.R/G/B`` (the variance of the chunk-weighted mean,
+The budget is split into ``chunks`` independent sessions (seeds derived from ``seed``), each
+halted at its share of what is left of the budget less the overruns so far (``halt_time``): their
+spread gives ``variance.R/G/B`` (the variance of the chunk-weighted mean,
 ``chunks - 1`` degrees of freedom, +inf with one chunk).  ``time_s`` is the measured rendering
 time (session start to the render threads joined, summed; an engine stops at the end of its
 current pass, ``ALGORITHMS``); ``compile_s`` the session set-up (scene preprocessing), not charged
@@ -73,6 +74,7 @@ AOV_GROUPS = {
 }
 DEFAULT_CHUNKS = 4
 POLL_S = 0.005
+MIN_HALT_S = 0.01   # LuxCore reads a halt time of 0 as "never"
 
 
 class LuxCoreError(RuntimeError):
@@ -231,6 +233,14 @@ def _variance_of_mean(chunks, mean, spp):
     return np.minimum(per_sample / spp.sum(), np.finfo(np.float32).max)
 
 
+def halt_time(remaining_s, chunks_left, overruns):
+    """``batch.halttime`` for the next chunk: an equal share of what is left of the budget, less the
+    mean overrun of the chunks so far (an engine stops at the end of a pass, up to one pass past its
+    halt time), so that the chunks together keep the budget; never below ``MIN_HALT_S``."""
+    share = remaining_s / chunks_left - (float(np.mean(overruns)) if overruns else 0.0)
+    return max(share, MIN_HALT_S)
+
+
 # ---------------------------------------------------------------------------------------------
 # Child side (python -m trainer.luxcore.render JOB): the only code that imports pyluxcore
 # ---------------------------------------------------------------------------------------------
@@ -243,9 +253,13 @@ def _child(job):
     try:
         spec = json.loads((job / "job.json").read_text("utf-8"))
         images = {}
-        for config in spec["chunks"]:
+        budget, spent, overruns = sum(c["batch.halttime"] for c in spec["chunks"]), 0.0, []
+        for k, config in enumerate(spec["chunks"]):
+            halt = halt_time(budget - spent, len(spec["chunks"]) - k, overruns)
             scene = _define_scene(pyluxcore, job, spec["scene"])
-            chunk, stats = _render_chunk(pyluxcore, scene, config)
+            chunk, stats = _render_chunk(pyluxcore, scene, {**config, "batch.halttime": halt})
+            spent += stats["time_s"]
+            overruns.append(stats["time_s"] - halt)
             stats["version"] = pyluxcore.Version()
             for name, image in _grouped(chunk).items():
                 images.setdefault(name, []).append(image)
