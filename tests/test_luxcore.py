@@ -129,8 +129,8 @@ def test_vcm_pass_covers_the_image(bucket, covered, packages, reference, tmp_pat
 
 def test_vcm_needs_the_scene_scale(packages, reference, tmp_path, monkeypatch):
     """Negative control for lux.SCENE_SCALE: at the converter's unit size LuxCore's spurious
-    camera-vertex MIS term darkens what is seen through the pass-through light of the edge scene
-    (measured mean z -14).  If this fails, LuxCore fixed it and the scale can go."""
+    camera-vertex MIS term darkens the edge scene's card, close under its light (measured mean
+    z -14).  If this fails, LuxCore fixed it and the scale can go."""
     monkeypatch.setitem(lux.SCENE_SCALE, "lux_vcm", 1.0)
     budget, chunks = RUNS["lux_vcm"]
     lux.render(packages["edge"], "lux_vcm", budget / 4, 5, tmp_path / "unit.exr", chunks=chunks // 4)
@@ -161,8 +161,8 @@ def test_metropolis_agrees_on_regions(reference, lux_renders):
     variances = [v.reshape(shape).sum(axis=(1, 3)) / block ** 4 for v in (var, ref_var)]
     z = (means[0] - means[1]) / np.sqrt(variances[0] + variances[1])
     assert np.mean(z ** 2) < 3.0 and np.abs(z).max() < 6.0, z[..., 1]
-    # Measured +1% (0.125 s chunks, 3 s reference) to +5% (0.8 s chunks, 2 s reference): not
-    # understood yet (docs/luxcore.md), hence the loose bound on the whole image.
+    # Measured +1..5%, more in shorter chunks: LuxCore's running mean-luminance estimate
+    # (docs/luxcore.md, no setting removes it), hence the loose bound on the whole image.
     assert 0.9 < image.mean() / ref.mean() < 1.1
 
 

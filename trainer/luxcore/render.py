@@ -60,7 +60,7 @@ ALGORITHMS = {
 # not exist (a light subpath reaching the pinhole), through a constant that stands where a term
 # with units of area belongs.  The real terms grow with the square of the scene's size and the
 # constant does not: rendering the scene this many times larger makes the share negligible
-# (measured at unit size: 6.5% too dark behind a pass-through light, mean z -14).
+# (measured at unit size: a card close under its light 6.5% too dark, mean z -14).
 SCENE_SCALE = {"lux_vcm": 1000.0}
 # LuxCore AOV -> project group (addon/core/paths.py GROUPS); docs/luxcore.md has the reasoning.
 AOV_GROUPS = {
