@@ -286,6 +286,14 @@ def test_halt_time_keeps_the_budget():
     assert lux.halt_time(0.1, 2, [0.5]) == lux.MIN_HALT_S > 0              # never 0 (= no halt)
 
 
+def test_vcm_chunks_are_never_shorter_than_its_first_pass():
+    shortest = lux.MIN_CHUNK_S["lux_vcm"]
+    assert lux.chunk_count("lux_vcm", 16 * shortest, 16) == 16
+    assert lux.chunk_count("lux_vcm", 2.5 * shortest, 4) == 2
+    assert lux.chunk_count("lux_vcm", 0.5 * shortest, 4) == 1
+    assert lux.chunk_count("lux_bdpt", 0.1, 4) == 4                      # no minimum for BDPT
+
+
 def test_screen_window_moves_down_one_pixel():
     x0, x1, y0, y1 = screen_window((64, 32))
     assert (x1 - x0) / 64 == pytest.approx((y1 - y0) / 32)        # square pixels

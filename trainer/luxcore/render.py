@@ -73,6 +73,10 @@ AOV_GROUPS = {
     "EMISSION": "Emit",
 }
 DEFAULT_CHUNKS = 4
+# The shortest session worth starting, per engine: BIDIRVMCPU's first pass in a session takes
+# ~3.5x its later ones (0.2-0.45 s measured at 1024 light paths, 16x16, 2 threads) and cannot be
+# interrupted, so shorter chunks overrun the budget (docs/luxcore.md).
+MIN_CHUNK_S = {"lux_vcm": 0.5}
 POLL_S = 0.005
 MIN_HALT_S = 0.01   # LuxCore reads a halt time of 0 as "never"
 
@@ -144,7 +148,9 @@ def chunk_seed(seed, index):
 def render(package_dir, algorithm, time_s, seed, out_exr, progress=None, chunks=DEFAULT_CHUNKS):
     """Render a package with LuxCore for ``time_s`` seconds and write ``out_exr``; return the header.
 
-    ``progress(spent_s, budget_s, samples)`` is called after every chunk.
+    ``progress(spent_s, budget_s, samples)`` is called after every chunk.  Vertex merging renders
+    fewer chunks when ``chunks`` of them would be shorter than ``MIN_CHUNK_S`` (one chunk below
+    twice that: infinite variance); the header's ``options`` names the count used.
     """
     from trainer.exr import write_exr
     from trainer.luxcore.scene import convert
@@ -153,6 +159,7 @@ def render(package_dir, algorithm, time_s, seed, out_exr, progress=None, chunks=
         raise ValueError(f"time budget must be > 0 s, got {time_s}")
     if int(chunks) < 1:
         raise ValueError(f"chunks must be >= 1, got {chunks}")
+    chunks = chunk_count(algorithm, time_s, chunks)
     package_dir = pathlib.Path(package_dir)
     scale = SCENE_SCALE.get(algorithm, 1.0)
     scene = at_scale(convert(package_dir), scale)
@@ -231,6 +238,14 @@ def _variance_of_mean(chunks, mean, spp):
         return np.full(mean.shape, np.inf)
     per_sample = np.tensordot(spp, (chunks - mean) ** 2, axes=1) / (k - 1)
     return np.minimum(per_sample / spp.sum(), np.finfo(np.float32).max)
+
+
+def chunk_count(algorithm, time_s, chunks):
+    """``chunks``, or as many as fit ``time_s`` at ``MIN_CHUNK_S`` each (at least one)."""
+    shortest = MIN_CHUNK_S.get(algorithm)
+    if shortest is None:
+        return int(chunks)
+    return max(1, min(int(chunks), int(float(time_s) // shortest)))
 
 
 def halt_time(remaining_s, chunks_left, overruns):
