@@ -6,6 +6,7 @@ expected-optimal weight."""
 import dataclasses
 import json
 import pathlib
+import shutil
 
 import numpy as np
 import pytest
@@ -181,15 +182,16 @@ LUX = dataclasses.replace(TINY, budgets=(0.1,), pair="sppm+lux_bdpt")
 
 
 @pytest.fixture(scope="module")
-def lux_run(tmp_path_factory):
-    """The set of the SPPM + BDPT pair built and evaluated by the bench's per-pair step."""
+def lux_run(tmp_path_factory, built):
+    """The set of the SPPM + BDPT pair built and evaluated by the bench's per-pair step, sharing
+    the default pair's set (its references)."""
     import contextlib
     import io
     root = tmp_path_factory.mktemp("trainset-lux")
     files = {name: trainset.blend_scenes()[name] for name in LUX_SCENES}
     printed = io.StringIO()
     with contextlib.redirect_stdout(printed):
-        figures = {f["name"]: f["value"] for f in bench_loo.run_pair(files, root, LUX)}
+        figures = {f["name"]: f["value"] for f in bench_loo.run_pair(files, root, LUX, share=[built[0]])}
     return root, files, figures, printed.getvalue()
 
 
@@ -249,3 +251,31 @@ def test_a_set_started_before_pairs_resumes_as_the_default_pair(tmp_path):
     # The default pair gets past the settings check, to the capture of the (missing) file.
     with pytest.raises(trainset.TrainsetError, match="missing.blend"):
         trainset.build(tmp_path, bad, TINY)
+
+
+@pytest.mark.slow
+def test_pair_set_copies_the_references_of_the_shared_set(lux_run, built):
+    root, _, _, printed = lux_run
+    for scene in SCENES:
+        ours, theirs = root / scene / "reference.exr", built[0] / scene / "reference.exr"
+        assert ours.read_bytes() == theirs.read_bytes()
+    # The runs of its own members are its own renders: no other set has them.
+    assert read_exr(root / SCENES[0] / "budget_0.1" / "run_0" / "b.exr").header["algorithm"] == "lux_bdpt"
+
+
+@pytest.mark.parametrize("change", ["nothing", "resolution", "seed", "package"])
+def test_a_set_is_shared_only_with_the_same_settings_and_package(tmp_path, change):
+    package = tmp_path / "ours" / "package"
+    package.mkdir(parents=True)
+    (package / "scene.json").write_text('{"camera": 1}')
+    other = tmp_path / "other"
+    (other / trainset.WORK / "room").mkdir(parents=True)
+    shutil.copytree(package, other / trainset.WORK / "room" / "package")
+    settings = TINY.as_dict()
+    if change in ("resolution", "seed"):
+        settings[change] += 1
+    if change == "package":
+        (other / trainset.WORK / "room" / "package" / "scene.json").write_text('{"camera": 2}')
+    (other / trainset.CONFIG_FILE).write_text(json.dumps(settings))
+    sources = trainset._share_sources([other, tmp_path / "absent"], "room", TINY, package)
+    assert sources == ([other] if change == "nothing" else [])

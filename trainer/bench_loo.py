@@ -170,12 +170,13 @@ def dataset_dir(quick, pair=DEFAULT_PAIR.name):
     return root if parse_pair(pair) == DEFAULT_PAIR else root.with_name(f"{root.name}-{pair_tag(pair)}")
 
 
-def run_pair(files, root, config):
-    """Build or resume one pair's set in ``root``, run the leave-one-out and print its tables;
+def run_pair(files, root, config, share=()):
+    """Build or resume one pair's set in ``root`` (copying what the ``share`` sets already rendered,
+    ``trainset.build``), run the leave-one-out and print its tables;
     return its figures: every figure suffixed with the pair's tag, and for the default pair the
     unsuffixed names too, plus ``loo_scenes_skipped_<tag>`` (scenes the pair refused)."""
     tag = pair_tag(config.pair)
-    dataset = trainset.build(root, files, config)
+    dataset = trainset.build(root, files, config, share=share)
     refused = trainset.skipped(root)
     if len(dataset.scenes) < 2:
         raise trainset.TrainsetError(f"{root}: leave-one-out needs two scenes, {config.pair} has "
@@ -196,10 +197,11 @@ def run(quick=False, pairs=(DEFAULT_PAIR.name, *(pair.name for pair in PAPER_PAI
     files = trainset.blend_scenes()
     if quick:
         files = {name: files[name] for name in QUICK_SCENES}
-    result = []
+    result, built = [], []
     for pair in pairs:
         config = dataclasses.replace(QUICK if quick else trainset.Config(), pair=pair)
-        result += run_pair(files, dataset_dir(quick, pair), config)
+        result += run_pair(files, dataset_dir(quick, pair), config, share=built)
+        built.append(dataset_dir(quick, pair))   # its references (and shared members) serve the next pairs
     for figure in result:
         print(json.dumps(figure))
     return result

@@ -25,9 +25,17 @@ real cluster (one single-threaded worker per machine, a shared file system) to s
 Resumable: a render whose file already holds the same algorithm, budget and seed is kept; the index
 lists a scene only once all its files exist, and is rewritten (atomically) after every scene.
 ``trainset.json`` records the configuration; resuming with a different one is refused.
+
+Shared renders: ``build(..., share=[other sets])`` copies a missing file from another set instead
+of rendering it when that set has the same file (same relative path, algorithm, budget, seed and
+algorithm version), the same resolution, path length and seed in its ``trainset.json``, and a
+byte-identical scene package of the scene.  Sets of different pairs share their references this way
+(``scene/reference.exr`` is the same render whatever the pair), and pairs with the same member at
+the same place (SPPM as A of ``sppm+lux_bdpt`` and ``sppm+lux_mlt``) share its runs too.
 """
 
 import dataclasses
+import hashlib
 import json
 import os
 import pathlib
@@ -36,6 +44,7 @@ import sys
 import tempfile
 import time
 
+from addon.core.atomic import write_bytes
 from addon.core.scene_package import ScenePackageError
 from trainer import dataset as ds
 from trainer.exr import read_exr, write_exr
@@ -112,9 +121,9 @@ def _log(message):
 
 # ---- one scene (one Dask task) ------------------------------------------------------------------
 
-def build_scene(blend, dataset, scene, config, python=sys.executable):
-    """Render every missing file of one scene; return its index entry (None when the pair refuses
-    the scene, with the reason in ``refused``) and what was done."""
+def build_scene(blend, dataset, scene, config, python=sys.executable, share=()):
+    """Render (or copy from a ``share`` set) every missing file of one scene; return its index entry
+    (None when the pair refuses the scene, with the reason in ``refused``) and what was done."""
     dataset, start = pathlib.Path(dataset), time.perf_counter()
     pair = parse_pair(config.pair)
     members = {"a": pair.a, "b": pair.b}
@@ -128,21 +137,52 @@ def build_scene(blend, dataset, scene, config, python=sys.executable):
     if checked or not raw:
         _capture(python, blend, work, config, [])  # the package alone: checked before Cycles renders
     result = {"scene": scene, "refused": _refusal(work / "package") if checked else None, "entry": None,
-              "rendered": 0, "skipped": len(plan) - len(todo)}
+              "rendered": 0, "copied": 0, "skipped": len(plan) - len(todo)}
     if result["refused"]:
         return {**result, "seconds": time.perf_counter() - start}
     if raw:
         _capture(python, blend, work, config, raw)
     for step, raw_step in zip(cycles, raw):
         _file_cycles(raw_step, dataset / step[0], step)
+    sources = _share_sources(share, scene, config, work / "package")
     for relative, algorithm, time_s, seed, _ in (step for step in todo if step not in cycles):
-        _log(f"{scene}: {algorithm} {time_s:g} s -> {relative}")
         (dataset / relative).parent.mkdir(parents=True, exist_ok=True)
+        source = next((s / relative for s in sources if complete_render(s / relative, algorithm, time_s, seed)), None)
+        if source is not None:
+            _log(f"{scene}: {algorithm} {time_s:g} s <- {source}")
+            write_bytes(dataset / relative, source.read_bytes())
+            result["copied"] += 1
+            continue
+        _log(f"{scene}: {algorithm} {time_s:g} s -> {relative}")
         render_package(work / "package", algorithm, time_s, seed, dataset / relative, progress=None)
     renders = [{"budget": budget, "run": run, **{key: ds.render_path(scene, budget, run, key) for key in "ab"}}
                for budget in config.budgets for run in range(config.runs)]
-    return {**result, "entry": {"reference": plan[0][0], "renders": renders}, "rendered": len(todo),
-            "seconds": time.perf_counter() - start}
+    return {**result, "entry": {"reference": plan[0][0], "renders": renders},
+            "rendered": len(todo) - result["copied"], "seconds": time.perf_counter() - start}
+
+
+def _share_sources(share, scene, config, package):
+    """The ``share`` sets whose renders of ``scene`` are interchangeable with this set's: same
+    resolution, path length and seed, and a byte-identical scene package."""
+    same = ("resolution", "max_path_length", "seed")
+    sources = []
+    for other in map(pathlib.Path, share):
+        settings = other / CONFIG_FILE
+        if not settings.is_file() or not (other / WORK / scene / "package").is_dir():
+            continue
+        theirs = json.loads(settings.read_text("utf-8"))
+        if all(theirs.get(key) == getattr(config, key) for key in same) and \
+                _digest(other / WORK / scene / "package") == _digest(package):
+            sources.append(other)
+    return sources
+
+
+def _digest(folder):
+    """SHA-256 over the relative paths and bytes of every file in ``folder``."""
+    digest = hashlib.sha256()
+    for path in sorted(p for p in pathlib.Path(folder).rglob("*") if p.is_file()):
+        digest.update(str(path.relative_to(folder)).encode("utf-8") + b"\0" + path.read_bytes())
+    return digest.hexdigest()
 
 
 def _renderer(member):
@@ -207,9 +247,10 @@ def _file_cycles(raw, target, step):
 
 # ---- the whole set ------------------------------------------------------------------------------
 
-def build(dataset, blend_files, config=Config(), client=None):
+def build(dataset, blend_files, config=Config(), client=None, share=()):
     """Build (or resume) the set of ``blend_files`` ({scene: path}) in ``dataset``; return it opened.
-    Scenes the pair refuses are left out of it and listed in ``skipped.json`` (``skipped()``)."""
+    Scenes the pair refuses are left out of it and listed in ``skipped.json`` (``skipped()``);
+    renders the ``share`` sets already have are copied (module docstring)."""
     dataset = pathlib.Path(dataset)
     dataset.mkdir(parents=True, exist_ok=True)
     _check_config(dataset, config)
@@ -219,7 +260,8 @@ def build(dataset, blend_files, config=Config(), client=None):
     if own_client:
         client = _local_client()
     try:
-        futures = [client.submit(build_scene, path, dataset, name, config, key=f"scene-{name}", pure=False)
+        futures = [client.submit(build_scene, path, dataset, name, config, share=tuple(map(str, share)),
+                                 key=f"scene-{name}", pure=False)
                    for name, path in sorted(blend_files.items())]
         from dask.distributed import as_completed
         for future in progress(as_completed(futures), desc="training set", total=len(futures)):
@@ -230,7 +272,7 @@ def build(dataset, blend_files, config=Config(), client=None):
                 continue
             index["scenes"][done["scene"]] = done["entry"]
             ds.write_json(dataset / ds.INDEX, index)
-            _log(f"{done['scene']}: {done['rendered']} rendered, {done['skipped']} kept, "
+            _log(f"{done['scene']}: {done['rendered']} rendered, {done['copied']} copied, {done['skipped']} kept, "
                  f"{done['seconds']:.0f} s")
     finally:
         if own_client:
@@ -308,6 +350,8 @@ def main(argv=None):
     parser.add_argument("--pair", default=Config.pair,
                         help="algorithms A+B (trainer/pairs.py), e.g. sppm+lux_bdpt")
     parser.add_argument("--model", type=pathlib.Path, help="then train on the whole set and write this model")
+    parser.add_argument("--share", type=pathlib.Path, nargs="*", default=[],
+                        help="other sets to copy identical renders from (references, a shared member)")
     parser.add_argument("--scheduler", help="address of a Dask scheduler (default: a local one-worker cluster)")
     args = parser.parse_args(argv)
     files = blend_scenes(args.blend_files)
@@ -325,7 +369,7 @@ def main(argv=None):
         client = Client(args.scheduler)
     start = time.perf_counter()
     chosen = {name: files[name] for name in args.scenes} if args.scenes else files
-    built = build(args.out, chosen, config, client)
+    built = build(args.out, chosen, config, client, args.share)
     print(f"{len(built.scenes)} scene(s) in {args.out} ({len(skipped(args.out))} skipped); "
           f"{time.perf_counter() - start:.0f} s "
           f"({config.render_seconds(len(chosen)):.0f} s of render budgets)")
