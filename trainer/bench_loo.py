@@ -76,10 +76,10 @@ def expected_optimal_records(dataset, scene):
 
 def leave_one_out(dataset, out_dir, max_pixels=MAX_PIXELS, seed=0):
     """(records, seconds per forest): every scene held out in turn, with weight-map PNGs."""
-    records, train_times = [], []
+    records, train_times, cache = [], [], {}
     for held_out in dataset.scenes:
         start = time.perf_counter()
-        forest, names = train_forest(dataset, [s for s in dataset.scenes if s != held_out], max_pixels, seed)
+        forest, names = train_forest(dataset, [s for s in dataset.scenes if s != held_out], max_pixels, seed, cache)
         train_times.append(time.perf_counter() - start)
         records += scene_errors(dataset, held_out, forest, names) + expected_optimal_records(dataset, held_out)
         capture = dataset.load(held_out, dataset.budgets(held_out)[0], 0)

@@ -5,6 +5,7 @@ per (budget, run) the two algorithms' EXRs; loading with checks, and training sa
 import dataclasses
 import json
 import pathlib
+import zlib
 
 import numpy as np
 
@@ -216,28 +217,26 @@ def sample_weights(I, Ia, Ib):
         return ((ya - yb) / np.sqrt(y * y + RELMSE_EPSILON)) ** 2
 
 
-def training_set(dataset, scenes=None, max_pixels_per_capture=4096, seed=0, min_class_share=MIN_CLASS_SHARE):
+def training_set(dataset, scenes=None, max_pixels_per_capture=4096, seed=0, min_class_share=MIN_CLASS_SHARE,
+                 cache=None):
     """Samples from every capture of ``scenes``: valid pixels with a defined w_opt and a finite
-    sample weight, at most ``max_pixels_per_capture`` from each (uniformly at random) so training
-    stays fast.
+    sample weight, at most ``max_pixels_per_capture`` from each (uniformly at random, drawn per
+    capture from ``seed`` and its scene, budget and run, so a capture gives the same samples in
+    every set it is part of) so training stays fast.  ``cache`` (a dict) keeps each scene's samples
+    for the next call: leave-one-out trains ten forests on overlapping scenes.
 
     Columns: every non-class column used somewhere (groups, aggregates, pair contrast), and the
     ``class.*`` columns whose mean share over the samples is at least ``min_class_share``: a class
     that rare cannot be learned from and only slows the fit; its energy still counts in the
     ``agg.*`` columns.
     """
-    rng = np.random.default_rng(seed)
+    cache = {} if cache is None else cache
     picked = []
-    for capture in dataset.captures(scenes):
-        columns, valid = capture.features()
-        w = optimal_weights(capture.reference, capture.rgb_a, capture.rgb_b)
-        weight = sample_weights(capture.reference, capture.rgb_a, capture.rgb_b)
-        usable = valid & weight_defined(capture.reference, capture.rgb_a, capture.rgb_b) & np.isfinite(weight)
-        keep = np.flatnonzero(usable.ravel())
-        if keep.size > max_pixels_per_capture:
-            keep = np.sort(rng.choice(keep, max_pixels_per_capture, replace=False))
-        picked.append(({name: col.ravel()[keep] for name, col in columns.items()}, w.ravel()[keep],
-                       weight.ravel()[keep]))
+    for scene in dataset.scenes if scenes is None else scenes:
+        key = (scene, max_pixels_per_capture, seed)
+        if key not in cache:
+            cache[key] = [_capture_samples(c, max_pixels_per_capture, seed) for c in dataset.captures([scene])]
+        picked += cache[key]
     if not picked:
         raise DatasetError(f"{dataset.root / INDEX}: no captures in scenes {scenes}")
     names = _training_columns([cols for cols, _, _ in picked], min_class_share)
@@ -247,6 +246,20 @@ def training_set(dataset, scenes=None, max_pixels_per_capture=4096, seed=0, min_
     y = np.concatenate([w for _, w, _ in picked]).astype(np.float32)
     weight = np.concatenate([weight for _, _, weight in picked])
     return TrainingSet(X, y, names, weight)
+
+
+def _capture_samples(capture, max_pixels, seed):
+    """(columns, w_opt, sample weight) of the usable pixels drawn from one capture."""
+    columns, valid = capture.features()
+    w = optimal_weights(capture.reference, capture.rgb_a, capture.rgb_b)
+    weight = sample_weights(capture.reference, capture.rgb_a, capture.rgb_b)
+    usable = valid & weight_defined(capture.reference, capture.rgb_a, capture.rgb_b) & np.isfinite(weight)
+    keep = np.flatnonzero(usable.ravel())
+    if keep.size > max_pixels:
+        name = f"{capture.scene}/{capture.budget!r}/{capture.run}".encode("utf-8")
+        rng = np.random.default_rng([seed, zlib.crc32(name)])
+        keep = np.sort(rng.choice(keep, max_pixels, replace=False))
+    return {name: col.ravel()[keep] for name, col in columns.items()}, w.ravel()[keep], weight.ravel()[keep]
 
 
 def _training_columns(picked_columns, min_class_share):

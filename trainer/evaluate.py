@@ -45,11 +45,12 @@ def errors(x, I):
         return float(np.sqrt(sq.mean())), float((sq / (I[keep] ** 2 + RELMSE_EPSILON)).mean())
 
 
-def train_forest(dataset, scenes, max_pixels_per_capture=4096, seed=0):
+def train_forest(dataset, scenes, max_pixels_per_capture=4096, seed=0, cache=None):
     """A fitted ``BlendForest`` and its feature names, from the captures of ``scenes``; samples are
-    weighted by what a wrong weight costs there (``trainer.dataset.sample_weights``)."""
+    weighted by what a wrong weight costs there (``trainer.dataset.sample_weights``); ``cache`` as
+    in ``training_set``."""
     from trainer.forest import BlendForest
-    samples = training_set(dataset, scenes, max_pixels_per_capture, seed)
+    samples = training_set(dataset, scenes, max_pixels_per_capture, seed, cache=cache)
     forest = BlendForest(n_trees=5, max_depth=15, random_state=seed).fit(samples.X, samples.y, samples.weight)
     return forest, samples.feature_names
 
@@ -106,9 +107,10 @@ def leave_one_out(dataset, max_pixels_per_capture=4096, seed=0):
     scenes = dataset.scenes
     if len(scenes) < 2:
         raise DatasetError(f"{dataset.root}: leave-one-scene-out needs 2+ scenes, found {len(scenes)}")
-    records = []
+    records, cache = [], {}
     for held_out in progress(scenes, desc="leave-one-scene-out"):
-        forest, names = train_forest(dataset, [s for s in scenes if s != held_out], max_pixels_per_capture, seed)
+        forest, names = train_forest(dataset, [s for s in scenes if s != held_out], max_pixels_per_capture, seed,
+                                     cache)
         records += scene_errors(dataset, held_out, forest, names)
     return records
 
