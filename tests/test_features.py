@@ -165,6 +165,29 @@ def test_pair_contrast3x3_uses_box_means_with_repeated_edges(rng):
         pair_columns(_rgb(ya), _rgb(yb[:3]))
 
 
+def test_pair_noise_is_zero_on_smooth_images_and_large_on_a_speckle(rng):
+    smooth = np.full((5, 6), 2.0)
+    speckled = smooth.copy()
+    speckled[2, 3] = 20.0
+    columns = pair_columns(_rgb(speckled), _rgb(smooth))
+    assert not columns["pair.noise.b"].any(), "a flat image has no noise"
+    noise = columns["pair.noise.a"]
+    assert noise.dtype == np.float32 and noise.min() >= 0 and noise.max() <= 1
+    assert noise.argmax() == np.ravel_multi_index((2, 3), smooth.shape)
+    assert noise[0, 0] == 0, "pixels whose 3x3 neighbourhood misses the speckle are smooth"
+    # A gradient is not noise: a pixel on a linear ramp equals its box mean (edges aside).
+    ramp = np.add.outer(np.arange(5.0), np.arange(6.0)) + 1
+    assert np.abs(pair_columns(_rgb(ramp), _rgb(ramp))["pair.noise.a"][1:-1, 1:-1]).max() < 1e-6
+
+
+def test_pair_noise_of_stiff_pixels():
+    y = np.array([[1.0, np.nan, np.inf, 1e30, -1.0, 0.0], [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]])
+    columns = pair_columns(_rgb(y), _rgb(np.zeros_like(y)))
+    assert np.isfinite(columns["pair.noise.a"]).all() and columns["pair.noise.a"].max() <= 1
+    assert not columns["pair.noise.b"].any(), "all black: 0 / 0 is 0"
+    assert columns["pair.noise.a"][0, 1] == pytest.approx(1.0), "a NaN pixel counts as 0 beside bright ones"
+
+
 def test_pair_columns_only_for_two_renders_with_rgb(rng):
     a, b = _render(rng), _render(rng)
     assert not any(n.startswith("pair.") for n in path_features(a, b)[0])

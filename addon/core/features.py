@@ -23,7 +23,12 @@ Rules, each tested:
   two renders (A, B) that both have R, G, B, ``pair.contrast = (Ya - Yb) / (|Ya| + |Yb|)`` of their
   luminances, in [-1, 1], and ``pair.contrast3x3``, the same of the 3x3 box means (edges repeated).
   Path features cannot tell where A's or B's noise or bias is large in a scene never seen (a room
-  lit through a gap looks like any diffuse room); how far the two estimates are apart can.  A
+  lit through a gap looks like any diffuse room); how far the two estimates are apart can.
+  ``pair.noise.a`` and ``pair.noise.b``: ``|Y - box3(Y)| / (|Y| + |box3(Y)|)`` of each render, how
+  far a pixel stands out of its 3x3 neighbourhood, a noise estimate that one render gives by
+  itself (edges and texture count too).  It tells which of the two is noisy where they disagree:
+  the same light paths are smooth in a path tracer under a large light (a sky through a window)
+  and speckled under a small one behind glass, which path features cannot tell apart.  A
   non-finite luminance counts as 0 here, and 0 / 0 gives 0.  These columns do not make a pixel
   valid: validity stays defined by the path families.
 - Only columns carrying energy somewhere become features ("leave out what a scene does not need");
@@ -132,12 +137,16 @@ def aggregate_columns(columns):
 
 
 def pair_columns(rgb_a, rgb_b):
-    """``pair.contrast`` and ``pair.contrast3x3`` of two (H, W, 3) renders, float32 (H, W)."""
+    """``pair.contrast``, ``pair.contrast3x3``, ``pair.noise.a`` and ``pair.noise.b`` of two
+    (H, W, 3) renders, float32 (H, W)."""
     ya, yb = (_finite_or_zero(luminance(x)) for x in (rgb_a, rgb_b))
     if ya.shape != yb.shape or ya.ndim != 2:
         raise ValueError(f"pair features need two renders of the same (H, W) size, got {ya.shape} and {yb.shape}")
+    box_a, box_b = _box3(ya), _box3(yb)
     return {f"{PAIR_PREFIX}contrast": _contrast(ya, yb),
-            f"{PAIR_PREFIX}contrast3x3": _contrast(_box3(ya), _box3(yb))}
+            f"{PAIR_PREFIX}contrast3x3": _contrast(box_a, box_b),
+            f"{PAIR_PREFIX}noise.a": np.abs(_contrast(ya, box_a)),
+            f"{PAIR_PREFIX}noise.b": np.abs(_contrast(yb, box_b))}
 
 
 def _finite_or_zero(values):
