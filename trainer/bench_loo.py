@@ -1,7 +1,8 @@
 """Issue 6 and 7 figures: leave-one-scene-out on the real training sets of ``blend_files/``, per pair.
 
 A suite of ``python -m trainer bench`` (``run(quick=False, pairs=...) -> list[dict]``): for each
-algorithm pair (default: Cycles + SPPM and the paper's SPPM + BDPT, SPPM + Metropolis BDPT) builds
+algorithm pair (default ``BENCH_PAIRS``: Cycles + SPPM, the paper's SPPM + BDPT and SPPM +
+Metropolis BDPT, and SPPM + LuxCore vertex merging) builds
 its training set (or resumes it: ``AUTOBLEND_TRAINSET`` names the default pair's folder, default
 ``build/trainset``; other pairs use that name + ``-<pair tag>``, e.g. ``build/trainset-sppm_lux_bdpt``;
 quick runs use ``build/trainset-quick...`` with three scenes at 16x16), trains one forest per
@@ -193,7 +194,11 @@ def run_pair(files, root, config, share=()):
     return result + [{"name": f"loo_scenes_skipped_{tag}", "value": len(refused), "unit": "scenes"}]
 
 
-def run(quick=False, pairs=(DEFAULT_PAIR.name, *(pair.name for pair in PAPER_PAIRS))):
+# The pairs ``make bench`` compares: the project's, the paper's two, and SPPM + vertex merging.
+BENCH_PAIRS = (DEFAULT_PAIR.name, *(pair.name for pair in PAPER_PAIRS), "sppm+lux_vcm")
+
+
+def run(quick=False, pairs=BENCH_PAIRS):
     files = trainset.blend_scenes()
     if quick:
         files = {name: files[name] for name in QUICK_SCENES}
