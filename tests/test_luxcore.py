@@ -27,7 +27,14 @@ RUNS = {"lux_bdpt": (1.6, 16), "lux_mlt": (1.6, 2), "lux_vcm": (8.0, 16)}
 # per chunk; an engine's overrun past its halt time (vertex merging: the rest of its pass) is
 # taken off the later chunks (lux.halt_time).
 OVERRUN_S = {"lux_bdpt": 16 * 0.05, "lux_mlt": 16 * 0.05, "lux_vcm": 16 * 0.05}
-MITSUBA_S = 2.0
+# Vertex merging is consistent, not unbiased: its merge radius leaves a small bias that stays
+# while the noise shrinks (measured +0.3% +- 0.1% in image mean on the 16x16 Cornell box, 8 s
+# against an 8 s reference; mean z +0.15 on a loaded machine, +0.5 on a quiet one; mean z^2 2.9
+# on the edge card against a 6 s reference), so agreement "within the noise" alone would depend
+# on the machine's speed.  Its z-test allows a relative bias of this much as one more standard
+# deviation, (b * reference)^2; the 5% darker control still has to fail.
+BIAS_ALLOWANCE = {"lux_vcm": 0.01}
+MITSUBA_S = 6.0   # the glass caustic's path-traced samples are skewed: 2 s gave mean z up to +0.5
 DARKER = 0.95
 HEADER = ("algorithm", "budget_s", "time_s", "render_time", "compile_s", "samples", "seed",
           "resolution", "scene", "luxcore_version")
@@ -103,9 +110,11 @@ def z_scores(a, var_a, b, var_b, shift=(0, 0)):
 def test_agrees_per_pixel_with_mitsuba(algorithm, name, reference, lux_renders):
     image, var, _, _ = lux_renders(algorithm, name)
     ref, ref_var = reference[name]
+    plain = z_scores(image, var, ref, ref_var)   # a bias only raises z^2: the variances are not too large
+    assert plain.size > 100 and np.mean(plain ** 2) > 0.5, f"{algorithm} {name}: mean z^2 {np.mean(plain ** 2):.2f}"
+    ref_var = ref_var + (BIAS_ALLOWANCE.get(algorithm, 0.0) * ref) ** 2
     z = z_scores(image, var, ref, ref_var)
-    assert z.size > 100
-    assert 0.5 < np.mean(z ** 2) < 2.0, f"{algorithm} {name}: mean z^2 {np.mean(z ** 2):.2f}"
+    assert np.mean(z ** 2) < 2.0, f"{algorithm} {name}: mean z^2 {np.mean(z ** 2):.2f}"
     assert np.abs(z).max() < 7.0, f"{algorithm} {name}: max |z| {np.abs(z).max():.1f}"
     assert abs(np.mean(z)) < 0.5, f"{algorithm} {name}: mean z {np.mean(z):+.2f} (a bias)"
     for shift in ((1, 0), (-1, 0), (0, 1)):   # negative controls: one row / column off
