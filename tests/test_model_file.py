@@ -196,3 +196,24 @@ def test_used_features_lists_the_split_columns():
     model = Model(["a", "b", "c", "d"], [split_on_2, leaf(0.4)], {})
     assert model.used_features() == [2]
     assert Model(["a"], [leaf(0.1)], {}).used_features() == []
+
+
+def test_compacted_keeps_the_predictions_and_only_the_split_columns(rng):
+    split_on_2 = Tree([2, -1, -1], [0.5, 0, 0], [1, -1, -1], [2, -1, -1], [0, 0.2, 0.8])
+    split_on_0 = Tree([0, 3, -1, -1, -1], [0.3, 0.7, 0, 0, 0], [1, 2, -1, -1, -1], [4, 3, -1, -1, -1],
+                      [0, 0, 0.1, 0.6, 0.9])
+    model = Model(["a", "b", "c", "d"], [split_on_2, split_on_0], {"k": 1})
+    small = model.compacted()
+    assert small.feature_names == ["a", "c", "d"] and small.metadata == {"k": 1}
+    assert small.used_features() == [0, 1, 2]
+    X = rng.random((500, 4)).astype(np.float32)
+    assert_array_equal(predict(small, X[:, [0, 2, 3]]), predict(model, X))
+    assert Model(["a", "b"], [leaf(0.3)], {}).compacted().feature_names == ["a"]
+
+
+def test_compacting_a_trained_forest_keeps_its_predictions(model):
+    small = model.compacted()
+    assert len(small.feature_names) == len(model.used_features()) <= len(model.feature_names)
+    X = synthetic_features(500, np.random.default_rng(2), n_columns=12, n_active=10)[0]
+    picked = [model.feature_names.index(name) for name in small.feature_names]
+    assert_array_equal(predict(small, X[:, picked]), predict(model, X))

@@ -437,7 +437,10 @@ def test_train_job_writes_a_model_of_the_datasets_features(client, workdir):
                                               "max_pixels_per_capture": 256}))
     assert job["status"] == "done" and job["result"]["out"] == "models/m.npz", job
     model = load_model(workdir / "models" / "m.npz")
-    assert model.feature_names == training_set(dataset, max_pixels_per_capture=256).feature_names
+    # Saved compacted: only the training columns some split reads, in the training order.
+    names = training_set(dataset, max_pixels_per_capture=256).feature_names
+    assert model.feature_names == [name for name in names if name in model.feature_names]
+    assert model.used_features() == list(range(len(model.feature_names)))
     assert model.metadata["scenes"] == dataset.scenes == job["result"]["scenes"]
     (workdir / "synth" / "index.json").write_text("{}")
     broken = client.wait(client.submit("train", {"dataset": "synth", "out": "models/broken.npz"}))

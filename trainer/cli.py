@@ -22,7 +22,7 @@ def _train(args):
     dataset = Dataset.open(args.dataset)
     forest, names = train_forest(dataset, dataset.scenes, args.max_pixels, args.seed)
     metadata = {"dataset": str(args.dataset), "scenes": dataset.scenes, "seed": args.seed}
-    save_model(args.out, forest.to_model(names, metadata))
+    save_model(args.out, forest.to_model(names, metadata).compacted())
     print(f"trained on {len(dataset.scenes)} scene(s), {len(names)} feature columns -> {args.out}")
 
 

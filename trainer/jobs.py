@@ -680,7 +680,7 @@ def _run_train(ctx, dataset, out, max_pixels_per_capture, seed):
     metadata = {"dataset": _relative(dataset, ctx.workdir), "scenes": opened.scenes,
                 "budgets": {scene: opened.budgets(scene) for scene in opened.scenes},
                 "max_pixels_per_capture": max_pixels_per_capture, "seed": seed, "created": time.time()}
-    save_model(out, forest.to_model(names, metadata))
+    save_model(out, forest.to_model(names, metadata).compacted())
     return {"features": len(names), "scenes": opened.scenes}
 
 

@@ -331,7 +331,7 @@ def train_model(dataset, out, max_pixels_per_capture=4096, seed=0):
                 "trainset": json.loads((dataset / CONFIG_FILE).read_text("utf-8")),
                 "max_pixels_per_capture": max_pixels_per_capture, "seed": seed,
                 "train_s": time.perf_counter() - start}
-    save_model(out, forest.to_model(names, metadata))
+    save_model(out, forest.to_model(names, metadata).compacted())
     return metadata
 
 

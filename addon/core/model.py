@@ -24,7 +24,7 @@ truncated, another program's npz, another version, arrays that disagree -- raise
 import json
 import zipfile
 import zlib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -99,6 +99,17 @@ class Model:
         """Sorted indices of the columns some split reads."""
         used = np.unique(np.concatenate([tree.feature for tree in self.trees]))
         return [int(i) for i in used if i >= 0]
+
+    def compacted(self):
+        """The same forest reading only the columns some split uses, names kept in their order:
+        the same predictions from a smaller feature matrix (a model that never splits keeps its
+        first column, since a model names at least one)."""
+        used = self.used_features() or [0]
+        remap = np.full(len(self.feature_names), -1, np.int32)
+        remap[used] = np.arange(len(used), dtype=np.int32)
+        trees = [replace(tree, feature=np.where(tree.feature >= 0, remap[np.maximum(tree.feature, 0)], -1))
+                 for tree in self.trees]
+        return Model([self.feature_names[i] for i in used], trees, dict(self.metadata))
 
 
 def node_depths(tree):
