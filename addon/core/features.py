@@ -35,9 +35,9 @@ Rules, each tested:
   the model's ``feature_names`` fix the column order, and an absent name is a column of zeros.
 """
 
-import numpy as np
-
 import re
+
+import numpy as np
 
 from .paths import CLASS_PREFIX, GROUP_PREFIX, GROUPS, class_id
 
