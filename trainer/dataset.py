@@ -3,6 +3,7 @@ per (budget, run) the two algorithms' EXRs; loading with checks, and training sa
 """
 
 import dataclasses
+import functools
 import json
 import pathlib
 import zlib
@@ -45,11 +46,12 @@ class Capture:
     a: object               # trainer.exr.ExrImage
     b: object
 
-    @property
+    # Stacked once per capture: the weights, sample weights, blends and errors all read them.
+    @functools.cached_property
     def rgb_a(self):
         return rgb(self.a)
 
-    @property
+    @functools.cached_property
     def rgb_b(self):
         return rgb(self.b)
 

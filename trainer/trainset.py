@@ -165,14 +165,16 @@ def _share_sources(share, scene, config, package):
     """The ``share`` sets whose renders of ``scene`` are interchangeable with this set's: same
     resolution, path length and seed, and a byte-identical scene package."""
     same = ("resolution", "max_path_length", "seed")
-    sources = []
+    ours, sources = None, []
     for other in map(pathlib.Path, share):
         settings = other / CONFIG_FILE
         if not settings.is_file() or not (other / WORK / scene / "package").is_dir():
             continue
         theirs = json.loads(settings.read_text("utf-8"))
-        if all(theirs.get(key) == getattr(config, key) for key in same) and \
-                _digest(other / WORK / scene / "package") == _digest(package):
+        if not all(theirs.get(key) == getattr(config, key) for key in same):
+            continue
+        ours = ours or _digest(package)
+        if _digest(other / WORK / scene / "package") == ours:
             sources.append(other)
     return sources
 
