@@ -6,7 +6,7 @@ STAMP  := $(VENV)/.installed
 # Keep Blender's first-run files out of the home folder.
 export BLENDER_USER_RESOURCES ?= $(CURDIR)/.blender-user
 
-.PHONY: setup test demo bench clean
+.PHONY: setup test stress demo bench clean
 
 setup: $(STAMP)
 
@@ -19,6 +19,12 @@ $(STAMP): requirements.lock .ci/system-packages
 
 test: $(STAMP)
 	$(PY) -m pytest
+
+# make test RUNS times in a fresh clone, with LOAD=1 while busy loops keep every core busy.
+RUNS ?= 5
+LOAD ?= 0
+stress:
+	bash tests/stress.sh $(if $(filter 1,$(LOAD)),--load) $(RUNS)
 
 # The main job: headless render-and-blend of a bundled scene with the bundled default model.
 DEMO_SCENE ?= blend_files/caustic_sphere.blend

@@ -50,6 +50,26 @@ def test_short_budget_still_measures_compilation_separately(cornell):
     assert algo.accumulator.passes >= 2 and spent > 0.0 and compile_s >= 0.0
 
 
+@pytest.mark.parametrize("algorithm,options,per_pass", [("path", {"spp_per_pass": 4}, 4),
+                                                        ("sppm", {"photons_per_iter": 2000}, 1)])
+def test_fixed_work_renders_the_same_image_every_time(algorithm, options, per_pass, cornell, tmp_path):
+    """``passes`` instead of a budget: the same samples, so the same image, on any machine."""
+    images = []
+    for k in range(2):
+        header = render_mod.render(cornell, algorithm, None, 5, tmp_path / f"{k}.exr", passes=3, **options)
+        assert header["budget_passes"] == 3 and "budget_s" not in header
+        assert header["samples"] == 3 * per_pass and header["compile_s"] == 0.0
+        images.append(read_exr(tmp_path / f"{k}.exr").channels)
+    assert images[0].keys() == images[1].keys()
+    for name in images[0]:
+        np.testing.assert_array_equal(images[0][name], images[1][name], err_msg=name)
+    with pytest.raises(ValueError, match="not both or neither"):
+        render_mod.render(cornell, algorithm, 1.0, 5, tmp_path / "x.exr", passes=3, **options)
+    with pytest.raises(ValueError, match="passes must be >= 1"):
+        render_mod.render(cornell, algorithm, None, 5, tmp_path / "x.exr", passes=0, **options)
+    assert not (tmp_path / "x.exr").exists()
+
+
 def test_render_cli_writes_the_file(cornell, tmp_path):
     args = argparse.Namespace(scene=cornell, algorithm="path", time=0.2, seed=1,
                               out=tmp_path / "cli.exr", spp_per_pass=2)

@@ -1,14 +1,17 @@
 """LuxCore backend: per-pixel agreement with Mitsuba's tagged path tracer, budgets, headers, errors.
 
 Agreement is a z-test per pixel and channel: ``z = (lux - mitsuba) / sqrt(var_lux + var_mitsuba)``
-with both variances from the renders themselves (LuxCore BDPT and vertex merging: the spread of
-16 independent chunks, 15 degrees of freedom; Mitsuba: its per-sample variance over thousands of samples).  Agreeing
+with both variances from the renders themselves (LuxCore: the spread of 16 independent chunks, 15
+degrees of freedom; Mitsuba: its per-sample variance over 8192 samples).  Every render is a fixed
+amount of work (samples per pixel, seeds), never a time budget, so the statistics are the same on a
+quiet and on a loaded machine; only ``test_time_budget_is_kept`` renders for a time.  Agreeing
 renders give mean z^2 ~ 1 (t_15: 1.15) and a bounded max |z|; the same images moved by one row
 (LuxCore's uncorrected camera offset) or one column, or made ``DARKER``, must fail the same test.
 """
 
 import numpy as np
 import pytest
+from scipy import stats
 
 import scenes
 from addon.core import scene_package as sp
@@ -18,25 +21,27 @@ from trainer.luxcore.scene import convert, luxcore_fov, screen_window
 from trainer.mitsuba.render import render as render_any
 
 RES = 16
-# algorithm -> (budget s, chunks).  Metropolis chains restart in every chunk, and each chunk
-# normalises its image by its own mean-luminance estimate (docs/luxcore.md): short chunks bias it
-# upwards (measured +5% in 0.1 s chunks).  Vertex merging cannot stop before its first pass in a
-# session is done (measured 0.2-0.45 s here, the later ones 0.03-0.1 s): chunks of 0.5 s.
-RUNS = {"lux_bdpt": (1.6, 16), "lux_mlt": (1.6, 2), "lux_vcm": (8.0, 16)}
-# How far past its budget a render may stop: LuxCore's halt check (~0.03 s) and our 5 ms polling
-# per chunk; an engine's overrun past its halt time (vertex merging: the rest of its pass) is
-# taken off the later chunks (lux.halt_time).
-OVERRUN_S = {"lux_bdpt": 16 * 0.05, "lux_mlt": 16 * 0.05, "lux_vcm": 16 * 0.05}
-# Vertex merging is consistent, not unbiased: its merge radius leaves a small bias that stays
-# while the noise shrinks (measured +0.3% +- 0.1% in image mean on the 16x16 Cornell box, 8 s
-# against an 8 s reference; mean z +0.15 on a loaded machine, +0.5 on a quiet one; mean z^2 2.9
-# on the edge card against a 6 s reference), so agreement "within the noise" alone would depend
-# on the machine's speed.  Its z-test allows a relative bias of this much as one more standard
-# deviation, (b * reference)^2; the 5% darker control still has to fail.
-BIAS_ALLOWANCE = {"lux_vcm": 0.01}
-MITSUBA_S = 6.0   # the glass caustic's path-traced samples are skewed: 2 s gave mean z up to +0.5
+# algorithm -> (samples per pixel per chunk, chunks): a fixed amount of work, so that every machine,
+# loaded or not, sees the same statistics (LuxCore halts at batch.haltspp; it overshoots by a few
+# samples, which only lowers the noise).  The spread of 16 independent chunks gives each pixel's
+# variance with 15 degrees of freedom.
+RUNS = {"lux_bdpt": (32, 16), "lux_mlt": (16, 16), "lux_vcm": (16, 16)}
+# Consistent or normalised engines leave a bias that fixed work keeps fixed while the noise shrinks,
+# so "within the noise" alone would not be a property of the engine.  Their z-tests allow a relative
+# bias of this much as one more standard deviation, (b * reference)^2; the 5% darker control still
+# has to fail.  Vertex merging: its merge radius (+0.3% +- 0.1% image mean measured on the Cornell box,
+# mean z^2 2.9 on the edge card without the allowance).  Metropolis: each chunk normalises its image by
+# its own running mean-luminance estimate, still in LuxCore's warm-up at these chunk sizes
+# (docs/luxcore.md): image mean +0.6% to +3.3% over 9 renders of 16-256 spp per chunk.
+BIAS_ALLOWANCE = {"lux_vcm": 0.01, "lux_mlt": 0.05}
+MLT_BIAS_BOUND = 0.08
+MITSUBA_PASSES, MITSUBA_SPP = 32, 256   # 8192 spp: the glass caustic's skewed samples need many
 DARKER = 0.95
-HEADER = ("algorithm", "budget_s", "time_s", "render_time", "compile_s", "samples", "seed",
+# How far past its time budget a render may stop: LuxCore's halt check (~0.03 s) and our 5 ms
+# polling per chunk, on a loaded machine; an engine's overrun past its halt time (vertex merging:
+# the rest of its pass) is taken off the later chunks (lux.halt_time).
+TIMED_S, TIMED_CHUNKS, OVERRUN_S = 1.0, 4, 0.5
+HEADER = ("algorithm", "time_s", "render_time", "compile_s", "samples", "seed",
           "resolution", "scene", "luxcore_version")
 
 
@@ -70,14 +75,17 @@ def packages(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def reference(packages):
-    """Mitsuba tagged path tracing of every scene: (image, variance)."""
-    out = {}
-    for name, folder in packages.items():
-        exr = folder.parent / f"{name}_mitsuba.exr"
-        render_any(folder, "path", MITSUBA_S, 7, exr, spp_per_pass=16)
-        image = read_exr(exr)
-        out[name] = rgb(image), rgb(image, "variance.")
-    return out
+    """scene -> Mitsuba tagged path tracing of it, (image, variance), rendered on first use."""
+    cache = {}
+
+    def get(name):
+        if name not in cache:
+            exr = packages[name].parent / f"{name}_mitsuba.exr"
+            render_any(packages[name], "path", None, 7, exr, passes=MITSUBA_PASSES, spp_per_pass=MITSUBA_SPP)
+            image = read_exr(exr)
+            cache[name] = rgb(image), rgb(image, "variance.")
+        return cache[name]
+    return get
 
 
 @pytest.fixture(scope="module")
@@ -88,8 +96,8 @@ def lux_renders(packages):
     def get(algorithm, name):
         if (algorithm, name) not in cache:
             exr = packages[name].parent / f"{name}_{algorithm}.exr"
-            budget, chunks = RUNS[algorithm]
-            header = render_any(packages[name], algorithm, budget, 3, exr, chunks=chunks)
+            spp, chunks = RUNS[algorithm]
+            header = render_any(packages[name], algorithm, None, 3, exr, chunks=chunks, spp=spp)
             image = read_exr(exr)
             cache[algorithm, name] = rgb(image), rgb(image, "variance."), header, set(image.channels)
         return cache[algorithm, name]
@@ -105,23 +113,50 @@ def z_scores(a, var_a, b, var_b, shift=(0, 0)):
     return ((a - b) / np.sqrt(var_a + var_b + 1e-30))[lit]
 
 
-@pytest.mark.parametrize("algorithm", ["lux_bdpt", "lux_vcm"])
-@pytest.mark.parametrize("name", list(SCENES))
+def z_limits(n):
+    """(mean z^2 limit, max |z| limit) for ``n`` z-scores whose variances have 15 degrees of freedom,
+    each exceeded by chance with probability < 1e-4 / 2.
+
+    max |z|: Bonferroni over the ``n`` t_15 scores.  mean z^2: for independent pixels it has mean
+    15/13 and standard deviation sqrt(Var(t_15^2) / n) = sqrt(3.39 / n) (~0.08 here); the limit is
+    that mean plus 6 standard deviations (a normal tail of 1e-9), doubled less 1 for what the
+    independence misses (Metropolis chunks share a normalisation per chunk, which correlates pixels),
+    and never below 2."""
+    t_max = stats.t.ppf(1 - 1e-4 / 2 / 2 / n, 15)
+    mean_z2 = 15 / 13 + 6 * np.sqrt(3.39 / n)
+    return max(2.0, 2 * mean_z2 - 1), t_max
+
+
+# Metropolis only on the Cornell box: on the edge card and the caustic its chunks' images are skewed
+# (a few bright chunks), so the chunk spread underestimates the noise and z is not t_15 (mean z
+# +0.8 on the edge card at an image mean ratio of 0.998); its bias bound is tested on all three.
+AGREEMENT = [(a, n) for a in ("lux_bdpt", "lux_vcm") for n in SCENES] + [("lux_mlt", "cornell")]
+
+
+@pytest.mark.parametrize("algorithm,name", AGREEMENT)
 def test_agrees_per_pixel_with_mitsuba(algorithm, name, reference, lux_renders):
+    """Fixed seeds and sample counts: each run sees (up to LuxCore's few samples of halt overshoot)
+    the same numbers, so a pass is not luck of the machine's speed; the limits' false-failure
+    probability is below 1e-4 per test (``z_limits``; the mean-z limit 0.5 is > 10 standard
+    deviations of the mean of hundreds of independent z-scores)."""
     image, var, _, _ = lux_renders(algorithm, name)
-    ref, ref_var = reference[name]
+    ref, ref_var = reference(name)
     plain = z_scores(image, var, ref, ref_var)   # a bias only raises z^2: the variances are not too large
     assert plain.size > 100 and np.mean(plain ** 2) > 0.5, f"{algorithm} {name}: mean z^2 {np.mean(plain ** 2):.2f}"
     ref_var = ref_var + (BIAS_ALLOWANCE.get(algorithm, 0.0) * ref) ** 2
     z = z_scores(image, var, ref, ref_var)
-    assert np.mean(z ** 2) < 2.0, f"{algorithm} {name}: mean z^2 {np.mean(z ** 2):.2f}"
-    assert np.abs(z).max() < 7.0, f"{algorithm} {name}: max |z| {np.abs(z).max():.1f}"
+    mean_z2_limit, max_z_limit = z_limits(z.size)
+    assert np.mean(z ** 2) < mean_z2_limit, f"{algorithm} {name}: mean z^2 {np.mean(z ** 2):.2f}"
+    assert np.abs(z).max() < max_z_limit, f"{algorithm} {name}: max |z| {np.abs(z).max():.1f}"
     assert abs(np.mean(z)) < 0.5, f"{algorithm} {name}: mean z {np.mean(z):+.2f} (a bias)"
     for shift in ((1, 0), (-1, 0), (0, 1)):   # negative controls: one row / column off
         moved = z_scores(image, var, ref, ref_var, shift)
         assert np.mean(moved ** 2) > 4.0, f"{algorithm} {name}: shift {shift} not detected"
-    darker = z_scores(image * DARKER, var * DARKER ** 2, ref, ref_var)   # negative control: a bias
-    assert np.mean(darker) < -0.5, f"{algorithm} {name}: {DARKER}x not detected"
+    # Negative control, a bias: 5% darker, or three times the allowance where that is more (a
+    # bias allowance of 5% cannot see a 5% darker image).
+    factor = min(DARKER, 1 - 3 * BIAS_ALLOWANCE.get(algorithm, 0.0))
+    darker = z_scores(image * factor, var * factor ** 2, ref, ref_var)
+    assert np.mean(darker) < -0.5, f"{algorithm} {name}: {factor}x not detected"
 
 
 @pytest.mark.parametrize("bucket,covered", [(1, True), (16, False)])
@@ -131,8 +166,8 @@ def test_vcm_pass_covers_the_image(bucket, covered, packages, reference, tmp_pat
     15 pixels in 16 without one, far too dark."""
     monkeypatch.setitem(lux.ALGORITHMS, "lux_vcm",
                         {**lux.ALGORITHMS["lux_vcm"], "sampler.sobol.bucketsize": bucket})
-    lux.render(packages["cornell"], "lux_vcm", 0.02, 5, tmp_path / "pass.exr", chunks=1)
-    ratio = rgb(read_exr(tmp_path / "pass.exr")).mean() / reference["cornell"][0].mean()
+    lux.render(packages["cornell"], "lux_vcm", None, 5, tmp_path / "pass.exr", chunks=1, spp=1)
+    ratio = rgb(read_exr(tmp_path / "pass.exr")).mean() / reference("cornell")[0].mean()
     assert (0.9 < ratio < 1.1) if covered else (ratio < 0.6), ratio
 
 
@@ -141,10 +176,10 @@ def test_vcm_needs_the_scene_scale(packages, reference, tmp_path, monkeypatch):
     camera-vertex MIS term darkens the edge scene's card, close under its light (measured mean
     z -14).  If this fails, LuxCore fixed it and the scale can go."""
     monkeypatch.setitem(lux.SCENE_SCALE, "lux_vcm", 1.0)
-    budget, chunks = RUNS["lux_vcm"]
-    lux.render(packages["edge"], "lux_vcm", budget / 4, 5, tmp_path / "unit.exr", chunks=chunks // 4)
+    spp, chunks = RUNS["lux_vcm"]
+    lux.render(packages["edge"], "lux_vcm", None, 5, tmp_path / "unit.exr", chunks=chunks // 4, spp=spp)
     image = read_exr(tmp_path / "unit.exr")
-    z = z_scores(rgb(image), rgb(image, "variance."), *reference["edge"])
+    z = z_scores(rgb(image), rgb(image, "variance."), *reference("edge"))
     assert np.mean(z) < -3.0, np.mean(z)
 
 
@@ -152,7 +187,7 @@ def test_bdpt_sees_fractional_pixel_edges(reference, lux_renders):
     """The card's edges cut pixels at 0.3 (columns) and 0.6 (rows): the partly covered pixels
     must hold the same fraction of the light in both renderers (no sub-pixel shift)."""
     image, var, _, _ = lux_renders("lux_bdpt", "edge")
-    ref, ref_var = reference["edge"]
+    ref, ref_var = reference("edge")
     column, row = RES // 2, RES // 2
     for lux_px, ref_px, full in ((image[row + 3, column], ref[row + 3, column], ref[row + 3, column + 1]),
                                  (image[row, column + 3], ref[row, column + 3], ref[row + 1, column + 3])):
@@ -160,41 +195,58 @@ def test_bdpt_sees_fractional_pixel_edges(reference, lux_renders):
         assert abs(lux_px[1] - ref_px[1]) < 0.05 * full[1]
 
 
-def test_metropolis_agrees_on_regions(reference, lux_renders):
-    image, var, header, _ = lux_renders("lux_mlt", "cornell")
-    ref, ref_var = reference["cornell"]
+@pytest.mark.parametrize("name", list(SCENES))
+def test_metropolis_bias_is_within_its_bound(name, reference, lux_renders):
+    """lux_mlt is biased in short chunks: its image mean stays within MLT_BIAS_BOUND of the
+    path-traced one.  The bound is measured, not derived: 14 renders of these scenes at 16-4096 spp
+    per chunk gave ratios 0.985-1.045, and the chunk spread understates how much a ratio varies
+    (two seeds differed by 4.6% where the chunks gave a standard error of 0.3%).  The seed and the
+    work are fixed, so the test sees the same ratio on every machine."""
+    image, _, header, _ = lux_renders("lux_mlt", name)
     assert header["sampler"] == "METROPOLIS"
-    block = 4   # 4x4 pixel regions
-    shape = (RES // block, block, RES // block, block, 3)
-    means = [x.reshape(shape).mean(axis=(1, 3)) for x in (image, ref)]
-    variances = [v.reshape(shape).sum(axis=(1, 3)) / block ** 4 for v in (var, ref_var)]
-    z = (means[0] - means[1]) / np.sqrt(variances[0] + variances[1])
-    assert np.mean(z ** 2) < 3.0 and np.abs(z).max() < 6.0, z[..., 1]
-    # Measured +1..5%, more in shorter chunks: LuxCore's running mean-luminance estimate
-    # (docs/luxcore.md, no setting removes it), hence the loose bound on the whole image.
-    assert 0.9 < image.mean() / ref.mean() < 1.1
+    ratio = image.mean() / reference(name)[0].mean()
+    assert abs(ratio - 1) < MLT_BIAS_BOUND, ratio
+    assert abs(0.85 * ratio - 1) > MLT_BIAS_BOUND   # negative control: 15% darker is refused
 
 
-def test_budget_header_and_channels(lux_renders, packages):
-    for algorithm in ("lux_bdpt", "lux_mlt", "lux_vcm"):
+@pytest.fixture(scope="module")
+def timed(packages):
+    """algorithm -> header of a Cornell box render for TIMED_S seconds in TIMED_CHUNKS chunks."""
+    out = {}
+    for algorithm in RUNS:
+        exr = packages["cornell"].parent / f"timed_{algorithm}.exr"
+        out[algorithm] = render_any(packages["cornell"], algorithm, TIMED_S, 3, exr, chunks=TIMED_CHUNKS)
+    return out
+
+
+@pytest.mark.parametrize("algorithm", list(RUNS))
+def test_time_budget_is_kept(algorithm, timed):
+    """The one test of budget keeping (wall clock): LuxCore halts on the clock whatever the load."""
+    header = timed[algorithm]
+    assert header["budget_s"] == pytest.approx(TIMED_S)
+    assert 0.9 * TIMED_S < header["time_s"] < TIMED_S + OVERRUN_S, header
+    chunks = lux.chunk_count(algorithm, TIMED_S, TIMED_CHUNKS)   # vertex merging: fewer, >= 0.5 s each
+    assert header["options"] == f"chunks={chunks}, scene_scale={lux.SCENE_SCALE.get(algorithm, 1.0):g}"
+
+
+def test_headers_and_channels(lux_renders):
+    for algorithm, (spp, chunks) in RUNS.items():
         _, var, header, channels = lux_renders(algorithm, "cornell")
         assert set(HEADER) <= set(header)
         assert header["algorithm"] == algorithm and header["seed"] == 3
-        budget = RUNS[algorithm][0]
-        assert header["budget_s"] == pytest.approx(budget)
+        assert header["budget_spp"] == spp * chunks and "budget_s" not in header
         assert header["render_time"] == header["time_s"]
-        assert 0.9 * budget < header["time_s"] < budget + OVERRUN_S[algorithm], (algorithm, header)
-        assert header["samples"] > 0 and header["compile_s"] >= 0
+        assert header["samples"] >= spp * chunks and header["compile_s"] >= 0
         assert header["resolution"] == f"{RES}x{RES}"
         assert {"R", "G", "B", "variance.R", "variance.G", "variance.B"} <= channels
         assert not any(c.startswith(("class.", "group.")) for c in channels)  # BIDIR fills no AOV
         assert np.isfinite(var).all() and (var >= 0).all()
         scale = lux.SCENE_SCALE.get(algorithm, 1.0)
-        assert header["options"] == f"chunks={RUNS[algorithm][1]}, scene_scale={scale:g}"
+        assert header["options"] == f"chunks={chunks}, scene_scale={scale:g}"
 
 
 def test_one_chunk_has_infinite_variance(packages, tmp_path):
-    header = lux.render(packages["cornell"], "lux_bdpt", 0.2, 1, tmp_path / "one.exr", chunks=1)
+    header = lux.render(packages["cornell"], "lux_bdpt", None, 1, tmp_path / "one.exr", chunks=1, spp=4)
     image = read_exr(tmp_path / "one.exr")
     assert np.isinf(rgb(image, "variance.")).all()
     assert image.header["samples"] == header["samples"] > 0
@@ -205,6 +257,10 @@ def test_unknown_algorithm_and_bad_budget(packages, tmp_path):
         lux.render(packages["cornell"], "lux_nope", 0.5, 0, tmp_path / "x.exr")
     with pytest.raises(ValueError, match="budget"):
         lux.render(packages["cornell"], "lux_bdpt", 0.0, 0, tmp_path / "x.exr")
+    with pytest.raises(ValueError, match="not both or neither"):
+        lux.render(packages["cornell"], "lux_bdpt", 1.0, 0, tmp_path / "x.exr", spp=4)
+    with pytest.raises(ValueError, match="spp must be >= 1"):
+        lux.render(packages["cornell"], "lux_bdpt", None, 0, tmp_path / "x.exr", spp=0)
     assert not (tmp_path / "x.exr").exists()
 
 

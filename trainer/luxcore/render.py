@@ -92,15 +92,17 @@ def algorithm_config(algorithm):
     return dict(ALGORITHMS[algorithm])
 
 
-def render_config(algorithm, resolution, max_path_length, halt_s, seed):
-    """The render-configuration properties of one chunk (everything but the scene)."""
+def render_config(algorithm, resolution, max_path_length, halt_s, seed, spp=0):
+    """The render-configuration properties of one chunk (everything but the scene): halted at
+    ``halt_s`` seconds, or at ``spp`` samples per pixel when that is > 0 (fixed work)."""
     width, height = resolution
     bounces = int(max_path_length) - 1
     no_roulette = bounces + 2
     config = {
         **algorithm_config(algorithm),
         "renderengine.seed": int(seed) % (2 ** 31 - 1) + 1,
-        "batch.halttime": float(halt_s),
+        "batch.halttime": 0.0 if spp else float(halt_s),
+        "batch.haltspp": int(spp),
         "film.width": int(width), "film.height": int(height),
         "film.filter.type": "NONE",
         "film.imagepipelines.0.0.type": "NOP",
@@ -145,44 +147,52 @@ def chunk_seed(seed, index):
 # ---------------------------------------------------------------------------------------------
 # Parent side
 # ---------------------------------------------------------------------------------------------
-def render(package_dir, algorithm, time_s, seed, out_exr, progress=None, chunks=DEFAULT_CHUNKS):
+def render(package_dir, algorithm, time_s, seed, out_exr, progress=None, chunks=DEFAULT_CHUNKS, spp=None):
     """Render a package with LuxCore for ``time_s`` seconds and write ``out_exr``; return the header.
 
-    ``progress(spent_s, budget_s, samples)`` is called after every chunk.  Vertex merging renders
-    fewer chunks when ``chunks`` of them would be shorter than ``MIN_CHUNK_S`` (one chunk below
-    twice that: infinite variance); the header's ``options`` names the count used.
+    ``spp`` instead of ``time_s`` (which is then None) renders a fixed amount of work: every chunk
+    halts at ``spp`` samples per pixel, so the noise does not depend on the machine's speed (the
+    tests).  ``progress(spent_s, budget_s, samples)`` is called after every chunk.  Vertex merging
+    renders fewer chunks when ``chunks`` of them would be shorter than ``MIN_CHUNK_S`` (one chunk
+    below twice that: infinite variance); the header's ``options`` names the count used.
     """
     from trainer.exr import write_exr
     from trainer.luxcore.scene import convert
     algorithm_config(algorithm)
-    if not float(time_s) > 0:
+    if (time_s is None) == (spp is None):
+        raise ValueError(f"give a time budget or a sample count, not both or neither (time_s={time_s}, spp={spp})")
+    if spp is not None and not int(spp) >= 1:
+        raise ValueError(f"spp must be >= 1, got {spp}")
+    if time_s is not None and not float(time_s) > 0:
         raise ValueError(f"time budget must be > 0 s, got {time_s}")
     if int(chunks) < 1:
         raise ValueError(f"chunks must be >= 1, got {chunks}")
-    chunks = chunk_count(algorithm, time_s, chunks)
+    if time_s is not None:
+        chunks = chunk_count(algorithm, time_s, chunks)
     package_dir = pathlib.Path(package_dir)
     scale = SCENE_SCALE.get(algorithm, 1.0)
     scene = at_scale(convert(package_dir), scale)
-    configs = [render_config(algorithm, scene.resolution, scene.max_path_length,
-                             float(time_s) / int(chunks), chunk_seed(seed, k)) for k in range(int(chunks))]
+    share = float(time_s) / int(chunks) if time_s is not None else 0.0
+    configs = [render_config(algorithm, scene.resolution, scene.max_path_length, share, chunk_seed(seed, k),
+                             int(spp or 0)) for k in range(int(chunks))]
     with tempfile.TemporaryDirectory(prefix="autoblend-lux-") as job:
         job = pathlib.Path(job)
         np.savez(job / "meshes.npz", **{f"{name}.{part}": array for name, (p, f) in scene.meshes.items()
                                          for part, array in (("p", p), ("f", f))})
         (job / "job.json").write_text(json.dumps({"scene": scene.props, "chunks": configs}), "utf-8")
-        stats = _run_child(job, package_dir, float(time_s), progress)
+        stats = _run_child(job, package_dir, share * int(chunks), progress)
         with np.load(job / "result.npz") as result:
             images = {name: result[name] for name in result.files}
     width, height = scene.resolution
-    spp = np.array([s["spp"] for s in stats])
+    samples = np.array([s["spp"] for s in stats])
     header = {
         "algorithm": algorithm,
         "algorithm_version": algorithm_version(algorithm),
-        "budget_s": float(time_s),
+        **({"budget_s": float(time_s)} if time_s is not None else {"budget_spp": int(spp) * int(chunks)}),
         "time_s": sum(s["time_s"] for s in stats),
         "render_time": sum(s["time_s"] for s in stats),
         "compile_s": sum(s["setup_s"] for s in stats),
-        "samples": int(round(spp.sum())),
+        "samples": int(round(samples.sum())),
         "seed": int(seed),
         "resolution": f"{width}x{height}",
         "scene": str(package_dir.resolve()),
@@ -191,7 +201,7 @@ def render(package_dir, algorithm, time_s, seed, out_exr, progress=None, chunks=
         "sampler": configs[0]["sampler.type"],
         "options": f"chunks={int(chunks)}, scene_scale={scale:g}",
     }
-    write_exr(out_exr, _channels(images, spp), header)
+    write_exr(out_exr, _channels(images, samples), header)
     return header
 
 
@@ -270,11 +280,12 @@ def _child(job):
         images = {}
         budget, spent, overruns = sum(c["batch.halttime"] for c in spec["chunks"]), 0.0, []
         for k, config in enumerate(spec["chunks"]):
-            halt = halt_time(budget - spent, len(spec["chunks"]) - k, overruns)
+            if not config["batch.haltspp"]:   # a time budget: this chunk's share of what is left
+                config["batch.halttime"] = halt_time(budget - spent, len(spec["chunks"]) - k, overruns)
             scene = _define_scene(pyluxcore, job, spec["scene"])
-            chunk, stats = _render_chunk(pyluxcore, scene, {**config, "batch.halttime": halt})
+            chunk, stats = _render_chunk(pyluxcore, scene, config)
             spent += stats["time_s"]
-            overruns.append(stats["time_s"] - halt)
+            overruns.append(stats["time_s"] - config["batch.halttime"])
             stats["version"] = pyluxcore.Version()
             for name, image in _grouped(chunk).items():
                 images.setdefault(name, []).append(image)

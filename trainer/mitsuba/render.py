@@ -58,23 +58,44 @@ def run_for(algo, time_s, progress=None):
             return spent, compile_s
 
 
-def render(package_dir, algorithm, time_s, seed, out_exr, progress=None, **opts):
+def run_passes(algo, passes):
+    """Step ``algo`` exactly ``passes`` times (a fixed amount of work); return the time spent."""
+    if not int(passes) >= 1:
+        raise ValueError(f"passes must be >= 1, got {passes}")
+    start = time.perf_counter()
+    for _ in progress_bar(range(int(passes)), desc=f"{algo.name} {int(passes)} passes"):
+        algo.step()
+    return time.perf_counter() - start
+
+
+def render(package_dir, algorithm, time_s, seed, out_exr, progress=None, passes=None, **opts):
     """Render a scene package for ``time_s`` seconds and write ``out_exr``; return the header.
 
-    LuxCore algorithms (``LUXCORE``) are handed to ``trainer.luxcore.render`` (same file layout).
+    ``passes`` instead of ``time_s`` (which is then None) renders a fixed amount of work, the same
+    samples on every machine (what the tests compare); the header then has ``budget_passes`` and a
+    ``compile_s`` of 0 (the compilation is inside ``time_s``).  LuxCore algorithms (``LUXCORE``) are
+    handed to ``trainer.luxcore.render`` (same file layout; there ``spp=`` is the fixed work).
     """
     if algorithm in LUXCORE:
         from trainer.luxcore.render import render as render_luxcore
         return render_luxcore(package_dir, algorithm, time_s, seed, out_exr, progress, **opts)
+    if (time_s is None) == (passes is None):
+        raise ValueError(f"give a time budget or a pass count, not both or neither (time_s={time_s}, "
+                         f"passes={passes})")
     package_dir = pathlib.Path(package_dir)
     loaded = load_scene(package_dir)
     algo = algorithm_class(algorithm)(loaded, int(seed), **opts)
-    spent, compile_s = run_for(algo, float(time_s), progress)
+    if passes is None:
+        spent, compile_s = run_for(algo, float(time_s), progress)
+        budget = {"budget_s": float(time_s)}
+    else:
+        spent, compile_s = run_passes(algo, passes), 0.0
+        budget = {"budget_passes": int(passes)}
     width, height = loaded.resolution
     header = {
         "algorithm": algorithm,
         "algorithm_version": algorithm_version(algorithm),
-        "budget_s": float(time_s),
+        **budget,
         "time_s": spent,
         "render_time": spent,          # the name trainer/dataset.py reads
         "compile_s": compile_s,
