@@ -4,7 +4,7 @@ import json
 import numpy as np
 import pytest
 
-from addon.core.blend import weight_defined
+from addon.core.blend import optimal_weights, weight_defined
 from addon.core.features import luminance
 from trainer.dataset import (INDEX, RELMSE_EPSILON, Dataset, DatasetError, DatasetWriter, _training_columns,
                              sample_weights, training_set)
@@ -35,8 +35,8 @@ def test_training_set_samples_valid_pixels_with_a_cap(tiny):
     capped = training_set(tiny, max_pixels_per_capture=20)
     assert capped.X.shape == (8 * 20, len(capped.feature_names))
     assert full.X.shape[0] > capped.X.shape[0]
-    assert full.X.dtype == np.float32 and full.y.dtype == np.float32
-    assert np.all((full.y >= 0) & (full.y <= 1))
+    assert full.X.dtype == np.float32 and full.y.dtype == np.float64 and np.isfinite(full.y).all()
+    assert np.any(full.y < 0) or np.any(full.y > 1), "the targets are the unclamped ratios"
     classes = [i for i, name in enumerate(full.feature_names) if name.startswith("class.")]
     np.testing.assert_allclose(full.X[:, classes].sum(axis=1), 1.0, rtol=1e-5)    # only pixels with features
     assert full.feature_names == sorted(full.feature_names)
@@ -46,14 +46,20 @@ def test_training_set_samples_valid_pixels_with_a_cap(tiny):
 
 
 def test_training_weights_are_the_relmse_cost_of_a_wrong_weight(tiny):
+    """Each sample weighs what a wrong weight costs, and its target is the unclamped ratio
+    (I - Ib) / (Ia - Ib), whose clamp is w_opt (the exact leaf target, trainer/forest.py)."""
     samples = training_set(tiny, max_pixels_per_capture=10 ** 6)
-    expected = []
+    expected, targets, optimal = [], [], []
     for capture in tiny.captures():
         _, valid = capture.features()
         usable = valid & weight_defined(capture.reference, capture.rgb_a, capture.rgb_b)
         ya, yb, y = (luminance(x)[usable] for x in (capture.rgb_a, capture.rgb_b, capture.reference))
+        optimal.append(optimal_weights(capture.reference, capture.rgb_a, capture.rgb_b)[usable])
         expected.append((ya - yb) ** 2 / (y ** 2 + RELMSE_EPSILON))
+        targets.append((y - yb) / (ya - yb))
     np.testing.assert_allclose(samples.weight, np.concatenate(expected), rtol=1e-9)
+    np.testing.assert_allclose(samples.y, np.concatenate(targets), rtol=1e-9)
+    np.testing.assert_allclose(np.clip(samples.y, 0, 1), np.concatenate(optimal), rtol=1e-9, atol=1e-12)
     assert samples.weight.shape == samples.y.shape and np.all(samples.weight > 0)
 
 

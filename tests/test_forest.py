@@ -4,7 +4,7 @@ import pytest
 from numpy.testing import assert_allclose, assert_array_equal
 
 from trainer.bench_forest import synthetic_features
-from trainer.forest import BlendForest, refine_leaves, theta_of, tree_rows
+from trainer.forest import BlendForest, cap_weights, refine_leaves, theta_of, tree_rows
 
 
 def small_data(seed, n=3000):
@@ -58,6 +58,8 @@ def test_theta_sends_exactly_the_values_above_the_threshold_right(rng):
 
 
 def test_leaf_values_are_means_of_the_disjoint_refinement_half(seed):
+    """With unit weights each leaf is the mean of its refinement samples and one prior sample at
+    0.5 (prior_weight 1 x the mean weight 1)."""
     X, y = small_data(seed, n=1500)
     forest = BlendForest(n_trees=3, random_state=seed, min_samples_leaf=1).fit(X, y)
     empty_leaves = 0
@@ -72,19 +74,23 @@ def test_leaf_values_are_means_of_the_disjoint_refinement_half(seed):
         for leaf in leaves:
             reached = y[refinement][refine_leaf == leaf]
             if len(reached):
-                expected = reached.mean()
-            else:  # the empty-leaf rule: the structure half's mean
+                expected = (reached.sum() + 0.5) / (len(reached) + 1)
+            else:  # the empty-leaf rule: the structure half's samples instead
                 empty_leaves += 1
-                expected = y[structure][structure_leaf == leaf].mean()
+                own = y[structure][structure_leaf == leaf]
+                expected = (own.sum() + 0.5) / (len(own) + 1)
             assert tree.value[leaf] == np.float32(expected)
     assert empty_leaves > 0, "min_samples_leaf=1 should leave some leaves without refinement samples"
 
 
 def test_weighted_leaf_values_are_weighted_means_of_the_refinement_half(seed):
     X, y = small_data(seed, n=1500)
-    weight = np.random.default_rng(seed).exponential(size=len(y))
-    weight[::7] = 0.0  # rows of weight 0 must not move a leaf
-    forest = BlendForest(n_trees=2, random_state=seed, min_samples_leaf=1).fit(X, y, sample_weight=weight)
+    raw = np.random.default_rng(seed).exponential(size=len(y))
+    raw[::7] = 0.0  # rows of weight 0 must not move a leaf
+    forest = BlendForest(n_trees=2, random_state=seed, min_samples_leaf=1).fit(X, y, sample_weight=raw)
+    weight = cap_weights(raw, forest.weight_cap)
+    assert 0 < np.sum(weight < raw) <= 0.01 * np.count_nonzero(raw) + 1   # the top 1% is cut
+    prior = forest.prior_weight * weight.mean()
     kept_structure_mean = 0
     for seed_t, estimator, tree in zip(forest.tree_seeds_, forest.estimators_, forest.trees_):
         structure, refinement = tree_rows(seed_t, len(X), refine=True, bootstrap=False)
@@ -92,11 +98,11 @@ def test_weighted_leaf_values_are_weighted_means_of_the_refinement_half(seed):
         for leaf in np.flatnonzero(tree.feature < 0):
             w, t = weight[refinement][refine_leaf == leaf], y[refinement][refine_leaf == leaf]
             if w.sum() > 0:
-                expected = np.sum(w * t) / np.sum(w)
-            else:  # no refinement mass: the structure half's weighted mean
+                expected = (np.sum(w * t) + 0.5 * prior) / (np.sum(w) + prior)
+            else:  # no refinement mass: the structure half's samples instead
                 kept_structure_mean += 1
                 ws, ts = weight[structure][structure_leaf == leaf], y[structure][structure_leaf == leaf]
-                expected = np.sum(ws * ts) / np.sum(ws)
+                expected = (np.sum(ws * ts) + 0.5 * prior) / (np.sum(ws) + prior)
             assert tree.value[leaf] == np.float32(expected)
     assert kept_structure_mean > 0
 
@@ -184,16 +190,57 @@ def test_without_refinement_leaves_keep_sklearn_means():
 
 def test_constant_target_predicts_the_constant():
     X, _ = small_data(5, n=500)
-    forest = BlendForest(random_state=0).fit(X, np.full(len(X), 0.3))
+    forest = BlendForest(prior_weight=0, random_state=0).fit(X, np.full(len(X), 0.3))
     # sklearn may still split on round-off impurity (~1e-16); every leaf must hold the constant.
     assert all(np.all(tree.value[tree.feature < 0] == np.float32(0.3)) for tree in forest.trees_)
     assert_allclose(forest.predict(small_data(6, n=50)[0]), 0.3, rtol=1e-6)
+    shrunk = BlendForest(random_state=0).fit(X, np.full(len(X), 0.3)).predict(X)
+    # The prior moves a leaf of k samples by 0.2 / (k + 1): at most 0.1 (one sample).
+    assert np.all((shrunk > 0.3) & (shrunk <= 0.4))
 
 
-def test_single_sample_fit():
+@pytest.mark.parametrize("prior_weight, expected", [(0.0, 0.75), (1.0, 0.625), (3.0, 0.5625)])
+def test_single_sample_fit_is_shrunk_by_the_prior(prior_weight, expected):
     X, _ = small_data(8, n=1)
-    forest = BlendForest(random_state=0).fit(X, [0.75])
-    assert_array_equal(forest.predict(np.zeros((3, X.shape[1]), np.float32)), np.float32(0.75))
+    forest = BlendForest(prior_weight=prior_weight, random_state=0).fit(X, [0.75])
+    assert_array_equal(forest.predict(np.zeros((3, X.shape[1]), np.float32)), np.float32(expected))
+
+
+@pytest.mark.parametrize("sigma_b", [2.0, 4.0])
+def test_exact_target_minimises_the_blend_error(sigma_b):
+    """One pixel population, A = I + N(0, 1), B = I + N(0, sigma_b): the best constant weight is
+    sigma_b^2 / (1 + sigma_b^2).  Trained on the unclamped ratios with weights (A - B)^2 the leaf finds
+    it; trained on the clamped w_opt (the paper's target) it is pulled towards 0.5 (the issue's
+    simulation: MSE 0.800 against 0.811, and 0.941 against 0.981).  n = 40,000 samples: the exact
+    leaf's standard error is ~0.005, so 0.02 is 4 standard errors (false failure < 1e-4)."""
+    rng = np.random.default_rng(0)
+    n = 40_000
+    I = rng.uniform(1, 2, n)
+    a, b = I + rng.normal(0, 1, n), I + rng.normal(0, sigma_b, n)
+    ratio, weight = (I - b) / (a - b), (a - b) ** 2
+    X = np.zeros((n, 1), np.float32)   # no feature: one leaf
+    best = sigma_b ** 2 / (1 + sigma_b ** 2)
+    mse = lambda w: np.mean((w * a + (1 - w) * b - I) ** 2)
+    settings = dict(n_trees=1, max_depth=1, weight_cap=1.0, random_state=0)
+    exact = BlendForest(**settings).fit(X, ratio, weight).predict(X[:1])[0]
+    clamped = BlendForest(**settings).fit(X, np.clip(ratio, 0, 1), weight).predict(X[:1])[0]
+    assert abs(exact - best) < 0.02 and abs(clamped - best) > abs(exact - best) + 0.02
+    assert mse(exact) < mse(clamped)
+
+
+def test_weight_cap_and_effective_sample_fraction(rng):
+    weight = rng.pareto(1.0, 5000)   # heavy-tailed, like the contrast weights of real captures
+    capped = cap_weights(weight, 0.99)
+    assert capped.max() == pytest.approx(np.quantile(weight[weight > 0], 0.99))
+    assert np.array_equal(capped[weight <= capped.max()], weight[weight <= capped.max()])
+    assert cap_weights(weight, 1.0) is weight and np.array_equal(cap_weights(np.zeros(3), 0.5), np.zeros(3))
+    X, y = small_data(1, n=len(weight))
+    forest = BlendForest(n_trees=1, random_state=0).fit(X, y, weight)
+    ess = lambda w: w.sum() ** 2 / (len(w) * np.sum(w ** 2))
+    assert forest.effective_sample_fraction_ == pytest.approx(ess(capped))
+    assert ess(weight) < forest.effective_sample_fraction_ <= 1
+    model = forest.to_model([f"c{i}" for i in range(X.shape[1])], {})
+    assert model.metadata["forest"]["effective_sample_fraction"] == forest.effective_sample_fraction_
 
 
 def test_fraction_min_samples_leaf_bounds_the_leaf_count():
@@ -205,8 +252,8 @@ def test_fraction_min_samples_leaf_bounds_the_leaf_count():
 @pytest.mark.parametrize("bad, message", [
     (lambda X, y: (np.where(np.arange(X.size).reshape(X.shape) == 5, np.nan, X), y), "NaN or Inf in 1 of"),
     (lambda X, y: (np.where(np.arange(X.size).reshape(X.shape) < 24, np.inf, X), y), "NaN or Inf in 2 of"),
-    (lambda X, y: (X, np.where(np.arange(len(y)) == 3, 1.5, y)), "row 3, value 1.5"),
-    (lambda X, y: (X, np.where(np.arange(len(y)) == 0, np.nan, y)), "must lie in"),
+    (lambda X, y: (X, np.where(np.arange(len(y)) == 3, np.inf, y)), "row 3, value inf"),
+    (lambda X, y: (X, np.where(np.arange(len(y)) == 0, np.nan, y)), "must be finite"),
     (lambda X, y: (X, y[:-1]), "to match the features"),
     (lambda X, y: (X[:0], y[:0]), "non-empty"),
 ])

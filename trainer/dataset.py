@@ -11,7 +11,7 @@ import zlib
 import numpy as np
 
 from addon.core.atomic import write_text
-from addon.core.blend import optimal_weights, weight_defined
+from addon.core.blend import optimal_ratio
 from addon.core.features import feature_matrix, luminance, path_features, used_columns
 from addon.core.paths import CLASS_PREFIX
 from trainer.exr import ExrError, read_exr, rgb, write_exr
@@ -199,7 +199,8 @@ def write_json(path, data):
 
 @dataclasses.dataclass
 class TrainingSet:
-    """Feature matrix, target weights, per-sample weights and the column names (the model's order)."""
+    """Feature matrix, target weights (the unclamped optimal weight of each sample, float64),
+    per-sample weights and the column names (the model's order)."""
 
     X: np.ndarray
     y: np.ndarray
@@ -245,17 +246,18 @@ def training_set(dataset, scenes=None, max_pixels_per_capture=4096, seed=0, min_
     if not names:
         raise DatasetError(f"{dataset.root / INDEX}: no pixel carries any class or group contribution")
     X = np.concatenate([feature_matrix(cols, names) for cols, _, _ in picked])
-    y = np.concatenate([w for _, w, _ in picked]).astype(np.float32)
+    y = np.concatenate([w for _, w, _ in picked])   # float64: an unclamped ratio can pass 1e38
     weight = np.concatenate([weight for _, _, weight in picked])
     return TrainingSet(X, y, names, weight)
 
 
 def _capture_samples(capture, max_pixels, seed):
-    """(columns, w_opt, sample weight) of the usable pixels drawn from one capture."""
+    """(columns, unclamped optimal weight, sample weight) of the usable pixels drawn from one capture:
+    the exact leaf target of ``trainer/forest.py``, finite wherever A and B differ."""
     columns, valid = capture.features()
-    w = optimal_weights(capture.reference, capture.rgb_a, capture.rgb_b)
+    w = optimal_ratio(capture.reference, capture.rgb_a, capture.rgb_b)
     weight = sample_weights(capture.reference, capture.rgb_a, capture.rgb_b)
-    usable = valid & weight_defined(capture.reference, capture.rgb_a, capture.rgb_b) & np.isfinite(weight)
+    usable = valid & np.isfinite(w) & np.isfinite(weight)
     keep = np.flatnonzero(usable.ravel())
     if keep.size > max_pixels:
         name = f"{capture.scene}/{capture.budget!r}/{capture.run}".encode("utf-8")

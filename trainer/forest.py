@@ -2,8 +2,9 @@
 
 Each tree is grown by scikit-learn's ``DecisionTreeRegressor`` (squared error, i.e. variance
 reduction) on one random half of the samples, its *structure* half; then every leaf value is
-replaced by the mean ``w_opt`` of the other, disjoint *refinement* half's samples that reach it
-(section 4.3).  A leaf that no refinement sample reaches keeps its structure-half mean.  Every tree
+replaced by the weight that fits the other, disjoint *refinement* half's samples that reach it best
+(section 4.3, ``refine_leaves``).  A leaf that no refinement sample reaches is fitted to its
+structure-half samples instead.  Every tree
 draws its own halves, which is where the trees' diversity comes from: with ``bootstrap=False`` and
 every feature tried at every split, trees grown on the same samples are nearly identical.
 
@@ -14,6 +15,18 @@ the weighted squared error of ``w``: where A and B nearly agree the target is no
 the choice costs nothing, and unweighted those pixels drown the ones where it matters.  The
 structure half is grown with scikit-learn's ``sample_weight`` (weighted variance reduction) and
 the refinement half's leaf values are weighted means.
+
+The exact leaf target (a deviation from the paper, which averages the clamped w_opt).  With targets
+``u = (I - Ib) / (Ia - Ib)`` left unclamped and weights ``(Ia - Ib)^2`` (over ``Y^2 + eps``), the
+weighted mean of a leaf is ``sum((I - Ib)(Ia - Ib)) / sum((Ia - Ib)^2)``, the weight minimising the
+blend's squared error over the leaf's samples, and clamping it afterwards keeps it the minimiser
+within [0, 1].  The mean of per-sample clamped targets is pulled towards 0.5 instead (where B is the
+noisier estimate, clamping cuts off the samples that say "more than 1").  The leaf mean is shrunk
+towards 0.5 by a prior of ``prior_weight`` average samples, so that a leaf of a few light samples
+(tiny or degenerate) stays near the neutral blend, and the sample weights are capped at a quantile:
+uncapped, a few pixels with a huge contrast carry most of the weight (measured on the bundled set:
+the effective sample size was 2.5% of n).  ``effective_sample_fraction_`` reports
+``(sum w)^2 / (n sum w^2)`` after the cap.
 
 Predictions go through ``addon.core.infer`` -- the numbers the add-on computes from the model file.
 """
@@ -45,21 +58,31 @@ class BlendForest:
                                  structure samples
     max_features      like       features tried per split, as in scikit-learn                None
                       sklearn    (None = all)
+    prior_weight      float      weight, in average samples, of a prior at w = 0.5 that      1.0
+                                 every leaf mean is shrunk towards (0: none)
+    weight_cap        float      sample weights above this quantile of the positive ones     0.99
+                                 are cut to it (1.0: no cap)
     random_state      int/None   seed of the halves, resamples and sklearn's feature order   None
     ================  =========  ==========================================================  =======
 
     Learned state: ``trees_`` (``addon.core.model.Tree``), ``estimators_`` (the fitted
     scikit-learn trees, their leaf values overwritten with the refined float32 values so their
     ``predict`` is a reference), ``tree_seeds_`` (seed of each tree's row draw, see ``tree_rows``),
-    ``n_features_in_``, ``n_samples_``.
+    ``n_features_in_``, ``n_samples_``, ``effective_sample_fraction_`` (of the capped weights).
     """
 
     def __init__(self, n_trees=5, max_depth=15, min_samples_leaf=0.001, refine=True, bootstrap=False,
-                 max_features=None, random_state=None):
+                 max_features=None, prior_weight=1.0, weight_cap=0.99, random_state=None):
         if int(n_trees) < 1:
             raise ValueError(f"n_trees must be >= 1, got {n_trees}")
         if not 1 <= int(max_depth) <= MAX_DEPTH:
             raise ValueError(f"max_depth must be in 1..{MAX_DEPTH}, got {max_depth}")
+        if not (np.isfinite(prior_weight) and prior_weight >= 0):
+            raise ValueError(f"prior_weight must be a finite number >= 0, got {prior_weight}")
+        if not 0 < weight_cap <= 1:
+            raise ValueError(f"weight_cap must be a quantile in (0, 1], got {weight_cap}")
+        self.prior_weight = float(prior_weight)
+        self.weight_cap = float(weight_cap)
         self.n_trees = int(n_trees)
         self.max_depth = int(max_depth)
         self.min_samples_leaf = min_samples_leaf
@@ -69,10 +92,13 @@ class BlendForest:
         self.random_state = random_state
 
     def fit(self, X, y, sample_weight=None):
-        """Grow and refine the trees on features ``X`` (n, d), target weights ``y`` in [0, 1] and
-        optional non-negative ``sample_weight`` (n,) (default: all 1)."""
+        """Grow and refine the trees on features ``X`` (n, d), finite per-sample optimal weights ``y``
+        (unclamped ``(I - Ib) / (Ia - Ib)`` for the exact target, or w_opt in [0, 1]) and optional
+        non-negative ``sample_weight`` (n,) (default: all 1)."""
         X, y = _check_training_data(X, y)
-        sample_weight = _check_sample_weight(sample_weight, len(y))
+        sample_weight = cap_weights(_check_sample_weight(sample_weight, len(y)), self.weight_cap)
+        self.effective_sample_fraction_ = float(sample_weight.sum() ** 2 / (len(y) * np.sum(sample_weight ** 2)))
+        prior = self.prior_weight * float(sample_weight.mean())
         seeds = np.random.SeedSequence(self.random_state).generate_state(self.n_trees)
         self.tree_seeds_ = [int(s) for s in seeds]
         self.estimators_, self.trees_ = [], []
@@ -81,7 +107,7 @@ class BlendForest:
             estimator = DecisionTreeRegressor(max_depth=self.max_depth, min_samples_leaf=self.min_samples_leaf,
                                               max_features=self.max_features, random_state=seed)
             estimator.fit(X[structure], y[structure], sample_weight=sample_weight[structure])
-            values, _ = refine_leaves(estimator, X[refinement], y[refinement], sample_weight[refinement])
+            values, _ = refine_leaves(estimator, X[refinement], y[refinement], sample_weight[refinement], prior)
             estimator.tree_.value[:, 0, 0] = values  # sklearn's own predict now gives the refined tree
             self.estimators_.append(estimator)
             self.trees_.append(tree_from_sklearn(estimator, values))
@@ -105,7 +131,9 @@ class BlendForest:
         forest = {"n_trees": self.n_trees, "max_depth": self.max_depth,
                   "min_samples_leaf": self.min_samples_leaf, "refine": self.refine,
                   "bootstrap": self.bootstrap, "max_features": self.max_features,
-                  "random_state": self.random_state, "n_samples": self.n_samples_}
+                  "prior_weight": self.prior_weight, "weight_cap": self.weight_cap,
+                  "random_state": self.random_state, "n_samples": self.n_samples_,
+                  "effective_sample_fraction": self.effective_sample_fraction_}
         return Model(list(feature_names), self.trees_, {**metadata, "forest": forest})
 
     def _check_fitted(self):
@@ -126,20 +154,32 @@ def tree_rows(seed, n, refine, bootstrap):
     return structure, refinement
 
 
-def refine_leaves(estimator, X, y, sample_weight=None):
-    """(value, count) per node of a fitted sklearn tree: at a leaf the mean ``y`` of the rows of
-    ``X`` reaching it, weighted by ``sample_weight`` (default all 1), rounded to float32, or the
-    tree's own (structure) mean when no row of positive weight does; internal nodes get 0.
-    ``count`` is the number of those rows per node."""
+def refine_leaves(estimator, X, y, sample_weight=None, prior=0.0):
+    """(value, count) per node of a fitted sklearn tree.  At a leaf: the ``sample_weight``-weighted
+    mean (default weights all 1) of the ``y`` of the rows of ``X`` reaching it, or where no row of
+    positive weight does, of the tree's own (structure) samples; with ``prior`` more weight at 0.5,
+    clamped to [0, 1] and rounded to float32.  Internal nodes get 0.  ``count`` is the number of
+    those rows per node."""
     tree = estimator.tree_
     reached = estimator.apply(X) if len(X) else np.zeros(0, np.intp)
     weight = np.ones(len(reached)) if sample_weight is None else np.asarray(sample_weight, np.float64)
     count = np.bincount(reached, minlength=tree.node_count)
     mass = np.bincount(reached, weights=weight, minlength=tree.node_count)
     total = np.bincount(reached, weights=weight * y, minlength=tree.node_count)
-    mean = np.divide(total, mass, out=tree.value[:, 0, 0].copy(), where=mass > 0)
+    empty = ~(mass > 0)
+    mass = np.where(empty, tree.weighted_n_node_samples, mass)
+    total = np.where(empty, tree.value[:, 0, 0] * tree.weighted_n_node_samples, total)
+    mean = (total + 0.5 * prior) / (mass + prior)
     leaf = tree.children_left < 0
-    return np.where(leaf, mean, 0.0).astype(np.float32), count
+    return np.where(leaf, np.clip(mean, 0.0, 1.0), 0.0).astype(np.float32), count
+
+
+def cap_weights(weight, quantile):
+    """``weight`` with every value above the ``quantile`` of its positive values cut to it."""
+    positive = weight[weight > 0]
+    if quantile >= 1.0 or positive.size == 0:
+        return weight
+    return np.minimum(weight, np.quantile(positive, quantile))
 
 
 def tree_from_sklearn(estimator, values):
@@ -189,8 +229,8 @@ def _check_training_data(X, y):
     if bad.any():
         raise ValueError(f"training features hold NaN or Inf in {int(bad.sum())} of {len(X)} rows "
                          f"(first: row {int(np.argmax(bad))})")
-    outside = ~((y >= 0) & (y <= 1))
-    if outside.any():
-        raise ValueError(f"training weights must lie in [0, 1]: {int(outside.sum())} of {len(y)} do not "
-                         f"(first: row {int(np.argmax(outside))}, value {y[np.argmax(outside)]})")
+    bad = ~np.isfinite(y)
+    if bad.any():
+        raise ValueError(f"training weights must be finite: {int(bad.sum())} of {len(y)} are not "
+                         f"(first: row {int(np.argmax(bad))}, value {y[np.argmax(bad)]})")
     return X, y

@@ -40,6 +40,15 @@ def optimal_weights(I, Ia, Ib, per_channel=False):
     return np.where(~ok_a & ok_b, 0.0, w)
 
 
+def optimal_ratio(I, Ia, Ib):
+    """The unclamped luminance ratio (I - Ib) / (Ia - Ib) where ``weight_defined``, NaN elsewhere
+    (inf where the quotient overflows): the training target of the exact leaf (``trainer/forest.py``)."""
+    I, Ia, Ib = (luminance(x) for x in (I, Ia, Ib))
+    defined = np.isfinite(I) & np.isfinite(Ia) & np.isfinite(Ib) & (Ia != Ib)
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        return np.where(defined, (I - Ib) / np.where(defined, Ia - Ib, 1.0), np.nan)
+
+
 def weight_defined(I, Ia, Ib):
     """Pixels whose luminance w_opt carries information: all finite and Ia != Ib (training targets)."""
     I, Ia, Ib = (luminance(x) for x in (I, Ia, Ib))
