@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from trainer import bench_loo, trainset
+from trainer.evaluate import expected_optimal_weights
 from trainer.dataset import Dataset
 from trainer.exr import read_exr
 
@@ -123,7 +124,7 @@ def test_expected_optimal_beats_every_shared_weight_on_real_runs(built):
             I = luminance(captures[0].reference)
             a = luminance(np.array([c.rgb_a for c in captures]))
             b = luminance(np.array([c.rgb_b for c in captures]))
-            w = bench_loo.expected_optimal_weights(captures[0].reference, np.array([c.rgb_a for c in captures]),
+            w = expected_optimal_weights(captures[0].reference, np.array([c.rgb_a for c in captures]),
                                                    np.array([c.rgb_b for c in captures]))
             sse = lambda weights: (((weights * a + (1 - weights) * b) - I) ** 2).sum(axis=0)
             for constant in (0.0, 0.5, 1.0):
@@ -140,7 +141,7 @@ def test_expected_optimal_minimises_the_error_over_runs(rng):
     I = _grey(rng.uniform(0, 2, (5, 7)))
     a = I[None] + _grey(rng.normal(0, 0.3, (5, 5, 7)))
     b = I[None] + 0.2 + _grey(rng.normal(0, 0.1, (5, 5, 7)))
-    w = bench_loo.expected_optimal_weights(I, a, b)
+    w = expected_optimal_weights(I, a, b)
     assert w.shape == (5, 7) and np.all((0 <= w) & (w <= 1))
 
     def error(weights):
@@ -153,14 +154,14 @@ def test_expected_optimal_minimises_the_error_over_runs(rng):
 def test_expected_optimal_of_one_run_is_w_opt():
     from addon.core.blend import optimal_weights
     I, a, b = _grey([[1.0, 2.0, 0.5]]), _grey([[[2.0, 1.0, 0.0]]]), _grey([[[0.0, 3.0, 4.0]]])
-    np.testing.assert_allclose(bench_loo.expected_optimal_weights(I, a, b), optimal_weights(I, a[0], b[0]))
+    np.testing.assert_allclose(expected_optimal_weights(I, a, b), optimal_weights(I, a[0], b[0]))
 
 
 def test_expected_optimal_of_undefined_pixels_is_half():
     I = _grey([[1.0, 1.0, 1.0, np.nan]])
     a = _grey([[[1.0, np.nan, 1e30, 1.0]], [[2.0, np.inf, 1e30, 1.0]]])
     b = _grey([[[1.0, 1.0, 1e30, 0.0]], [[2.0, 1.0, 1e30, 0.0]]])
-    w = bench_loo.expected_optimal_weights(I, a, b)
+    w = expected_optimal_weights(I, a, b)
     np.testing.assert_array_equal(w, [[0.5, 0.5, 0.5, 0.5]])
 
 

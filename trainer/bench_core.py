@@ -7,7 +7,7 @@ import numpy as np
 
 from addon.core.features import feature_bytes
 from addon.core.model import load_model
-from trainer.evaluate import leave_one_out, scaled
+from trainer.evaluate import leave_one_out, per_scene_ratios
 from trainer.synthetic import SyntheticConfig, make_dataset
 
 DEFAULT_MODEL = pathlib.Path(__file__).resolve().parent.parent / "addon" / "models" / "default.npz"
@@ -20,11 +20,7 @@ def run(quick=False):
         dataset = make_dataset(scratch, QUICK if quick else FULL)
         n_columns = len(dataset.load(dataset.scenes[0], dataset.budgets(dataset.scenes[0])[0], 0).features()[0])
         records = leave_one_out(dataset, max_pixels_per_capture=1024 if quick else 4096)
-    per_scene = {}
-    for (scene, _), row in scaled(records).items():
-        per_scene.setdefault(scene, []).append(row["forest"])
-    # Geometric mean over budgets: one ratio per held-out scene.
-    ratios = np.array([np.exp(np.mean(np.log(r))) for r in per_scene.values()])
+    ratios = np.array(list(per_scene_ratios(records, "forest", "average").values()))
     return [
         {"name": "feature_columns_synthetic", "value": n_columns, "unit": "columns"},
         {"name": "feature_bytes_720p", "value": feature_bytes(1280, 720, n_columns), "unit": "bytes"},

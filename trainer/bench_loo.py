@@ -20,10 +20,8 @@ Figures (one ratio per held-out scene: the geometric mean over its budgets of re
 Every pair gives each figure with its tag appended (``loo_scenes_blend_lt_average_sppm_lux_bdpt``),
 plus ``loo_scenes_skipped_<tag>``; the default pair also gives them under the names above.
 
-The expected-optimal weight is the per-pixel weight minimising the squared luminance error summed
-over the runs of a budget, ``w* = clamp(sum_r (I - Ib_r)(Ia_r - Ib_r) / sum_r (Ia_r - Ib_r)^2, 0, 1)``:
-no weight map that is the same for every run does better, so it is the ceiling of any per-pixel
-blend.  Pixels where every run has Ia == Ib (or a non-finite value) get 0.5.
+The expected-optimal blend (``trainer.evaluate.expected_optimal_weights``) is the ceiling of any
+per-pixel blend.
 """
 
 import dataclasses
@@ -31,60 +29,31 @@ import io
 import json
 import os
 import pathlib
-import time
 
 import numpy as np
 
 from addon.core.atomic import write_bytes
-from addon.core.blend import blend, optimal_weights
-from addon.core.features import luminance
-from trainer import trainset
+from addon.core.blend import optimal_weights
+from trainer import evaluate, trainset
+from trainer.evaluate import format_table, forest_weights, per_scene_ratios, write_results
 from trainer.pairs import DEFAULT_PAIR, PAPER_PAIRS, SEPARATOR, parse_pair
-from trainer.evaluate import errors, format_table, forest_weights, scene_errors, train_forest, write_results
 
 QUICK_SCENES = ("cornell_diffuse", "caustic_sphere", "glossy_metals")
 QUICK = trainset.Config(resolution=16, budgets=(0.1, 0.2, 0.4), runs=2, reference_time_s=1.0)
 MAX_PIXELS = 1024  # per capture: 4096 took ~200 s per forest on the full set here
 
 
-def expected_optimal_weights(I, a_runs, b_runs):
-    """(H, W) w* of a reference (H, W, 3) and the runs (R, H, W, 3) of A and B, on luminance."""
-    I = luminance(I)[None]
-    a, b = luminance(a_runs), luminance(b_runs)
-    with np.errstate(invalid="ignore", over="ignore"):
-        ok = np.isfinite(a) & np.isfinite(b) & np.isfinite(I)
-        d = np.where(ok, a - b, 0.0)
-        numerator = np.sum(np.where(ok, (I - b) * d, 0.0), axis=0)
-        denominator = np.sum(d * d, axis=0)
-    defined = (denominator > 0) & np.isfinite(denominator) & np.isfinite(numerator)
-    ratio = np.divide(numerator, denominator, out=np.full(denominator.shape, 0.5), where=defined)
-    return np.clip(ratio, 0.0, 1.0)
-
-
-def expected_optimal_records(dataset, scene):
-    """Error records of the expected-optimal blend (method ``expected_optimal``) at every budget."""
-    records = []
-    for budget in dataset.budgets(scene):
-        captures = [dataset.load(scene, budget, run) for run in dataset.runs(scene, budget)]
-        reference = captures[0].reference
-        w = expected_optimal_weights(reference, np.array([c.rgb_a for c in captures]),
-                                     np.array([c.rgb_b for c in captures]))
-        pairs = np.array([errors(blend(w, c.rgb_a, c.rgb_b), reference) for c in captures])
-        records.append({"scene": scene, "budget": budget, "total_time": 2 * budget, "method": "expected_optimal",
-                        "rmse": float(pairs[:, 0].mean()), "relmse": float(pairs[:, 1].mean()), "runs": len(pairs)})
-    return records
-
-
 def leave_one_out(dataset, out_dir, max_pixels=MAX_PIXELS, seed=0):
-    """(records, seconds per forest): every scene held out in turn, with weight-map PNGs."""
-    records, train_times, cache = [], [], {}
-    for held_out in dataset.scenes:
-        start = time.perf_counter()
-        forest, names = train_forest(dataset, [s for s in dataset.scenes if s != held_out], max_pixels, seed, cache)
-        train_times.append(time.perf_counter() - start)
-        records += scene_errors(dataset, held_out, forest, names) + expected_optimal_records(dataset, held_out)
+    """(records, seconds per forest): ``trainer.evaluate.leave_one_out`` with a weight-map PNG per
+    held-out scene."""
+    train_times = []
+
+    def weight_map(held_out, forest, names, train_s):
+        train_times.append(train_s)
         capture = dataset.load(held_out, dataset.budgets(held_out)[0], 0)
         _weight_png(pathlib.Path(out_dir) / f"weights_{held_out}.png", capture, forest_weights(forest, names, capture))
+
+    records = evaluate.leave_one_out(dataset, max_pixels, seed, on_forest=weight_map)
     return records, float(np.mean(train_times))
 
 
@@ -99,29 +68,6 @@ def _weight_png(path, capture, predicted):
                cmap="gray", vmin=0, vmax=1, format="png")
     path.parent.mkdir(parents=True, exist_ok=True)
     write_bytes(path, buffer.getvalue())
-
-
-def per_scene_ratios(records, numerator, denominator, full_time_only=False):
-    """{scene: geometric mean over budgets of relMSE(numerator) / relMSE(denominator)}.
-
-    ``denominator`` may be ``"worse"`` or ``"better"``: the worse / better of a_full and b_full.
-    """
-    rows = {}
-    for r in records:
-        rows.setdefault((r["scene"], r["budget"]), {})[r["method"]] = r["relmse"]
-    logs = {}
-    for (scene, _), row in rows.items():
-        full = [row[m] for m in ("a_full", "b_full") if m in row]
-        if denominator in ("worse", "better"):
-            if len(full) < 2:
-                continue
-            base = max(full) if denominator == "worse" else min(full)
-        elif denominator in row and (len(full) == 2 or not full_time_only):
-            base = row[denominator]
-        else:
-            continue
-        logs.setdefault(scene, []).append(np.log(row[numerator] / base) if base > 0 else np.inf)
-    return {scene: float(np.exp(np.mean(values))) for scene, values in logs.items()}
 
 
 def figures(records, train_s):

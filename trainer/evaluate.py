@@ -11,17 +11,20 @@ left out.  Methods:
 | ``average`` | 0.5 (A_T + B_T) |
 | ``inverse_variance`` | weights var_B / (var_A + var_B) from ``variance.R/G/B`` channels if both renders have them, else the per-pixel variance across the runs at T (needs 2+ runs) |
 | ``forest`` | weights predicted by a forest trained on the other scenes (0.5 where no features) |
-| ``oracle`` | w_opt from the reference (a bound, not a method) |
+| ``oracle`` | w_opt from the reference, per run (a bound, not a method) |
+| ``expected_optimal`` | the one weight map best for every run of a budget (``expected_optimal_weights``): the ceiling of any per-pixel blend (a bound, not a method) |
 
 Errors over all pixels and channels, against the reference ``I``:
 ``rmse = sqrt(mean((x - I)^2))`` and ``relmse = mean((x - I)^2 / (I^2 + 1e-2))``, computed in float64;
 pixels with a non-finite reference are left out, a non-finite estimate makes the error infinite.
-Each figure is the mean over the runs at that budget.
+Each figure is the mean over the runs at that budget.  ``per_scene_ratios`` condenses the records to one
+ratio per scene (the geometric mean over its budgets), the figures the benches report.
 """
 
 import csv
 import io
 import pathlib
+import time
 
 import numpy as np
 
@@ -29,9 +32,10 @@ from addon.core.atomic import write_bytes
 from addon.core.blend import blend, inverse_variance_weights, masked_weights, optimal_weights
 from addon.core.features import feature_matrix
 from trainer.dataset import RELMSE_EPSILON, DatasetError, training_set, write_json
+from addon.core.features import luminance
 from trainer.progress import progress
 
-METHODS = ("a_full", "b_full", "average", "inverse_variance", "forest", "oracle")
+METHODS = ("a_full", "b_full", "average", "inverse_variance", "forest", "oracle", "expected_optimal")
 FIELDS = ("scene", "budget", "total_time", "method", "rmse", "relmse", "runs")
 
 
@@ -74,16 +78,36 @@ def _variance_weights(captures):
     return [inverse_variance_weights(var_a, var_b)] * len(captures)
 
 
+def expected_optimal_weights(I, a_runs, b_runs):
+    """(H, W) weights of a reference (H, W, 3) and the runs (R, H, W, 3) of A and B minimising the
+    squared luminance error summed over the runs, ``clamp(sum_r (I - Ib_r)(Ia_r - Ib_r) / sum_r
+    (Ia_r - Ib_r)^2, 0, 1)``: no weight map shared by the runs does better.  Pixels where every run
+    has Ia == Ib (or a non-finite value) get 0.5."""
+    I = luminance(I)[None]
+    a, b = luminance(a_runs), luminance(b_runs)
+    with np.errstate(invalid="ignore", over="ignore"):
+        ok = np.isfinite(a) & np.isfinite(b) & np.isfinite(I)
+        d = np.where(ok, a - b, 0.0)
+        numerator = np.sum(np.where(ok, (I - b) * d, 0.0), axis=0)
+        denominator = np.sum(d * d, axis=0)
+    defined = (denominator > 0) & np.isfinite(denominator) & np.isfinite(numerator)
+    ratio = np.divide(numerator, denominator, out=np.full(denominator.shape, 0.5), where=defined)
+    return np.clip(ratio, 0.0, 1.0)
+
+
 def scene_errors(dataset, scene, forest, names):
     """Error records of every method at every budget of one scene."""
     records = []
     budgets = dataset.budgets(scene)
     for budget in budgets:
         captures = [dataset.load(scene, budget, run) for run in dataset.runs(scene, budget)]
+        shared = expected_optimal_weights(captures[0].reference, np.array([c.rgb_a for c in captures]),
+                                          np.array([c.rgb_b for c in captures]))
         images = {
             "average": [blend(0.5, c.rgb_a, c.rgb_b) for c in captures],
             "forest": [blend(forest_weights(forest, names, c), c.rgb_a, c.rgb_b) for c in captures],
             "oracle": [blend(optimal_weights(c.reference, c.rgb_a, c.rgb_b), c.rgb_a, c.rgb_b) for c in captures],
+            "expected_optimal": [blend(shared, c.rgb_a, c.rgb_b) for c in captures],
         }
         variance_weights = _variance_weights(captures)
         if variance_weights is not None:
@@ -102,33 +126,63 @@ def scene_errors(dataset, scene, forest, names):
     return records
 
 
-def leave_one_out(dataset, max_pixels_per_capture=4096, seed=0):
-    """Records of every scene, each evaluated with a forest trained on all the other scenes."""
+def leave_one_out(dataset, max_pixels_per_capture=4096, seed=0, on_forest=None):
+    """Records of every scene, each evaluated with a forest trained on all the other scenes.
+
+    ``on_forest(held_out, forest, names, train_s)``, if given, is called with each forest and the
+    seconds it took to train (the bench's weight maps and timings)."""
     scenes = dataset.scenes
     if len(scenes) < 2:
         raise DatasetError(f"{dataset.root}: leave-one-scene-out needs 2+ scenes, found {len(scenes)}")
     records, cache = [], {}
     for held_out in progress(scenes, desc="leave-one-scene-out"):
+        start = time.perf_counter()
         forest, names = train_forest(dataset, [s for s in scenes if s != held_out], max_pixels_per_capture, seed,
                                      cache)
+        if on_forest is not None:
+            on_forest(held_out, forest, names, time.perf_counter() - start)
         records += scene_errors(dataset, held_out, forest, names)
     return records
 
 
-def scaled(records, metric="relmse"):
-    """{(scene, budget): {method: error / average's error}}, the paper's scaled chart data."""
+def method_table(records, metric="relmse"):
+    """{(scene, budget): {method: error}} of error records."""
     table = {}
     for r in records:
         table.setdefault((r["scene"], r["budget"]), {})[r["method"]] = r[metric]
+    return table
+
+
+def scaled(records, metric="relmse"):
+    """{(scene, budget): {method: error / average's error}}, the paper's scaled chart data."""
     return {key: {m: e / row["average"] if row["average"] > 0 else float("nan") for m, e in row.items()}
-            for key, row in table.items()}
+            for key, row in method_table(records, metric).items()}
+
+
+def per_scene_ratios(records, numerator, denominator, full_time_only=False):
+    """{scene: geometric mean over budgets of relMSE(numerator) / relMSE(denominator)}.
+
+    ``denominator`` may be ``"worse"`` or ``"better"``: the worse / better of a_full and b_full
+    (budgets with both only); ``full_time_only`` keeps only those budgets for any denominator.
+    """
+    logs = {}
+    for (scene, _), row in method_table(records).items():
+        full = [row[m] for m in ("a_full", "b_full") if m in row]
+        if denominator in ("worse", "better"):
+            if len(full) < 2:
+                continue
+            base = max(full) if denominator == "worse" else min(full)
+        elif denominator in row and numerator in row and (len(full) == 2 or not full_time_only):
+            base = row[denominator]
+        else:
+            continue
+        logs.setdefault(scene, []).append(np.log(row[numerator] / base) if base > 0 else np.inf)
+    return {scene: float(np.exp(np.mean(values))) for scene, values in logs.items()}
 
 
 def format_table(records, metric="relmse"):
     """A plain-text table: one row per (scene, budget), one column per method."""
-    table = {}
-    for r in records:
-        table.setdefault((r["scene"], r["budget"]), {})[r["method"]] = r[metric]
+    table = method_table(records, metric)
     lines = [f"{metric} by scene and budget T (blends use A_T + B_T; a_full/b_full use 2T)",
              f"{'scene':<14}{'T':>6}" + "".join(f"{m:>17}" for m in METHODS)]
     for (scene, budget), row in sorted(table.items()):
@@ -190,16 +244,12 @@ def _plot_errors(records, path):
 def _plot_scaled(records, path):
     """Per scene, each method's relMSE divided by the average's (geometric mean over budgets)."""
     plt = _pyplot()
-    ratios = {}
-    for (scene, _), row in scaled(records).items():
-        for method, ratio in row.items():
-            ratios.setdefault(scene, {}).setdefault(method, []).append(ratio)
-    scenes = sorted(ratios)
+    ratios = {method: per_scene_ratios(records, method, "average") for method in METHODS}
+    scenes = sorted(ratios["average"])
     figure, axis = plt.subplots(figsize=(max(4.0, 1.2 * len(scenes)), 3.2))
     width = 0.8 / len(METHODS)
     for i, method in enumerate(METHODS):
-        heights = [float(np.exp(np.mean(np.log(ratios[s][method])))) if method in ratios[s] else 0.0
-                   for s in scenes]
+        heights = [ratios[method].get(s, 0.0) for s in scenes]
         axis.bar(np.arange(len(scenes)) + i * width, heights, width, label=method)
     axis.axhline(1.0, color="black", linewidth=0.8)
     axis.set_xticks(np.arange(len(scenes)) + 0.4 - width / 2, scenes, rotation=30, fontsize=7)
