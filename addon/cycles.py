@@ -13,7 +13,10 @@ Output file (multi-part OpenEXR written by a temporary compositor File Output no
   is ``Color x Direct`` and ``Color x Indirect``, which the compositor multiplies here.  Emission and
   Environment are contributions as stored.  Without volumes, holdouts or subsurface the groups sum to
   the image.  The alpha channels are Blender's (always written with RGBA sockets) and carry nothing.
-Cycles has no per-pixel variance output: the file has no ``variance.*`` channels.
+Cycles has no per-pixel variance output.  ``variance=True`` renders two independent halves of the
+budget and writes their mean with ``variance.R/G/B``, the variance of that mean estimated from the
+two halves' difference (one degree of freedom per pixel; ``_combine``), as the in-job agreement
+check (``addon/core/agreement.py``) needs.  Without it the file has no ``variance.*`` channels.
 """
 
 import contextlib
@@ -77,44 +80,80 @@ _RENDER_SETTINGS = {
 
 
 def render_cycles(scene, out_exr, time_s=None, samples=None, seed=0, max_path_length=DEFAULT_MAX_LENGTH,
-                  guiding=False, progress=None):
+                  guiding=False, progress=None, variance=False):
     """Render ``scene`` with Cycles into ``out_exr`` (see the module docstring for the channels).
 
     Give a time budget ``time_s`` (seconds of rendering, Cycles' ``time_limit``), a sample count, or
     both (whichever ends first).  ``progress(samples_done, samples_asked)`` is called from Cycles'
     status updates.  Returns ``{"render_s", "samples", "seed", "max_path_length", "guiding", "path"}``
     with the wall time the render took and the samples Cycles reported reaching.
+
+    ``variance=True`` renders two halves (half the time, half the samples each, seeds ``2 seed`` and
+    ``2 seed + 1``), writes their sample-weighted mean and adds ``variance.R/G/B`` (see
+    ``_combine``); the result then also has ``"halves"``: each half's ``render_s``, ``samples``, ``seed``.
     """
     if time_s is None and samples is None:
         raise ValueError("render_cycles needs a time budget (time_s) or a sample count (samples)")
     if time_s is not None and not time_s > 0:
         raise ValueError(f"time_s must be positive, got {time_s}")
-    if samples is not None and int(samples) < 1:
-        raise ValueError(f"samples must be at least 1, got {samples}")
+    if samples is not None and int(samples) < (2 if variance else 1):
+        raise ValueError(f"samples must be at least {2 if variance else 1}"
+                         f"{' (two halves)' if variance else ''}, got {samples}")
     out_exr = os.path.abspath(os.fspath(out_exr))
     layer = _render_layer(scene)
-    cycles = cycles_settings(max_path_length, samples, time_s, seed, guiding)
-    reached = []
     with tempfile.TemporaryDirectory(prefix=".cycles-", dir=os.path.dirname(out_exr) or ".") as tmp:
-        with _saved_settings(scene, layer), _status_handler(reached, progress):
+        with _saved_settings(scene, layer):
             _apply(scene.render, _RENDER_SETTINGS)
-            _apply(scene.cycles, cycles)
             _enable_passes(scene, layer)
-            tree = _build_compositor(scene, layer, tmp)
-            try:
-                scene.compositing_node_group = tree
-                start = time.perf_counter()
-                bpy.ops.render.render(write_still=False, scene=scene.name, layer=layer.name)
-                render_s = time.perf_counter() - start
-            finally:
-                scene.compositing_node_group = None
-                bpy.data.node_groups.remove(tree)
-        written = os.path.join(tmp, "render.exr")
+            render = _Renderer(scene, layer, tmp, progress)
+            if variance:
+                halves = [render.pass_(f"half{i}", cycles_settings(
+                    max_path_length, None if samples is None else (int(samples) + 1 - i) // 2,
+                    None if time_s is None else time_s / 2, 2 * int(seed) + i, guiding), _half_sockets)
+                    for i in range(2)]
+                combined = _combine(render, halves, "render")
+                info = {"render_s": sum(h["render_s"] for h in halves) + combined["render_s"],
+                        "samples": sum(h["samples"] for h in halves), "halves": halves}
+            else:
+                info = render.pass_("render", cycles_settings(max_path_length, samples, time_s, seed, guiding),
+                                    _image_sockets)
+        os.replace(os.path.join(tmp, "render.exr"), out_exr)
+    return dict(info, seed=int(seed), max_path_length=int(max_path_length), guiding=bool(guiding), path=out_exr)
+
+
+class _Renderer:
+    """One ``bpy.ops.render.render`` per call, writing ``<name>.exr`` in ``directory`` through a
+    temporary compositor group; the samples Cycles reached come from its status line."""
+
+    def __init__(self, scene, layer, directory, progress):
+        self.scene, self.layer, self.directory, self.progress = scene, layer, directory, progress
+
+    def pass_(self, name, cycles, sockets):
+        """Render with the ``scene.cycles`` values ``cycles``; ``sockets(tree, passes)`` gives the
+        file's items (name -> socket) from the Render Layers node (None: a compositor-only pass)."""
+        if cycles is not None:
+            _apply(self.scene.cycles, cycles)
+        tree = bpy.data.node_groups.new(".autoblend-cycles-output", "CompositorNodeTree")
+        reached = []
+        try:
+            passes = None
+            if cycles is not None:  # without a Render Layers node Blender only composites
+                passes = tree.nodes.new("CompositorNodeRLayers")
+                passes.scene, passes.layer = self.scene, self.layer.name
+            _file_output(tree, self.directory, name, sockets(tree, passes))
+            self.scene.compositing_node_group = tree
+            start = time.perf_counter()
+            with _status_handler(reached, self.progress):
+                bpy.ops.render.render(write_still=False, scene=self.scene.name, layer=self.layer.name)
+            render_s = time.perf_counter() - start
+        finally:
+            self.scene.compositing_node_group = None
+            bpy.data.node_groups.remove(tree)
+        written = os.path.join(self.directory, f"{name}.exr")
         if not os.path.isfile(written):
-            raise CyclesRenderError(f"Cycles render of scene {scene.name!r} wrote no file (expected {written})")
-        os.replace(written, out_exr)
-    return {"render_s": render_s, "samples": max(reached, default=0), "seed": int(seed),
-            "max_path_length": int(max_path_length), "guiding": bool(guiding), "path": out_exr}
+            raise CyclesRenderError(f"Cycles render of scene {self.scene.name!r} wrote no file (expected {written})")
+        info = {"render_s": render_s, "samples": max(reached, default=0)}
+        return info if cycles is None else dict(info, seed=cycles["seed"], name=name)
 
 
 def _render_layer(scene):
@@ -176,20 +215,86 @@ def _status_handler(reached, progress):
         bpy.app.handlers.render_stats.remove(on_stats)
 
 
-def _build_compositor(scene, layer, directory):
-    """A compositor node group writing the Combined pass and every group contribution to one EXR."""
-    tree = bpy.data.node_groups.new(".autoblend-cycles-output", "CompositorNodeTree")
-    passes = tree.nodes.new("CompositorNodeRLayers")
-    passes.scene, passes.layer = scene, layer.name
+def _image_sockets(tree, passes):
+    """The file of a plain render: the image as bare R, G, B, A (an item with an empty name) and
+    every group contribution as ``group.<G>``."""
+    return {"": passes.outputs["Image"],
+            **{GROUP_PREFIX + group: _contribution(tree, passes, group, name) for group, name in GROUPS.items()}}
+
+
+def _half_sockets(tree, passes):
+    """A half render's file, read back by ``_combine``: Blender reads a multilayer file back only
+    when every pass has a plain name (no empty name, no dots)."""
+    return {_HALF_NAMES.get(name, name): socket for name, socket in _image_sockets(tree, passes).items()}
+
+
+_HALF_NAMES = {"": "image", **{GROUP_PREFIX + group: group for group in GROUPS}}
+
+
+def _combine(render, halves, name):
+    """A compositor-only pass: the halves' sample-weighted mean of every item, and the variance of
+    that mean, ``(a1 - a2)^2 n1 n2 / (n1 + n2)^2``, as ``variance`` (channels ``variance.R/G/B``).
+
+    Each half is the mean of ``n_i`` independent samples of variance ``s^2``: ``a1 - a2`` has
+    variance ``s^2 (1/n1 + 1/n2)`` and the mean ``s^2 / (n1 + n2)``, so the factor makes
+    ``(a1 - a2)^2`` an unbiased estimate of the mean's variance (one degree of freedom per pixel;
+    ``1/4`` for equal halves).  Writes ``<name>.exr``; returns the pass's ``render_s``.
+    """
+    n1, n2 = (half["samples"] for half in halves)
+    if n1 < 1 or n2 < 1:
+        raise CyclesRenderError(f"a half render of scene {render.scene.name!r} reported no samples "
+                                f"({n1} and {n2}): no variance can be estimated")
+    images = [bpy.data.images.load(os.path.join(render.directory, f"{half.pop('name')}.exr")) for half in halves]
+    try:
+        def sockets(tree, _):
+            halves = [tree.nodes.new("CompositorNodeImage") for _ in images]
+            for node, image in zip(halves, images):
+                node.image = image
+            items = {name: _weighted_sum(tree, [h.outputs[half] for h in halves], (n1, n2))
+                     for name, half in _HALF_NAMES.items()}
+            difference = _vector_math(tree, "SUBTRACT", *(h.outputs["image"] for h in halves))
+            square = _vector_math(tree, "MULTIPLY", difference, difference)
+            items["variance"] = _scaled(tree, square, n1 * n2 / (n1 + n2) ** 2)
+            return items
+
+        return render.pass_(name, None, sockets)
+    finally:
+        for image in images:
+            bpy.data.images.remove(image)
+
+
+def _vector_math(tree, operation, *sockets):
+    node = tree.nodes.new("ShaderNodeVectorMath")
+    node.operation = operation
+    for target, socket in zip(node.inputs, sockets):
+        tree.links.new(socket, target)
+    return node.outputs["Vector"]
+
+
+def _scaled(tree, socket, factor):
+    node = tree.nodes.new("ShaderNodeVectorMath")
+    node.operation = "SCALE"
+    tree.links.new(socket, node.inputs[0])
+    node.inputs["Scale"].default_value = factor
+    return node.outputs["Vector"]
+
+
+def _weighted_sum(tree, sockets, samples):
+    """(n1 a1 + n2 a2) / (n1 + n2)."""
+    total = sum(samples)
+    return _vector_math(tree, "ADD", *(_scaled(tree, s, n / total) for s, n in zip(sockets, samples)))
+
+
+def _file_output(tree, directory, name, sockets):
+    """A File Output node writing ``sockets`` (item name -> socket) to ``directory/<name>.exr``."""
     out = tree.nodes.new("CompositorNodeOutputFile")
-    out.directory, out.file_name = directory + os.sep, "render"
+    out.directory, out.file_name = directory + os.sep, name
     out.format.file_format, out.format.color_depth, out.format.exr_codec = "OPEN_EXR_MULTILAYER", "32", "ZIP"
     out.save_as_render = False
-    # An item with an empty name is written as bare R, G, B, A: the project's name for the image.
-    _link_output(tree, out, "", passes.outputs["Image"])
-    for group, pass_name in GROUPS.items():
-        _link_output(tree, out, GROUP_PREFIX + group, _contribution(tree, passes, group, pass_name))
-    return tree
+    for item_name, socket in sockets.items():
+        item = out.file_output_items.new("RGBA", item_name)
+        item.name = item_name
+        tree.links.new(socket, out.inputs[len(out.file_output_items) - 1])
 
 
 def _contribution(tree, passes, group, pass_name):
@@ -197,14 +302,4 @@ def _contribution(tree, passes, group, pass_name):
     color = _COLOR_PASS.get(group[:-3]) if group.endswith(("Dir", "Ind")) else None
     if color is None:
         return passes.outputs[pass_name]
-    product = tree.nodes.new("ShaderNodeVectorMath")
-    product.operation = "MULTIPLY"
-    tree.links.new(passes.outputs[pass_name], product.inputs[0])
-    tree.links.new(passes.outputs[color], product.inputs[1])
-    return product.outputs["Vector"]
-
-
-def _link_output(tree, out, name, socket):
-    item = out.file_output_items.new("RGBA", name)
-    item.name = name
-    tree.links.new(socket, out.inputs[len(out.file_output_items) - 1])
+    return _vector_math(tree, "MULTIPLY", passes.outputs[pass_name], passes.outputs[color])

@@ -101,3 +101,31 @@ def test_bad_requests_are_refused(tmp_path):
     with pytest.raises(ValueError, match="time_s"):
         cycles.render_cycles(scene, tmp_path / "c.exr", time_s=0)
     assert not (tmp_path / "c.exr").exists()
+
+
+def test_two_halves_give_their_weighted_mean_and_its_variance(tmp_path):
+    """variance=True is the sample-weighted mean of two plain renders (seeds 2s, 2s+1, samples split
+    5 + 4) and (a1 - a2)^2 n1 n2 / (n1 + n2)^2 per pixel; every group pass is averaged the same way."""
+    scene = blender_scenes.build("glass", 24, tmp_path)
+    info, both = _render(scene, tmp_path / "v.exr", samples=9, seed=3, variance=True)
+    first = _render(scene, tmp_path / "h0.exr", samples=5, seed=6)[1]
+    second = _render(scene, tmp_path / "h1.exr", samples=4, seed=7)[1]
+    assert info["samples"] == 9 and [(h["samples"], h["seed"]) for h in info["halves"]] == [(5, 6), (4, 7)]
+    for prefix in ["", *(f"group.{g}." for g in GROUPS)]:
+        expected = (5 * rgb(first, prefix) + 4 * rgb(second, prefix)) / 9
+        np.testing.assert_allclose(rgb(both, prefix), expected, rtol=1e-5, atol=1e-6, err_msg=prefix)
+    variance = (rgb(first) - rgb(second)) ** 2 * 20 / 81
+    np.testing.assert_allclose(rgb(both, "variance."), variance, rtol=1e-5, atol=1e-6)
+    assert variance.max() > 0  # glass caustics are noisy at 9 spp: the comparison is not of zeros
+    plain = _render(scene, tmp_path / "p.exr", samples=4)[1]
+    assert not any(name.startswith("variance.") for name in plain.channels)
+
+
+def test_two_halves_share_the_time_budget(tmp_path):
+    scene = blender_scenes.build("cornell", 16, tmp_path)
+    info, _ = _render(scene, tmp_path / "t.exr", time_s=0.6, variance=True)
+    # Each half stops on the clock at 0.3 s; set-up comes on top of each (as for one render).
+    assert all(0.25 <= h["render_s"] <= 3.0 and h["samples"] > 0 for h in info["halves"])
+    assert info["samples"] == sum(h["samples"] for h in info["halves"])
+    with pytest.raises(ValueError, match="at least 2"):
+        cycles.render_cycles(scene, tmp_path / "c.exr", samples=1, variance=True)
