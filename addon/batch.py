@@ -160,6 +160,15 @@ def run(pkg, args):
     bpy.ops.wm.save_as_mainfile(filepath=str(saved), copy=True)
     print(f"blended: {files['blended']}\npreview: {files['preview']}\nsummary: {files['summary']}\n"
           f"blend file: {saved}")
+    _report_summary(pipeline, pipeline.read_summary(files["summary"]))
+
+
+def _report_summary(pipeline, summary):
+    """The budgets on stdout; the job's warnings (disagreement, missed budgets) on stderr."""
+    for line in pipeline.budget_lines(summary):
+        print(line)
+    for warning in summary["warnings"]:
+        print(f"warning: {warning}", file=sys.stderr)
 
 
 def main(argv=None):

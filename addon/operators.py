@@ -187,10 +187,18 @@ class AUTOBLEND_OT_render_and_blend(_JobOperator, bpy.types.Operator):
         model, out = model_path(prefs, props), _scene_folder(prefs, scene, "results")
         pipeline.check_camera(scene)  # before any work, not when the first step runs
         return lambda client: pipeline.render_and_blend_steps(
-            scene, out, props.time_budget, model, client, props.algorithms)
+            scene, out, props.time_budget, model, client, props.algorithms,
+            check_agreement=props.check_agreement)
 
     def on_result(self, context, result):
-        context.scene.autoblend.last_weights = result["weights"]
+        """Keep the weight map, the budgets and the warnings for the panel; report each warning."""
+        props = context.scene.autoblend
+        summary = pipeline.read_summary(result["summary"])
+        props.last_weights = result["weights"]
+        props.last_budgets = "\n".join(pipeline.budget_lines(summary))
+        props.last_warnings = "\n".join(summary["warnings"])
+        for warning in summary["warnings"]:
+            self.report({"WARNING"}, warning)
 
 
 class AUTOBLEND_OT_add_to_training(_JobOperator, bpy.types.Operator):

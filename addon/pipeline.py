@@ -10,6 +10,10 @@ runs in the service.
 Files of a render-and-blend run in its output folder (``FILES``): the scene package, the two full
 renders with their path passes, the features, the four RGB EXRs A / B / weights / blended, a PNG
 preview and ``summary.json``, all written atomically; the scene gets the "Auto-blend" compositor group.
+Cycles renders as two half-budget halves so that A has a per-pixel variance like B's; the job then
+checks that A and B agree within their noise (``addon/core/agreement.py``, on unless the scene's
+``check_agreement`` is off) and writes the disagreement map; a disagreement, a missed budget or a
+busy machine does not stop the job: each is a line of ``summary.json``'s ``warnings``.
 A.exr / B.exr are the compositor's inputs (``compositor.finite_inputs``: a non-finite value of one
 is the other's) so that the group renders blended.exr; ``summary.json`` counts those pixels.
 """
@@ -23,6 +27,7 @@ import bpy
 import numpy as np
 
 from . import compositor, images
+from .core import budget
 from .core.atomic import write_text
 from .properties import DEFAULT_PAIR, pair_settings
 
@@ -31,7 +36,10 @@ FILES = {
     "package": "package", "cycles": "cycles.exr", "mitsuba": "mitsuba.exr", "features": "features.npz",
     "a": "A.exr", "b": "B.exr", "weights": "weights.exr", "blended": "blended.exr",
     "preview": "blended.png", "summary": "summary.json",
+    "disagreement": "disagreement.exr", "disagreement_preview": "disagreement.png",
 }
+# Files only a job with the agreement check on writes.
+CHECK_FILES = ("disagreement", "disagreement_preview")
 SUMMARY_FORMAT = "autoblend-blend-summary"
 
 
@@ -115,43 +123,66 @@ def service_path(service, path):
 # Render and blend
 
 def render_and_blend(scene, workdir, time_s, model_path, service, progress=None, cancelled=None,
-                     algorithms=DEFAULT_PAIR, seed=0):
+                     algorithms=DEFAULT_PAIR, seed=0, check_agreement=None):
     """Blocking "Render and blend": return the dict of result paths (``FILES`` keys)."""
-    steps = render_and_blend_steps(scene, workdir, time_s, model_path, service, algorithms, seed)
+    steps = render_and_blend_steps(scene, workdir, time_s, model_path, service, algorithms, seed, check_agreement)
     return StepRunner(steps, progress, cancelled).run()
 
 
-def render_and_blend_steps(scene, workdir, time_s, model_path, service, algorithms=DEFAULT_PAIR, seed=0):
+def render_and_blend_steps(scene, workdir, time_s, model_path, service, algorithms=DEFAULT_PAIR, seed=0,
+                           check_agreement=None):
+    """The job's steps; ``check_agreement`` None follows the scene's setting (``agreement_enabled``)."""
     from .core.model import load_model
 
     guiding, integrator = pair_settings(algorithms)
     _check_budget(time_s)
     check_camera(scene)
+    check = agreement_enabled(scene) if check_agreement is None else bool(check_agreement)
     model = _load_model(load_model, model_path)
     out = pathlib.Path(workdir)
     out.mkdir(parents=True, exist_ok=True)
-    paths = {key: out / name for key, name in FILES.items()}
+    paths = {key: out / name for key, name in FILES.items() if check or key not in CHECK_FILES}
 
     yield Step(0.02, f"exporting scene {scene.name!r}", False)
     package = _export(scene, paths["package"])
     yield Step(0.05, f"Cycles render, {time_s:g} s", False)
-    cycles = _render_cycles(scene, paths["cycles"], time_s, seed, guiding)
+    cpu = [budget.read_cpu()]
+    cycles = _render_cycles(scene, paths["cycles"], time_s, seed, guiding, variance=True)
+    cpu.append(budget.read_cpu())
     mitsuba = yield from follow_job(service, "render", {
         "package": service_path(service, package), "algorithm": integrator, "time_s": float(time_s),
         "seed": int(seed), "out": service_path(service, paths["mitsuba"])}, 0.45, 0.85)
+    cpu.append(budget.read_cpu())
     yield from follow_job(service, "features", {
         "a": service_path(service, paths["cycles"]), "b": service_path(service, paths["mitsuba"]),
         "feature_names": list(model.feature_names), "out": service_path(service, paths["features"])},
         0.85, 0.9)
     yield Step(0.9, "predicting weights", False)
-    a, b, weights, valid = _predict(model, paths["features"])
+    a, b, weights, valid, variances = _predict(model, paths["features"])
     yield Step(0.95, "writing results", False)
     blended = _write_images(paths, a, b, weights)
+    agreement = _check_agreement(paths, a, b, variances, mitsuba["header"], blended) if check else \
+        {"checked": False, "reason": "turned off (scene.autoblend.check_agreement)"}
+    budgets = {"Cycles": budget.budget_record(time_s, cycles["render_s"], cycles["samples"], "samples", *cpu[:2]),
+               "Mitsuba": _mitsuba_budget(mitsuba["header"], *cpu[1:])}
     compositor.build_blend_group(scene, paths["a"], paths["b"], paths["weights"])
-    _write_json(paths["summary"], _summary(scene, time_s, algorithms, model_path, cycles, mitsuba,
-                                           a, b, weights, valid, blended, paths))
+    summary = _summary(scene, time_s, algorithms, model_path, cycles, mitsuba, a, b, weights, valid, blended, paths)
+    summary.update(agreement=agreement, budgets=budgets,
+                   warnings=[w for w in [agreement.get("message")] if w] + budget.budget_warnings(budgets))
+    _write_json(paths["summary"], summary)
     yield Step(1.0, "done", False)
     return {key: str(path) for key, path in paths.items()}
+
+
+def agreement_enabled(scene):
+    """The scene's ``autoblend.check_agreement``: the registered property, else the value a .blend
+    saved with the add-on keeps as an ID property (a batch job need not register the add-on); on by
+    default."""
+    props = getattr(scene, "autoblend", None)
+    if props is not None:
+        return bool(props.check_agreement)
+    saved = scene.get("autoblend")
+    return True if saved is None else bool(saved.get("check_agreement", True))
 
 
 def _check_budget(time_s):
@@ -185,14 +216,15 @@ def _export(scene, package_dir):
     return pathlib.Path(export_scene(scene, depsgraph, package_dir))
 
 
-def _render_cycles(scene, out_exr, time_s, seed, guiding):
+def _render_cycles(scene, out_exr, time_s, seed, guiding, variance=False):
     from .cycles import render_cycles
 
-    return render_cycles(scene, out_exr, time_s=time_s, seed=seed, guiding=guiding)
+    return render_cycles(scene, out_exr, time_s=time_s, seed=seed, guiding=guiding, variance=variance)
 
 
 def _predict(model, features_path):
-    """A, B (H, W, 3), weights (H, W) with 0.5 where a pixel has no feature information, valid mask."""
+    """A, B (H, W, 3), weights (H, W) with 0.5 where a pixel has no feature information, valid mask,
+    and ``{"a": var_a, "b": var_b}`` for the renders that have a variance."""
     from .core.infer import predict_pixels
 
     with np.load(features_path, allow_pickle=False) as data:
@@ -200,10 +232,38 @@ def _predict(model, features_path):
             X, valid, a, b = (data[key] for key in ("X", "valid", "a", "b"))
         except KeyError as err:
             raise PipelineError(f"{features_path}: missing array {err}; present: {', '.join(data.files)}")
+        variances = {key: data[f"var_{key}"] for key in "ab" if f"var_{key}" in data.files}
     valid = valid.astype(bool)
     if X.shape[0] != valid.size:
         raise PipelineError(f"{features_path}: {X.shape[0]} feature rows for {valid.size} pixels")
-    return a, b, predict_pixels(model, X, valid), valid
+    return a, b, predict_pixels(model, X, valid), valid, variances
+
+
+def _check_agreement(paths, a, b, variances, mitsuba_header, blended):
+    """Run the agreement check and write its map; the ``agreement`` entry of ``summary.json``.
+
+    Cycles' variance comes from its two halves (1 degree of freedom per pixel); Mitsuba's from its
+    samples or SPPM iterations (their number less one).
+    """
+    from .core import agreement
+
+    b_dof = int(mitsuba_header.get("samples", 0)) - 1
+    if set(variances) != {"a", "b"} or b_dof < 1:
+        reason = (f"no variance in {', '.join(sorted({'a', 'b'} - set(variances)))}" if set(variances) != {"a", "b"}
+                  else f"Mitsuba rendered {b_dof + 1} sample(s): its variance is unknown")
+        return {"checked": False, "reason": reason}
+    result = agreement.compare(a, variances["a"], 1, b, variances["b"], b_dof)
+    disagreement = result.map(a.shape)
+    images.write_exr(paths["disagreement"], disagreement)
+    # Preview: the blend in grey, the disagreeing regions in red.
+    grey = np.nan_to_num(np.clip(blended @ agreement.LUMINANCE, 0.0, 1.0))[..., None] * 0.6
+    images.write_png_preview(paths["disagreement_preview"], grey + disagreement[..., 2:3] * [0.4, 0.0, 0.0])
+    return dict(result.to_json(), checked=True, a_dof=1, b_dof=b_dof, message=result.message("Cycles", "Mitsuba"))
+
+
+def _mitsuba_budget(header, before, after):
+    unit = "iterations" if header.get("algorithm") == "sppm" else "samples"
+    return budget.budget_record(header["budget_s"], header["time_s"], header["samples"], unit, before, after)
 
 
 def _write_images(paths, a, b, weights):
@@ -233,6 +293,22 @@ def _summary(scene, time_s, algorithms, model_path, cycles, mitsuba, a, b, weigh
         "mean_weight": float(weights.mean()),
         "files": {key: path.name for key, path in paths.items()},
     }
+
+
+def read_summary(path):
+    """A render-and-blend job's ``summary.json``."""
+    return json.loads(pathlib.Path(path).read_text("utf-8"))
+
+
+def budget_lines(summary):
+    """One line per algorithm of a summary: the time it took of its budget, its samples, and the CPU
+    share other processes took meanwhile (for the panel and the batch job's output)."""
+    lines = []
+    for name, record in summary["budgets"].items():
+        share = record["other_cpu_share"]
+        lines.append(f"{name}: {record['spent_s']:.2f} s of {record['budget_s']:g} s, {record['samples']} "
+                     f"{record['unit']}, other processes {'unknown' if share is None else f'{share:.0%}'} of the CPU")
+    return lines
 
 
 def _write_json(path, data):

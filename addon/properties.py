@@ -52,6 +52,14 @@ class AutoblendSceneProperties(bpy.types.PropertyGroup):
     running_in: bpy.props.IntProperty(name="Running in process", default=0)
     cancel_requested: bpy.props.BoolProperty(name="Cancel requested", default=False)
     last_weights: bpy.props.StringProperty(name="Last weight map", subtype="FILE_PATH")
+    check_agreement: bpy.props.BoolProperty(
+        name="Check agreement", default=True,
+        description="After rendering, test that Cycles and Mitsuba agree within their noise, region by "
+                    "region, and warn where they do not (README, Agreement check)")
+    # The last blend's warnings (disagreement, missed budgets) and its budget figures, one per line,
+    # copied from its summary.json for the panel.
+    last_warnings: bpy.props.StringProperty(name="Last warnings")
+    last_budgets: bpy.props.StringProperty(name="Last budgets")
 
 
 def is_running(props):

@@ -22,6 +22,7 @@ class AUTOBLEND_PT_render(bpy.types.Panel):
         if props.model_source == "FILE":
             layout.prop(props, "model_path")
         layout.prop(props, "dataset_dir")
+        layout.prop(props, "check_agreement")
         col = layout.column(align=True)
         col.enabled = not is_running(props)
         col.operator("autoblend.render_and_blend", icon="RENDER_STILL")
@@ -34,6 +35,15 @@ class AUTOBLEND_PT_render(bpy.types.Panel):
             row.operator("autoblend.cancel", icon="CANCEL", text="")
         else:
             layout.label(text=props.status, icon="INFO")
+            _last_blend(layout, props)
+
+
+def _last_blend(layout, props):
+    """The last blend's budget figures and its warnings (a disagreement, a missed budget)."""
+    for line in filter(None, props.last_budgets.split("\n")):
+        layout.label(text=line, icon="TIME")
+    for line in filter(None, props.last_warnings.split("\n")):
+        layout.label(text=line, icon="ERROR")
 
 
 classes = (AUTOBLEND_PT_render,)

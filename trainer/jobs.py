@@ -706,13 +706,17 @@ def _features_of(image_a, image_b, names=None):
 
 def _run_features(ctx, a, b, out, feature_names):
     """The add-on's inference input: it runs the forest itself with numpy (addon/core/infer.py)."""
+    from addon.core.paths import VARIANCE_PREFIX
     from trainer.exr import rgb
     image_a, image_b = _read_pair(a, b)
     X, valid, names = _features_of(image_a, image_b, feature_names)
     ctx.progress(0.8, "writing features")
+    # Each render's variance.R/G/B when it has them: the add-on's agreement check needs both.
+    variances = {f"var_{key}": rgb(image, VARIANCE_PREFIX) for key, image in (("a", image_a), ("b", image_b))
+                 if f"{VARIANCE_PREFIX}R" in image.channels}
     with open(out, "wb") as stream:
         np.savez(stream, X=X, valid=valid, feature_names=np.array(names, dtype=np.str_),
-                 a=rgb(image_a), b=rgb(image_b))
+                 a=rgb(image_a), b=rgb(image_b), **variances)
     return {"pixels": int(valid.size), "valid_pixels": int(valid.sum()), "feature_names": names}
 
 

@@ -1,0 +1,106 @@
+"""Budget honesty: what each algorithm really got of its equal-time budget.
+
+An equal-time comparison is only fair when both algorithms got their time and the machine's CPU.
+A render can overrun its budget (Cycles' set-up comes on top of its time limit) and, on a busy
+machine, other processes take CPU from it and it silently renders fewer samples.  ``CpuReading``
+is a snapshot of the machine's CPU time (Linux ``/proc/stat``) and of the job's own processes
+(``/proc/<pid>/stat`` of a process and its descendants: Blender and the service it started);
+``other_share`` turns two snapshots into the share of the machine's CPU capacity that other
+processes used between them.  ``budget_warnings`` says which budgets were missed by more than 5%.
+Standard library only: both sides of the project import it.
+"""
+
+import os
+import pathlib
+from dataclasses import dataclass
+
+TOLERANCE = 0.05
+
+
+@dataclass(frozen=True)
+class CpuReading:
+    """Clock ticks since boot: ``total`` of all CPUs, ``busy`` (not idle or waiting for I/O) of all
+    CPUs, ``own`` the user + system time of the job's processes."""
+    total: int
+    busy: int
+    own: int
+
+
+def other_share(before, after):
+    """Share (0..1) of the machine's CPU capacity used by other processes between two readings.
+
+    Busy time that is not the job's own is someone else's.  None when no clock tick passed (the
+    share is unknown, not zero).  A process of the job that exited in between takes its ticks with
+    it, which can only overstate the others' share; the result is clipped to [0, 1].
+    """
+    total = after.total - before.total
+    if total <= 0:
+        return None
+    others = (after.busy - before.busy) - (after.own - before.own)
+    return min(max(others / total, 0.0), 1.0)
+
+
+def read_cpu(root_pid=None, proc="/proc"):
+    """A ``CpuReading`` now: the machine from ``/proc/stat``, ``root_pid`` (default: this process)
+    and all its descendants from ``/proc/<pid>/stat``.  None where there is no ``/proc`` (not Linux)."""
+    proc = pathlib.Path(proc)
+    try:
+        fields = (proc / "stat").read_text().splitlines()[0].split()[1:]
+    except OSError:
+        return None
+    ticks = [int(v) for v in fields]
+    idle = ticks[3] + (ticks[4] if len(ticks) > 4 else 0)  # idle + iowait
+    # guest time is already counted in user time: the first eight fields are the whole.
+    total = sum(ticks[:8])
+    return CpuReading(total=total, busy=total - idle, own=_tree_ticks(proc, root_pid or os.getpid()))
+
+
+def _process_stats(proc):
+    """pid -> (parent pid, user + system ticks) of every readable process."""
+    stats = {}
+    for entry in proc.iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            text = (entry / "stat").read_text()
+        except OSError:  # the process exited meanwhile
+            continue
+        # The command name is in parentheses and may hold spaces: fields start after the last ')'.
+        rest = text[text.rindex(")") + 2:].split()
+        stats[int(entry.name)] = (int(rest[1]), int(rest[11]) + int(rest[12]))
+    return stats
+
+
+def _tree_ticks(proc, root_pid):
+    stats = _process_stats(proc)
+    children = {}
+    for pid, (parent, _) in stats.items():
+        children.setdefault(parent, []).append(pid)
+    total, todo = 0, [root_pid]
+    while todo:
+        pid = todo.pop()
+        total += stats.get(pid, (0, 0))[1]
+        todo.extend(children.get(pid, ()))
+    return total
+
+
+def budget_record(budget_s, spent_s, samples, unit, before, after):
+    """What ``summary.json`` records for one algorithm's render (README, "Budget honesty")."""
+    share = other_share(before, after) if before is not None and after is not None else None
+    return {"budget_s": float(budget_s), "spent_s": float(spent_s), "samples": int(samples), "unit": unit,
+            "over_budget": float(spent_s) / float(budget_s) - 1.0, "other_cpu_share": share}
+
+
+def budget_warnings(records, tolerance=TOLERANCE):
+    """Warnings for ``{name: budget_record}``: a time off its budget by more than ``tolerance``, or
+    other processes that took more than ``tolerance`` of the CPU during the render."""
+    warnings = []
+    for name, record in records.items():
+        if abs(record["over_budget"]) > tolerance:
+            warnings.append(f"{name} took {record['spent_s']:.2f} s of its {record['budget_s']:g} s budget "
+                            f"({record['over_budget']:+.0%}): the comparison is not at equal time")
+        share = record["other_cpu_share"]
+        if share is not None and share > tolerance:
+            warnings.append(f"other processes took {share:.0%} of the CPU during the {name} render: "
+                            f"it got fewer {record['unit']} than its budget buys on a quiet machine")
+    return warnings
