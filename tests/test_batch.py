@@ -86,6 +86,21 @@ def test_blend_mode_writes_every_result(tiny_blend, tmp_path):
     np.testing.assert_allclose(blended, w[..., None] * a + (1 - w[..., None]) * b, rtol=1e-6, atol=1e-7)
     assert summary["pixels"]["with_features"] == int(valid.sum()) > 0
     assert summary["pixels"]["total"] == 256 and summary["algorithms"] == "PATH_SPPM"
+    # The agreement check ran on the job's own renders (its outcome is a 1e-3 event plus SPPM's
+    # bias: not asserted here; see test_disagreement_warns_on_stderr and tests/test_job_agreement.py).
+    check = summary["agreement"]
+    assert check["checked"] and check["a_dof"] == 1 and check["b_dof"] == summary["mitsuba"]["header"]["samples"] - 1
+    assert check["tests"] == 4 * 3 and check["block"] == 8
+    assert read_exr(out / "disagreement.exr").size == (16, 16) and (out / "disagreement.png").stat().st_size > 0
+    budgets = summary["budgets"]
+    assert budgets["Cycles"]["samples"] == summary["cycles"]["samples"] > 0
+    assert budgets["Mitsuba"]["samples"] == summary["mitsuba"]["header"]["samples"] > 0
+    for name, record in budgets.items():
+        assert record["budget_s"] == 0.5 and record["spent_s"] > 0 and 0 <= record["other_cpu_share"] <= 1
+        assert f"{name}: {record['spent_s']:.2f} s of 0.5 s, {record['samples']} {record['unit']}" in answer.stdout
+        missed = abs(record["spent_s"] / 0.5 - 1) > 0.05
+        assert missed == (f"warning: {name} took {record['spent_s']:.2f} s of its 0.5 s budget" in answer.stderr)
+    assert all(f"warning: {w}" in answer.stderr for w in summary["warnings"])
     assert (out / "blended.png").stat().st_size > 0
     saved = out / "cornell_blended.blend"
     bpy.ops.wm.open_mainfile(filepath=str(saved))
@@ -111,3 +126,52 @@ def test_add_to_training_then_train_gives_a_usable_model(tiny_blend, tmp_path):
     from addon.core.model import load_model
     trained = load_model(model)
     assert trained.feature_names and len(trained.trees) >= 1
+
+
+# The service with every Mitsuba render scaled by SCALE before it is written (variance by SCALE^2):
+# a deliberately mismatched pair made by the real service and the real pipeline.
+_SCALED_SERVICE = """
+import os, runpy, sys
+sys.path.insert(0, os.getcwd())
+import trainer.mitsuba.render as render
+write, scale = render.write_exr, float(os.environ["AUTOBLEND_TEST_SCALE"])
+render.write_exr = lambda path, channels, header: write(path, {
+    name: value * (scale ** 2 if name.startswith("variance.") else scale) for name, value in channels.items()}, header)
+sys.argv = ["trainer", *sys.argv[3:]]  # the service is started as "<python> -m trainer serve ..."
+runpy.run_module("trainer", run_name="__main__", alter_sys=True)
+"""
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("check", [True, False])
+def test_disagreement_warns_on_stderr(tiny_blend, tmp_path, monkeypatch, check):
+    """B twice as bright as A: the job still finishes, says so on stderr and in summary.json, and
+    marks the regions; with the scene's check_agreement off it checks nothing and writes no map."""
+    (tmp_path / "scaled_service.py").write_text(_SCALED_SERVICE)
+    interpreter = tmp_path / "python-scaled"
+    interpreter.write_text(f'#!/bin/sh\nexec {sys.executable} {tmp_path / "scaled_service.py"} "$@"\n')
+    interpreter.chmod(0o755)
+    monkeypatch.setenv("AUTOBLEND_TEST_SCALE", "2.0")
+    if not check:
+        bpy.ops.wm.open_mainfile(filepath=str(tiny_blend))
+        bpy.context.scene["autoblend"] = {"check_agreement": False}  # as a .blend saved with it off keeps it
+        bpy.ops.wm.save_as_mainfile(filepath=str(tiny_blend))
+    out = tmp_path / "out"
+    answer = _batch(tiny_blend, "--time", "0.5", "--model", _one_split_model(tmp_path / "m.npz", "group.DiffDir"),
+                    "--out", out, "--interpreter", interpreter, "--algorithms", "PATH_PATH")
+    assert answer.returncode == 0, answer.stdout[-3000:] + answer.stderr[-3000:]
+    summary = json.loads((out / "summary.json").read_text())
+    if not check:
+        assert summary["agreement"] == {"checked": False, "reason": "turned off (scene.autoblend.check_agreement)"}
+        assert "disagree" not in answer.stderr and not (out / "disagreement.exr").exists()
+        return
+    check = summary["agreement"]
+    # Mitsuba path tracing (hundreds of samples: a variance with many degrees of freedom; SPPM's few
+    # iterations at 0.5 s give too few for a 4-region image): its 2x is many standard errors off.
+    assert not check["agrees"] and check["fraction"] > 0.5 and 0.4 < check["ratio"] < 0.6, check
+    assert check["message"] in summary["warnings"]
+    assert f"warning: Cycles and Mitsuba disagree by {check['ratio']:.3g}x in {check['fraction']:.0%} of the " \
+           f"image: an unsupported convention, please report it" in answer.stderr
+    marked = read_exr(out / "disagreement.exr").channel("B")
+    assert marked.sum() == round(check["fraction"] * 256)
+    assert {(r["x"], r["y"], r["w"], r["h"]) for r in check["regions"]} <= {(x, y, 8, 8) for x in (0, 8) for y in (0, 8)}
