@@ -243,7 +243,7 @@ def _check_agreement(paths, a, b, variances, mitsuba_header, blended):
     """Run the agreement check and write its map; the ``agreement`` entry of ``summary.json``.
 
     Cycles' variance comes from its two halves (1 degree of freedom per pixel); Mitsuba's from its
-    samples or SPPM iterations (their number less one).
+    samples or SPPM iterations (their number less one); SPPM gets its bias allowance.
     """
     from .core import agreement
 
@@ -252,13 +252,14 @@ def _check_agreement(paths, a, b, variances, mitsuba_header, blended):
         reason = (f"no variance in {', '.join(sorted({'a', 'b'} - set(variances)))}" if set(variances) != {"a", "b"}
                   else f"Mitsuba rendered {b_dof + 1} sample(s): its variance is unknown")
         return {"checked": False, "reason": reason}
-    result = agreement.compare(a, variances["a"], 1, b, variances["b"], b_dof)
+    rel_floor = agreement.SPPM_REL_FLOOR if mitsuba_header.get("algorithm") == "sppm" else agreement.REL_FLOOR
+    result = agreement.compare(a, variances["a"], 1, b, variances["b"], b_dof, rel_floor=rel_floor)
     disagreement = result.map(a.shape)
     images.write_exr(paths["disagreement"], disagreement)
     # Preview: the blend in grey, the disagreeing regions in red.
     grey = np.nan_to_num(np.clip(blended @ agreement.LUMINANCE, 0.0, 1.0))[..., None] * 0.6
     images.write_png_preview(paths["disagreement_preview"], grey + disagreement[..., 2:3] * [0.4, 0.0, 0.0])
-    return dict(result.to_json(), checked=True, a_dof=1, b_dof=b_dof, message=result.message("Cycles", "Mitsuba"))
+    return dict(result.to_json(), checked=True, a_dof=1, b_dof=b_dof, rel_floor=rel_floor, message=result.message("Cycles", "Mitsuba"))
 
 
 def _mitsuba_budget(header, before, after):

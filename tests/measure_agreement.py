@@ -26,7 +26,7 @@ def _at_resolution(blend, folder):
     copy = folder / blend.name
     script = ("import bpy, sys; bpy.ops.wm.open_mainfile(filepath=sys.argv[1]); s = bpy.context.scene; "
               f"s.render.resolution_x = s.render.resolution_y = {RESOLUTION}; s.render.resolution_percentage = 100; "
-              "bpy.ops.wm.save_as_mainfile(filepath=sys.argv[2], relative_remap=False)")
+              "bpy.ops.wm.save_as_mainfile(filepath=sys.argv[2])")
     subprocess.run([sys.executable, "-c", script, str(blend), str(copy)], check=True, capture_output=True)
     return copy
 

@@ -115,6 +115,18 @@ def test_panel_shows_buttons_status_and_progress(registered):
     assert ("operator", "autoblend.cancel") in log
 
 
+def test_panel_shows_the_last_blends_budgets_and_warnings(registered):
+    props = registered.autoblend
+    assert props.check_agreement  # the agreement check is on by default
+    props.last_budgets = "Cycles: 1.02 s of 1 s, 96 samples, other processes 3% of the CPU\nMitsuba: ..."
+    props.last_warnings = "Cycles and Mitsuba disagree by 2.25x in 40% of the image: an unsupported " \
+                          "convention, please report it"
+    log = _draw(registered)
+    assert ("prop", props, "check_agreement") in log
+    assert ("label", "Cycles: 1.02 s of 1 s, 96 samples, other processes 3% of the CPU") in log
+    assert ("label", "Mitsuba: ...") in log and ("label", props.last_warnings) in log
+
+
 def test_stale_running_flag_from_another_process_is_not_running(registered):
     registered.autoblend.running_in = os.getpid() + 100000
     assert bpy.ops.autoblend.render_and_blend.poll() and not bpy.ops.autoblend.cancel.poll()
@@ -253,5 +265,8 @@ def test_render_and_blend_operator_end_to_end(cornell_with_addon, tmp_path):
     results = tmp_path / "work" / "results" / pipeline.scene_key(scene)
     assert pathlib.Path(props.last_weights) == results / "weights.exr"
     assert scene.compositing_node_group.name == "Auto-blend"
-    assert json.loads((results / "summary.json").read_text())["time_s"] == pytest.approx(0.3)
+    summary = json.loads((results / "summary.json").read_text())
+    assert summary["time_s"] == pytest.approx(0.3) and summary["agreement"]["checked"]
+    assert props.last_budgets.split("\n") == pipeline.budget_lines(summary)
+    assert props.last_warnings == "\n".join(summary["warnings"])
     assert bpy.ops.autoblend.show_weights() == {"FINISHED"}

@@ -161,3 +161,12 @@ def test_bad_input_is_refused():
         agreement.compare(image, image, 0, image, image, 1)
     with pytest.raises(ValueError, match="false_alarm"):
         agreement.compare(image, image, 1, image, image, 1, false_alarm=0)
+
+
+def test_the_bias_allowance_hides_small_offsets_only():
+    """SPPM's floor: a noise-free 5% offset passes at SPPM_REL_FLOOR, 2.25x still fails."""
+    flat, zeros = np.full(SHAPE, 0.5), np.zeros(SHAPE)
+    floor = agreement.SPPM_REL_FLOOR
+    assert agreement.compare(flat * 1.05, zeros, 1, flat, zeros, 7, rel_floor=floor).agrees
+    assert not agreement.compare(flat * 2.25, zeros, 1, flat, zeros, 7, rel_floor=floor).agrees
+    assert not agreement.compare(flat * 1.05, zeros, 1, flat, zeros, 7).agrees

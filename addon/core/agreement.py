@@ -8,7 +8,8 @@ The test.  The image is cut into square regions (``block_size``: 8 px below 128 
 else 32; edge regions are smaller).  For each region and channel the means of A and B over the
 pixels valid in both differ by ``d``; ``S_A``, ``S_B`` are the variances of those means from each
 render's own per-pixel variance of its estimate (``sum(var) / n**2``: pixels are independent).  The
-statistic is ``z = d / sqrt(S_A + S_B + floor**2)`` with ``floor = REL_FLOOR x`` the larger mean.
+statistic is ``z = d / sqrt(S_A + S_B + floor**2)`` with ``floor = rel_floor x`` the larger mean
+(``REL_FLOOR``, or ``SPPM_REL_FLOOR`` for a biased renderer).
 A per-pixel variance estimated with ``k`` degrees of freedom (Cycles' two halves: 1; a Mitsuba
 render: samples or SPPM iterations - 1) makes ``S_A`` a weighted sum of scaled chi-square
 variables; Satterthwaite's approximation gives it ``(sum v)**2 / sum(v**2 / k)`` degrees of freedom,
@@ -36,6 +37,10 @@ FALSE_ALARM = 1e-3
 # Noise-free pixels (a light or the world seen directly) still differ by float32 rounding and by
 # conventions that agree to 0.05% (docs/conventions.md): this relative spread stands in for noise.
 REL_FLOOR = 1e-3
+# SPPM is consistent, not unbiased: at a few iterations its radius blurs a caustic's edge, 9% in one
+# 8 px region of caustic_sphere at 64x64 and 4 s (12 iterations), z = 4.9.  Against SPPM the floor
+# is this bias allowance, so a pair with SPPM detects conventions off by about 10% or more.
+SPPM_REL_FLOOR = 0.02
 # Rec. 709 luminance, the working space of both renderers: the ratio reported per region.
 LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
 # Beyond this many degrees of freedom Student's t tail is the normal one to 1% for |t| < 5 (the
@@ -112,7 +117,7 @@ def block_size(height, width):
     return 8 if side < 128 else 16 if side < 512 else 32
 
 
-def compare(a, var_a, dof_a, b, var_b, dof_b, false_alarm=FALSE_ALARM, block=None):
+def compare(a, var_a, dof_a, b, var_b, dof_b, false_alarm=FALSE_ALARM, block=None, rel_floor=REL_FLOOR):
     """Test two (H, W, 3) renders with their (H, W, 3) per-pixel variances of the estimate.
 
     ``dof_a`` / ``dof_b``: degrees of freedom of each per-pixel variance estimate (``math.inf``
@@ -136,7 +141,7 @@ def compare(a, var_a, dof_a, b, var_b, dof_b, false_alarm=FALSE_ALARM, block=Non
     count = _region_sums(valid[..., None].astype(np.float64), block)[..., 0]
     tested = count > 0
     n = np.maximum(count, 1.0)[..., None]
-    z, p = _region_test(sums, n, dof_a, dof_b)
+    z, p = _region_test(sums, n, dof_a, dof_b, rel_floor)
     tests = int(tested.sum()) * 3
     p_limit = false_alarm / max(tests, 1)
     alarm = tested & (p < p_limit).any(-1)
@@ -155,11 +160,11 @@ def _region_sums(image, block):
     return np.add.reduceat(np.add.reduceat(image, rows, axis=0), cols, axis=1)
 
 
-def _region_test(sums, n, dof_a, dof_b):
+def _region_test(sums, n, dof_a, dof_b, rel_floor):
     """(z, two-sided p) of every region and channel."""
     mean_a, mean_b = sums["a"] / n, sums["b"] / n
     s_a, s_b = sums["va"] / n ** 2, sums["vb"] / n ** 2
-    floor2 = (REL_FLOOR * np.maximum(mean_a, mean_b)) ** 2
+    floor2 = (rel_floor * np.maximum(mean_a, mean_b)) ** 2
     spread2 = s_a + s_b + floor2
     with np.errstate(divide="ignore", invalid="ignore"):
         # Satterthwaite: each side's region variance has (sum v)^2 / sum(v^2 / k) degrees of freedom;
