@@ -1,10 +1,10 @@
 """The in-job agreement check's false alarms on the ten bundled scenes (a measurement, not a test:
 about a minute per scene, so not part of ``make test``).
 
-    BLENDER_USER_RESOURCES=.blender-user .venv/bin/python tests/measure_agreement.py [--time 4] [--out DIR]
+    BLENDER_USER_RESOURCES=.blender-user .venv/bin/python tests/measure_agreement.py [--time 4] [--algorithms PAIR] [--out DIR]
 
 Each ``blend_files/*.blend`` is set to RESOLUTION x RESOLUTION pixels and blended by the real batch job
-(``addon/batch.py``, Cycles + Mitsuba SPPM, the bundled model); the scenes' renderers agree (their
+(``addon/batch.py``, Cycles + Mitsuba SPPM unless ``--algorithms`` says otherwise, the bundled model); the scenes' renderers agree (their
 conventions are verified, ``blend_files/README.md``), so every disagreement the check reports is a
 false alarm.  Prints one line per scene and ``false alarms: K of 10``.
 """
@@ -31,13 +31,13 @@ def _at_resolution(blend, folder):
     return copy
 
 
-def measure(time_s, out):
+def measure(time_s, algorithms, out):
     alarms, scenes = 0, sorted((ROOT / "blend_files").glob("*.blend"))
     for blend in scenes:
         folder = out / blend.stem
         folder.mkdir(parents=True, exist_ok=True)
         answer = subprocess.run([sys.executable, str(ROOT / "addon" / "batch.py"), str(_at_resolution(blend, folder)),
-                                 "--time", str(time_s), "--out", str(folder / "out")],
+                                 "--time", str(time_s), "--algorithms", algorithms, "--out", str(folder / "out")],
                                 capture_output=True, text=True, cwd=ROOT)
         if answer.returncode != 0:
             raise SystemExit(f"{blend.name}: batch job failed ({answer.returncode}):\n{answer.stderr[-2000:]}")
@@ -48,21 +48,22 @@ def measure(time_s, out):
         print(f"{blend.stem:18s} agrees={check['agrees']!s:5s} tests={check['tests']} b_dof={check['b_dof']} "
               f"fraction={check['fraction']:.3f} ratio={check['ratio']} worst_z={worst} "
               f"cycles_spp={summary['budgets']['Cycles']['samples']} "
-              f"sppm_iterations={summary['budgets']['Mitsuba']['samples']}", flush=True)
+              f"mitsuba_{summary['budgets']['Mitsuba']['unit']}={summary['budgets']['Mitsuba']['samples']}", flush=True)
     print(f"false alarms: {alarms} of {len(scenes)}")
 
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--time", type=float, default=4.0, help="seconds per algorithm (the demo's budget)")
+    parser.add_argument("--algorithms", default="PATH_SPPM", help="algorithm pair (batch.py --algorithms)")
     parser.add_argument("--out", help="folder for the runs (default: a temporary one)")
     args = parser.parse_args()
     os.environ.setdefault("BLENDER_USER_RESOURCES", str(ROOT / ".blender-user"))
     if args.out:
-        measure(args.time, pathlib.Path(args.out))
+        measure(args.time, args.algorithms, pathlib.Path(args.out))
     else:
         with tempfile.TemporaryDirectory(prefix="autoblend-agreement-") as tmp:
-            measure(args.time, pathlib.Path(tmp))
+            measure(args.time, args.algorithms, pathlib.Path(tmp))
 
 
 if __name__ == "__main__":
