@@ -10,9 +10,9 @@ runs in the service.
 Files of a render-and-blend run in its output folder (``FILES``): the scene package, the two full
 renders with their path passes, the features, the four RGB EXRs A / B / weights / blended, a PNG
 preview and ``summary.json``, all written atomically; the scene gets the "Auto-blend" compositor group.
-Cycles renders as two half-budget halves so that A has a per-pixel variance like B's; the job then
-checks that A and B agree within their noise (``addon/core/agreement.py``, on unless the scene's
-``check_agreement`` is off) and writes the disagreement map; a disagreement, a missed budget or a
+Unless the scene's ``check_agreement`` is off, Cycles renders as two half-budget halves so that A has a
+per-pixel variance like B's, and the job checks that A and B agree within their noise
+(``addon/core/agreement.py``) and writes the disagreement map; a disagreement, a missed budget or a
 busy machine does not stop the job: each is a line of ``summary.json``'s ``warnings``.
 A.exr / B.exr are the compositor's inputs (``compositor.finite_inputs``: a non-finite value of one
 is the other's) so that the group renders blended.exr; ``summary.json`` counts those pixels.
@@ -147,7 +147,7 @@ def render_and_blend_steps(scene, workdir, time_s, model_path, service, algorith
     package = _export(scene, paths["package"])
     yield Step(0.05, f"Cycles render, {time_s:g} s", False)
     cpu = [budget.read_cpu()]
-    cycles = _render_cycles(scene, paths["cycles"], time_s, seed, guiding, variance=True)
+    cycles = _render_cycles(scene, paths["cycles"], time_s, seed, guiding, variance=check)
     cpu.append(budget.read_cpu())
     mitsuba = yield from follow_job(service, "render", {
         "package": service_path(service, package), "algorithm": integrator, "time_s": float(time_s),

@@ -164,6 +164,7 @@ def test_disagreement_warns_on_stderr(tiny_blend, tmp_path, monkeypatch, check):
     if not check:
         assert summary["agreement"] == {"checked": False, "reason": "turned off (scene.autoblend.check_agreement)"}
         assert "disagree" not in answer.stderr and not (out / "disagreement.exr").exists()
+        assert not any(name.startswith("variance.") for name in read_exr(out / "cycles.exr").channels)
         return
     check = summary["agreement"]
     # Mitsuba path tracing (hundreds of samples: a variance with many degrees of freedom; SPPM's few

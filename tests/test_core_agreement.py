@@ -161,6 +161,8 @@ def test_bad_input_is_refused():
         agreement.compare(image, image, 0, image, image, 1)
     with pytest.raises(ValueError, match="false_alarm"):
         agreement.compare(image, image, 1, image, image, 1, false_alarm=0)
+    with pytest.raises(ValueError, match="rel_floor"):
+        agreement.compare(image, image, 1, image, image, 1, rel_floor=np.nan)
 
 
 def test_the_bias_allowance_hides_small_offsets_only():

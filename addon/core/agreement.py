@@ -77,8 +77,7 @@ class Agreement:
     invalid_pixels: int
     untested_regions: int
     regions: list = field(default_factory=list)
-    region_z: np.ndarray = None       # (rows, cols) largest |z| of each region (0 where untested)
-    region_alarm: np.ndarray = None   # (rows, cols) bool
+    region_z: np.ndarray = None  # (rows, cols) largest |z| of each region (0 where untested)
 
     def to_json(self):
         """The fields ``summary.json`` records (README, "Agreement check")."""
@@ -131,6 +130,8 @@ def compare(a, var_a, dof_a, b, var_b, dof_b, false_alarm=FALSE_ALARM, block=Non
         raise ValueError(f"degrees of freedom must be positive, got {dof_a} and {dof_b}")
     if not 0 < false_alarm < 1:
         raise ValueError(f"false_alarm must be a probability in (0, 1), got {false_alarm}")
+    if not rel_floor >= 0:
+        raise ValueError(f"rel_floor must be a non-negative fraction of the region mean, got {rel_floor}")
     height, width = a.shape[:2]
     block = block or block_size(height, width)
     with np.errstate(invalid="ignore", over="ignore"):
@@ -190,8 +191,7 @@ def _result(sums, count, alarm, region_z, block, shape, false_alarm, p_limit, te
     return Agreement(
         agrees=not regions, block=block, false_alarm=false_alarm, p_limit=p_limit, tests=tests,
         fraction=pixels / (height * width), ratio=_ratio(lum_a[alarm].sum(), lum_b[alarm].sum()) if regions else None,
-        invalid_pixels=invalid, untested_regions=untested, regions=regions, region_z=region_z,
-        region_alarm=alarm)
+        invalid_pixels=invalid, untested_regions=untested, regions=regions, region_z=region_z)
 
 
 def _ratio(a, b):
