@@ -10,6 +10,9 @@ import scipy.stats
 from addon.core import agreement
 
 SHAPE = (48, 40, 3)  # 6 x 5 regions of 8 px: 30 regions, 90 tests
+# Tests that assert which regions disagree use this false-alarm level: a region flagged by noise
+# alone, which would fail them, has probability at most 1e-4 (the check's Bonferroni bound).
+TEST_FALSE_ALARM = 1e-4
 
 
 def _scene(rng, shape=SHAPE):
@@ -39,8 +42,8 @@ def _pair(seed, scale=1.0, sigma=0.02, samples=8):
     return a, var_a, b, var_b, samples - 1
 
 
-def _compare(a, var_a, b, var_b, dof_b, **kwargs):
-    return agreement.compare(a, var_a, 1, b, var_b, dof_b, **kwargs)
+def _compare(a, var_a, b, var_b, dof_b, false_alarm=TEST_FALSE_ALARM):
+    return agreement.compare(a, var_a, 1, b, var_b, dof_b, false_alarm=false_alarm)
 
 
 def test_t_tail_matches_scipy():
@@ -55,7 +58,7 @@ def test_t_tail_matches_scipy():
 def test_agreeing_renders_rarely_alarm_at_the_stated_rate():
     # 200 fixed seeds at the default 1e-3 per job: at most 0.2 alarms expected; P(Binomial(200, 1e-3)
     # >= 4) = 5.5e-5 < 1e-4 is this test's false-failure probability (Bonferroni bounds each job).
-    alarms = sum(not _compare(*_pair(seed)).agrees for seed in range(200))
+    alarms = sum(not _compare(*_pair(seed), false_alarm=agreement.FALSE_ALARM).agrees for seed in range(200))
     assert alarms <= 3
 
 
@@ -76,7 +79,7 @@ def test_b_scaled_by_5_percent_is_found_everywhere():
     assert result.ratio == pytest.approx(1 / 1.05, rel=0.01)
     assert "disagree by 0.952x in" in result.message("Cycles", "Mitsuba")
     assert all(r.ratio == pytest.approx(1 / 1.05, rel=0.03) for r in result.regions)
-    # The same pair unscaled agrees (seed 7 at 1e-3: this line is one draw of the rate above).
+    # The same pair unscaled agrees (negative control).
     assert _compare(*_pair(7, sigma=0.002, samples=64)).agrees
 
 
@@ -148,7 +151,7 @@ def test_partial_edge_regions():
     a, var_a = _cycles_like(rng, truth, 0.01)
     b, var_b = _mitsuba_like(rng, truth, 0.01, 16)
     b[16:, 8:] *= 3.0
-    result = agreement.compare(a, var_a, 1, b, var_b, 15)
+    result = agreement.compare(a, var_a, 1, b, var_b, 15, false_alarm=TEST_FALSE_ALARM)
     assert [(r.x, r.y, r.w, r.h) for r in result.regions] == [(8, 16, 5, 4)]
     assert result.tests == 6 * 3
 

@@ -35,9 +35,9 @@ def renders(tmp_path_factory):
 
 
 def test_agreeing_renders_agree(renders):
-    # False-failure probability: at most 1e-3 (the check's Bonferroni bound) when both renderers are
-    # unbiased and agree (tests/test_agreement.py verifies that on this scene within noise).
-    result = agreement.compare(renders[0], renders[1], 1, *renders[2:])
+    # False-failure probability: at most 1e-4, the Bonferroni bound at false_alarm=1e-4, when both
+    # renderers are unbiased and agree (tests/test_agreement.py verifies that on this scene).
+    result = agreement.compare(renders[0], renders[1], 1, *renders[2:], false_alarm=1e-4)
     assert result.agrees, result.to_json()
     assert result.tests == 48 and result.invalid_pixels == 0
 
