@@ -1,10 +1,13 @@
 """Path features: shares sum to one, stiff pixels have defined results, aggregates and pair contrast,
-column selection and order."""
+column selection and order; a model's columns computed block by block equal the full computation and
+take memory bounded by the block, not by the image."""
+import tracemalloc
+
 import numpy as np
 import pytest
 
-from addon.core.features import (aggregate_keys, feature_bytes, feature_matrix, luminance, pair_columns,
-                                 path_features, used_columns)
+from addon.core.features import (aggregate_keys, feature_blocks, feature_bytes, feature_columns, feature_matrix,
+                                 luminance, model_features, pair_columns, path_features, used_columns)
 
 
 def _contribution(name, rgb_image):
@@ -200,3 +203,109 @@ def test_pair_columns_only_for_two_renders_with_rgb(rng):
     black = {f"{n}.{c}": np.zeros((6, 5), np.float32) for n in ("class.LDE",) for c in "RGB"}
     columns, valid = path_features({**black, "R": a["R"], "G": a["G"], "B": a["B"]}, {**black, **{c: b[c] for c in "RGB"}})
     assert not valid.any() and "pair.contrast" in columns  # contrast alone does not make a pixel valid
+
+
+# ---- a model's columns, block by block ------------------------------------------------------------
+
+def _stiff_pair(rng, shape=(11, 7)):
+    """Two renders with RGB and classes, and every stiff case on rows that blocks split apart."""
+    a = _render(rng, ("LDE", "LSDE", "LDSE", "LSSE"), shape)
+    b = _render(rng, ("LDE", "LDDE", "LSDSE"), shape)
+    a.update(_contribution("group.DiffDir", rng.random(shape + (3,))))
+    b.update(_contribution("class.LDDDE", np.zeros(shape + (3,))))      # a class empty everywhere
+    for render in (a, b):
+        render.update({c: rng.random(shape).astype(np.float32) for c in "RGB"})
+    a["class.LDE.R"][0, 0] = np.nan
+    a["class.LSDE.G"][3, 2] = -5.0
+    b["class.LDE.B"][4, 6] = np.inf
+    for render in (a, b):
+        for name in [n for n in render if n.startswith(("class.", "group."))]:
+            render[name][5, 1] = 0.0           # all black in every class
+            render[name][6, 3] = 1e30
+        render["R"][3, 0], render["G"][7, 4], render["B"][10, 6] = np.nan, np.inf, -1.0
+        render["R"][6, :] = 1e30               # a bright row right on a block border
+    return a, b
+
+
+def _assert_blocks_equal_full(renders, names, chunk_pixels):
+    columns, valid = path_features(*renders)
+    X, mask = model_features(renders, names, chunk_pixels=chunk_pixels)
+    assert X.dtype == np.float32 and X.shape == (valid.size, len(names))
+    np.testing.assert_array_equal(mask, valid)
+    for j, name in enumerate(names):
+        np.testing.assert_array_equal(X[:, j], columns[name].ravel() if name in columns else 0.0, err_msg=name)
+
+
+@pytest.mark.parametrize("chunk_pixels", [1, 7, 15, 20, 1 << 20])  # 1 row, a row, 2 rows, 2.9 rows, all
+def test_blocks_equal_the_full_computation_with_stiff_pixels(rng, chunk_pixels):
+    a, b = _stiff_pair(rng)
+    everything = feature_columns(a, b)
+    assert set(everything) == set(path_features(a, b)[0])
+    assert {"pair.contrast3x3", "pair.noise.a", "agg.caustic", "group.DiffDir"} <= set(everything)
+    _assert_blocks_equal_full((a, b), everything, chunk_pixels)
+    # A model's own subset and order, with a name these renders do not give (a column of zeros).
+    _assert_blocks_equal_full((a, b), ["pair.noise.b", "class.LSE", "agg.length.3", "class.LDDDE",
+                                       "pair.contrast3x3", "class.LDE"], chunk_pixels)
+
+
+def test_blocks_cover_every_row_once_with_the_names_order(rng):
+    a, b = _stiff_pair(rng)
+    names = ["pair.contrast", "class.LSDE"]
+    blocks = list(feature_blocks((a, b), names, chunk_pixels=20))
+    assert [(rows.start, rows.stop) for rows, _, _ in blocks] == [(0, 2), (2, 4), (4, 6), (6, 8), (8, 10), (10, 11)]
+    X, valid = model_features((a, b), names)
+    np.testing.assert_array_equal(np.concatenate([block for _, block, _ in blocks]), X)
+    np.testing.assert_array_equal(np.concatenate([mask for _, _, mask in blocks]), valid.ravel())
+
+
+def test_blocks_of_real_renders_equal_the_full_computation(tmp_path):
+    from tests import scenes
+    from trainer.exr import read_exr, write_exr
+    from trainer.mitsuba.scene import load_scene
+    from trainer.mitsuba.tagged_path import TaggedPath
+    loaded = load_scene(scenes.write(tmp_path / "caustic", scenes.glass_caustic, res=24))
+    renders = []
+    for seed in (0, 1):
+        algo = TaggedPath(loaded, seed, spp_per_pass=4)
+        algo.step()
+        write_exr(tmp_path / f"{seed}.exr", algo.result())
+        renders.append(read_exr(tmp_path / f"{seed}.exr").channels)
+    names = feature_columns(*renders)
+    assert sum(n.startswith("class.") for n in names) >= 3 and "pair.noise.a" in names
+    for chunk_pixels in (24, 100):  # one row; four rows and a bit
+        _assert_blocks_equal_full(renders, names, chunk_pixels)
+
+
+def test_block_memory_does_not_grow_with_the_image(rng):
+    """Peak memory of the model's features beyond their output: set by the block size, not by the
+    pixel count or by the classes the model does not read.  tracemalloc counts numpy's buffers."""
+    classes = [f"L{'DS'[i % 2]}{'DS'[i // 2 % 2]}{'DS'[i // 4 % 2]}E" for i in range(8)]
+    names, chunk = ["class.LDDDE", "pair.noise.a", "agg.caustic"], 4096
+
+    def extra_peak(height, compute):
+        renders = [_render(rng, classes, (height, 64)) for _ in range(2)]
+        for render in renders:
+            render.update({c: rng.random((height, 64)).astype(np.float32) for c in "RGB"})
+        tracemalloc.start()
+        result = compute(renders)
+        peak = tracemalloc.get_traced_memory()[1]
+        tracemalloc.stop()
+        return peak - height * 64 * (4 * len(names) + 1)   # less the matrix and the mask it returns
+
+    blocks = lambda renders: model_features(renders, names, chunk_pixels=chunk)
+    small, large = extra_peak(256, blocks), extra_peak(1024, blocks)
+    # Per block: a few float64 (pixels,) and (pixels, 3) temporaries, ~200 bytes a pixel at most.
+    assert large < 200 * chunk and large < 1.1 * small + 64 * 1024, (small, large)
+    # Negative control: the full computation of every column grows with the image.
+    assert extra_peak(1024, lambda renders: path_features(*renders)) > 4 * large
+
+
+def test_blocks_name_bad_input(rng):
+    a = _render(rng)
+    b = _render(rng, shape=(6, 4))
+    with pytest.raises(ValueError, match=r"class.LDE.R' has shape \(6, 4\).*\(6, 5\)"):
+        model_features((a, b), ["class.LDE"])
+    with pytest.raises(ValueError, match="no class"):
+        model_features(({"R": np.ones((2, 2))},), ["class.LDE"])
+    with pytest.raises(ValueError, match=r"has shape \(5,\)"):
+        path_features(_contribution("class.LDE", np.ones((5, 3))))

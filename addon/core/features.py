@@ -45,6 +45,10 @@ REC709 = np.array([0.2126, 0.7152, 0.0722])
 FAMILIES = (CLASS_PREFIX, GROUP_PREFIX)
 AGGREGATE_PREFIX = "agg."
 PAIR_PREFIX = "pair."
+PAIR_COLUMNS = [f"{PAIR_PREFIX}{name}" for name in ("contrast", "contrast3x3", "noise.a", "noise.b")]
+# Pixels per block of rows: a block's float64 luminances stay in the CPU cache, and memory is set by
+# this, not by the image size (1920x1080 has 2 M pixels).
+CHUNK_PIXELS = 1 << 16
 _CAUSTIC = re.compile("S.*D")
 _COMPONENTS = ("R", "G", "B")
 
@@ -55,19 +59,6 @@ def luminance(rgb):
     if rgb.shape[-1:] != (3,):
         raise ValueError(f"luminance needs an (..., 3) RGB array, got shape {rgb.shape}")
     return rgb @ REC709
-
-
-def contribution_luminances(channels):
-    """Luminance of every ``class.*`` / ``group.*`` contribution in a channel dict, keyed by column
-    name (``"class.LDSE"``); a column with only some of R, G, B is an error naming it."""
-    columns = {}
-    for column in sorted({name.rsplit(".", 1)[0] for name in channels if name.startswith(FAMILIES)}):
-        _check_column(column)
-        missing = [c for c in _COMPONENTS if f"{column}.{c}" not in channels]
-        if missing:
-            raise ValueError(f"contribution {column!r} lacks channel(s) {', '.join(missing)}")
-        columns[column] = luminance(np.stack([channels[f"{column}.{c}"] for c in _COMPONENTS], axis=-1))
-    return columns
 
 
 def _check_column(column):
@@ -83,34 +74,156 @@ def _clean(values):
     return np.where(np.isfinite(values), np.maximum(values, 0.0), 0.0)
 
 
+class _Plan:
+    """What the features of some renders need, checked once before any pixel is touched.
+
+    ``families`` maps each family prefix to its contribution columns in the order ``path_features``
+    sums them (renders in order, each render's columns sorted; a column first seen in a later render
+    comes after), each with the channel dicts that provide it; ``aggregates`` maps every ``agg.*``
+    name to its member class columns in that order; ``pair`` holds the two RGB triples of (A, B)
+    when both have R, G, B.
+    """
+
+    def __init__(self, renders):
+        providers = {}
+        for channels in renders:
+            for column in sorted({n.rsplit(".", 1)[0] for n in channels if n.startswith(FAMILIES)}):
+                _check_column(column)
+                missing = [c for c in _COMPONENTS if f"{column}.{c}" not in channels]
+                if missing:
+                    raise ValueError(f"contribution {column!r} lacks channel(s) {', '.join(missing)}")
+                providers.setdefault(column, []).append(channels)
+        if not providers:
+            raise ValueError("no class.* or group.* contribution channels in any render")
+        self.providers = providers
+        self.families = {family: [c for c in providers if c.startswith(family)] for family in FAMILIES}
+        self.aggregates = {}
+        for column in self.families[CLASS_PREFIX]:
+            for key in aggregate_keys(column[len(CLASS_PREFIX):]):
+                self.aggregates.setdefault(key, []).append(column)
+        self.pair = None
+        if len(renders) == 2 and all(c in r for r in renders for c in _COMPONENTS):
+            self.pair = tuple(tuple(r[c] for c in _COMPONENTS) for r in renders)
+        self.shape = self._common_shape(renders)
+
+    def _common_shape(self, renders):
+        arrays = [(f"{column}.{c}", channels[f"{column}.{c}"])
+                  for column, sources in self.providers.items() for channels in sources for c in _COMPONENTS]
+        if self.pair:
+            arrays += [(c, channels[c]) for channels in renders for c in _COMPONENTS]
+        shape = np.shape(arrays[0][1])
+        for name, values in arrays:
+            if np.ndim(values) != 2 or np.shape(values) != shape:
+                raise ValueError(f"channel {name!r} has shape {np.shape(values)}; every contribution and "
+                                 f"R, G, B channel must be one (H, W) image of shape {shape}")
+        return shape
+
+    def names(self):
+        """Every column these renders give, in ``path_features``' order."""
+        names = [column for family in FAMILIES for column in self.families[family]]
+        names += list(self.aggregates)
+        if self.pair:
+            names += PAIR_COLUMNS
+        return names
+
+    def block(self, names, rows):
+        """Float32 ``(pixels of rows, len(names))`` features and the valid mask of image ``rows``."""
+        wanted = set(names)
+        needed = wanted | {c for key in wanted & set(self.aggregates) for c in self.aggregates[key]}
+        height, width = self.shape
+        shares, valid = {}, np.zeros((rows.stop - rows.start, width), bool)
+        for family in FAMILIES:
+            if not self.families[family]:
+                continue
+            total, kept = 0, {}
+            for column in self.families[family]:
+                summed = 0.0
+                for channels in self.providers[column]:
+                    summed = summed + _clean(_rows_luminance([channels[f"{column}.{c}"] for c in _COMPONENTS], rows))
+                total = total + summed
+                if column in needed:
+                    kept[column] = summed
+            has_energy = total > 0
+            valid |= has_energy
+            safe_total = np.where(has_energy, total, 1.0)
+            for column, summed in kept.items():
+                shares[column] = np.where(has_energy, summed / safe_total, 0.0).astype(np.float32)
+        for key in wanted & set(self.aggregates):
+            # Summed in float64 over the float32 shares, as the full computation does.
+            shares[key] = sum(shares[c].astype(np.float64) for c in self.aggregates[key]).astype(np.float32)
+        if self.pair and wanted & set(PAIR_COLUMNS):
+            shares.update(_pair_rows(*self.pair, rows))
+        X = np.zeros((valid.size, len(names)), np.float32)
+        for j, name in enumerate(names):
+            if name in shares:
+                X[:, j] = shares[name].reshape(-1)
+        return X, valid.reshape(-1)
+
+    def row_blocks(self, chunk_pixels):
+        """Slices of image rows holding about ``chunk_pixels`` pixels each (at least one row)."""
+        height, width = self.shape
+        step = max(1, int(chunk_pixels) // max(width, 1))
+        return [slice(start, min(height, start + step)) for start in range(0, height, step)]
+
+
+def _rows_luminance(rgb, rows, halo=0):
+    """Luminance of image ``rows`` of an (R, G, B) triple of (H, W) arrays; ``halo`` more rows on
+    each side, an edge row repeated past the image's border (for the 3x3 box)."""
+    height = np.shape(rgb[0])[0]
+    index = np.clip(np.arange(rows.start - halo, rows.stop + halo), 0, height - 1)
+    return luminance(np.stack([np.asarray(channel)[index] for channel in rgb], axis=-1))
+
+
+def feature_blocks(renders, names, chunk_pixels=CHUNK_PIXELS):
+    """Yield ``(rows, X, valid)`` for successive slices of image rows: the float32 features
+    ``(pixels, len(names))`` in ``names``' order and the flat valid mask of those rows.
+
+    Only the columns in ``names`` are computed (an ``agg.*`` column also needs its member shares;
+    every contribution's luminance still counts in the family totals), so memory per block is set by
+    ``chunk_pixels``, not by the image size or the number of classes.  Values equal
+    ``path_features``' bit for bit; a name the renders do not give is a column of zeros.
+    """
+    plan = _Plan(renders)
+    names = list(names)
+    for rows in plan.row_blocks(chunk_pixels):
+        X, valid = plan.block(names, rows)
+        yield rows, X, valid
+
+
+def model_features(renders, names, chunk_pixels=CHUNK_PIXELS):
+    """``(X, valid)``: the float32 ``(H*W, len(names))`` feature matrix of ``names``, built block by
+    block as ``feature_blocks`` computes it, and the (H, W) valid mask."""
+    return _fill(_Plan(renders), list(names), np.zeros, chunk_pixels)
+
+
+def _fill(plan, names, allocate, chunk_pixels=CHUNK_PIXELS):
+    height, width = plan.shape
+    X = allocate((height * width, len(names)), np.float32)
+    valid = np.zeros(height * width, bool)
+    for rows in plan.row_blocks(chunk_pixels):
+        pixels = slice(rows.start * width, rows.stop * width)
+        X[pixels], valid[pixels] = plan.block(names, rows)
+    return X, valid.reshape(plan.shape)
+
+
+def feature_columns(*renders):
+    """Names of every column ``path_features`` gives for these renders, without computing them."""
+    return _Plan(renders).names()
+
+
 def path_features(*renders):
     """Features of one pixel grid from the channel dicts of one or more renders of it.
 
     Returns ``(columns, valid)``: ``columns`` maps every column name found to a float32 share per
-    pixel (same shape as the channels), ``valid`` is the boolean mask of pixels with information.
+    pixel ((H, W), like the channels), ``valid`` is the boolean mask of pixels with information.
+    Computed block by block like ``model_features`` (one implementation); to read only a model's
+    columns, call that instead.
     """
-    summed = {}
-    for channels in renders:
-        for column, lum in contribution_luminances(channels).items():
-            summed[column] = summed.get(column, 0.0) + _clean(lum)
-    if not summed:
-        raise ValueError("no class.* or group.* contribution channels in any render")
-    shape = next(iter(summed.values())).shape
-    columns, valid = {}, np.zeros(shape, dtype=bool)
-    for family in FAMILIES:
-        names = [name for name in summed if name.startswith(family)]
-        if not names:
-            continue
-        total = sum(summed[name] for name in names)
-        has_energy = total > 0
-        valid |= has_energy
-        safe_total = np.where(has_energy, total, 1.0)
-        for name in names:
-            columns[name] = np.where(has_energy, summed[name] / safe_total, 0.0).astype(np.float32)
-    columns.update(aggregate_columns(columns))
-    if len(renders) == 2 and all(c in r for r in renders for c in _COMPONENTS):
-        columns.update(pair_columns(*(np.stack([r[c] for c in _COMPONENTS], axis=-1) for r in renders)))
-    return columns, valid
+    plan = _Plan(renders)
+    names = plan.names()
+    # Column-major, so that each column handed out is one contiguous (H, W) image.
+    matrix, valid = _fill(plan, names, lambda shape, dtype: np.zeros(shape, dtype, order="F"))
+    return {name: matrix[:, j].reshape(plan.shape) for j, name in enumerate(names)}, valid
 
 
 def aggregate_keys(name):
@@ -126,23 +239,22 @@ def aggregate_keys(name):
     return keys
 
 
-def aggregate_columns(columns):
-    """Sums of the ``class.*`` share columns by ``aggregate_keys``, float32."""
-    sums = {}
-    for column, share in columns.items():
-        if column.startswith(CLASS_PREFIX):
-            for key in aggregate_keys(column[len(CLASS_PREFIX):]):
-                sums[key] = sums.get(key, 0.0) + share.astype(np.float64)
-    return {key: total.astype(np.float32) for key, total in sums.items()}
-
-
 def pair_columns(rgb_a, rgb_b):
     """``pair.contrast``, ``pair.contrast3x3``, ``pair.noise.a`` and ``pair.noise.b`` of two
     (H, W, 3) renders, float32 (H, W)."""
-    ya, yb = (_finite_or_zero(luminance(x)) for x in (rgb_a, rgb_b))
-    if ya.shape != yb.shape or ya.ndim != 2:
-        raise ValueError(f"pair features need two renders of the same (H, W) size, got {ya.shape} and {yb.shape}")
+    rgb_a, rgb_b = np.asarray(rgb_a), np.asarray(rgb_b)
+    if rgb_a.shape != rgb_b.shape or rgb_a.ndim != 3 or rgb_a.shape[-1] != 3:
+        raise ValueError(f"pair features need two renders of the same (H, W, 3) size, got {rgb_a.shape} "
+                         f"and {rgb_b.shape}")
+    return _pair_rows(np.moveaxis(rgb_a, -1, 0), np.moveaxis(rgb_b, -1, 0), slice(0, rgb_a.shape[0]))
+
+
+def _pair_rows(rgb_a, rgb_b, rows):
+    """The ``pair.*`` columns of image ``rows`` from (R, G, B) triples; one halo row on each side
+    gives the 3x3 box means at a block's border the values of the whole image."""
+    ya, yb = (_finite_or_zero(_rows_luminance(rgb, rows, halo=1)) for rgb in (rgb_a, rgb_b))
     box_a, box_b = _box3(ya), _box3(yb)
+    ya, yb = ya[1:-1], yb[1:-1]
     return {f"{PAIR_PREFIX}contrast": _contrast(ya, yb),
             f"{PAIR_PREFIX}contrast3x3": _contrast(box_a, box_b),
             f"{PAIR_PREFIX}noise.a": np.abs(_contrast(ya, box_a)),
@@ -158,10 +270,11 @@ def _contrast(x, y):
     return np.divide(x - y, scale, out=np.zeros_like(scale), where=scale > 0).astype(np.float32)
 
 
-def _box3(image):
-    """3x3 box mean with the edge pixels repeated; float64 keeps 1e30 finite."""
-    padded = np.pad(image, 1, mode="edge")
-    h, w = image.shape
+def _box3(rows):
+    """3x3 box mean of the inner rows of ``rows`` (one extra row above and below), edge columns
+    repeated; float64 keeps 1e30 finite."""
+    padded = np.pad(rows, ((0, 0), (1, 1)), mode="edge")
+    h, w = rows.shape[0] - 2, rows.shape[1]
     return sum(padded[i:i + h, j:j + w] for i in range(3) for j in range(3)) / 9.0
 
 
