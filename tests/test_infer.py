@@ -136,13 +136,21 @@ def test_wrong_shape_is_an_error(fitted, name):
         PREDICTORS[name](model, np.full((1, N_COLUMNS), "x"))
 
 
-def test_heap_form_keeps_every_leaf_value(fitted):
+def test_compact_form_keeps_every_split_and_leaf(fitted):
     _, model = fitted
-    _, heaps = infer.compile_forest(model)
-    for tree, (_, _, value, depth) in zip(model.trees, heaps):
-        assert depth == tree.depth()
-        bottom = value[2 ** depth:]
-        assert set(np.unique(bottom)) == set(np.unique(tree.value[tree.feature < 0]))
+    forest = infer.compile_forest(model)
+    assert infer.compile_forest(model) is forest  # built once per model
+    assert forest.depth == max(tree.depth() for tree in model.trees)
+    assert list(forest.columns) == model.used_features()
+    bounds = list(forest.roots) + [len(forest.left)]
+    for tree, start, stop in zip(model.trees, bounds[:-1], bounds[1:]):
+        nodes = np.arange(start, stop)
+        leaf = np.isnan(forest.threshold[nodes])
+        assert leaf.sum() == (tree.feature < 0).sum()
+        assert_array_equal(forest.left[nodes[leaf]], nodes[leaf])  # a leaf points at itself
+        assert np.all(forest.left[nodes[~leaf]] > nodes[~leaf]) and np.all(forest.left[nodes[~leaf]] + 1 < stop)
+        assert sorted(forest.value[nodes[leaf]]) == sorted(tree.value[tree.feature < 0])
+        assert sorted(forest.threshold[nodes[~leaf]]) == sorted(tree.threshold[tree.feature >= 0])
 
 
 @pytest.mark.parametrize("name", sorted(PREDICTORS))
@@ -155,3 +163,34 @@ def test_pixels_without_features_get_half_and_are_never_evaluated(fitted, name):
     assert w.shape == valid.shape and w.dtype == np.float32
     assert_array_equal(w[~valid], 0.5)
     assert_array_equal(w[valid], infer.predict(model, X[valid.ravel()]))
+
+
+@pytest.mark.parametrize("name", sorted(PREDICTORS))
+def test_weights_of_renders_stream_blocks_into_the_forest(rng, name):
+    from addon.core.features import feature_matrix, path_features, used_columns
+    from tests.test_features import _stiff_pair
+    a, b = _stiff_pair(rng, shape=(13, 9))
+    columns, valid = path_features(a, b)
+    names = used_columns(columns)[::-1] + ["class.LSSSE"]  # the model's own order, an absent column
+    X = feature_matrix(columns, names)
+    y = np.clip(X[:, 0] + 0.5 * X[:, -2], 0, 1)
+    model = BlendForest(n_trees=3, max_depth=6, min_samples_leaf=2, random_state=0).fit(X, y).to_model(names, {})
+    expected = infer.predict_pixels(model, X, valid)
+    for chunk_pixels in (9, 20, 1 << 20):  # one row, two rows and a bit, the whole image
+        w, mask = infer.predict_renders(model, (a, b), PREDICTORS[name], chunk_pixels=chunk_pixels)
+        assert w.shape == valid.shape and w.dtype == np.float32
+        assert_array_equal(mask, valid)
+        assert_array_equal(w, expected)
+
+
+def test_threads_do_not_change_results(fitted, monkeypatch):
+    _, model = fitted
+    X = synthetic_features(2000, np.random.default_rng(9), n_columns=N_COLUMNS, n_active=12)[0]
+    monkeypatch.setattr(infer, "CHUNK_ROWS", 64)
+    monkeypatch.setattr(infer, "THREADS", 1)
+    alone = infer.predict(model, X)
+    monkeypatch.setattr(infer, "THREADS", 3)
+    assert_array_equal(infer.predict(model, X), alone)
+    X[1500, model.used_features()[0]] = np.nan  # a NaN in a chunk another thread ran is still named
+    with pytest.raises(ValueError, match="first: row 1500"):
+        infer.predict(model, X)

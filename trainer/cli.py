@@ -28,16 +28,14 @@ def _train(args):
 
 def _blend(args):
     from addon.core.blend import blend
-    from addon.core.features import feature_matrix, path_features
-    from addon.core.infer import predict_pixels
+    from addon.core.infer import predict_renders
     from addon.core.model import load_model
     from trainer.exr import read_exr, rgb, write_exr
     model = load_model(args.model)
     a, b = read_exr(args.a), read_exr(args.b)
     if a.size != b.size:
         raise SystemExit(f"error: {args.a} is {a.size[0]}x{a.size[1]} but {args.b} is {b.size[0]}x{b.size[1]}")
-    columns, valid = path_features(a.channels, b.channels)
-    w = predict_pixels(model, feature_matrix(columns, model.feature_names), valid)
+    w, valid = predict_renders(model, (a.channels, b.channels))
     blended = blend(w, rgb(a), rgb(b))
     write_exr(args.out, {c: blended[..., i] for i, c in enumerate("RGB")}, {"algorithm": "autoblend"})
     if args.weights:

@@ -1,17 +1,14 @@
 """Forest inference compiled with numba, for the training service (Blender's Python has no numba).
 
 Same contract and the same numbers as ``addon.core.infer.predict`` (float32 compares, float32 sum
-in tree order, NaN in a read column -> ``ValueError``), bit for bit.
-
-Layout: all trees' nodes in one compact array set, renumbered level by level so that a node's right
-child is its left child + 1; a step is then ``k = left[k] + (x[feature[k]] >= threshold[k])``,
-branch-free.  A leaf points at itself with a NaN threshold (``x >= NaN`` is always false), so every
-row simply takes the tree's depth in steps.  A block of rows walks a tree level by level together,
-so independent rows overlap their memory reads.  The compact arrays (about 12 bytes a node, ~85 KB
-for a ~100 KB model) stay in the L2 cache; the padded heaps of ``addon.core.infer`` (2**(D+1) slots a
-tree, ~5 MB at depth 15) did not, and measured side by side in one run on this machine the compact
-walk took 0.45-0.55x the heap walk's time.  Blocks run on all cores.  Without numba, ``predict`` is
-``addon.core.infer.predict``.
+in tree order, NaN in a read column -> ``ValueError``), bit for bit, on the same compact level-ordered
+node arrays (``addon.core.infer.compile_forest``).  Two changes make the walk fast:
+- a node's child index and column are packed into one integer (``left << 16 | column``), so a step
+  loads two numbers from the node set (that and the threshold) instead of three;
+- each tree walks eight rows at once as eight independent chains of scalars: the CPU overlaps their
+  loads, where a loop over an array of node indices goes through memory at every step.
+Blocks of rows run in parallel on all cores.  Figures: docs/inference.md.  Without numba,
+``predict`` is ``addon.core.infer.predict``.
 """
 
 import numpy as np
@@ -24,6 +21,7 @@ except ImportError:  # the service still works, at numpy speed
     numba = None
 
 BLOCK_ROWS = 256
+_COLUMN_BITS = 16
 
 
 def predict(model, X):
@@ -31,68 +29,65 @@ def predict(model, X):
     if numba is None:
         return infer.predict(model, X)
     X = np.ascontiguousarray(infer.check_input(model, X))
+    forest = infer.compile_forest(model)
     out = np.empty(len(X), np.float32)
-    used = np.asarray(model.used_features(), np.int64)
-    if _kernel(X, used, *compact_forest(model), out, BLOCK_ROWS):
+    if _kernel(X, forest.columns.astype(np.int64), packed_nodes(forest), forest.threshold, forest.value,
+               forest.roots.astype(np.int64), forest.depth, out, BLOCK_ROWS):
         raise infer.nan_error(model, X)
     return out
 
 
-def compact_forest(model):
-    """(feature, threshold, left, value, roots, depths): every tree renumbered level by level."""
-    parts, roots, offset = [], [], 0
-    for tree in model.trees:
-        parts.append(_compact_tree(tree, offset))
-        roots.append(offset)
-        offset += len(tree.feature)
-    feature, threshold, left, value = (np.concatenate(column) for column in zip(*parts))
-    depths = np.array([tree.depth() for tree in model.trees], np.int64)
-    return feature, threshold, left, value, np.array(roots, np.int64), depths
-
-
-def _compact_tree(tree, offset):
-    # Level order: the children of the nodes at one level, taken in that level's order, left then
-    # right, form the next level, so sibling pairs get consecutive new numbers.
-    order, level = [], np.zeros(1, np.int64)
-    while level.size:
-        order.append(level)
-        inner = level[tree.feature[level] >= 0]
-        level = np.stack([tree.left[inner], tree.right[inner]], axis=1).reshape(-1).astype(np.int64)
-    order = np.concatenate(order)
-    new = np.empty(len(order), np.int64)
-    new[order] = np.arange(len(order))
-    is_leaf = tree.feature[order] < 0
-    feature = np.where(is_leaf, 0, tree.feature[order]).astype(np.int64)
-    threshold = np.where(is_leaf, np.float32(np.nan), tree.threshold[order]).astype(np.float32)
-    left = offset + np.where(is_leaf, np.arange(len(order)), new[np.maximum(tree.left[order], 0)])
-    value = np.where(is_leaf, tree.value[order], 0).astype(np.float32)
-    return feature, threshold, left.astype(np.int64), value
+def packed_nodes(forest):
+    """``left << 16 | column`` of every node of a ``CompactForest``, with ``column`` the model's own
+    column index (the kernel reads X's columns in place)."""
+    if forest.columns.size and forest.columns.max() >= 1 << _COLUMN_BITS:
+        raise ValueError(f"a split reads column {forest.columns.max()}; the numba kernel packs column "
+                         f"indices into {_COLUMN_BITS} bits")
+    column = forest.columns[forest.feature] if forest.columns.size else np.zeros_like(forest.feature)
+    return (forest.left.astype(np.int64) << _COLUMN_BITS) | column.astype(np.int64)
 
 
 if numba is not None:
+    @numba.njit(inline="always")
+    def _step(k, X, row, packed, threshold):
+        node = packed[k]
+        return (node >> _COLUMN_BITS) + (X[row, node & 0xFFFF] >= threshold[k])
+
     @numba.njit(parallel=True, cache=True)
-    def _kernel(X, used, feature, threshold, left, value, roots, depths, out, block):
+    def _kernel(X, used, packed, threshold, value, roots, depth, out, block):
         n = X.shape[0]
         n_blocks = (n + block - 1) // block
         has_nan = np.zeros(n_blocks, np.bool_)
-        n_trees = roots.shape[0]
         for b in numba.prange(n_blocks):
             start = b * block
-            rows = min(n, start + block) - start
-            node = np.empty(rows, np.int64)
-            total = np.zeros(rows, np.float32)
-            for i in range(rows):
+            stop = min(n, start + block)
+            total = np.zeros(stop - start, np.float32)
+            for i in range(start, stop):
                 for j in used:
-                    if np.isnan(X[start + i, j]):
+                    if np.isnan(X[i, j]):
                         has_nan[b] = True
-            for t in range(n_trees):
-                node[:] = roots[t]
-                for _ in range(depths[t]):
-                    for i in range(rows):
-                        k = node[i]
-                        node[i] = left[k] + (X[start + i, feature[k]] >= threshold[k])
-                for i in range(rows):
-                    total[i] += value[node[i]]
-            for i in range(rows):
-                out[start + i] = total[i] / np.float32(n_trees)
+            for root in roots:
+                i = start
+                while i + 8 <= stop:
+                    k0 = k1 = k2 = k3 = k4 = k5 = k6 = k7 = root
+                    for _ in range(depth):
+                        # Eight independent chains, unrolled by hand so they stay in registers.
+                        k0 = _step(k0, X, i, packed, threshold)
+                        k1 = _step(k1, X, i + 1, packed, threshold)
+                        k2 = _step(k2, X, i + 2, packed, threshold)
+                        k3 = _step(k3, X, i + 3, packed, threshold)
+                        k4 = _step(k4, X, i + 4, packed, threshold)
+                        k5 = _step(k5, X, i + 5, packed, threshold)
+                        k6 = _step(k6, X, i + 6, packed, threshold)
+                        k7 = _step(k7, X, i + 7, packed, threshold)
+                    for j, k in enumerate((k0, k1, k2, k3, k4, k5, k6, k7)):
+                        total[i - start + j] += value[k]
+                    i += 8
+                for row in range(i, stop):
+                    k = root
+                    for _ in range(depth):
+                        k = _step(k, X, row, packed, threshold)
+                    total[row - start] += value[k]
+            for i in range(stop - start):
+                out[start + i] = total[i] / np.float32(roots.shape[0])
         return has_nan.any()

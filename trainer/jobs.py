@@ -697,11 +697,13 @@ def _read_pair(a, b):
 
 
 def _features_of(image_a, image_b, names=None):
-    """(feature matrix, valid mask, column names) from both renders' contributions."""
-    from addon.core.features import feature_matrix, path_features, used_columns
-    columns, valid = path_features(image_a.channels, image_b.channels)
-    names = used_columns(columns) if names is None else list(names)
-    return feature_matrix(columns, names), valid, names
+    """(feature matrix, valid mask, column names) from both renders' contributions; only the
+    columns in ``names`` are computed, block by block (all columns with energy when None)."""
+    from addon.core.features import model_features, path_features, used_columns
+    renders = (image_a.channels, image_b.channels)
+    names = used_columns(path_features(*renders)[0]) if names is None else list(names)
+    X, valid = model_features(renders, names)
+    return X, valid, names
 
 
 def _run_features(ctx, a, b, out, feature_names):
@@ -718,15 +720,15 @@ def _run_features(ctx, a, b, out, feature_names):
 
 def _run_blend(ctx, a, b, model, out, weights):
     from addon.core.blend import blend
-    from addon.core.infer import predict_pixels
+    from addon.core.infer import predict_renders
     from addon.core.model import load_model
     from trainer import fastinfer
     from trainer.exr import rgb, write_exr
     image_a, image_b = _read_pair(a, b)
     forest = load_model(model)
-    X, valid, _ = _features_of(image_a, image_b, forest.feature_names)
-    ctx.progress(0.3, f"predicting {int(valid.sum())} pixel weights")
-    w = predict_pixels(forest, X, valid, fastinfer.predict)  # numba when present, same numbers
+    ctx.progress(0.3, "predicting the pixel weights")
+    # Features block by block straight into the forest; numba when present, same numbers.
+    w, valid = predict_renders(forest, (image_a.channels, image_b.channels), fastinfer.predict)
     mixed = blend(w, rgb(image_a), rgb(image_b))
     ctx.progress(0.9, "writing the blend")
     header = {"algorithm": "autoblend", "a": _relative(a, ctx.workdir), "b": _relative(b, ctx.workdir),

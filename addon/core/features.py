@@ -48,7 +48,7 @@ PAIR_PREFIX = "pair."
 PAIR_COLUMNS = [f"{PAIR_PREFIX}{name}" for name in ("contrast", "contrast3x3", "noise.a", "noise.b")]
 # Pixels per block of rows: a block's float64 luminances stay in the CPU cache, and memory is set by
 # this, not by the image size (1920x1080 has 2 M pixels).
-CHUNK_PIXELS = 1 << 16
+CHUNK_PIXELS = 1 << 14
 _CAUSTIC = re.compile("S.*D")
 _COMPONENTS = ("R", "G", "B")
 
