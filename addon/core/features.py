@@ -33,6 +33,12 @@ Rules, each tested:
   valid: validity stays defined by the path families.
 - Only columns carrying energy somewhere become features ("leave out what a scene does not need");
   the model's ``feature_names`` fix the column order, and an absent name is a column of zeros.
+- Memory: features are computed block by block of image rows (``CHUNK_PIXELS``), and only the
+  columns asked for (``model_features``, ``feature_blocks``): every contribution still adds to its
+  family's total, but only the shares a model reads are kept.  The 3x3 box reads one halo row on
+  each side of a block, so a block's values are the whole image's, bit for bit.  At 1920x1080 the
+  bundled model's features streamed into the forest peak at ~21 MB beyond the inputs
+  (docs/inference.md); the old whole-image dict of every column peaked at 1.85 GB.
 """
 
 import re
@@ -81,7 +87,7 @@ class _Plan:
     sums them (renders in order, each render's columns sorted; a column first seen in a later render
     comes after), each with the channel dicts that provide it; ``aggregates`` maps every ``agg.*``
     name to its member class columns in that order; ``pair`` holds the two RGB triples of (A, B)
-    when both have R, G, B.
+    when both have R, G, B; ``shape`` is the (H, W) every channel shares.
     """
 
     def __init__(self, renders):
@@ -130,8 +136,7 @@ class _Plan:
         """Float32 ``(pixels of rows, len(names))`` features and the valid mask of image ``rows``."""
         wanted = set(names)
         needed = wanted | {c for key in wanted & set(self.aggregates) for c in self.aggregates[key]}
-        height, width = self.shape
-        shares, valid = {}, np.zeros((rows.stop - rows.start, width), bool)
+        shares, valid = {}, np.zeros((rows.stop - rows.start, self.shape[1]), bool)
         for family in FAMILIES:
             if not self.families[family]:
                 continue
@@ -149,7 +154,7 @@ class _Plan:
             for column, summed in kept.items():
                 shares[column] = np.where(has_energy, summed / safe_total, 0.0).astype(np.float32)
         for key in wanted & set(self.aggregates):
-            # Summed in float64 over the float32 shares, as the full computation does.
+            # float64 sums of the float32 shares, in class order: the values the models were trained on.
             shares[key] = sum(shares[c].astype(np.float64) for c in self.aggregates[key]).astype(np.float32)
         if self.pair and wanted & set(PAIR_COLUMNS):
             shares.update(_pair_rows(*self.pair, rows))
