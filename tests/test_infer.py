@@ -98,6 +98,17 @@ def test_nan_in_a_column_no_split_reads_is_ignored(name):
 
 
 @pytest.mark.parametrize("name", sorted(PREDICTORS))
+def test_nan_between_read_columns_is_ignored(name):
+    # Columns 0 and 2 are read, 1 is not: the numba kernel scans the span 0..2 and must look closer.
+    model = Model(["a", "b", "c"], [split_tree(feature=0), split_tree(feature=2)], {})
+    X = np.array([[0.7, np.nan, 0.1]] * 11, np.float32)
+    assert_array_equal(PREDICTORS[name](model, X), np.float32((0.8 + 0.2) / 2))
+    X[9, 2] = np.nan
+    with pytest.raises(ValueError, match=r"NaN in 1 of 11 rows \(first: row 9, column 'c'\)"):
+        PREDICTORS[name](model, X)
+
+
+@pytest.mark.parametrize("name", sorted(PREDICTORS))
 def test_zero_rows_and_one_row(fitted, name):
     forest, model = fitted
     empty = PREDICTORS[name](model, np.zeros((0, N_COLUMNS), np.float32))
