@@ -98,9 +98,11 @@ def predict(model, X):
     forest = compile_forest(model)
     out = np.empty(len(X), np.float32)
     starts = range(0, len(X), CHUNK_ROWS)
+    reads_all = np.array_equal(forest.columns, np.arange(X.shape[1]))  # a compacted model: no copy
 
     def run(start):
-        chunk = np.take(X[start:start + CHUNK_ROWS], forest.columns, axis=1)
+        rows = X[start:start + CHUNK_ROWS]
+        chunk = rows if reads_all else np.take(rows, forest.columns, axis=1)
         if _has_nan(chunk):
             return False
         out[start:start + len(chunk)] = _predict_chunk(chunk, forest)
@@ -125,7 +127,9 @@ def predict_pixels(model, X, valid, predict_rows=None):
     """
     rows = np.asarray(valid, dtype=bool).ravel()
     predicted = np.full(rows.size, 0.5, dtype=np.float32)
-    if rows.any():
+    if rows.all():  # no copy of a frame's features when every pixel has some
+        predicted = (predict_rows or predict)(model, X)
+    elif rows.any():
         predicted[rows] = (predict_rows or predict)(model, X[rows])
     return masked_weights(predicted, valid)
 
