@@ -134,13 +134,14 @@ def test_health_is_open_and_every_other_endpoint_needs_the_token(client):
 
 
 def test_tokens_differ_per_start(workdir):
-    first, second = service.Service(workdir), service.Service(workdir)
+    first = service.Service(workdir)
+    first.close()  # gives the work directory up: the next start on it is allowed
+    second = service.Service(workdir)
     try:
         assert first.token != second.token and len(first.token) >= 32
-        assert first.port != second.port and first.port > 0
+        assert first.port > 0 and second.port > 0
     finally:
-        first.httpd.server_close()
-        second.httpd.server_close()
+        second.close()
 
 
 def test_subprocess_prints_ready_line_writes_token_file_and_shuts_down(workdir, tmp_path):
@@ -170,7 +171,7 @@ def test_subprocess_prints_ready_line_writes_token_file_and_shuts_down(workdir, 
             proc.wait()
         proc.stdout.close()
         proc.stderr.close()
-    assert json.loads((workdir / jobs.TABLE_NAME).read_text())["format"] == jobs.TABLE_FORMAT
+    assert (workdir / jobs.TABLE_NAME).is_dir() and (workdir / jobs.LOCK_NAME).read_text() == ""
 
 
 def _serve_args(workdir, **changes):
@@ -278,7 +279,7 @@ WEIRD_VALUES = [None, [], {}, [[]], [None], "", "x", -1, 0, 2 ** 70, 1.5, True, 
 def test_no_parameter_value_breaks_validation(workdir, rng):
     """Any value in any parameter of an otherwise valid job is refused with 400 or accepted; never 500."""
     write_render(workdir / "a.exr", rng)
-    (workdir / "pkg").mkdir()
+    tiny_scene(workdir, "pkg")  # render and dataset jobs load the package when they are submitted
     valid = {
         "render": {"package": "pkg", "algorithm": "path", "time_s": 1, "out": "o.exr"},
         "dataset": {"package": "pkg", "dataset": "ds", "budgets": [1], "reference_time_s": 1},

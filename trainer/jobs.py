@@ -9,10 +9,15 @@ Outputs a job must not leave half-written go through ``ctx.stage(path)``: the fu
 returned temporary name beside the target, and the runner renames every staged file onto its target
 only when the function returns; a failed or cancelled job's staged files are deleted.
 
-The job table is a JSON file in the work directory, replaced atomically on every state change, so
-finished jobs and their results survive a restart.  A job that was queued or running when the
-service stopped is marked failed on the next start (its staged files removed); resubmitting it
-resumes, because the dataset job skips renders that are already complete.
+The job table is a folder of the work directory holding one JSON file per job (``jobs/<id>.json``),
+replaced atomically when that job changes: a change costs the same however many jobs the table
+holds, and finished jobs and their results survive a restart.  A job that was queued or running
+when the service stopped is marked failed on the next start (its staged files removed, if they are
+staged names inside the work directory); resubmitting it resumes, because the dataset job skips
+renders that are already complete.
+
+Every path a job builds goes through ``confined_path`` (symlinks resolved, the result must stay in
+the work directory) right before it is written, not only the parameters.
 
 The second half of the module defines the job types: each one's parameters (validated when the job
 is submitted, every path confined to the work directory) and the project functions it calls.
@@ -32,11 +37,15 @@ import traceback
 
 import numpy as np
 
-from addon.core.atomic import atomic_path
+from addon.core.atomic import AliasError, atomic_path, check_outputs
+from addon.core.paths import class_count
+from addon.core.scene_package import MAX_PIXELS
 
-TABLE_NAME = "jobs.json"
-TABLE_FORMAT = "autoblend-jobs"
-TABLE_VERSION = 1
+TABLE_NAME = "jobs"          # the folder of job files inside the work directory
+LOCK_NAME = "service.lock"   # held by the one service of the work directory (trainer/service.py)
+TABLE_FORMAT = "autoblend-job"
+TABLE_VERSION = 2
+_JOB_ID = re.compile(r"[0-9a-f]{12}")
 STATUSES = ("queued", "running", "done", "failed", "cancelled")
 FINISHED = frozenset({"done", "failed", "cancelled"})
 # A progress-only change is written to disk at most this often; status changes always are.
@@ -80,9 +89,11 @@ class Job:
     def from_dict(cls, data):
         names = {field.name for field in dataclasses.fields(cls)}
         unknown = set(data) - names
-        if unknown or "id" not in data or data.get("status") not in STATUSES:
-            raise ValueError(f"bad job entry {data.get('id')!r} (unknown keys {sorted(unknown)} "
-                             f"or status {data.get('status')!r})")
+        if unknown or not _JOB_ID.fullmatch(str(data.get("id"))) or data.get("status") not in STATUSES:
+            raise ValueError(f"bad job entry {data.get('id')!r} (unknown keys {sorted(unknown)}, "
+                             f"id or status {data.get('status')!r})")
+        if not isinstance(data.get("staged", []), list) or not isinstance(data.get("created", 0), (int, float)):
+            raise ValueError(f"bad job entry {data.get('id')!r} (staged must be a list, created a time)")
         return cls(**data)
 
 
@@ -111,10 +122,16 @@ class JobContext:
                           message or f"{samples} samples, {spent_s:.1f} of {budget_s:g} s")
         return report
 
+    def confined(self, path):
+        """``path`` resolved, checked to lie inside the work directory: call it right before writing
+        any path a job builds itself (a folder on the way may be a symlink leading out)."""
+        return confined_path(self.workdir, str(path), pathlib.Path(path).name)
+
     def stage(self, path):
         """A temporary name beside ``path`` (same suffix) that becomes ``path`` if the job succeeds."""
-        path = pathlib.Path(path)
+        path = self.confined(path)
         path.parent.mkdir(parents=True, exist_ok=True)
+        path = self.confined(path)  # the folder just made cannot have moved out, but check the result
         fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".part{path.suffix}", dir=path.parent)
         os.close(fd)
         # Free the name again so that a function which never writes its output is caught at commit.
@@ -132,7 +149,7 @@ class JobRunner:
 
     def __init__(self, workdir, job_types, history_limit=500):
         self.workdir = pathlib.Path(workdir).resolve()
-        self.table_path = self.workdir / TABLE_NAME
+        self.table_dir = self.workdir / TABLE_NAME
         self._job_types = dict(job_types)
         self._history_limit = int(history_limit)
         self._lock = threading.RLock()
@@ -161,7 +178,7 @@ class JobRunner:
             self._jobs[job.id] = job
             self._queue.append(job.id)
             self._drop_old_history()
-            self._persist()
+            self._persist(job)
             self._wake.notify()
         return job.to_dict()
 
@@ -177,7 +194,7 @@ class JobRunner:
         """Cancel a queued job now, or ask a running one to stop at its next progress report."""
         with self._lock:
             job = self._job(job_id)
-            if job.status in ("done", "failed"):
+            if job.status in FINISHED:
                 raise JobStateError(f"job {job_id} is already {job.status}")
             if job.status == "queued":
                 self._queue.remove(job.id)
@@ -185,7 +202,7 @@ class JobRunner:
             elif job.status == "running":
                 job.cancel_requested = True
                 job.message = "cancel requested"
-                self._persist()
+                self._persist(job)
             return job.to_dict()
 
     def stop(self, timeout=30.0):
@@ -202,7 +219,9 @@ class JobRunner:
         if self._worker.is_alive():
             self._worker.join(timeout)
         with self._lock:
-            self._persist()
+            for job in self._jobs.values():
+                if job.status == "running":
+                    self._persist(job)
 
     def wait(self, job_id, timeout=60.0):
         """Block until the job has finished; returns its dict (used by tests and scripts)."""
@@ -226,7 +245,7 @@ class JobRunner:
                     return
                 job = self._jobs[self._queue.popleft()]
                 job.status, job.started, job.message = "running", time.time(), "started"
-                self._persist()
+                self._persist(job)
             self._run(job)
 
     def _run(self, job):
@@ -252,7 +271,7 @@ class JobRunner:
             if message is not None:
                 job.message = str(message)
             if time.monotonic() - self._last_persist >= _PERSIST_INTERVAL_S:
-                self._persist()
+                self._persist(job)
 
     def _finish(self, job, status, result=None, error=None):
         with self._lock:
@@ -262,14 +281,14 @@ class JobRunner:
             if status == "done":
                 job.progress = 1.0
             job.staged = []
-            self._persist()
+            self._persist(job)
             self._wake.notify_all()
 
     def _add_staged(self, job, tmp, target):
         with self._lock:
             job.staged.append(str(tmp))
             self._staged_targets[str(tmp)] = pathlib.Path(target)
-            self._persist()
+            self._persist(job)
 
     def _commit_staged(self, job):
         with self._lock:
@@ -277,7 +296,9 @@ class JobRunner:
             if missing:
                 raise FileNotFoundError(f"job {job.id} did not write its output(s) {', '.join(missing)}")
             for tmp in job.staged:
-                os.replace(tmp, self._staged_targets.pop(tmp))
+                # Checked again right before the rename: a folder on the way may have become a symlink.
+                target = self._staged_targets.pop(tmp)
+                os.replace(tmp, confined_path(self.workdir, str(target), target.name))
 
     def _discard_staged(self, job):
         with self._lock:
@@ -294,45 +315,80 @@ class JobRunner:
         finished = [job_id for job_id, job in self._jobs.items() if job.status in FINISHED]
         for job_id in finished[:max(0, len(finished) - self._history_limit)]:
             del self._jobs[job_id]
+            _unlink_quietly(self._job_file(job_id))
 
-    # ---- persistence --------------------------------------------------------------------------
+    # ---- persistence: one file per job ---------------------------------------------------------
 
-    def _persist(self):
-        data = {"format": TABLE_FORMAT, "version": TABLE_VERSION,
-                "jobs": [job.to_dict() for job in self._jobs.values()]}
-        self.workdir.mkdir(parents=True, exist_ok=True)
-        with atomic_path(self.table_path) as tmp, open(tmp, "w", encoding="utf-8") as stream:
+    def _job_file(self, job_id):
+        return self.table_dir / f"{job_id}.json"
+
+    def _persist(self, job):
+        """Replace this job's file atomically (fsynced): the cost of a change is one small file."""
+        data = {"format": TABLE_FORMAT, "version": TABLE_VERSION, "job": job.to_dict()}
+        self._check_table_dir()
+        with atomic_path(self._job_file(job.id)) as tmp, open(tmp, "w", encoding="utf-8") as stream:
             json.dump(data, stream, indent=1)
             stream.flush()
             os.fsync(stream.fileno())
         self._last_persist = time.monotonic()
 
+    def _check_table_dir(self):
+        """The job folder, created if missing; it must be a real folder of the work directory."""
+        if self.table_dir.is_symlink() or (self.table_dir.exists() and not self.table_dir.is_dir()):
+            raise JobTableError(f"{self.table_dir}: the job table must be a folder, not a symlink or file; "
+                                f"move it away to start with an empty one")
+        self.table_dir.mkdir(parents=True, exist_ok=True)
+
     def _load_table(self):
-        if not self.table_path.exists():
-            return
+        self._check_table_dir()
+        loaded = []
+        for path in sorted(self.table_dir.glob("*.json")):
+            loaded.append(self._read_job_file(path))
+        for job in sorted(loaded, key=lambda job: job.created):
+            self._jobs[job.id] = job
+            if job.status not in FINISHED:
+                self._mark_interrupted(job)
+                self._persist(job)
+
+    def _read_job_file(self, path):
         try:
-            data = json.loads(self.table_path.read_text(encoding="utf-8"))
+            if path.is_symlink():
+                raise ValueError("a symlink, not a job file")
+            data = json.loads(path.read_text(encoding="utf-8"))
             if data.get("format") != TABLE_FORMAT or data.get("version") != TABLE_VERSION:
                 raise ValueError(f"format {data.get('format')!r} version {data.get('version')!r}, "
                                  f"expected {TABLE_FORMAT!r} version {TABLE_VERSION}")
-            jobs = [Job.from_dict(entry) for entry in data["jobs"]]
-        except (OSError, ValueError, KeyError, TypeError, AttributeError) as err:
-            raise JobTableError(f"{self.table_path}: unreadable job table ({err}); "
-                                f"move it away to start with an empty one") from err
-        for job in jobs:
-            if job.status not in FINISHED:
-                self._mark_interrupted(job)
-            self._jobs[job.id] = job
-        self._persist()
+            job = Job.from_dict(data["job"])
+            if f"{job.id}.json" != path.name:
+                raise ValueError(f"holds job {job.id!r}")
+        except (OSError, ValueError, KeyError, TypeError, AttributeError, RecursionError) as err:
+            raise JobTableError(f"{path}: unreadable job file ({err}); "
+                                f"move it away to start without it") from err
+        return job
 
     def _mark_interrupted(self, job):
-        """A job the previous service process did not finish: its half-made outputs go."""
+        """A job the previous service process did not finish: its half-made outputs go.
+
+        Only names the runner itself stages (``.<stem>.<random>.part<ext>``) inside the work
+        directory are deleted: the job file is data on disk, not a list of files to trust."""
         for tmp in job.staged:
-            _unlink_quietly(tmp)
+            if _is_staged_name(self.workdir, tmp):
+                _unlink_quietly(tmp)
         job.error = f"the service stopped while the job was {job.status}; submit it again to resume"
         job.staged = []
         job.status, job.finished = "failed", time.time()
         job.message = "interrupted"
+
+
+def _is_staged_name(workdir, path):
+    """Whether ``path`` is a temporary name ``JobContext.stage`` makes, inside ``workdir``."""
+    if not isinstance(path, str) or not re.fullmatch(r"\..+\.part(\.[A-Za-z0-9]+)?", os.path.basename(path)):
+        return False
+    try:
+        confined_path(workdir, path, "staged")
+    except ParamError:
+        return False
+    return True
 
 
 def _plain(value):
@@ -371,6 +427,12 @@ def _unlink_quietly(path):
 
 REQUIRED = object()
 
+# Limits checked when a job is submitted, before anything is allocated (docs/service.md, "Limits").
+MAX_TIME_S = 24 * 3600.0          # one render budget; a longer one is a typo, not a plan
+SEED_LIMIT = 2 ** 31              # seeds are written as 32-bit EXR ints; every derived seed stays below
+MAX_DATASET_RENDERS = 1000        # budgets x runs of one dataset job (x 1 scene): 2000 renders + reference
+MAX_FEATURE_NAMES = class_count() # one column per Heckbert class up to path length 10 is already 2047
+
 
 class ParamError(ValueError):
     """A job parameter that is missing, of the wrong type, or a path leaving the work directory."""
@@ -406,6 +468,7 @@ class Param:
     choices: tuple = ()
     minimum: float = None
     suffix: str = ""
+    maximum: float = None        # for numbers: the largest value; for lists: the most items
 
     def check(self, value, workdir):
         """The JSON value to store for this parameter, or ``ParamError``."""
@@ -428,24 +491,34 @@ class Param:
             raise ParamError(self.name, f"no directory {value!r} in the work directory")
         return _relative(path, workdir)
 
+    def _check_package(self, value, workdir):
+        """A scene package that loads (resolution, meshes, numbers): refused now, not mid-render."""
+        from addon.core.scene_package import ScenePackageError, load_package
+        relative = self._check_dir(value, workdir)
+        try:
+            load_package(confined_path(workdir, relative, self.name))
+        except ScenePackageError as err:
+            raise ParamError(self.name, str(err)) from None
+        return relative
+
     def _check_out(self, value, workdir):
         path = confined_path(workdir, value, self.name)
         if self.suffix and path.suffix.lower() != self.suffix:
             raise ParamError(self.name, f"{value!r} must end in {self.suffix}")
-        if path.is_dir() or path == pathlib.Path(workdir) / TABLE_NAME:
-            raise ParamError(self.name, f"{value!r} is a directory or the job table, not an output file")
+        if path.is_dir() or _reserved(path, workdir):
+            raise ParamError(self.name, f"{value!r} is a directory or the service's own file, not an output file")
         return _relative(path, workdir)
 
     def _check_outdir(self, value, workdir):
         path = confined_path(workdir, value, self.name)
-        if path.exists() and not path.is_dir():
-            raise ParamError(self.name, f"{value!r} exists and is not a directory")
+        if (path.exists() and not path.is_dir()) or _reserved(path, workdir):
+            raise ParamError(self.name, f"{value!r} exists and is not a directory, or is the service's own")
         return _relative(path, workdir)
 
     def _check_files(self, value, workdir):
         if not isinstance(value, list) or not value:
-            raise ParamError(self.name, f"must be a non-empty list of paths, got {value!r}")
-        return [self._check_file(item, workdir) for item in value]
+            raise ParamError(self.name, f"must be a non-empty list of paths, got {_short(value)}")
+        return [self._check_file(item, workdir) for item in self._counted(value)]
 
     def _check_name(self, value, workdir):
         if not isinstance(value, str) or not re.fullmatch(r"[A-Za-z0-9_][A-Za-z0-9_.-]*", value):
@@ -454,8 +527,10 @@ class Param:
 
     def _check_strs(self, value, workdir):
         if not isinstance(value, list) or not all(isinstance(item, str) and item for item in value):
-            raise ParamError(self.name, f"must be a list of non-empty strings, got {value!r}")
-        return value
+            raise ParamError(self.name, f"must be a list of non-empty strings, got {_short(value)}")
+        if len(set(value)) != len(value):
+            raise ParamError(self.name, "names a column twice")
+        return self._counted(value)
 
     def _check_choice(self, value, workdir):
         if value not in self.choices:
@@ -475,8 +550,8 @@ class Param:
 
     def _check_numbers(self, value, workdir):
         if not isinstance(value, list) or not value:
-            raise ParamError(self.name, f"must be a non-empty list of numbers, got {value!r}")
-        return [self._check_number(item, workdir) for item in value]
+            raise ParamError(self.name, f"must be a non-empty list of numbers, got {_short(value)}")
+        return [self._check_number(item, workdir) for item in self._counted(value, MAX_DATASET_RENDERS)]
 
     def _check_choices(self, value, workdir):
         if not isinstance(value, list) or not value:
@@ -486,11 +561,20 @@ class Param:
     def _bounded(self, value):
         if self.minimum is not None and value < self.minimum:
             raise ParamError(self.name, f"must be >= {self.minimum}, got {value!r}")
+        if self.maximum is not None and value > self.maximum:
+            raise ParamError(self.name, f"must be <= {self.maximum:g}, got {value!r}")
         return value
+
+    def _counted(self, items, limit=None):
+        """A list parameter within its item limit (``maximum``, else ``limit``)."""
+        limit = self.maximum if self.maximum is not None else limit
+        if limit is not None and len(items) > limit:
+            raise ParamError(self.name, f"has {len(items)} items, more than the limit of {limit:g}")
+        return items
 
     def resolve(self, value, ctx):
         """The value the job's function receives: paths made absolute again (and outputs staged)."""
-        if self.kind in ("file", "dir", "outdir") and value is not None:
+        if self.kind in ("file", "dir", "package", "outdir") and value is not None:
             return confined_path(ctx.workdir, value, self.name)
         if self.kind == "files" and value is not None:
             return [confined_path(ctx.workdir, item, self.name) for item in value]
@@ -507,7 +591,7 @@ class JobType:
     help: str
     params: tuple
     function: object
-    check: object = None    # check(params) -> None, raises ParamError: rules across parameters
+    check: object = None    # check(params, workdir) -> None, raises ParamError: rules across parameters
 
     def validate(self, params, workdir):
         known = {param.name for param in self.params}
@@ -516,7 +600,7 @@ class JobType:
             raise ParamError(unknown[0], f"unknown; {self.name} jobs take {', '.join(sorted(known))}")
         checked = {param.name: param.check(params.get(param.name), workdir) for param in self.params}
         if self.check is not None:
-            self.check(checked)
+            self.check(checked, pathlib.Path(workdir))
         return checked
 
     def run(self, ctx, **params):
@@ -576,10 +660,10 @@ def _run_dataset(ctx, package, dataset, scene, a, b, a_files, budgets, runs, ref
     copies = dict(zip([step[0] for step in plan if step[4] == "a"], a_files or []))
     total, done, result = sum(step[2] for step in plan), 0.0, {"rendered": [], "copied": [], "skipped": []}
     for relative, algorithm, time_s, step_seed, _key in plan:
-        out = dataset / relative
-        out.parent.mkdir(parents=True, exist_ok=True)
+        ctx.progress(done / total, f"checking {relative}")
+        ctx.confined(dataset / relative).parent.mkdir(parents=True, exist_ok=True)
+        out = ctx.confined(dataset / relative)  # a scene folder may be a symlink leading out
         if relative in copies:
-            ctx.progress(done / total, f"copying {relative}")
             _import_render(copies[relative], out, time_s, a_name)
             result["copied"].append(relative)
         elif complete_render(out, algorithm, time_s, step_seed):
@@ -593,7 +677,7 @@ def _run_dataset(ctx, package, dataset, scene, a, b, a_files, budgets, runs, ref
     index["scenes"][scene] = {"reference": plan[0][0], "renders": [
         {"budget": float(budget), "run": run, **{key: ds.render_path(scene, budget, run, key) for key in "ab"}}
         for budget in budgets for run in range(runs)]}
-    ds.write_json(dataset / ds.INDEX, index)
+    ds.write_json(ctx.confined(dataset / ds.INDEX), index)
     ds.Dataset.open(dataset)  # the index just written must load: fail the job now if it does not
     return {"scene": scene, "index": _relative(dataset / ds.INDEX, ctx.workdir), **result}
 
@@ -736,7 +820,14 @@ def _run_blend(ctx, a, b, model, out, weights):
     return {"valid_pixels": int(valid.sum()), "mean_weight": float(w.mean())}
 
 
-def _check_dataset_params(params):
+def _check_dataset_params(params, workdir):
+    renders = len(params["budgets"]) * params["runs"]
+    if renders > MAX_DATASET_RENDERS:
+        raise ParamError("runs", f"{len(params['budgets'])} budget(s) x {params['runs']} run(s) = {renders} "
+                                 f"render pairs, more than the limit of {MAX_DATASET_RENDERS} per job")
+    if params["seed"] + 2 * renders >= SEED_LIMIT:
+        raise ParamError("seed", f"{params['seed']} + the {2 * renders} derived seeds would reach 2^31")
+    _check_apart(params, workdir, ("package",), ("dataset",))
     folders = [f"{budget:g}" for budget in params["budgets"]]
     if len(set(folders)) != len(folders):
         raise ParamError("budgets", f"must be distinct, got {params['budgets']}")
@@ -748,43 +839,73 @@ def _check_dataset_params(params):
                                     f"got {len(params['a_files'])}")
 
 
-def _check_render_params(params):
+def _check_render_params(params, workdir):
     if params["spp_per_pass"] is not None and params["algorithm"] != "path":
         raise ParamError("spp_per_pass", f"only the path tracer takes it, not {params['algorithm']!r}")
+    _check_apart(params, workdir, ("package",), ("out",))
 
 
-def _check_blend_params(params):
+def _check_blend_params(params, workdir):
     if params["out"] == params["weights"]:
         raise ParamError("weights", f"must differ from 'out' ({params['out']!r})")
+    _check_apart(params, workdir, ("a", "b", "model"), ("out", "weights"))
+
+
+def _check_features_params(params, workdir):
+    _check_apart(params, workdir, ("a", "b"), ("out",))
+
+
+def _check_apart(params, workdir, inputs, outputs):
+    """No output may be, or lie inside, an input (checked by resolved path and inode at submit)."""
+    try:
+        check_outputs({name: workdir / params[name] for name in inputs},
+                      {name: workdir / params[name] for name in outputs})
+    except AliasError as err:
+        raise ParamError(err.output, str(err)) from None
 
 
 def _seed(meaning):
-    return Param("seed", "int", meaning, 0, minimum=0)
+    return Param("seed", "int", meaning, 0, minimum=0, maximum=SEED_LIMIT - 1)
+
+
+def _seconds(name, meaning, kind="number"):
+    return Param(name, kind, meaning, minimum=0.01, maximum=MAX_TIME_S)
+
+
+def _reserved(path, workdir):
+    """Whether ``path`` is the service's own: the job table folder or something in it, the lock file."""
+    workdir = pathlib.Path(workdir)
+    return path in (workdir / TABLE_NAME, workdir / LOCK_NAME) or workdir / TABLE_NAME in path.parents
+
+
+def _short(value, limit=80):
+    """``repr(value)`` cut to ``limit`` characters: an error message must not echo a megabyte."""
+    text = repr(value)
+    return text if len(text) <= limit else text[:limit] + "..."
 
 
 
 JOB_TYPES = {job_type.name: job_type for job_type in (
     JobType("render", "render a scene package with one algorithm for a wall-clock budget -> EXR", (
-        Param("package", "dir", "scene package directory (addon/core/SCENE_PACKAGE.md)"),
+        Param("package", "package", "scene package directory (addon/core/SCENE_PACKAGE.md)"),
         Param("algorithm", "choice", "Mitsuba algorithm", choices=ALGORITHM_NAMES),
-        Param("time_s", "number", "render time budget in seconds (kernel compilation excluded)",
-              minimum=0.01),
+        _seconds("time_s", "render time budget in seconds (kernel compilation excluded)"),
         Param("out", "out", "EXR file to write", suffix=".exr"),
         _seed("seed of the render"),
         Param("spp_per_pass", "int", "samples per pixel of one progressive pass (default: renderer's)",
               None, minimum=1),
     ), _run_render, _check_render_params),
     JobType("dataset", "add a scene to a training set: reference + A, B x budgets x runs", (
-        Param("package", "dir", "scene package directory"),
+        Param("package", "package", "scene package directory"),
         Param("dataset", "outdir", "dataset directory (docs/dataset.md); created if missing"),
         Param("scene", "name", "the scene's name in the dataset (default: the package folder's)", None),
         Param("a", "choice", "algorithm A (ignored when a_files is given)", "path", choices=ALGORITHM_NAMES),
         Param("b", "choice", "algorithm B", "sppm", choices=ALGORITHM_NAMES),
         Param("a_files", "files", "pre-rendered A EXRs (e.g. Cycles), one per budget and run, "
                                   "budget-major order", None),
-        Param("budgets", "numbers", "render time budgets in seconds", minimum=0.01),
-        Param("runs", "int", "independent runs per budget", 1, minimum=1),
-        Param("reference_time_s", "number", "render time of the reference", minimum=0.01),
+        _seconds("budgets", "render time budgets in seconds", "numbers"),
+        Param("runs", "int", "independent runs per budget", 1, minimum=1, maximum=MAX_DATASET_RENDERS),
+        _seconds("reference_time_s", "render time of the reference"),
         Param("reference_algorithm", "choice", "algorithm of the reference", "path", choices=ALGORITHM_NAMES),
         _seed("base seed; every render of the dataset gets its own seed derived from it"),
     ), _run_dataset, _check_dataset_params),
@@ -792,7 +913,7 @@ JOB_TYPES = {job_type.name: job_type for job_type in (
         Param("dataset", "dir", "dataset directory"),
         Param("out", "out", "model file to write", suffix=".npz"),
         Param("max_pixels_per_capture", "int", "pixels sampled from each (scene, budget, run)", 4096,
-              minimum=1),
+              minimum=1, maximum=MAX_PIXELS),
         _seed("seed of the pixel sampling and of the forest"),
     ), _run_train),
     JobType("blend", "blend two renders with a model -> blended EXR + weight EXR", (
@@ -807,6 +928,7 @@ JOB_TYPES = {job_type.name: job_type for job_type in (
         Param("b", "file", "EXR of algorithm B"),
         Param("out", "out", ".npz file to write (loads with allow_pickle=False)", suffix=".npz"),
         Param("feature_names", "strs", "column order, e.g. the model's feature_names "
-                                       "(default: every column carrying energy)", None),
-    ), _run_features),
+                                       "(default: every column carrying energy)", None,
+              maximum=MAX_FEATURE_NAMES),
+    ), _run_features, _check_features_params),
 )}

@@ -9,10 +9,17 @@ Layers: ``ServiceApp`` turns a ``Request`` into a ``Response`` with no sockets i
 it in-process); ``_Handler`` adapts it to ``http.server``; ``Service`` owns the socket, the job runner
 and shutdown.  Security model: loopback only unless ``--allow-remote``, a random bearer token per
 start, bodies capped, every path parameter confined to the work directory (``trainer/jobs.py``).
+
+One service per work directory: ``WorkdirLock`` holds an ``fcntl`` lock on ``<workdir>/service.lock``
+while the service runs (two services would render at the same time, breaking equal-time budgets,
+and write the same job table), and writes the ready line into it (mode 0600) so that the add-on
+reuses a running service instead of starting a second one.
 """
 
 import dataclasses
+import fcntl
 import hmac
+import math
 import http.server
 import ipaddress
 import json
@@ -77,8 +84,8 @@ def _parse_value(name, text, kind):
         value = kind(text)
     except ValueError:
         raise ValueError(f"setting {name} needs a {kind.__name__}, got {text!r}") from None
-    if value <= 0:
-        raise ValueError(f"setting {name} must be positive, got {text!r}")
+    if not (math.isfinite(value) and value > 0):
+        raise ValueError(f"setting {name} must be a positive finite number, got {text!r}")
     return value
 
 
@@ -328,6 +335,55 @@ class _Server(http.server.ThreadingHTTPServer):
     daemon_threads = True
 
 
+class WorkdirBusy(OSError):
+    """Another service holds the work directory's lock; the message names its pid and port."""
+
+
+class WorkdirLock:
+    """An exclusive ``fcntl.flock`` on ``<workdir>/service.lock``, held for the service's lifetime.
+
+    The kernel drops the lock when the process dies (kill -9 included), so a stale file never
+    blocks a new start.  The file's content is the ready line, written in place (not replaced:
+    a new inode would be a second, unlocked lock file)."""
+
+    def __init__(self, workdir):
+        self.path = pathlib.Path(workdir) / jobs.LOCK_NAME
+        self._fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC, 0o600)
+        try:
+            fcntl.flock(self._fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(self._fd)
+            holder = read_lock_info(workdir)
+            raise WorkdirBusy(f"another service already serves {workdir} (pid {holder.get('pid', '?')}, "
+                              f"port {holder.get('port', '?')}); use it, or stop it first") from None
+
+    def publish(self, info):
+        os.fchmod(self._fd, 0o600)
+        os.ftruncate(self._fd, 0)
+        os.pwrite(self._fd, (json.dumps(info) + "\n").encode("utf-8"), 0)
+        os.fsync(self._fd)
+
+    def release(self):
+        if self._fd is not None:
+            os.ftruncate(self._fd, 0)  # a reader must not take a stopped service for a live one
+            os.close(self._fd)
+            self._fd = None
+
+
+def read_lock_info(workdir):
+    """The ready line of the service holding ``workdir`` ({} while it starts or when none wrote one)."""
+    try:
+        with open(pathlib.Path(workdir) / jobs.LOCK_NAME, encoding="utf-8", opener=_no_follow) as stream:
+            info = json.loads(stream.read(1 << 16) or "{}")
+    except (OSError, ValueError):
+        return {}
+    return info if isinstance(info, dict) else {}
+
+
+def _no_follow(path, flags):
+    return os.open(path, flags | os.O_NOFOLLOW)
+
+
 class Service:
     """The listening socket, the job runner and the app, started and stopped together."""
 
@@ -336,14 +392,20 @@ class Service:
         family = check_host(host, allow_remote)
         self.workdir = pathlib.Path(workdir).resolve()
         self.workdir.mkdir(parents=True, exist_ok=True)
-        self.token = secrets.token_urlsafe(32)
-        self.runner = jobs.JobRunner(self.workdir, {name: t.run for name, t in jobs.JOB_TYPES.items()},
-                                     history_limit=self.settings["history_limit"])
-        self.app = ServiceApp(self.runner, self.token, self.settings, on_shutdown=self.request_shutdown)
-        handler = type("Handler", (_Handler,), {"app": self.app})
-        server_class = type("Server", (_Server,), {"address_family": family})
-        self.httpd = server_class((host, port), handler)
+        self.lock = WorkdirLock(self.workdir)  # before the job table is read: it is this service's
+        try:
+            self.token = secrets.token_urlsafe(32)
+            self.runner = jobs.JobRunner(self.workdir, {name: t.run for name, t in jobs.JOB_TYPES.items()},
+                                         history_limit=self.settings["history_limit"])
+            self.app = ServiceApp(self.runner, self.token, self.settings, on_shutdown=self.request_shutdown)
+            handler = type("Handler", (_Handler,), {"app": self.app})
+            server_class = type("Server", (_Server,), {"address_family": family})
+            self.httpd = server_class((host, port), handler)
+        except BaseException:
+            self.lock.release()
+            raise
         self.host, self.port = host, self.httpd.server_address[1]
+        self.lock.publish(self.ready_info())
         self._stopped = threading.Event()
 
     @property
@@ -362,8 +424,13 @@ class Service:
             self.httpd.serve_forever(poll_interval=0.05)
         finally:
             self.runner.stop(self.settings["stop_timeout_s"])
-            self.httpd.server_close()
+            self.close()
             self._stopped.set()
+
+    def close(self):
+        """Close the socket and give the work directory up (``serve_forever`` does it at the end)."""
+        self.httpd.server_close()
+        self.lock.release()
 
     def request_shutdown(self):
         # shutdown() blocks until serve_forever returns, so it must not run on a request thread
@@ -428,7 +495,7 @@ def serve_main(args):
     try:
         settings = parse_settings(args.setting)
         service = Service(args.workdir, args.host, args.port, settings, args.allow_remote)
-    except (ValueError, OSError) as err:
+    except (ValueError, OSError, OverflowError) as err:
         print(f"autoblend-service: error: {err}", file=sys.stderr)
         return 2
     for signum in (signal.SIGTERM, signal.SIGINT):

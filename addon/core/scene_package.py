@@ -35,6 +35,12 @@ AREA_SHAPES = ("rectangle", "disk")
 WORLD_TYPES = ("constant", "envmap")
 FOV_AXES = ("x", "y", "larger")
 COLORSPACES = ("srgb", "linear")
+# Film size limit: 2**27 pixels (e.g. 16384 x 8192) is 1.5 GB per float32 RGB buffer, and a
+# renderer keeps several; larger films fail in the allocator mid-render instead of here.
+MAX_PIXELS = 2 ** 27
+# Largest magnitude of a transform entry: a scale beyond it overflows float32 geometry (1e200 made
+# a mesh vanish silently), while a kilometre-sized scene in millimetres is still only 1e6.
+MAX_MATRIX_ENTRY = 1e12
 IDENTITY = ((1.0, 0.0, 0.0, 0.0), (0.0, 1.0, 0.0, 0.0), (0.0, 0.0, 1.0, 0.0), (0.0, 0.0, 0.0, 1.0))
 
 
@@ -299,6 +305,8 @@ def load_package(path):
         raise ScenePackageError(f"{file}: no scene description (not a scene package)") from None
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise ScenePackageError(f"{file}: cannot read JSON: {exc}") from None
+    except RecursionError:
+        raise ScenePackageError(f"{file}: cannot read JSON: nested too deeply") from None
     return _Reader(root, file).package(data)
 
 
@@ -355,6 +363,9 @@ class _Reader:
             self.fail("camera.fov_deg", f"{fov} is not in (0, 180)")
         res = self.array(d["resolution"], "camera.resolution", 2)
         res = tuple(self.integer(v, "camera.resolution", 1, 1 << 16) for v in res)
+        if res[0] * res[1] > MAX_PIXELS:
+            self.fail("camera.resolution", f"{res[0]}x{res[1]} is {res[0] * res[1]} pixels, more than "
+                                           f"the limit of {MAX_PIXELS} (2^27)")
         axis = self.choice(d.get("fov_axis", "larger"), FOV_AXES, "camera.fov_axis")
         near = self.number(d.get("near", 0.01), "camera.near")
         far = self.number(d.get("far", 1000.0), "camera.far")
@@ -505,7 +516,8 @@ class _Reader:
 
     def matrix(self, v, where):
         rows = self.array(v, where, 4)
-        m = np.array([[self.number(x, where) for x in self.array(r, where, 4)] for r in rows])
+        m = np.array([[self.number(x, where, -MAX_MATRIX_ENTRY, MAX_MATRIX_ENTRY)
+                       for x in self.array(r, where, 4)] for r in rows])
         if not np.allclose(m[3], (0.0, 0.0, 0.0, 1.0)):
             self.fail(where, f"last row must be [0, 0, 0, 1] (affine), got {m[3].tolist()}")
         lin = m[:3, :3]
@@ -520,6 +532,10 @@ class _Reader:
         target = self.root / _inside(self.root, rel, f"{self.file}: {where}")
         if not target.is_file():
             self.fail(where, f"missing file {rel!r} (looked for {target})")
+        # No symlink step below the package folder: a package must not read files from elsewhere.
+        if os.path.realpath(target) != os.path.join(os.path.realpath(self.root), *pathlib.PurePosixPath(rel).parts):
+            self.fail(where, f"{rel!r} is a symlink or lies in a symlinked folder (resolves to "
+                             f"{os.path.realpath(target)}); copy the file into the package")
 
     def unique(self, names, kind):
         seen = set()
