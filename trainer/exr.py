@@ -38,16 +38,29 @@ class ExrImage:
 
 
 def read_exr(path):
-    """Read every part of an EXR file into one ``ExrImage``."""
+    """Read every part of an EXR file into one ``ExrImage``; all of it or an ``ExrError``.
+
+    The OpenEXR binding only warns about a part whose pixels it cannot read and leaves it out, so
+    the parts and channels the file's headers declare are compared with what was read.
+    """
     path = pathlib.Path(path)
     if not path.is_file():
         raise ExrError(f"{path}: no such EXR file")
     if not OpenEXR.isOpenExrFile(str(path)):
         raise ExrError(f"{path}: not an OpenEXR file")
     try:
+        declared = [(part.name(), {channel.name for channel in part.header["channels"]})
+                    for part in OpenEXR.File(str(path), header_only=True).parts]
         exr = OpenEXR.File(str(path), separate_channels=True)
-    except RuntimeError as err:
+    except (RuntimeError, KeyError, TypeError) as err:
         raise ExrError(f"{path}: unreadable EXR ({err})") from err
+    read = {part.name(): part for part in exr.parts}
+    for index, (name, channel_names) in enumerate(declared):
+        part = read.get(name)
+        missing = sorted(channel_names - set(part.channels)) if part is not None else sorted(channel_names)
+        if part is None or missing:
+            raise ExrError(f"{path}: part {index} {name!r} is damaged or truncated: channel(s) "
+                           f"{', '.join(missing) or '(none)'} cannot be read")
     channels, header, size = {}, {}, None
     for part in exr.parts:
         part_size = (part.width(), part.height())
@@ -60,8 +73,8 @@ def read_exr(path):
             if name in channels:
                 raise ExrError(f"{path}: channel {name!r} appears in more than one part")
             channels[name] = np.ascontiguousarray(channel.pixels, dtype=np.float32)
-    if size is None:
-        raise ExrError(f"{path}: EXR file has no parts")
+    if not channels:
+        raise ExrError(f"{path}: the EXR file holds no channels")
     return ExrImage(channels=channels, header=header, size=size)
 
 

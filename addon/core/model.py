@@ -18,10 +18,13 @@ File format (``.npz``, a zip of ``.npy`` arrays, read with ``allow_pickle=False`
 - ``threshold``, ``value``: float32, concatenated the same way.
 Writes are atomic (temporary file + ``os.replace``).  Every way a file can be wrong -- not a zip,
 truncated, another program's npz, another version, arrays that disagree -- raises
-``ModelFileError`` naming the file.
+``ModelFileError`` naming the file.  A file whose arrays would need more than ``MAX_ARRAY_BYTES``
+(256 MiB; the bundled model needs 64 kB, a 100-tree forest of depth 20 would need a few MB per tree)
+is refused from its ``.npy`` headers and zip sizes alone, before any array is read.
 """
 
 import json
+import math
 import zipfile
 import zlib
 from dataclasses import dataclass, field, replace
@@ -35,6 +38,8 @@ FORMAT_VERSION = 1
 # Inference compiles a tree to a perfect binary tree of 2**depth leaves; 20 keeps that in memory.
 MAX_DEPTH = 20
 _ARRAYS = ("feature", "threshold", "left", "right", "value")
+MAX_ARRAY_BYTES = 256 << 20
+_NPY_HEADER_READERS = {(1, 0): np.lib.format.read_array_header_1_0, (2, 0): np.lib.format.read_array_header_2_0}
 _INTEGER_ARRAYS = ("feature", "left", "right")
 
 
@@ -144,20 +149,28 @@ def load_model(path):
         return _model_from(header, arrays)
     except ModelFileError:
         raise
-    except (OSError, EOFError, ValueError, KeyError, TypeError, zipfile.BadZipFile, zlib.error) as error:
+    except (OSError, EOFError, ValueError, KeyError, TypeError, RecursionError, zipfile.BadZipFile,
+            zlib.error) as error:
         raise ModelFileError(f"{path}: not a usable Auto-blend model file ({error})") from error
 
 
 def _read_npz(path):
-    npz = np.load(path, allow_pickle=False)
-    if not isinstance(npz, np.lib.npyio.NpzFile):
-        raise ModelFileError(f"{path}: a single .npy array, not an Auto-blend model (.npz)")
-    with npz:
+    if not zipfile.is_zipfile(path):
+        with open(path, "rb") as stream:
+            start = stream.read(len(np.lib.format.MAGIC_PREFIX))
+        kind = "a single .npy array" if start == np.lib.format.MAGIC_PREFIX else "not a zip file (or a truncated one)"
+        raise ModelFileError(f"{path}: {kind}, not an Auto-blend model (.npz)")
+    with zipfile.ZipFile(path) as archive:
+        members = {info.filename.removesuffix(".npy"): info for info in archive.infolist()}
         expected = {"header", *_ARRAYS}
-        if set(npz.files) != expected:
-            raise ModelFileError(f"{path}: not an Auto-blend model: arrays {sorted(npz.files)}, "
+        if set(members) != expected or len(members) != len(archive.infolist()):
+            raise ModelFileError(f"{path}: not an Auto-blend model: arrays {sorted(members)}, "
                                  f"expected {sorted(expected)}")
-        arrays = {name: npz[name] for name in npz.files}
+        _check_sizes(path, archive, members.values())
+        arrays = {}
+        for name, info in members.items():
+            with archive.open(info) as stream:
+                arrays[name] = np.lib.format.read_array(stream, allow_pickle=False)
     header = json.loads(arrays.pop("header").astype(np.uint8, casting="safe").tobytes().decode("utf-8"))
     if not isinstance(header, dict) or header.get("format") != FORMAT_NAME:
         raise ModelFileError(f"{path}: not an Auto-blend model (format "
@@ -169,6 +182,23 @@ def _read_npz(path):
     if missing:
         raise ModelFileError(f"{path}: model header lacks {', '.join(missing)}")
     return header, arrays
+
+
+def _check_sizes(path, archive, members):
+    """Refuse arrays that would need more than ``MAX_ARRAY_BYTES``, from their headers only."""
+    total = 0
+    for info in members:
+        with archive.open(info) as stream:
+            reader = _NPY_HEADER_READERS.get(np.lib.format.read_magic(stream))
+            if reader is None:
+                raise ModelFileError(f"{path}: array {info.filename!r} has an unsupported .npy version")
+            shape, _, dtype = reader(stream)
+        declared = math.prod(shape) * dtype.itemsize
+        total += max(declared, info.file_size)
+        if total > MAX_ARRAY_BYTES:
+            raise ModelFileError(f"{path}: array {info.filename!r} ({'x'.join(map(str, shape)) or 'scalar'} "
+                                 f"{dtype}) brings the model to {total} bytes, more than the limit of "
+                                 f"{MAX_ARRAY_BYTES} (MAX_ARRAY_BYTES)")
 
 
 def _model_from(header, arrays):
