@@ -1,5 +1,6 @@
 """``python -m trainer``: the parser, and each subcommand driven in-process on tiny synthetic data."""
 import json
+import re
 import subprocess
 import sys
 
@@ -65,14 +66,15 @@ def test_blend_with_a_missing_file_names_it(tiny, tmp_path, capsys):
     assert code == 2 and "m.npz" in capsys.readouterr().err
 
 
-def test_blend_refuses_renders_of_different_sizes(tiny, tmp_path):
+def test_blend_refuses_renders_of_different_sizes(tiny, tmp_path, capsys):
     model = tmp_path / "model.npz"
     main(["train", "--dataset", str(tiny.root), "--out", str(model), "--max-pixels", "256"])
     small = tmp_path / "small.exr"
     write_exr(small, {c: np.zeros((4, 4)) for c in "RGB"})
-    with pytest.raises(SystemExit, match="16x16 but .*small.exr is 4x4"):
-        main(["blend", "--a", str(tiny.root / "synthetic00/budget_1/run_0/a.exr"), "--b", str(small),
-              "--model", str(model), "--out", str(tmp_path / "o.exr")])
+    capsys.readouterr()
+    assert main(["blend", "--a", str(tiny.root / "synthetic00/budget_1/run_0/a.exr"), "--b", str(small),
+                 "--model", str(model), "--out", str(tmp_path / "o.exr")]) == 2
+    assert re.fullmatch(r"error: .*16x16 but .*small.exr is 4x4\n", capsys.readouterr().err)
 
 
 def test_synth_and_evaluate_through_python_dash_m(tmp_path):

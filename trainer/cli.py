@@ -3,22 +3,82 @@
 Each subcommand is a table row (name, handler, help, options); ``build_parser`` turns the table
 into the parser, so every option has its help text in one place.  Heavy modules are imported inside
 the handlers so that ``--help`` and unrelated subcommands stay fast.
+
+Errors: a user error (a bad option value, a missing or unreadable input, an output that would
+overwrite an input) is one line on stderr and exit code 2, found before any long work starts; a
+traceback appears only for a bug, followed by a line asking to report it (exit code 1).
 """
 
 import argparse
+import math
 import pathlib
 import sys
 import tempfile
+import traceback
 
 import numpy as np
 
 DEFAULT_MAX_PIXELS = 4096
+EXIT_USAGE, EXIT_BUG, EXIT_INTERRUPTED = 2, 1, 130
+MAX_TIME_S = 24 * 3600.0   # the service's limit too (trainer/jobs.py)
+SEED_LIMIT = 2 ** 31       # seeds are stored as 32-bit EXR ints
+BUG_LINE = ("This is a bug in Auto-blend, not a problem with the input: please report it with the "
+            "traceback above and the command line.")
+
+
+class UsageError(ValueError):
+    """A user error the command line found itself (an option value, an output folder...)."""
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """argparse with its error on one line (no usage block): ``prog: error: message``, exit 2."""
+
+    def error(self, message):
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see --help)\n")
+
+
+def bounded(kind, low, high, what):
+    """An argparse type: ``kind(text)`` within [low, high] (finite), else a one-line error."""
+    def convert(text):
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not {what}") from None
+        if not (math.isfinite(value) and low <= value <= high):
+            raise argparse.ArgumentTypeError(f"{text!r} is not {what}")
+        return value
+    convert.__name__ = what  # argparse names the type in some messages
+    return convert
+
+
+SECONDS = bounded(float, 1e-3, MAX_TIME_S, f"a number of seconds in [0.001, {MAX_TIME_S:g}]")
+SEED = bounded(int, 0, SEED_LIMIT - 1, "a seed in [0, 2^31)")
+
+
+def positive(limit):
+    return bounded(int, 1, limit, f"an integer in [1, {limit}]")
+
+
+def check_output_file(option, path):
+    """An output file's folder must exist and the path must not be a folder: checked before work."""
+    path = pathlib.Path(path)
+    if path.is_dir():
+        raise UsageError(f"{option} {path} is a directory, not a file")
+    if not path.parent.is_dir():
+        raise UsageError(f"{option} {path}: the folder {path.parent} does not exist")
+
+
+def _require_rgb(path, image):
+    missing = [c for c in "RGB" if c not in image.channels]
+    if missing:
+        raise UsageError(f"{path} lacks channel(s) {', '.join(missing)}: a render needs R, G, B")
 
 
 def _train(args):
     from addon.core.model import save_model
     from trainer.dataset import Dataset
     from trainer.evaluate import train_forest
+    check_output_file("--out", args.out)
     dataset = Dataset.open(args.dataset)
     forest, names = train_forest(dataset, dataset.scenes, args.max_pixels, args.seed)
     metadata = {"dataset": str(args.dataset), "scenes": dataset.scenes, "seed": args.seed}
@@ -30,13 +90,25 @@ def _blend(args):
     from addon.core.blend import blend
     from addon.core.features import feature_matrix, path_features
     from addon.core.infer import predict_pixels
+    from addon.core.atomic import check_outputs
     from addon.core.model import load_model
     from trainer.exr import read_exr, rgb, write_exr
+    outputs = {"--out": args.out, "--weights": args.weights}
+    for option, path in outputs.items():
+        if path is not None:
+            check_output_file(option, path)
+    check_outputs({"--a": args.a, "--b": args.b, "--model": args.model}, outputs)
+    check_outputs({"--out": args.out}, {"--weights": args.weights})
     model = load_model(args.model)
     a, b = read_exr(args.a), read_exr(args.b)
     if a.size != b.size:
-        raise SystemExit(f"error: {args.a} is {a.size[0]}x{a.size[1]} but {args.b} is {b.size[0]}x{b.size[1]}")
-    columns, valid = path_features(a.channels, b.channels)
+        raise UsageError(f"{args.a} is {a.size[0]}x{a.size[1]} but {args.b} is {b.size[0]}x{b.size[1]}")
+    _require_rgb(args.a, a)
+    _require_rgb(args.b, b)
+    try:
+        columns, valid = path_features(a.channels, b.channels)
+    except ValueError as err:  # a contribution lacking a component: which one is in the message
+        raise UsageError(f"{args.a} / {args.b}: {err}") from None
     w = predict_pixels(model, feature_matrix(columns, model.feature_names), valid)
     blended = blend(w, rgb(a), rgb(b))
     write_exr(args.out, {c: blended[..., i] for i, c in enumerate("RGB")}, {"algorithm": "autoblend"})
@@ -83,13 +155,18 @@ def _bench(args):
 
 
 def _render(args):
+    from addon.core.atomic import check_outputs
+    from addon.core.scene_package import load_package
     from trainer.mitsuba.render import render_cli
+    check_output_file("--out", args.out)
+    check_outputs({"--scene": args.scene}, {"--out": args.out})
+    load_package(args.scene)  # a bad package is refused before the renderer starts
     return render_cli(args)
 
 
-_MAX_PIXELS = (("--max-pixels",), dict(type=int, default=DEFAULT_MAX_PIXELS,
+_MAX_PIXELS = (("--max-pixels",), dict(type=positive(2 ** 27), default=DEFAULT_MAX_PIXELS,
                                         help="training pixels sampled per capture (speed cap)"))
-_SEED = (("--seed",), dict(type=int, default=0, help="random seed"))
+_SEED = (("--seed",), dict(type=SEED, default=0, help="random seed, in [0, 2^31)"))
 
 COMMANDS = [
     ("train", _train, "train a blend forest on every scene of a dataset", [
@@ -108,13 +185,13 @@ COMMANDS = [
         _MAX_PIXELS, _SEED]),
     ("synth", _synth, "write a synthetic dataset", [
         (("--out",), dict(required=True, type=pathlib.Path, help="dataset folder to create")),
-        (("--scenes",), dict(type=int, default=6, help="number of scenes")),
-        (("--size",), dict(type=int, default=32, help="image width and height in pixels")),
-        (("--runs",), dict(type=int, default=2, help="independent runs per budget")),
+        (("--scenes",), dict(type=positive(1000), default=6, help="number of scenes")),
+        (("--size",), dict(type=positive(4096), default=32, help="image width and height in pixels")),
+        (("--runs",), dict(type=positive(1000), default=2, help="independent runs per budget")),
         _SEED]),
     ("demo", _demo, "synthetic end to end: dataset, leave-one-scene-out, error table", [
         (("--out",), dict(type=pathlib.Path, help="keep dataset and results here (default: a temp folder)")),
-        (("--scenes",), dict(type=int, default=6, help="number of synthetic scenes")),
+        (("--scenes",), dict(type=positive(1000), default=6, help="number of synthetic scenes")),
         _MAX_PIXELS, _SEED]),
     ("bench", _bench, "print the benchmark figures", [
         (("--json",), dict(action="store_true", help="one JSON object per line: name, value, unit")),
@@ -125,16 +202,17 @@ COMMANDS = [
         (("--scene",), dict(required=True, type=pathlib.Path, help="scene package folder (scene.json)")),
         (("--algorithm",), dict(required=True, choices=["path", "sppm", "lux_bdpt", "lux_mlt", "lux_vcm"],
                                        help="rendering algorithm (lux_*: LuxCore)")),
-        (("--time",), dict(required=True, type=float, help="time budget in seconds")),
-        (("--seed",), dict(type=int, default=0, help="seed of the first pass")),
-        (("--out",), dict(required=True, type=pathlib.Path, help="EXR file to write")),
-        (("--spp-per-pass",), dict(type=int, default=4, help="samples per pixel of each short pass"))]),
+        (("--time",), dict(required=True, type=SECONDS, help=f"time budget in seconds, at most {MAX_TIME_S:g}")),
+        (("--seed",), dict(type=SEED, default=0, help="seed of the first pass, in [0, 2^31)")),
+        (("--out",), dict(required=True, type=pathlib.Path, help="EXR file to write (not inside --scene)")),
+        (("--spp-per-pass",), dict(type=positive(1 << 16), default=4,
+                                   help="samples per pixel of each short pass"))]),
 ]
 
 
 def build_parser():
     """The one parser of ``python -m trainer``."""
-    parser = argparse.ArgumentParser(prog="python -m trainer", description=__doc__.splitlines()[0])
+    parser = OneLineParser(prog="python -m trainer", description=__doc__.splitlines()[0])
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name, handler, help_text, options in COMMANDS:
         sub = commands.add_parser(name, help=help_text, description=help_text)
@@ -146,13 +224,32 @@ def build_parser():
     return parser
 
 
-def main(argv=None):
-    args = build_parser().parse_args(argv)
+def user_errors():
+    """The exception types that mean bad input, not a bug: one line and exit code 2."""
+    from addon.core.atomic import AliasError
     from addon.core.model import ModelFileError
+    from addon.core.scene_package import ScenePackageError
     from trainer.dataset import DatasetError
     from trainer.exr import ExrError
+    return (UsageError, AliasError, DatasetError, ExrError, ModelFileError, ScenePackageError, OSError)
+
+
+def run_guarded(function, *args):
+    """``function(*args)`` with the command line's error rules; returns the exit code."""
     try:
-        return args.handler(args) or 0
-    except (DatasetError, ExrError, ModelFileError, FileNotFoundError) as err:
+        return function(*args) or 0
+    except user_errors() as err:
         print(f"error: {err}", file=sys.stderr)
-        return 2
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except Exception:
+        traceback.print_exc()
+        print(BUG_LINE, file=sys.stderr)
+        return EXIT_BUG
+
+
+def main(argv=None):
+    args = build_parser().parse_args(argv)
+    return run_guarded(args.handler, args)

@@ -338,17 +338,18 @@ def train_model(dataset, out, max_pixels_per_capture=4096, seed=0):
 
 
 def main(argv=None):
-    import argparse
-    parser = argparse.ArgumentParser(prog="python -m trainer.trainset", description=__doc__.splitlines()[0])
+    """The command line: one-line errors and exit code 2 for bad input (``trainer.cli`` rules)."""
+    from trainer.cli import SECONDS, SEED, OneLineParser, positive, run_guarded
+    parser = OneLineParser(prog="python -m trainer.trainset", description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=pathlib.Path, required=True, help="dataset folder (created or resumed)")
     parser.add_argument("--blend-files", type=pathlib.Path, default=BLEND_FILES, help="folder of .blend scenes")
     parser.add_argument("--scenes", nargs="*", help="scene names (default: every .blend in the folder)")
-    parser.add_argument("--resolution", type=int, default=Config.resolution)
-    parser.add_argument("--budgets", type=float, nargs="+", default=list(Config.budgets))
-    parser.add_argument("--runs", type=int, default=Config.runs)
-    parser.add_argument("--reference-time", type=float, default=Config.reference_time_s)
+    parser.add_argument("--resolution", type=positive(1 << 13), default=Config.resolution)
+    parser.add_argument("--budgets", type=SECONDS, nargs="+", default=list(Config.budgets))
+    parser.add_argument("--runs", type=positive(1000), default=Config.runs)
+    parser.add_argument("--reference-time", type=SECONDS, default=Config.reference_time_s)
     parser.add_argument("--max-path-length", type=int, default=Config.max_path_length)
-    parser.add_argument("--seed", type=int, default=Config.seed)
+    parser.add_argument("--seed", type=SEED, default=Config.seed)
     parser.add_argument("--pair", default=Config.pair,
                         help="algorithms A+B (trainer/pairs.py), e.g. sppm+lux_bdpt")
     parser.add_argument("--model", type=pathlib.Path, help="then train on the whole set and write this model")
@@ -356,6 +357,10 @@ def main(argv=None):
                         help="other sets to copy identical renders from (references, a shared member)")
     parser.add_argument("--scheduler", help="address of a Dask scheduler (default: a local one-worker cluster)")
     args = parser.parse_args(argv)
+    return run_guarded(_main, parser, args)
+
+
+def _main(parser, args):
     files = blend_scenes(args.blend_files)
     unknown = sorted(set(args.scenes or []) - set(files))
     if unknown:
@@ -381,4 +386,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())
