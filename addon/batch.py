@@ -11,24 +11,37 @@ With the bpy module (the .blend is the first argument)::
     python addon/batch.py --mode train --dataset D --out M.json
 
 ``blend`` writes into DIR the A / B / weights / blended EXRs, a PNG preview, ``summary.json`` and
-``<name>_blended.blend`` (the scene with its "Auto-blend" compositor group).  The service is started
-with its work directory at the folder that holds every path of the run (it reads and writes only
-inside it) and stopped at the end.  Progress goes to stdout, errors to stderr.
+``<name>_blended.blend`` (the scene with its "Auto-blend" compositor group).  The service's work
+directory is the folder that holds every path of the run (it reads and writes only inside it): a
+service already running on that folder (another Blender session, another batch run) is used, else
+one is started and stopped at the end.  Progress goes to stdout, errors to stderr.
 
 Exit codes: 0 done; 2 bad arguments or inputs (missing file, no camera, unknown scene or algorithm
-pair, unreadable model); 3 the service is missing, failed to start or failed a job; 4 another
-failure (a render or export error); 130 cancelled.
+pair, unreadable model), one line on stderr; 3 the service is missing, failed to start or failed a
+job; 4 another failure (a render or export error); 130 cancelled; 1 a bug (a traceback, then a line
+asking to report it).
 """
 
 import argparse
 import importlib
+import math
 import os
 import pathlib
 import sys
 import time
+import traceback
 
-EXIT_OK, EXIT_USAGE, EXIT_SERVICE, EXIT_FAILED, EXIT_CANCELLED = 0, 2, 3, 4, 130
+EXIT_OK, EXIT_BUG, EXIT_USAGE, EXIT_SERVICE, EXIT_FAILED, EXIT_CANCELLED = 0, 1, 2, 3, 4, 130
 MODES = ("blend", "add-to-training", "train")
+MAX_TIME_S = 24 * 3600.0  # the service's limit of one render budget (docs/service.md)
+SEED_LIMIT = 2 ** 31
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """argparse with its error on one line (no usage block), exit code 2."""
+
+    def error(self, message):
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see --help)\n")
 
 
 def _package():
@@ -49,7 +62,7 @@ def script_args(argv):
 
 
 def parse_args(args):
-    parser = argparse.ArgumentParser(prog="batch.py", description=__doc__.splitlines()[0])
+    parser = OneLineParser(prog="batch.py", description=__doc__.splitlines()[0])
     parser.add_argument("blend_file", nargs="?", help=".blend to open (bpy module only; Blender opens its own)")
     parser.add_argument("--mode", choices=MODES, default="blend")
     parser.add_argument("--time", type=float, help="seconds of rendering per algorithm (blend, add-to-training)")
@@ -76,8 +89,11 @@ def _missing(args):
     missing = [f"--{name}" for name in needs[args.mode] if getattr(args, name) is None]
     if missing:
         return f"mode {args.mode} needs {', '.join(missing)}"
-    if args.time is not None and not args.time > 0:
-        return f"--time must be a positive number of seconds, got {args.time}"
+    for option, value in (("--time", args.time), ("--reference-time", args.reference_time)):
+        if value is not None and not (math.isfinite(value) and 0 < value <= MAX_TIME_S):
+            return f"{option} must be a positive number of seconds up to {MAX_TIME_S:g}, got {value}"
+    if not 0 <= args.seed < SEED_LIMIT:
+        return f"--seed must be in [0, 2^31), got {args.seed}"
     return None
 
 
@@ -114,7 +130,8 @@ def _start_service(pkg, args, paths):
     workdir = pathlib.Path(os.path.commonpath([str(pathlib.Path(p).resolve()) for p in paths]))
     process = pkg.service_client.launch(args.interpreter or defaults.default_interpreter(),
                                         args.project_root or defaults.default_project_root(), workdir)
-    print(f"starting the service (work directory {workdir})", flush=True)
+    verb = "using the running service" if process.shared else "starting the service"
+    print(f"{verb} (work directory {workdir})", flush=True)
     for _ in process.ready_steps():
         time.sleep(0.1)
     return process
@@ -178,12 +195,17 @@ def main(argv=None):
     except pkg.service_client.ServiceError as err:
         print(f"service error: {err}", file=sys.stderr)
         return EXIT_SERVICE
-    except (FileNotFoundError, LookupError, ValueError, pkg.pipeline.PipelineError) as err:
+    except (OSError, LookupError, ValueError, pkg.pipeline.PipelineError) as err:
         print(f"error: {err}", file=sys.stderr)
         return EXIT_USAGE
     except RuntimeError as err:
         print(f"failed: {err}", file=sys.stderr)
         return EXIT_FAILED
+    except Exception:
+        traceback.print_exc()
+        print("This is a bug in Auto-blend, not a problem with the input: please report it with the "
+              "traceback above and the command line.", file=sys.stderr)
+        return EXIT_BUG
     return EXIT_OK
 
 

@@ -7,6 +7,9 @@ runs ``blender_ext.py build --source-dir`` and ``validate`` on it.
 
     python addon/build_extension.py [--out build/<id>-<version>.zip] [--blender-ext PATH]
 
+Exit codes: 0 built; 2 a bad option (``--out`` a folder or not a .zip, a missing ``--blender-ext``),
+one line on stderr; 1 Blender's tool refused the package (its output follows the error).
+
 The tool ships with Blender (and the bpy wheel) as
 ``<scripts>/addons_core/bl_pkg/cli/blender_ext.py``; it is found without importing bpy.
 """
@@ -78,13 +81,36 @@ def default_zip():
     return REPO / "build" / f"{manifest['id']}-{manifest['version']}.zip"
 
 
+class _OneLineParser(argparse.ArgumentParser):
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
+
+
+def _usage_problem(args):
+    """What is wrong with the options, checked before staging anything; None when they are fine."""
+    out = pathlib.Path(args.out)
+    if out.suffix != ".zip" or out.is_dir():
+        return f"--out {out} must be a .zip file path, not a folder"
+    if out.parent.exists() and not out.parent.is_dir():
+        return f"--out {out}: {out.parent} is not a folder"
+    if args.blender_ext and not pathlib.Path(args.blender_ext).is_file():
+        return f"--blender-ext {args.blender_ext}: no such file"
+    return None
+
+
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = _OneLineParser(prog="build_extension.py", description=__doc__.splitlines()[0])
     parser.add_argument("--out", default=str(default_zip()), help="zip to write")
     parser.add_argument("--blender-ext", help="path of Blender's blender_ext.py")
     args = parser.parse_args(argv)
+    problem = _usage_problem(args)
+    if problem:
+        parser.error(problem)
     try:
         print(build(args.out, args.blender_ext))
+    except OSError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
     except BuildError as err:
         print(f"error: {err}", file=sys.stderr)
         return 1

@@ -5,6 +5,11 @@ because Mitsuba, the feature extraction and the training need packages Blender d
 prints one JSON line ``{"url", "port", "token", "pid"}`` when it is ready and authenticates every
 request with ``Authorization: Bearer <token>``.
 
+One service per work directory: the service holds a lock on ``<workdir>/service.lock`` and writes
+its ready line there (mode 0600).  ``launch`` reads it first and reuses a live service of the same
+work directory (``SharedService``: stopping it is left to the process that started it), so two
+Blender sessions or batch runs on one folder never render at the same time.
+
 Nothing here blocks for long on its own: ``ServiceProcess.ready_steps`` and ``ServiceClient.follow``
 are generators that yield while they wait, so a modal operator can step them from a timer and a
 batch run can drive them with a sleep (``pipeline.StepRunner``).
@@ -22,6 +27,8 @@ import urllib.error
 import urllib.request
 
 _LOG_TAIL_CHARS = 2000
+LOCK_FILE = "service.lock"  # trainer/jobs.py LOCK_NAME: the running service's ready line
+_ATTACH_TIMEOUT_S = 5.0
 
 
 class ServiceError(RuntimeError):
@@ -112,12 +119,48 @@ def _error_text(err):
         return str(err.reason)
 
 
+class SharedService:
+    """A service that another process started on the same work directory: used, never stopped."""
+
+    shared = True
+
+    def __init__(self, client):
+        self.client = client
+
+    def poll_ready(self):
+        return self.client
+
+    def ready_steps(self, timeout_s=60.0):
+        yield from ()
+        return self.client
+
+    def stop(self, timeout_s=10.0):
+        """Nothing to do: the service belongs to the process that started it."""
+
+
+def attach(workdir):
+    """A ``SharedService`` for the live service of ``workdir`` named by its lock file, else None."""
+    try:
+        ready = json.loads((pathlib.Path(workdir) / LOCK_FILE).read_text("utf-8") or "null")
+        probe = ServiceClient(ready["url"], ready["token"], ready.get("workdir"), _ATTACH_TIMEOUT_S)
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return None  # no service, one still starting, or a stopped one (it empties the file)
+    try:
+        probe.request("GET", "/version")  # the token must be accepted: the very service, alive
+    except (ServiceError, ValueError):
+        return None
+    return SharedService(ServiceClient(probe.url, probe.token, probe.workdir))
+
+
 class ServiceProcess:
     """A service process started by this add-on: its ready line, its log, and how to stop it."""
 
-    def __init__(self, popen, log_path):
+    shared = False
+
+    def __init__(self, popen, log_path, workdir=None):
         self.popen = popen
         self.log_path = pathlib.Path(log_path)
+        self.workdir = workdir
         self.client = None
         self._lines = queue.Queue()
         threading.Thread(target=self._read_stdout, daemon=True).start()
@@ -135,6 +178,11 @@ class ServiceProcess:
                 break
             self.client = _client_from_line(line)
         if self.client is None and self.popen.poll() is not None:
+            # Another session started a service on the same folder first: this one exited; use that.
+            shared = attach(self.workdir) if self.workdir is not None else None
+            if shared is not None:
+                self.client = shared.client
+                return self.client
             raise ServiceError(f"the service exited with code {self.popen.returncode} before it was "
                                f"ready; its log {self.log_path} ends with:\n{self.log_tail()}")
         return self.client
@@ -187,10 +235,14 @@ def _client_from_line(line):
 
 
 def launch(interpreter, project_root, workdir):
-    """Start ``<interpreter> -m trainer serve`` in ``project_root``; return the ServiceProcess.
+    """The service of ``workdir``: a running one (``SharedService``), else ``<interpreter> -m trainer
+    serve`` started in ``project_root`` (a ``ServiceProcess``).
 
     ``project_root`` is the folder that holds the ``trainer`` package (the repository).
     """
+    shared = attach(workdir)
+    if shared is not None:
+        return shared
     exe = _checked_interpreter(interpreter)
     root = pathlib.Path(project_root)
     if not (root / "trainer" / "__init__.py").is_file():
@@ -208,7 +260,7 @@ def launch(interpreter, project_root, workdir):
                                      stdin=subprocess.DEVNULL, text=True)
         except OSError as err:
             raise ServiceError(f"cannot start the service with {exe}: {err}") from err
-    return ServiceProcess(popen, log_path)
+    return ServiceProcess(popen, log_path, workdir)
 
 
 def _checked_interpreter(interpreter):

@@ -184,7 +184,9 @@ def test_step_runner_reports_progress_and_cancels_by_closing():
 
 
 def _job_table(workdir):
-    return json.loads((pathlib.Path(workdir) / "jobs.json").read_text())
+    """The service's job table: one file per job in ``<workdir>/jobs`` (docs/service.md)."""
+    files = sorted((pathlib.Path(workdir) / "jobs").glob("*.json"))
+    return {"jobs": [json.loads(path.read_text())["job"] for path in files]}
 
 
 def test_failed_service_job_reports_its_error_text(registered, tmp_path):

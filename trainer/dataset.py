@@ -5,6 +5,7 @@ per (budget, run) the two algorithms' EXRs; loading with checks, and training sa
 import dataclasses
 import functools
 import json
+import os
 import pathlib
 import zlib
 
@@ -78,6 +79,8 @@ class Dataset:
             raise DatasetError(f"{path}: no dataset index") from None
         except (json.JSONDecodeError, UnicodeDecodeError) as err:
             raise DatasetError(f"{path}: not valid JSON ({err})") from None
+        except RecursionError:
+            raise DatasetError(f"{path}: not valid JSON (nested too deeply)") from None
         _check_index(path, index)
         return cls(root, index)
 
@@ -126,6 +129,11 @@ class Dataset:
 
     def _read(self, relative, require_time):
         path = self.root / relative
+        # The index is data: no entry may lead out of the dataset, through a symlink either (the
+        # service serves datasets of its work directory and must not read files elsewhere).
+        root = os.path.realpath(self.root)
+        if os.path.commonpath([root, os.path.realpath(path)]) != root:
+            raise DatasetError(f"{path}: resolves to {os.path.realpath(path)}, outside the dataset {root}")
         try:
             image = read_exr(path)
         except ExrError as err:
@@ -148,7 +156,10 @@ def _check_index(path, index):
         if not isinstance(entry, dict) or not isinstance(entry.get("reference"), str):
             raise DatasetError(f"{path}: scene {scene!r} needs a 'reference' path")
         _check_relative(path, scene, entry["reference"])
-        for render in entry.get("renders", []):
+        renders = entry.get("renders", [])
+        if not isinstance(renders, list) or not all(isinstance(render, dict) for render in renders):
+            raise DatasetError(f"{path}: scene {scene!r}: 'renders' must be a list of objects")
+        for render in renders:
             if not (isinstance(render.get("budget"), (int, float)) and isinstance(render.get("run"), int)):
                 raise DatasetError(f"{path}: scene {scene!r} has a render without numeric budget and run")
             for algorithm in ALGORITHMS:
