@@ -6,7 +6,7 @@ STAMP  := $(VENV)/.installed
 # Keep Blender's first-run files out of the home folder.
 export BLENDER_USER_RESOURCES ?= $(CURDIR)/.blender-user
 
-.PHONY: setup test demo bench clean
+.PHONY: setup test demo bench clean fuzz-service
 
 setup: $(STAMP)
 
@@ -26,6 +26,11 @@ DEMO_TIME  ?= 4
 DEMO_OUT   ?= out/demo
 demo: $(STAMP)
 	$(PY) addon/batch.py $(DEMO_SCENE) --time $(DEMO_TIME) --model addon/models/default.npz --out $(DEMO_OUT)
+
+# Property-based fuzzing of the service and the command line: 10,000 examples per input kind
+# (make test runs the same properties with a fixed seed and a few examples each).
+fuzz-service: $(STAMP)
+	AUTOBLEND_FUZZ_EXAMPLES=10000 nice -n 10 $(PY) -m pytest tests/test_fuzz.py -q -p no:randomly
 
 bench: $(STAMP)
 	$(PY) -m trainer bench

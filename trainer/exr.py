@@ -13,6 +13,7 @@ import numpy as np
 import OpenEXR
 
 from addon.core.atomic import atomic_path
+from addon.core.scene_package import MAX_PIXELS
 
 # OpenEXR stores a Python int as a 32-bit attribute and silently wraps larger ones.
 _INT32 = (-(2 ** 31), 2 ** 31 - 1)
@@ -41,7 +42,8 @@ def read_exr(path):
     """Read every part of an EXR file into one ``ExrImage``; all of it or an ``ExrError``.
 
     The OpenEXR binding only warns about a part whose pixels it cannot read and leaves it out, so
-    the parts and channels the file's headers declare are compared with what was read.
+    the parts and channels the file's headers declare are compared with what was read.  A header
+    declaring more than ``MAX_PIXELS`` per part is refused before any pixel is allocated.
     """
     path = pathlib.Path(path)
     if not path.is_file():
@@ -49,11 +51,21 @@ def read_exr(path):
     if not OpenEXR.isOpenExrFile(str(path)):
         raise ExrError(f"{path}: not an OpenEXR file")
     try:
-        declared = [(part.name(), {channel.name for channel in part.header["channels"]})
-                    for part in OpenEXR.File(str(path), header_only=True).parts]
-        exr = OpenEXR.File(str(path), separate_channels=True)
-    except (RuntimeError, KeyError, TypeError) as err:
-        raise ExrError(f"{path}: unreadable EXR ({err})") from err
+        return _read_parts(path)
+    except ExrError:
+        raise
+    except (RuntimeError, ValueError, KeyError, TypeError, OverflowError) as err:  # the binding's, on damage
+        raise ExrError(f"{path}: unreadable EXR ({type(err).__name__}: {err})") from err
+
+
+def _read_parts(path):
+    declared = []
+    for index, part in enumerate(OpenEXR.File(str(path), header_only=True).parts):
+        if part.width() * part.height() > MAX_PIXELS:
+            raise ExrError(f"{path}: part {index} {part.name()!r} declares {part.width()}x{part.height()} "
+                           f"pixels, more than the limit of {MAX_PIXELS}")
+        declared.append((part.name(), {channel.name for channel in part.header["channels"]}))
+    exr = OpenEXR.File(str(path), separate_channels=True)
     read = {part.name(): part for part in exr.parts}
     for index, (name, channel_names) in enumerate(declared):
         part = read.get(name)

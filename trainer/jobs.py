@@ -468,7 +468,8 @@ class Param:
     choices: tuple = ()
     minimum: float = None
     suffix: str = ""
-    maximum: float = None        # for numbers: the largest value; for lists: the most items
+    maximum: float = None        # the largest value of a number
+    max_items: int = None        # the most items of a list
 
     def check(self, value, workdir):
         """The JSON value to store for this parameter, or ``ParamError``."""
@@ -551,7 +552,7 @@ class Param:
     def _check_numbers(self, value, workdir):
         if not isinstance(value, list) or not value:
             raise ParamError(self.name, f"must be a non-empty list of numbers, got {_short(value)}")
-        return [self._check_number(item, workdir) for item in self._counted(value, MAX_DATASET_RENDERS)]
+        return [self._check_number(item, workdir) for item in self._counted(value)]
 
     def _check_choices(self, value, workdir):
         if not isinstance(value, list) or not value:
@@ -565,11 +566,10 @@ class Param:
             raise ParamError(self.name, f"must be <= {self.maximum:g}, got {value!r}")
         return value
 
-    def _counted(self, items, limit=None):
-        """A list parameter within its item limit (``maximum``, else ``limit``)."""
-        limit = self.maximum if self.maximum is not None else limit
-        if limit is not None and len(items) > limit:
-            raise ParamError(self.name, f"has {len(items)} items, more than the limit of {limit:g}")
+    def _counted(self, items):
+        """A list parameter within its item limit, checked before its items are."""
+        if self.max_items is not None and len(items) > self.max_items:
+            raise ParamError(self.name, f"has {len(items)} items, more than the limit of {self.max_items}")
         return items
 
     def resolve(self, value, ctx):
@@ -868,8 +868,8 @@ def _seed(meaning):
     return Param("seed", "int", meaning, 0, minimum=0, maximum=SEED_LIMIT - 1)
 
 
-def _seconds(name, meaning, kind="number"):
-    return Param(name, kind, meaning, minimum=0.01, maximum=MAX_TIME_S)
+def _seconds(name, meaning, kind="number", max_items=None):
+    return Param(name, kind, meaning, minimum=0.01, maximum=MAX_TIME_S, max_items=max_items)
 
 
 def _reserved(path, workdir):
@@ -902,8 +902,8 @@ JOB_TYPES = {job_type.name: job_type for job_type in (
         Param("a", "choice", "algorithm A (ignored when a_files is given)", "path", choices=ALGORITHM_NAMES),
         Param("b", "choice", "algorithm B", "sppm", choices=ALGORITHM_NAMES),
         Param("a_files", "files", "pre-rendered A EXRs (e.g. Cycles), one per budget and run, "
-                                  "budget-major order", None),
-        _seconds("budgets", "render time budgets in seconds", "numbers"),
+                                  "budget-major order", None, max_items=MAX_DATASET_RENDERS),
+        _seconds("budgets", "render time budgets in seconds", "numbers", MAX_DATASET_RENDERS),
         Param("runs", "int", "independent runs per budget", 1, minimum=1, maximum=MAX_DATASET_RENDERS),
         _seconds("reference_time_s", "render time of the reference"),
         Param("reference_algorithm", "choice", "algorithm of the reference", "path", choices=ALGORITHM_NAMES),
@@ -929,6 +929,6 @@ JOB_TYPES = {job_type.name: job_type for job_type in (
         Param("out", "out", ".npz file to write (loads with allow_pickle=False)", suffix=".npz"),
         Param("feature_names", "strs", "column order, e.g. the model's feature_names "
                                        "(default: every column carrying energy)", None,
-              maximum=MAX_FEATURE_NAMES),
+              max_items=MAX_FEATURE_NAMES),
     ), _run_features, _check_features_params),
 )}

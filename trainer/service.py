@@ -318,13 +318,16 @@ class _Handler(http.server.BaseHTTPRequestHandler):
             self.send_header("Connection", "close")
             self.close_connection = True
         self.end_headers()
+        if self.command == "HEAD":
+            return  # a HEAD answer has headers only (every HEAD gets the 405 of an unknown method)
         if response.file is not None:
             with open(response.file, "rb") as stream:
                 shutil.copyfileobj(stream, self.wfile, _FILE_CHUNK)
         else:
             self.wfile.write(response.body)
 
-    do_GET = do_POST = do_PUT = do_DELETE = do_PATCH = _respond
+    # Every standard method reaches the app, which answers 405 with Allow; others get http.server's 501.
+    do_GET = do_POST = do_PUT = do_DELETE = do_PATCH = do_HEAD = do_OPTIONS = _respond
 
     def log_message(self, format, *args):
         if self.app.settings["log_requests"]:
