@@ -30,7 +30,7 @@ demo: $(STAMP)
 # Property-based fuzzing of the service and the command line: 10,000 examples per input kind
 # (make test runs the same properties with a fixed seed and a few examples each).
 fuzz-service: $(STAMP)
-	AUTOBLEND_FUZZ_EXAMPLES=10000 nice -n 10 $(PY) -m pytest tests/test_fuzz.py -q -p no:randomly
+	AUTOBLEND_FUZZ_EXAMPLES=10000 nice -n 10 $(PY) -m pytest tests/test_fuzz.py -q
 
 bench: $(STAMP)
 	$(PY) -m trainer bench
