@@ -444,6 +444,7 @@ def _program(*argv, timeout=120):
     ([BUILD_EXTENSION, "--blender-ext", "/nonexistent/blender_ext.py"], ["--blender-ext"]),
     (["-m", "trainer", "render", "--scene", "x", "--algorithm", "bdpt", "--time", "1", "--out", "x.exr"], ["bdpt"]),
     (["-m", "trainer.trainset", "--out", "/tmp/x", "--budgets", "nan"], ["--budgets"]),
+    (["-m", "trainer.trainset", "--out", "/tmp/x", "--blend-files", "/nonexistent"], ["no .blend files"]),
 ])
 def test_case8_every_program_gives_one_line_and_exit_2(argv, words):
     done = _program(*argv)

@@ -234,11 +234,13 @@ def user_errors():
     return (UsageError, AliasError, DatasetError, ExrError, ModelFileError, ScenePackageError, OSError)
 
 
-def run_guarded(function, *args):
-    """``function(*args)`` with the command line's error rules; returns the exit code."""
+def run_guarded(function, *args, expected=()):
+    """``function(*args)`` with the command line's error rules; returns the exit code.
+
+    ``expected``: further exception types of this program whose message is the whole story."""
     try:
         return function(*args) or 0
-    except user_errors() as err:
+    except (*user_errors(), *expected) as err:
         print(f"error: {err}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:

@@ -357,11 +357,13 @@ def main(argv=None):
                         help="other sets to copy identical renders from (references, a shared member)")
     parser.add_argument("--scheduler", help="address of a Dask scheduler (default: a local one-worker cluster)")
     args = parser.parse_args(argv)
-    return run_guarded(_main, parser, args)
+    return run_guarded(_main, parser, args, expected=(TrainsetError,))
 
 
 def _main(parser, args):
     files = blend_scenes(args.blend_files)
+    if not files:
+        parser.error(f"no .blend files in {args.blend_files}")
     unknown = sorted(set(args.scenes or []) - set(files))
     if unknown:
         parser.error(f"no .blend for scene(s) {', '.join(unknown)} in {args.blend_files}")
