@@ -378,8 +378,8 @@ class _Reader:
         try:
             return self.material(d, f"material {name!r}")
         except ScenePackageError as err:
-            users = [s.get("name") for s in shapes or () if isinstance(s, dict)
-                     and s.get("material") == name]
+            shapes = shapes if isinstance(shapes, list) else ()
+            users = [s.get("name") for s in shapes if isinstance(s, dict) and s.get("material") == name]
             if not users:
                 raise
             used = ", ".join(map(repr, users))
@@ -416,7 +416,7 @@ class _Reader:
         where = f"shapes[{i}]"
         self.obj(d, where, ("name", "mesh", "material"), ("to_world",))
         where = f"shape {d['name']!r}"
-        if d["material"] not in materials:
+        if not isinstance(d["material"], str) or d["material"] not in materials:
             self.fail(where, f"unknown material {d['material']!r}")
         self.file_exists(d["mesh"], f"{where}.mesh")
         m = self.matrix(d.get("to_world", IDENTITY), f"{where}.to_world")
@@ -548,7 +548,7 @@ class _Reader:
 def _inside(root, rel, where):
     """``rel`` as a path that stays inside ``root`` (no absolute paths, no '..')."""
     p = pathlib.PurePosixPath(rel)
-    if p.is_absolute() or ".." in p.parts or not p.parts:
+    if p.is_absolute() or ".." in p.parts or not p.parts or "\0" in rel:
         raise ScenePackageError(f"{where}: path {rel!r} must be relative and stay inside {root}")
     return pathlib.Path(*p.parts)
 
