@@ -114,7 +114,7 @@ PATHS = st.sampled_from([
     "a.exr", "b.exr", "m.npz", "cornell", "ds", "new.exr", "new.npz", "sub/new.exr", "../outside/x.exr",
     "../outside/precious.exr", "/etc/passwd", "link_out/x.exr", "link_out", "link_out/precious.exr", "jobs",
     "jobs/x.json", "service.lock", "cornell/meshes/x.exr", "cornell/scene.json", "", ".", "..", "a.exr/../../x",
-    "a.exr\x00", "ds/../../outside"]) | st.text(max_size=20)
+    "a.exr\x00", "ds/../../outside", "a" * 300, "d/" * 3000]) | st.text(max_size=20)
 
 
 def _values_for(param):
@@ -228,7 +228,8 @@ def test_fuzz_raw_requests_never_stop_the_service(arena, tmp_path_factory):
     thread.start()
     methods = st.sampled_from(["GET", "POST", "PUT", "DELETE", "PATCH", "HEAD", "OPTIONS", "G\x00T", ""])
     targets = st.sampled_from(["/health", "/version", "/jobs", "/jobs/x", "/jobs/x/cancel", "/files?path=a",
-                               "/files?path=../x", "/files?path=jobs", "//", "/%00", "*"]) | st.text(max_size=30)
+                               "/files?path=../x", "/files?path=jobs", "/files?path=" + "a" * 300, "//", "/%00", "*"]) \
+        | st.text(max_size=30)
     tokens = st.sampled_from([svc.token, "wrong", ""])
     bodies = st.binary(max_size=200) | JSON.map(lambda v: json.dumps(v, allow_nan=True).encode())
 

@@ -478,7 +478,10 @@ class Param:
                 raise ParamError(self.name, "is required")
             return self.default
         checker = getattr(self, f"_check_{self.kind}")
-        return checker(value, workdir)
+        try:
+            return checker(value, workdir)
+        except OSError as err:  # a path the file system refuses to look at (too long, no permission)
+            raise ParamError(self.name, f"cannot be used: {err.strerror or err}") from None
 
     def _check_file(self, value, workdir):
         path = confined_path(workdir, value, self.name)

@@ -273,9 +273,12 @@ class ServiceApp:
             raise HttpError(400, "GET /files needs exactly one ?path=<path inside the work directory>")
         try:
             path = jobs.confined_path(self.workdir, values[0], "path")
+            found = path.is_file()
         except jobs.ParamError as err:
             raise HttpError(400, str(err)) from None
-        if not path.is_file():
+        except OSError as err:  # a name the file system refuses to look up (too long...)
+            raise HttpError(400, f"path {values[0][:80]!r}...: {err.strerror or err}") from None
+        if not found:
             raise HttpError(404, f"no file {values[0]!r} in the work directory")
         return Response(200, headers={"Content-Type": "application/octet-stream",
                                       "Content-Length": str(path.stat().st_size)}, file=path)
