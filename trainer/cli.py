@@ -18,10 +18,10 @@ import traceback
 
 import numpy as np
 
+from trainer.jobs import MAX_TIME_S, SEED_LIMIT  # the service's limits hold on the command line too
+
 DEFAULT_MAX_PIXELS = 4096
 EXIT_USAGE, EXIT_BUG, EXIT_INTERRUPTED = 2, 1, 130
-MAX_TIME_S = 24 * 3600.0   # the service's limit too (trainer/jobs.py)
-SEED_LIMIT = 2 ** 31       # seeds are stored as 32-bit EXR ints
 BUG_LINE = ("This is a bug in Auto-blend, not a problem with the input: please report it with the "
             "traceback above and the command line.")
 
@@ -87,10 +87,10 @@ def _train(args):
 
 
 def _blend(args):
+    from addon.core.atomic import check_outputs
     from addon.core.blend import blend
     from addon.core.features import feature_matrix, path_features
     from addon.core.infer import predict_pixels
-    from addon.core.atomic import check_outputs
     from addon.core.model import load_model
     from trainer.exr import read_exr, rgb, write_exr
     outputs = {"--out": args.out, "--weights": args.weights}
