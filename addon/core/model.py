@@ -149,8 +149,10 @@ def load_model(path):
         return _model_from(header, arrays)
     except ModelFileError:
         raise
-    except (OSError, EOFError, ValueError, KeyError, TypeError, RecursionError, zipfile.BadZipFile,
-            zlib.error) as error:
+    # zipfile raises NotImplementedError for an unknown compression or zip version and RuntimeError
+    # for an "encrypted" member: in a damaged file, one flipped bit away.
+    except (OSError, EOFError, ValueError, KeyError, TypeError, RecursionError, NotImplementedError,
+            RuntimeError, zipfile.BadZipFile, zlib.error) as error:
         raise ModelFileError(f"{path}: not a usable Auto-blend model file ({error})") from error
 
 
