@@ -229,6 +229,25 @@ def test_case4_dataset_job_size_is_refused_at_submit(submit, workdir, change, na
     assert jobs.JOB_TYPES["dataset"].validate(largest, workdir)["runs"] == 1000  # control: the limits are inclusive
 
 
+def test_case4_train_job_takes_a_cancel_while_it_reads_the_dataset(tmp_path):
+    from trainer.synthetic import SyntheticConfig, make_dataset
+    dataset = make_dataset(tmp_path / "ds", SyntheticConfig(n_scenes=2, size=8, runs=1, seed=1))
+    reports = []
+
+    class Context:
+        """What the train job reports to; asks it to stop at the third report, mid-reading."""
+        workdir = tmp_path
+
+        def progress(self, fraction, message=None):
+            reports.append(message)
+            if len(reports) == 3:
+                raise jobs.Cancelled("cancelled by the test")
+
+    with pytest.raises(jobs.Cancelled):
+        jobs.JOB_TYPES["train"].function(Context(), dataset.root, tmp_path / "m.npz", 64, 0)
+    assert reports[-1].startswith("reading ds/") and not (tmp_path / "m.npz").exists()
+
+
 # ---- case 5: one service per work directory ------------------------------------------------------
 
 def test_case5_second_service_on_a_workdir_is_refused_naming_the_first(running, workdir):

@@ -62,16 +62,21 @@ class Capture:
 
 
 class Dataset:
-    """A dataset opened from its ``index.json``; images are read when asked for."""
+    """A dataset opened from its ``index.json``; images are read when asked for.
 
-    def __init__(self, root, index):
+    ``on_read(path)``, when given, is called before every image is read: the service's train job
+    reports progress there, which is where its cancel takes effect (trainer/jobs.py).
+    """
+
+    def __init__(self, root, index, on_read=None):
         self.root = pathlib.Path(root)
         self.algorithms = index["algorithms"]
         self._scenes = index["scenes"]
         self._references = {}
+        self._on_read = on_read
 
     @classmethod
-    def open(cls, root):
+    def open(cls, root, on_read=None):
         path = pathlib.Path(root) / INDEX
         try:
             index = json.loads(path.read_text())
@@ -82,7 +87,7 @@ class Dataset:
         except RecursionError:
             raise DatasetError(f"{path}: not valid JSON (nested too deeply)") from None
         _check_index(path, index)
-        return cls(root, index)
+        return cls(root, index, on_read)
 
     @property
     def scenes(self):
@@ -129,6 +134,8 @@ class Dataset:
 
     def _read(self, relative, require_time):
         path = self.root / relative
+        if self._on_read is not None:
+            self._on_read(path)
         # The index is data: no entry may lead out of the dataset, through a symlink either (the
         # service serves datasets of its work directory and must not read files elsewhere).
         root = os.path.realpath(self.root)

@@ -760,7 +760,10 @@ def _run_train(ctx, dataset, out, max_pixels_per_capture, seed):
     from addon.core.model import save_model
     from trainer.dataset import Dataset
     from trainer.evaluate import train_forest
-    opened = Dataset.open(dataset)
+    def reading(path):  # every image read is a point where a cancel takes effect
+        ctx.progress(0.05, f"reading {_relative(path, ctx.workdir)}")
+
+    opened = Dataset.open(dataset, on_read=reading)
     ctx.progress(0.05, f"training on {len(opened.scenes)} scene(s)")
     forest, names = train_forest(opened, opened.scenes, max_pixels_per_capture, seed)
     ctx.progress(0.95, "writing the model")
