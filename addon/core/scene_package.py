@@ -530,12 +530,17 @@ class _Reader:
         if not isinstance(rel, str):
             self.fail(where, f"expected a relative path, got {rel!r}")
         target = self.root / _inside(self.root, rel, f"{self.file}: {where}")
-        if not target.is_file():
+        try:
+            found = target.is_file()
+        except OSError as err:  # a name the file system cannot look up (too long...)
+            self.fail(where, f"unusable file name {rel[:80]!r}: {err.strerror or err}")
+        if not found:
             self.fail(where, f"missing file {rel!r} (looked for {target})")
         # No symlink step below the package folder: a package must not read files from elsewhere.
-        if os.path.realpath(target) != os.path.join(os.path.realpath(self.root), *pathlib.PurePosixPath(rel).parts):
-            self.fail(where, f"{rel!r} is a symlink or lies in a symlinked folder (resolves to "
-                             f"{os.path.realpath(target)}); copy the file into the package")
+        resolved = os.path.realpath(target)
+        if resolved != os.path.join(os.path.realpath(self.root), *pathlib.PurePosixPath(rel).parts):
+            self.fail(where, f"{rel!r} is a symlink or lies in a symlinked folder (resolves to {resolved}); "
+                             f"copy the file into the package")
 
     def unique(self, names, kind):
         seen = set()
