@@ -13,6 +13,7 @@ import numpy as np
 import OpenEXR
 
 from addon.core.atomic import atomic_path
+from addon.core.scene_package import MAX_PIXELS
 
 # OpenEXR stores a Python int as a 32-bit attribute and silently wraps larger ones.
 _INT32 = (-(2 ** 31), 2 ** 31 - 1)
@@ -38,16 +39,40 @@ class ExrImage:
 
 
 def read_exr(path):
-    """Read every part of an EXR file into one ``ExrImage``."""
+    """Read every part of an EXR file into one ``ExrImage``; all of it or an ``ExrError``.
+
+    The OpenEXR binding only warns about a part whose pixels it cannot read and leaves it out, so
+    the parts and channels the file's headers declare are compared with what was read.  A header
+    declaring more than ``MAX_PIXELS`` per part is refused before any pixel is allocated.
+    """
     path = pathlib.Path(path)
     if not path.is_file():
         raise ExrError(f"{path}: no such EXR file")
     if not OpenEXR.isOpenExrFile(str(path)):
         raise ExrError(f"{path}: not an OpenEXR file")
     try:
-        exr = OpenEXR.File(str(path), separate_channels=True)
-    except RuntimeError as err:
-        raise ExrError(f"{path}: unreadable EXR ({err})") from err
+        return _read_parts(path)
+    except ExrError:
+        raise
+    except (RuntimeError, ValueError, KeyError, TypeError, OverflowError) as err:  # the binding's, on damage
+        raise ExrError(f"{path}: unreadable EXR ({type(err).__name__}: {err})") from err
+
+
+def _read_parts(path):
+    declared = []
+    for index, part in enumerate(OpenEXR.File(str(path), header_only=True).parts):
+        if part.width() * part.height() > MAX_PIXELS:
+            raise ExrError(f"{path}: part {index} {part.name()!r} declares {part.width()}x{part.height()} "
+                           f"pixels, more than the limit of {MAX_PIXELS}")
+        declared.append((part.name(), {channel.name for channel in part.header["channels"]}))
+    exr = OpenEXR.File(str(path), separate_channels=True)
+    read = {part.name(): part for part in exr.parts}
+    for index, (name, channel_names) in enumerate(declared):
+        part = read.get(name)
+        missing = sorted(channel_names - set(part.channels)) if part is not None else sorted(channel_names)
+        if part is None or missing:
+            raise ExrError(f"{path}: part {index} {name!r} is damaged or truncated: channel(s) "
+                           f"{', '.join(missing) or '(none)'} cannot be read")
     channels, header, size = {}, {}, None
     for part in exr.parts:
         part_size = (part.width(), part.height())
@@ -60,8 +85,8 @@ def read_exr(path):
             if name in channels:
                 raise ExrError(f"{path}: channel {name!r} appears in more than one part")
             channels[name] = np.ascontiguousarray(channel.pixels, dtype=np.float32)
-    if size is None:
-        raise ExrError(f"{path}: EXR file has no parts")
+    if not channels:
+        raise ExrError(f"{path}: the EXR file holds no channels")
     return ExrImage(channels=channels, header=header, size=size)
 
 

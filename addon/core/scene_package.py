@@ -35,6 +35,12 @@ AREA_SHAPES = ("rectangle", "disk")
 WORLD_TYPES = ("constant", "envmap")
 FOV_AXES = ("x", "y", "larger")
 COLORSPACES = ("srgb", "linear")
+# Film size limit: 2**27 pixels (e.g. 16384 x 8192) is 1.5 GB per float32 RGB buffer, and a
+# renderer keeps several; larger films fail in the allocator mid-render instead of here.
+MAX_PIXELS = 2 ** 27
+# Largest magnitude of a transform entry: a scale beyond it overflows float32 geometry (1e200 made
+# a mesh vanish silently), while a kilometre-sized scene in millimetres is still only 1e6.
+MAX_MATRIX_ENTRY = 1e12
 IDENTITY = ((1.0, 0.0, 0.0, 0.0), (0.0, 1.0, 0.0, 0.0), (0.0, 0.0, 1.0, 0.0), (0.0, 0.0, 0.0, 1.0))
 
 
@@ -299,6 +305,8 @@ def load_package(path):
         raise ScenePackageError(f"{file}: no scene description (not a scene package)") from None
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise ScenePackageError(f"{file}: cannot read JSON: {exc}") from None
+    except RecursionError:
+        raise ScenePackageError(f"{file}: cannot read JSON: nested too deeply") from None
     return _Reader(root, file).package(data)
 
 
@@ -355,6 +363,9 @@ class _Reader:
             self.fail("camera.fov_deg", f"{fov} is not in (0, 180)")
         res = self.array(d["resolution"], "camera.resolution", 2)
         res = tuple(self.integer(v, "camera.resolution", 1, 1 << 16) for v in res)
+        if res[0] * res[1] > MAX_PIXELS:
+            self.fail("camera.resolution", f"{res[0]}x{res[1]} is {res[0] * res[1]} pixels, more than "
+                                           f"the limit of {MAX_PIXELS} (2^27)")
         axis = self.choice(d.get("fov_axis", "larger"), FOV_AXES, "camera.fov_axis")
         near = self.number(d.get("near", 0.01), "camera.near")
         far = self.number(d.get("far", 1000.0), "camera.far")
@@ -367,8 +378,8 @@ class _Reader:
         try:
             return self.material(d, f"material {name!r}")
         except ScenePackageError as err:
-            users = [s.get("name") for s in shapes or () if isinstance(s, dict)
-                     and s.get("material") == name]
+            shapes = shapes if isinstance(shapes, list) else ()
+            users = [s.get("name") for s in shapes if isinstance(s, dict) and s.get("material") == name]
             if not users:
                 raise
             used = ", ".join(map(repr, users))
@@ -405,7 +416,7 @@ class _Reader:
         where = f"shapes[{i}]"
         self.obj(d, where, ("name", "mesh", "material"), ("to_world",))
         where = f"shape {d['name']!r}"
-        if d["material"] not in materials:
+        if not isinstance(d["material"], str) or d["material"] not in materials:
             self.fail(where, f"unknown material {d['material']!r}")
         self.file_exists(d["mesh"], f"{where}.mesh")
         m = self.matrix(d.get("to_world", IDENTITY), f"{where}.to_world")
@@ -505,7 +516,8 @@ class _Reader:
 
     def matrix(self, v, where):
         rows = self.array(v, where, 4)
-        m = np.array([[self.number(x, where) for x in self.array(r, where, 4)] for r in rows])
+        m = np.array([[self.number(x, where, -MAX_MATRIX_ENTRY, MAX_MATRIX_ENTRY)
+                       for x in self.array(r, where, 4)] for r in rows])
         if not np.allclose(m[3], (0.0, 0.0, 0.0, 1.0)):
             self.fail(where, f"last row must be [0, 0, 0, 1] (affine), got {m[3].tolist()}")
         lin = m[:3, :3]
@@ -518,8 +530,17 @@ class _Reader:
         if not isinstance(rel, str):
             self.fail(where, f"expected a relative path, got {rel!r}")
         target = self.root / _inside(self.root, rel, f"{self.file}: {where}")
-        if not target.is_file():
+        try:
+            found = target.is_file()
+        except OSError as err:  # a name the file system cannot look up (too long...)
+            self.fail(where, f"unusable file name {rel[:80]!r}: {err.strerror or err}")
+        if not found:
             self.fail(where, f"missing file {rel!r} (looked for {target})")
+        # No symlink step below the package folder: a package must not read files from elsewhere.
+        resolved = os.path.realpath(target)
+        if resolved != os.path.join(os.path.realpath(self.root), *pathlib.PurePosixPath(rel).parts):
+            self.fail(where, f"{rel!r} is a symlink or lies in a symlinked folder (resolves to {resolved}); "
+                             f"copy the file into the package")
 
     def unique(self, names, kind):
         seen = set()
@@ -532,7 +553,7 @@ class _Reader:
 def _inside(root, rel, where):
     """``rel`` as a path that stays inside ``root`` (no absolute paths, no '..')."""
     p = pathlib.PurePosixPath(rel)
-    if p.is_absolute() or ".." in p.parts or not p.parts:
+    if p.is_absolute() or ".." in p.parts or not p.parts or "\0" in rel:
         raise ScenePackageError(f"{where}: path {rel!r} must be relative and stay inside {root}")
     return pathlib.Path(*p.parts)
 
