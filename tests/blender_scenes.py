@@ -80,7 +80,8 @@ def camera(scene, location, rotation_deg, lens=35.0):
     return obj
 
 
-def light(scene, kind, name, location, power, rotation_deg=(0, 0, 0), color=(1, 1, 1), **props):
+def light(scene, kind, name, location, power, rotation_deg=(0, 0, 0), color=(1, 1, 1), visible_camera=True,
+          **props):
     data = bpy.data.lights.new(name, kind)
     data.energy = power
     data.color = color
@@ -89,8 +90,8 @@ def light(scene, kind, name, location, power, rotation_deg=(0, 0, 0), color=(1, 
     obj = bpy.data.objects.new(name, data)
     obj.location = location
     obj.rotation_euler = [math.radians(a) for a in rotation_deg]
-    # Mitsuba always shows emitters to the camera: make Cycles do the same.
-    obj.visible_camera = True
+    # Blender's default is False; the scenes show their lights unless told otherwise.
+    obj.visible_camera = visible_camera
     scene.collection.objects.link(obj)
     return obj
 
@@ -252,6 +253,41 @@ def scene_point_spot(scene, tmp_dir):
           spot_size=math.radians(50), spot_blend=0.0)
 
 
+def scene_emitter_in_glass(scene, tmp_dir):
+    """An area light inside a closed glass cube (IOR 1.5), shining down through it onto the floor:
+    Mitsuba's Radiance mode divided what leaves the glass by 1.5^2, Cycles does not (2.25x in
+    every region before the fix, docs/conventions.md).  The camera sees the light's dark back,
+    not its face, whose few bright pixels would make the image mean noisy."""
+    cornell(scene, light_power=0.0)
+    glass = bsdf_material("Glass", "ShaderNodeBsdfGlass", IOR=1.5, Roughness=0.0)
+    box(scene, "Case", (0.9, 0.9, 0.9), (0.0, 0.0, 0.8), glass)
+    light(scene, "AREA", "Inner", (0.0, 0.0, 0.9), 30.0, size=0.5)
+
+
+def scene_water_sheet(scene, tmp_dir):
+    """A floor under one open water sheet (IOR 1.33) in a sky: light reaches the floor through the
+    sheet and around it, and the camera sees it through the sheet (region ratios 0.8-1.2 before
+    the dielectric convention was fixed)."""
+    white = diffuse("White", (0.8, 0.8, 0.8))
+    mesh_object(scene, "Floor", [(-2, -2, 0), (2, -2, 0), (2, 2, 0), (-2, 2, 0)], [(0, 1, 2, 3)], white)
+    water = bsdf_material("Water", "ShaderNodeBsdfGlass", IOR=1.33, Roughness=0.0)
+    mesh_object(scene, "Sheet", [(-1, -1, 0.5), (1, -1, 0.5), (1, 1, 0.5), (-1, 1, 0.5)], [(0, 1, 2, 3)], water)
+    camera(scene, (0, -2.5, 3.0), (40, 0, 0), lens=30.0)
+    world_color(scene, (0.5, 0.6, 0.7))
+
+
+def scene_hidden_light(scene, tmp_dir):
+    """An area light facing the camera with ``visible_camera`` off (Blender's default): Cycles shows
+    the wall behind it to the camera, and the light itself in the glass ball and the mirror."""
+    cornell(scene, light_power=0.0)
+    light(scene, "AREA", "Panel", (0.0, 0.3, 1.3), 30.0, rotation_deg=(-70, 0, 0), size=0.6,
+          visible_camera=False)
+    glass = bsdf_material("Glass", "ShaderNodeBsdfGlass", IOR=1.5, Roughness=0.0)
+    sphere(scene, "Ball", 0.35, (0.35, -0.2, 0.35), glass, smooth=False)
+    mirror = bsdf_material("Mirror", "ShaderNodeBsdfGlossy", Color=(0.9, 0.9, 0.9, 1.0), Roughness=0.0)
+    box(scene, "Mirror", (0.05, 0.8, 1.2), (-0.9, 0.0, 0.8), mirror, rotation_z_deg=-20)
+
+
 SCENES = {
     "cornell": scene_cornell,
     "glass": scene_glass,
@@ -261,4 +297,7 @@ SCENES = {
     "textured": scene_textured,
     "envmap": scene_envmap,
     "point_spot": scene_point_spot,
+    "emitter_in_glass": scene_emitter_in_glass,
+    "water_sheet": scene_water_sheet,
+    "hidden_light": scene_hidden_light,
 }

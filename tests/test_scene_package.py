@@ -98,7 +98,7 @@ def _set(*keys_value):
 
 SINGULAR = [[1, 0, 0, 0], [0, 0, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]
 BAD_CASES = {
-    "version": (_set("version", 2), "unsupported version"),
+    "version": (_set("version", sp.VERSION + 1), "unsupported version"),
     "format": (_set("format", "other"), "format"),
     "unknown top key": (_set("extra", 1), "top level: unknown key"),
     "unknown material key": (_set("materials", "Glass", "sheen", 1), "material 'Glass'"),
@@ -115,6 +115,7 @@ BAD_CASES = {
     "zero-area light": (_set("lights", 0, "size", [0.0, 0.5]), "light 'Key': zero-area"),
     "light shape": (_set("lights", 0, "shape", "sphere"), "light 'Key'.shape"),
     "negative radiance": (_set("lights", 0, "radiance", [1, -1, 1]), "light 'Key'.radiance"),
+    "visible_camera": (_set("lights", 0, "visible_camera", "no"), "light 'Key'.visible_camera"),
     "fov": (_set("camera", "fov_deg", 180), "camera.fov_deg"),
     "resolution": (_set("camera", "resolution", [0, 4]), "camera.resolution"),
     "filter": (_set("film", "filter", "gaussian"), "box filter"),
@@ -131,6 +132,16 @@ def test_validation_errors_name_file_and_entry(package_dir, case):
     with pytest.raises(sp.ScenePackageError, match=message) as err:
         sp.load_package(package_dir)
     assert str(package_dir / sp.SCENE_FILE) in str(err.value)
+
+
+def test_version_1_package_loads_with_lights_seen_by_the_camera(package_dir):
+    """Version 1 had no ``visible_camera``: its lights are visible, as Mitsuba drew them then."""
+    def version_1(data):
+        data["version"] = 1
+        for light in data["lights"]:
+            light.pop("visible_camera")
+    _edit(package_dir, version_1)
+    assert [light.visible_camera for light in sp.load_package(package_dir).lights] == [True]
 
 
 def test_unreadable_or_absent_description(tmp_path):

@@ -8,8 +8,9 @@ imports this module too, and must not load Mitsuba.
 """
 
 ALGORITHM_VERSIONS = {
-    "path": 1,
-    "sppm": 2,      # 2: envmap photon origins on the disk perpendicular to the world direction
+    "path": 2,      # 2: Cycles' dielectric convention (no 1/eta^2 per refraction)
+    "sppm": 3,      # 2: envmap photon origins on the disk perpendicular to the world direction
+                    # 3: Cycles' dielectric convention (eye paths and photons)
     "lux_bdpt": 1,
     "lux_mlt": 1,
     "lux_vcm": 1,

@@ -22,7 +22,9 @@ import numpy as np
 from .atomic import atomic_path
 
 FORMAT = "autoblend-scene"
-VERSION = 1
+VERSION = 2
+# Versions this reader loads: 2 added the area lights' ``visible_camera`` (version 1: always true).
+READABLE_VERSIONS = (1, 2)
 SCENE_FILE = "scene.json"
 MESH_DIR = "meshes"
 # A GGX lobe with alpha = roughness**2 below this is sampled as a delta lobe (an S vertex): a
@@ -105,6 +107,7 @@ class Light:
     intensity: tuple = (1.0, 1.0, 1.0)
     cutoff_deg: float = 30.0
     beam_width_deg: float = 25.0
+    visible_camera: bool = True    # area lights: seen by camera rays (Blender's ray visibility)
 
     def area(self):
         """World-space area of an area light (its to_world may scale it)."""
@@ -117,7 +120,7 @@ class Light:
 
 
 LIGHT_KEYS = {
-    "area": ("name", "to_world", "shape", "size", "radiance"),
+    "area": ("name", "to_world", "shape", "size", "radiance", "visible_camera"),
     "point": ("name", "position", "intensity"),
     "spot": ("name", "to_world", "intensity", "cutoff_deg", "beam_width_deg"),
 }
@@ -318,7 +321,7 @@ class _Reader:
                   "world"))
         if data["format"] != FORMAT:
             self.fail("format", f"expected {FORMAT!r}, got {data['format']!r}")
-        if data["version"] != VERSION:
+        if data["version"] not in READABLE_VERSIONS:
             self.fail("version",
                       f"unsupported version {data['version']!r} (this reader: {VERSION})")
         film = data.get("film") or {}
@@ -416,7 +419,8 @@ class _Reader:
         self.obj(d, where, ("type", "name"), None)
         where = f"light {d['name']!r}"
         ltype = self.choice(d["type"], LIGHT_TYPES, f"{where}.type")
-        self.obj(d, where, ("type",) + LIGHT_KEYS[ltype], ())
+        keys = LIGHT_KEYS[ltype]
+        self.obj(d, where, ("type",) + tuple(k for k in keys if k != "visible_camera"), keys)
         light = Light(ltype, str(d["name"]))
         if ltype == "point":
             light.position = tuple(self.number(v, f"{where}.position")
@@ -436,6 +440,9 @@ class _Reader:
         size = self.array(d["size"], f"{where}.size", 2 if light.shape == "rectangle" else 1)
         light.size = tuple(self.number(v, f"{where}.size", 0.0) for v in size)
         light.radiance = self.rgb(d["radiance"], f"{where}.radiance")
+        light.visible_camera = d.get("visible_camera", True)
+        if not isinstance(light.visible_camera, bool):
+            self.fail(f"{where}.visible_camera", "must be true or false")
         if not light.area() > 0.0:
             self.fail(where, f"zero-area {light.shape} light (size {list(light.size)})")
         return light

@@ -97,14 +97,24 @@ def _without_scale(matrix):
 # ---- lights -----------------------------------------------------------------------------------
 
 def gather_light(obj, matrix, name):
-    """A package ``Light`` for a Blender light object at ``matrix``, None when it emits nothing."""
+    """A package ``Light`` for a Blender light object at ``matrix``, None when it emits nothing.
+
+    Of the object's ray visibility only ``visible_camera`` may be off (Cycles then skips the light
+    on camera rays, the package's ``visible_camera``); a point or spot light of radius 0 is never
+    hit by a ray, so for them the switch changes nothing.
+    """
     light = obj.data
+    hidden = [v for v in _RAY_VISIBILITY if v != "visible_camera" and not getattr(obj, v)]
+    if hidden:
+        raise Unsupported(f"ray visibility {', '.join(hidden)} off is not supported (only camera may be off)")
     _check_light(light)
     color = np.array(light.color, dtype=np.float64) * light.energy * 2.0 ** light.exposure
     if not color.max() > 0.0:
         return None
     if light.type == "AREA":
-        return _area_light(light, matrix, name, color)
+        entry = _area_light(light, matrix, name, color)
+        entry.visible_camera = bool(obj.visible_camera)
+        return entry
     if light.type in ("POINT", "SPOT"):
         if light.shadow_soft_size != 0.0:
             raise Unsupported(f"{light.type.lower()} light radius is {light.shadow_soft_size:g}; it must be 0 "
@@ -124,6 +134,8 @@ def _check_light(light):
         raise Unsupported(f"light {light.name!r} uses a blackbody temperature; set its colour instead")
     if light.use_nodes:
         raise Unsupported(f"light {light.name!r} uses shader nodes")
+    if not light.use_shadow:
+        raise Unsupported(f"light {light.name!r} casts no shadows; turn Shadow on")
 
 
 def _area_light(light, matrix, name, color):

@@ -203,6 +203,10 @@ def gather_world(world, textures):
     """A ``World`` (or None for black) for Blender's world: a Background colour or an equirect map."""
     if world is None:
         return None
+    visibility = world.cycles_visibility
+    hidden = [v for v in ("camera", "diffuse", "glossy", "transmission", "scatter") if not getattr(visibility, v)]
+    if hidden:
+        raise Unsupported(f"world {world.name!r}: ray visibility {', '.join(hidden)} off is not supported")
     if world.node_tree is None:
         return _constant(tuple(world.color[:3]))
     background = surface_node(world.node_tree, f"world {world.name!r}")

@@ -36,6 +36,15 @@ EMITTER_OFFSET = 2e-5
 DEGENERATE = 1e-10
 # Local -Z (Blender's emitting direction) onto Mitsuba's local +Z.
 FLIP_Z = np.diag([1.0, -1.0, -1.0, 1.0])
+# Cycles' glass refracts without the 1/eta^2 radiance scaling of Mitsuba's Radiance mode (its
+# transmission throughput is 1 - F, smooth or rough): Cycles' camera paths carry Mitsuba's
+# *Importance*-mode BSDFs, the only mode-dependent factor of Mitsuba's dielectrics.  Particles
+# traced from the lights (photons) need the adjoint of that, which is Mitsuba's Radiance mode.
+CAMERA_PATH_MODE = mi.TransportMode.Importance
+LIGHT_PATH_MODE = mi.TransportMode.Radiance
+# Id suffix of a light shape that camera rays do not see (Blender's ``visible_camera`` off): the
+# tag travels with the Mitsuba scene, so ``mi.render`` with either integrator honours it.
+CAMERA_HIDDEN = "_camera_hidden"
 _SERIALS = itertools.count()
 
 
@@ -84,12 +93,26 @@ def load_scene(package_dir):
         for j, obj in enumerate(_shape_objects(shape, mesh, material, root)):
             scene[f"shape{i}_{j}"] = obj
     for i, light in enumerate(package.lights):
-        scene[f"light{i}"] = _light(light, unit)
+        scene[f"light{i}" + ("" if light.visible_camera else CAMERA_HIDDEN)] = _light(light, unit)
     if package.world is not None:
         scene["world"] = _world(package.world, root)
     return LoadedScene(mi.load_dict(scene), package, tuple(package.camera.resolution),
                        package.max_path_length, unit.extent, package_dir, dropped,
                        unit.scale, tuple(unit.center))
+
+
+def hidden_from_camera(scene, si):
+    """Mask of the lanes of ``si`` that hit a light hidden from the camera.
+
+    Cycles skips such a light on camera rays only (``PATH_RAY_CAMERA``: the first segment, which
+    passes through other lights); after any reflection or refraction it is seen as usual.  The
+    caller applies this to the camera segment.  One comparison per hidden light.
+    """
+    hidden = mi.Bool(False)
+    for shape in scene.shapes():
+        if shape.id().endswith(CAMERA_HIDDEN):
+            hidden |= si.shape == mi.ShapePtr(shape)
+    return hidden
 
 
 @dataclasses.dataclass

@@ -10,7 +10,7 @@ One iteration (``SPPM.step``):
    filter) is followed through delta vertices to the first vertex with a non-delta lobe, the
    *visible point*.  Emission met on the way (the world too, when the ray escapes) is added directly
    with class ``L S^n E``.
-2. *Photon pass* (one Dr.Jit loop, ``mi.TransportMode.Importance``, Russian roulette): photons
+2. *Photon pass* (one Dr.Jit loop, Russian roulette): photons
    leave the emitters and are stored at every non-delta vertex in a preallocated buffer (one slot
    per photon and path length) with position, power, incoming direction and class bits.
    Photons of an ``envmap`` start on a disk rebuilt perpendicular to their direction
@@ -21,6 +21,12 @@ One iteration (``SPPM.step``):
    flux scaled by ``R'^2 / R^2``.  Dividing the flux by ``pi R^2`` shows that the estimate is the
    mean over iterations of ``Phi_t / (pi R_t^2)``, ``R_t`` the radius used at iteration ``t``: that
    is how it is accumulated here, so per-class sums need no rescaling and stay sparse.
+
+Transport modes: eye paths use ``CAMERA_PATH_MODE`` (Mitsuba's Importance mode, whose dielectrics
+refract without the 1/eta^2 radiance factor, as Cycles' do) and photons its adjoint,
+``LIGHT_PATH_MODE`` (Radiance mode): a photon leaving a glass of IOR 1.5 gains 2.25x, as a Cycles
+camera path that meets an emitter inside glass does (``trainer/mitsuba/scene.py``).  Lights
+hidden from the camera are left out of the emission met before the first S vertex.
 
 Classes: the photon's letters from the light (``code = 2 code + bit`` per vertex, ``S`` = the
 sampled lobe was delta), then the gather vertex ``D``, then the eye prefix of ``n`` S vertices.
@@ -61,6 +67,7 @@ import numpy as np
 
 from addon.core import paths
 from trainer import mitsuba as _variant  # noqa: F401  (selects llvm_ad_rgb)
+from trainer.mitsuba.scene import CAMERA_PATH_MODE, LIGHT_PATH_MODE, hidden_from_camera
 
 # Initial radius as a fraction of the scene's bounding-box diagonal: scale-free, so mm and km
 # scenes get the same number of photons per visible point.
@@ -243,11 +250,12 @@ class SPPM:
         vp_o = mi.Point3f(ray.o)
         vp_d = mi.Vector3f(ray.d)
         active = mi.Bool(True)
-        ctx = mi.BSDFContext(mi.TransportMode.Radiance)
+        ctx = mi.BSDFContext(CAMERA_PATH_MODE)
         while active:
             si = scene.ray_intersect(ray, active)
             # --- emission seen along the eye path (the world when the ray escapes): L S^n E
-            le = beta * si.emitter(scene, active).eval(si, active)
+            seen = active & ((prefix > 0) | ~hidden_from_camera(scene, si))
+            le = beta * si.emitter(scene, seen).eval(si, seen)
             _scatter_add3(emission, le, pixel * max_depth + prefix, active)
             valid = active & si.is_valid()
             bsdf = si.bsdf(ray)
@@ -298,7 +306,7 @@ class SPPM:
         letters = mi.UInt32(0)
         nulls = mi.UInt32(0)
         active = dr.any(power != 0.0)
-        ctx = mi.BSDFContext(mi.TransportMode.Importance)
+        ctx = mi.BSDFContext(LIGHT_PATH_MODE)
         while active:
             si = scene.ray_intersect(ray, active)
             active &= si.is_valid()
@@ -313,7 +321,7 @@ class SPPM:
             dr.scatter(store["letters"], letters, slot, keep)
             dr.scatter(store["segments"], segments, slot, keep)
             dr.scatter(store["kept"], True, slot, keep)
-            # --- BSDF sampling, importance transport
+            # --- BSDF sampling, the adjoint of the eye paths' transport
             bs, bsdf_weight = bsdf.sample(ctx, si, sampler.next_1d(active), sampler.next_2d(active),
                                           active)
             crossed = mi.has_flag(bs.sampled_type, mi.BSDFFlags.Null)
@@ -398,7 +406,7 @@ class SPPM:
         beta = dr.gather(mi.Spectrum, vps.beta, vp_i)
         power = _gather3(mi.Spectrum, photons.store["power"], slot)
         wi = si.to_local(_gather3(mi.Vector3f, photons.store["wi"], slot))
-        ctx = mi.BSDFContext(mi.TransportMode.Radiance)
+        ctx = mi.BSDFContext(CAMERA_PATH_MODE)
         f_cos = si.bsdf().eval(ctx, si, wi)
         cos = dr.abs(mi.Frame3f.cos_theta(wi))
         flux = dr.select(cos > 1e-7, beta * f_cos * power / cos, 0.0)

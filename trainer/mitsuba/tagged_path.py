@@ -16,6 +16,7 @@ from mitsuba.ad.integrators.common import mis_weight
 
 from trainer import mitsuba as _variant  # noqa: F401  (selects llvm_ad_rgb)
 from trainer.mitsuba.accumulate import Accumulator, PassBuffers
+from trainer.mitsuba.scene import CAMERA_PATH_MODE, hidden_from_camera
 
 SITES = 3  # buffers.add call sites in one trace (each needs its own overflow counter)
 
@@ -38,6 +39,11 @@ class TaggedPathIntegrator(mi.SamplingIntegrator):
     (S) and 0 otherwise (D); a contribution ending after ``k`` vertices has class id
     ``2**k - 1 + code`` (``addon/core/paths.py``).  Next-event estimation only evaluates
     non-delta lobes, so it tags its vertex D.
+
+    Transport follows Cycles, not Mitsuba's Radiance mode: camera paths carry Importance-mode
+    BSDFs, whose dielectrics leave out the 1/eta^2 per refraction (``scene.CAMERA_PATH_MODE``),
+    and lights hidden from the camera (``scene.hidden_from_camera``) are not seen by the camera
+    segment, only after a scattering vertex.
 
     Surfaces with a ``null`` BSDF (the scene loader's light objects) are passed through: they
     emit, they are not vertices and do not count towards ``max_depth`` (a Cycles light is not
@@ -87,10 +93,9 @@ class TaggedPathIntegrator(mi.SamplingIntegrator):
 
     @dr.syntax
     def _sample(self, scene, sampler, ray, beta, pixel, buffers):
-        ctx = mi.BSDFContext()
+        ctx = mi.BSDFContext(CAMERA_PATH_MODE)  # Cycles' dielectric convention (scene.py)
         ray = mi.Ray3f(ray)
         L = mi.Spectrum(0.0)
-        eta = mi.Float(1.0)
         depth = mi.UInt32(0)          # scattering vertices so far (Heckbert k)
         code = mi.UInt32(0)           # their S/D bits, the latest most significant
         prev_si = dr.zeros(mi.SurfaceInteraction3f)
@@ -112,7 +117,8 @@ class TaggedPathIntegrator(mi.SamplingIntegrator):
             ds = mi.DirectionSample3f(scene, si, prev_si)
             em_pdf = scene.pdf_emitter_direction(prev_si, ds, ~prev_delta)
             mis = mis_weight(prev_pdf, dr.select(prev_delta, 0.0, em_pdf))
-            Le = _finite(beta * mis * ds.emitter.eval(si, prev_pdf > 0.0))
+            seen = (depth > 0) | ~hidden_from_camera(scene, si)
+            Le = _finite(beta * mis * ds.emitter.eval(si, seen & (prev_pdf > 0.0)))
             em_class = (mi.UInt32(1) << depth) - 1 + code
             join = em_class == pend_class
             buffers.add(pixel, pend_class, pend, active & ~join, site=0)  # only mixed BSDFs
@@ -148,14 +154,13 @@ class TaggedPathIntegrator(mi.SamplingIntegrator):
             depth[vertex] = depth + 1
             ray[vertex] = si.spawn_ray(si.to_world(bs.wo))
             beta[vertex] = beta * bsdf_weight
-            eta[vertex] = eta * bs.eta
             prev_si[vertex] = si
             prev_pdf[vertex] = bs.pdf
             prev_delta[vertex] = delta
 
             # ---- Stopping: depth limit, zero throughput, Russian roulette ----
             beta_max = dr.max(beta)
-            rr_prob = dr.minimum(beta_max * eta * eta, 0.95)
+            rr_prob = dr.minimum(beta_max, 0.95)
             rr_active = depth >= self.rr_depth
             survive = sampler.next_1d() < rr_prob
             beta[vertex & rr_active] = beta * dr.rcp(rr_prob)
