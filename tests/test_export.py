@@ -90,6 +90,19 @@ def test_light_power_becomes_radiance_and_intensity(tmp_path):
     assert lights["Spot"].cutoff_deg == pytest.approx(25.0) and lights["Spot"].beam_width_deg == lights["Spot"].cutoff_deg
 
 
+def test_light_camera_visibility_is_exported_and_other_switches_are_refused(tmp_path):
+    scene = blender_scenes.build("hidden_light", 16, tmp_path)
+    assert [light.visible_camera for light in _export(scene, tmp_path).lights] == [False]
+    bpy.data.objects["Panel"].visible_glossy = False
+    blender_scenes.light(scene, "POINT", "Unshadowed", (0, 0, 1), 10.0, shadow_soft_size=0.0, use_shadow=False)
+    scene.world.cycles_visibility.camera = False
+    with pytest.raises(ExportError) as error:
+        _export(scene, tmp_path, "refused")
+    for needle in ("light 'Panel': ray visibility visible_glossy off", "'Unshadowed' casts no shadows",
+                   "world 'World': ray visibility camera off"):
+        assert needle in str(error.value)
+
+
 def test_camera_sensor_fit_and_resolution(tmp_path):
     scene = blender_scenes.build("cornell", 16, tmp_path)
     scene.render.resolution_x, scene.render.resolution_percentage = 40, 50

@@ -12,6 +12,7 @@ import mitsuba as mi
 from addon.core import scene_package as sp
 from tests import scenes
 from trainer.mitsuba.scene import load_scene
+from trainer.mitsuba.sppm import SPPM
 from trainer.mitsuba.tagged_path import TaggedPath
 
 
@@ -67,6 +68,31 @@ def test_light_object_does_not_block_and_emits_down(tmp_path, integrator):
     loaded = _panel_scene(tmp_path, sp.Material("emission", radiance=(1, 1, 1)), 2.0,
                           lights=[light], depth=3)
     np.testing.assert_allclose(_render(loaded, integrator=integrator), 3.0, rtol=1e-5)
+
+
+def _sppm_image(loaded):
+    sppm = SPPM(loaded, seed=1, photons_per_iter=1000)
+    sppm.step()
+    r = sppm.result()
+    return np.stack([r[c] for c in "RGB"], -1)
+
+
+@pytest.mark.parametrize("integrator", ["tagged", "sppm"])
+def test_light_hidden_from_camera_is_left_out_of_camera_rays_only(tmp_path, integrator):
+    # Facing the camera in front of an emissive panel (1.0): hidden, the camera sees the panel
+    # alone.  Facing a mirror panel (reflectance 0.5) under it: the camera meets its dark back,
+    # then sees it in the mirror (0.5 x 2.0), as Cycles does for a reflected ray.
+    render = _sppm_image if integrator == "sppm" else lambda loaded: _render(loaded, integrator=integrator)
+    facing_camera = ((1, 0, 0, 0), (0, -1, 0, 0), (0, 0, -1, 1), (0, 0, 0, 1))
+    hidden = sp.Light("area", "Key", to_world=facing_camera, size=(4.0, 4.0), radiance=(2.0, 2.0, 2.0),
+                      visible_camera=False)
+    seen = _panel_scene(tmp_path / "a", sp.Material("emission", radiance=(1, 1, 1)), lights=[hidden], depth=3)
+    np.testing.assert_allclose(render(seen), 1.0, rtol=1e-5)
+    facing_down = sp.Light("area", "Key", to_world=scenes.translate(0, 0, 1), size=(4.0, 4.0),
+                           radiance=(2.0, 2.0, 2.0), visible_camera=False)
+    mirror = sp.Material("conductor", (0.5, 0.5, 0.5), roughness=0.0)
+    reflected = _panel_scene(tmp_path / "b", mirror, lights=[facing_down], depth=3)
+    np.testing.assert_allclose(render(reflected), 1.0, rtol=1e-5)
 
 
 def test_camera_orientation_and_fov_axis(tmp_path):
