@@ -236,13 +236,21 @@ UNSUPPORTED = {
     "spot light": (lambda p, t: p.lights.append(sp.Light("spot", "Spot")), r"light 'Spot': spot light"),
     "envmap": (lambda p, t: (setattr(p, "world", sp.World("envmap", texture="textures/t.png")),
                              _texture(t))[1], r"world: envmap world"),
+    "light hidden from the camera": (lambda p, t: setattr(p.lights[0], "visible_camera", False),
+                                     r"light 'Key': hidden from the camera"),
+    # LuxCore's glass scales radiance by 1/IOR^2 per crossing, Cycles' does not.
+    "open dielectric": (lambda p, t: p.materials.__setitem__("Red", sp.Material("dielectric", (1, 1, 1))),
+                        r"dielectric shape 'Left': an open surface"),
+    "light inside glass": (lambda p, t: p.lights.append(sp.Light("area", "Inner", to_world=scenes.translate(0, -0.45, 0.1))),
+                           r"dielectric shape 'Ball': light 'Inner' is inside it"),
 }
 
 
 @pytest.mark.parametrize("feature", list(UNSUPPORTED))
 def test_unsupported_feature_is_a_clear_error(feature, tmp_path):
     change, message = UNSUPPORTED[feature]
-    folder = _package(tmp_path, lambda p: change(p, tmp_path))
+    builder = scenes.glass_caustic if feature == "light inside glass" else scenes.cornell
+    folder = _package(tmp_path, lambda p: change(p, tmp_path), builder)
     with pytest.raises(sp.ScenePackageError, match=message) as err:
         convert(folder)
     assert "not supported by the LuxCore backend" in str(err.value)

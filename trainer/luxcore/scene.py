@@ -24,9 +24,14 @@ Conversions, each checked against Mitsuba's tagged path tracer (``docs/luxcore.m
 - constant world -> ``constantinfinite`` (color = radiance, gain 1).
 
 Refused with a ``ScenePackageError`` naming the entry (LuxCore has no matching model, or its
-match was not verified): image textures, rough conductors and rough dielectrics (LuxCore's
+match was not verified): dielectrics where LuxCore's radiance scaling would show (its glass
+divides radiance by IOR^2 on the way in and multiplies on the way out, Mitsuba's Radiance mode;
+Cycles, and so the project's Mitsuba tracers, do neither: an emitter inside IOR-1.5 glass came out
+0.48x, a floor seen through an open water sheet 0.79x in LuxCore BDPT); the factors cancel on
+every path that enters and leaves, so open dielectric surfaces and emitters or the camera inside
+a closed dielectric are refused (``_check_dielectrics``); image textures, rough conductors and rough dielectrics (LuxCore's
 ``metal2`` / ``roughglass`` use other Fresnel and microfacet terms), point lights (LuxCore's
-bidirectional engines are biased with them), spot lights (another falloff curve), environment maps (orientation not verified), and shapes without a usable triangle.
+bidirectional engines are biased with them), area lights hidden from the camera, spot lights (another falloff curve), environment maps (orientation not verified), and shapes without a usable triangle.
 """
 
 import dataclasses
@@ -66,6 +71,7 @@ def convert(package_dir):
         mesh, dropped[shape.name] = _world_mesh(package.root / shape.mesh, shape)
         if len(mesh.faces):
             loaded.append((shape, mesh, material))
+    _check_dielectrics(package, loaded)
     unit = _UnitSize.of([mesh.positions for _, mesh, _ in loaded])
     props = _camera(package.camera, unit)
     for i, (shape, mesh, material) in enumerate(loaded):
@@ -135,6 +141,59 @@ def _check_material(name, material, shape_name):
         _fail(what, f"rough {material.type} (roughness {material.roughness:g})")
 
 
+def _check_dielectrics(package, loaded):
+    """Refuse what LuxCore's dielectric radiance scaling would make differ from Cycles.
+
+    ``loaded``: (shape, world-space mesh, material).  A dielectric mesh must be closed (every
+    edge shared by exactly two triangles once equal positions are merged) and contain neither
+    the camera nor a point of any emitter (parity of the crossings of one ray).
+    """
+    glass = [(shape, mesh) for shape, mesh, material in loaded if material.type == "dielectric"]
+    if not glass:
+        return
+    reason = ("LuxCore's glass scales radiance by 1/IOR^2 per crossing and Cycles does not; the "
+              "factors cancel only for paths that enter and leave closed dielectrics")
+    points = {"the camera": np.asarray(package.camera.to_world, dtype=np.float64)[:3, 3]}
+    points.update({f"light {light.name!r}": np.asarray(light.to_world, dtype=np.float64)[:3, 3]
+                   for light in package.lights if light.type == "area"})
+    points.update({f"emissive shape {shape.name!r}": mesh.positions[mesh.faces[0, 0]]
+                   for shape, mesh, material in loaded if material.type == "emission"})
+    for shape, mesh in glass:
+        what = f"dielectric shape {shape.name!r}"
+        if not _is_closed(mesh):
+            _fail(what, f"an open surface ({reason})")
+        for name, point in points.items():
+            if _inside(mesh, point):
+                _fail(what, f"{name} is inside it ({reason})")
+
+
+def _is_closed(mesh):
+    """Every edge (vertices merged by position) belongs to exactly two triangles."""
+    _, vertex = np.unique(mesh.positions, axis=0, return_inverse=True)
+    tri = vertex.reshape(-1)[mesh.faces]
+    edges = np.sort(np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]]), axis=1)
+    _, counts = np.unique(edges, axis=0, return_counts=True)
+    return bool((counts == 2).all())
+
+
+def _inside(mesh, point):
+    """Whether ``point`` is inside the closed mesh: an odd number of crossings along one ray."""
+    direction = np.array([0.5773, 0.5774, 0.5775])  # off every axis and diagonal
+    tri = mesh.positions[mesh.faces]
+    e1, e2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
+    pvec = np.cross(direction, e2)
+    det = np.einsum("ij,ij->i", e1, pvec)
+    ok = np.abs(det) > 1e-300
+    inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
+    tvec = point - tri[:, 0]
+    u = np.einsum("ij,ij->i", tvec, pvec) * inv
+    qvec = np.cross(tvec, e1)
+    v = (qvec @ direction) * inv
+    t = np.einsum("ij,ij->i", e2, qvec) * inv
+    hits = ok & (u >= 0) & (v >= 0) & (u + v <= 1) & (t > 0)
+    return bool(hits.sum() % 2)
+
+
 def _material(material):
     if material.type == "diffuse":
         return {"type": "matte", "kd": _floats(material.color)}
@@ -170,6 +229,8 @@ def _add_light(props, meshes, name, light, unit):
                     "with one (docs/luxcore.md)")
     if light.type != "area":
         _fail(what, f"{light.type} light")
+    if not light.visible_camera:
+        _fail(what, "hidden from the camera (visible_camera off; its match in LuxCore is not verified)")
     _add_object(props, meshes, name, _light_mesh(light, unit), f"{name}_m",
                 _emitter(LIGHT_OBJECT, light.radiance))
 
