@@ -8,6 +8,14 @@
   region means (about 1 when the renderers differ by noise only), at 64x64 with equal time.
 The Mitsuba side runs as ``python -m trainer render`` in a subprocess: the add-on never imports it.
 ``agreement`` (numpy only) is the statistic the tests use too.
+
+``python -m addon.bench --suite fuzz --scenes N [--json]`` is the agreement fuzzing: N hard random
+scenes (``blend_files/random_scene.py``, ``hard=True``, seeds 0..N-1), each exported, rendered by
+Cycles and by Mitsuba's tagged path tracer at fixed sample counts (``FUZZ``), and judged by the
+z-scores of its region means and image mean against one limit corrected for every comparison of
+the run (``fuzz_limit``).  It prints the worst scenes (stderr) and ``agreement_fuzz_scenes``
+(scenes the exporter accepted), ``agreement_fuzz_failures`` (of those, scenes beyond the limit),
+``agreement_fuzz_refused`` and ``agreement_fuzz_limit_z``.
 """
 
 import argparse
@@ -15,6 +23,7 @@ import json
 import os
 import pathlib
 import runpy
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -145,6 +154,114 @@ def _scene_agreement(scene_name, tmp, resolution, time_s, runs, max_path_length)
     return float(np.abs(result["mean_ratio"] - 1).max()), float(np.sqrt(np.mean(result["z"] ** 2)))
 
 
+# ---- agreement fuzzing ------------------------------------------------------------------------
+
+# 24x24 px (9 regions of 8x8), 3 independent runs per renderer, path length 6 segments.
+FUZZ = {"resolution": 24, "runs": 3, "cycles_spp": 128, "mitsuba_spp": 256, "max_path_length": 6}
+# Family-wise false-failure probability of a fuzz run, for normal z-scores.  The pooled variances
+# have >= 128 degrees of freedom per renderer, whose tails near z = 5-6 are up to ~10x the
+# normal's: the real rate stays below 1e-4.
+FUZZ_FALSE_FAILURE = 1e-5
+_ROOT = pathlib.Path(__file__).resolve().parent.parent
+# Mitsuba half of the fuzzing, run once for all packages (``spp runs package...``): m<k>.npy beside
+# each package, seeds 100 + k.
+_MITSUBA_FIXED = """
+import sys, numpy as np, mitsuba as mi
+import trainer.mitsuba.tagged_path
+from trainer.mitsuba.scene import load_scene
+spp, runs = int(sys.argv[1]), int(sys.argv[2])
+for package in sys.argv[3:]:
+    loaded = load_scene(package)
+    integrator = mi.load_dict({"type": "autoblend_path", "max_depth": loaded.max_depth})
+    for k in range(runs):
+        image = mi.render(loaded.mi_scene, integrator=integrator, spp=spp, seed=100 + k)
+        np.save(f"{package}/../m{k}.npy", np.array(image))
+"""
+
+
+def fuzz_limit(comparisons, false_failure=FUZZ_FALSE_FAILURE):
+    """The |z| limit that pure noise exceeds in any of ``comparisons`` normal z-scores with
+    probability ``false_failure`` (Bonferroni)."""
+    return statistics.NormalDist().inv_cdf(1.0 - false_failure / (2.0 * comparisons))
+
+
+def _random_scenes():
+    return runpy.run_path(str(_ROOT / "blend_files" / "random_scene.py"))
+
+
+def fuzz_renders(seeds, tmp):
+    """Build, export and render the hard random scenes of ``seeds`` (files under ``tmp``).
+
+    One row per seed: ``{"seed", "features", "refused"}`` (``refused``: the exporter's message, or
+    None) and, for accepted scenes, ``"cycles"`` and ``"mitsuba"``: the runs' (H, W, 3) images.
+    """
+    import bpy
+
+    from .cycles import render_cycles
+    from .export import ExportError, export_scene
+
+    build = _random_scenes()["build"]
+    rows, packages, cycles_files = [], [], []
+    for seed in seeds:
+        folder = pathlib.Path(tmp) / f"fuzz_{seed}"
+        scene = build(seed, FUZZ["resolution"], hard=True)
+        row = {"seed": seed, "features": scene.get("autoblend_hard", ""), "refused": None}
+        rows.append(row)
+        try:
+            packages.append(export_scene(scene, bpy.context.evaluated_depsgraph_get(), folder / "pkg",
+                                         FUZZ["max_path_length"]))
+        except ExportError as error:
+            row["refused"] = str(error)
+            continue
+        for k in range(FUZZ["runs"]):
+            cycles_files.append(folder / f"c{k}.exr")
+            render_cycles(scene, cycles_files[-1], samples=FUZZ["cycles_spp"], seed=k,
+                          max_path_length=FUZZ["max_path_length"])
+    if packages:
+        subprocess.run([sys.executable, "-c", _MITSUBA_FIXED, str(FUZZ["mitsuba_spp"]), str(FUZZ["runs"]),
+                        *map(str, packages)], check=True, capture_output=True, cwd=_ROOT)
+    cycles = iter(_read_rgb(cycles_files) if cycles_files else [])
+    for row, package in zip((row for row in rows if row["refused"] is None), packages):
+        row["cycles"] = [next(cycles) for _ in range(FUZZ["runs"])]
+        row["mitsuba"] = [np.load(package.parent / f"m{k}.npy") for k in range(FUZZ["runs"])]
+    return rows
+
+
+def fuzz_judge(rows, false_failure=FUZZ_FALSE_FAILURE):
+    """Judge ``fuzz_renders`` rows: returns the |z| limit and adds to each accepted row ``"max_z"``
+    (largest |z| of its region and image means), ``"ratio"`` (the channel's Cycles / Mitsuba image
+    mean furthest from 1) and ``"fails"`` (max_z beyond the limit, which covers every comparison
+    of the accepted scenes)."""
+    accepted = [row for row in rows if row["refused"] is None]
+    regions = (FUZZ["resolution"] // BLOCK) ** 2
+    limit = fuzz_limit(max(1, len(accepted)) * 3 * (regions + 1), false_failure)
+    for row in accepted:
+        by_region = agreement(row["cycles"], row["mitsuba"])
+        whole = agreement(row["cycles"], row["mitsuba"], block=FUZZ["resolution"])
+        row["max_z"] = float(max(np.abs(by_region["z"]).max(), np.abs(whole["z"]).max()))
+        row["ratio"] = float(by_region["mean_ratio"][np.argmax(np.abs(by_region["mean_ratio"] - 1))])
+        row["fails"] = row["max_z"] > limit
+    return limit
+
+
+def fuzz_figures(count):
+    """Yield the fuzzing's ``(name, value, unit)`` rows; the worst scenes go to stderr."""
+    with tempfile.TemporaryDirectory(prefix="autoblend-fuzz-") as tmp:
+        rows = fuzz_renders(range(count), tmp)
+    limit = fuzz_judge(rows)
+    accepted = [row for row in rows if row["refused"] is None]
+    for row in sorted(accepted, key=lambda r: -r["max_z"])[:10]:
+        print(f"seed {row['seed']:4d}  max |z| {row['max_z']:8.2f}  ratio {row['ratio']:.4f}  "
+              f"{'FAILS' if row['fails'] else 'ok   '}  {row['features']}", file=sys.stderr)
+    for row in rows:
+        if row["refused"] is not None:
+            print(f"seed {row['seed']:4d}  refused: {row['refused']}", file=sys.stderr)
+    yield "agreement_fuzz_scenes", len(accepted), "scenes"
+    yield "agreement_fuzz_failures", sum(row["fails"] for row in accepted), "scenes"
+    yield "agreement_fuzz_refused", len(rows) - len(accepted), "scenes"
+    yield "agreement_fuzz_limit_z", limit, "|z|"
+
+
 def measure(scenes, resolution=64, time_s=4.0, runs=3, max_path_length=6):
     """Yield ``(name, value, unit)`` rows."""
     with tempfile.TemporaryDirectory(prefix="autoblend-bench-") as tmp:
@@ -158,12 +275,21 @@ def measure(scenes, resolution=64, time_s=4.0, runs=3, max_path_length=6):
 def main(argv=None):
     parser = argparse.ArgumentParser(prog="python -m addon.bench", description=__doc__.splitlines()[0])
     parser.add_argument("--json", action="store_true", help="JSON lines instead of a table")
-    parser.add_argument("--scenes", default="cornell,glass,mirror,rough_metal,smooth,textured,envmap,point_spot")
+    parser.add_argument("--suite", choices=("agreement", "fuzz"), default="agreement",
+                        help="agreement: export speed and the test scenes' agreement; fuzz: agreement fuzzing")
+    parser.add_argument("--scenes", default="cornell,glass,mirror,rough_metal,smooth,textured,envmap,point_spot",
+                        help="agreement: test scene names; fuzz: the number of random scenes")
     parser.add_argument("--time", type=float, default=4.0, help="seconds per render and renderer")
     parser.add_argument("--runs", type=int, default=3, help="independent runs per renderer")
     args = parser.parse_args(argv)
     os.environ.setdefault("BLENDER_USER_RESOURCES", str(pathlib.Path(__file__).resolve().parent.parent / ".blender-user"))
-    for name, value, unit in measure(args.scenes.split(","), time_s=args.time, runs=args.runs):
+    if args.suite == "fuzz":
+        if not args.scenes.isdigit():
+            parser.error(f"--suite fuzz takes --scenes N (a number of scenes), got {args.scenes!r}")
+        rows = fuzz_figures(int(args.scenes))
+    else:
+        rows = measure(args.scenes.split(","), time_s=args.time, runs=args.runs)
+    for name, value, unit in rows:
         line = json.dumps({"name": name, "value": value, "unit": unit}) if args.json else f"{name:40s} {value:12.5g} {unit}"
         print(line, flush=True)
 
