@@ -242,7 +242,7 @@ UNSUPPORTED = {
     "open dielectric": (lambda p, t: p.materials.__setitem__("Red", sp.Material("dielectric", (1, 1, 1))),
                         r"dielectric shape 'Left': an open surface"),
     "light inside glass": (lambda p, t: p.lights.append(sp.Light("area", "Inner", to_world=scenes.translate(0, -0.45, 0.1))),
-                           r"dielectric shape 'Ball': light 'Inner' is inside it"),
+                           r"light 'Inner': inside dielectric shape\(s\) 'Ball'"),
 }
 
 

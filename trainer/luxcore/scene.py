@@ -29,7 +29,7 @@ divides radiance by IOR^2 on the way in and multiplies on the way out, Mitsuba's
 Cycles, and so the project's Mitsuba tracers, do neither: an emitter inside IOR-1.5 glass came out
 0.48x, a floor seen through an open water sheet 0.79x in LuxCore BDPT); the factors cancel on
 every path that enters and leaves, so open dielectric surfaces and emitters or the camera inside
-a closed dielectric are refused (``_check_dielectrics``); image textures, rough conductors and rough dielectrics (LuxCore's
+glass are refused (``_check_dielectrics``); image textures, rough conductors and rough dielectrics (LuxCore's
 ``metal2`` / ``roughglass`` use other Fresnel and microfacet terms), point lights (LuxCore's
 bidirectional engines are biased with them), area lights hidden from the camera, spot lights (another falloff curve), environment maps (orientation not verified), and shapes without a usable triangle.
 """
@@ -144,27 +144,30 @@ def _check_material(name, material, shape_name):
 def _check_dielectrics(package, loaded):
     """Refuse what LuxCore's dielectric radiance scaling would make differ from Cycles.
 
-    ``loaded``: (shape, world-space mesh, material).  A dielectric mesh must be closed (every
-    edge shared by exactly two triangles once equal positions are merged) and contain neither
-    the camera nor a point of any emitter (parity of the crossings of one ray).
+    ``loaded``: (shape, world-space mesh, material).  Every dielectric mesh must be closed (every
+    edge shared by exactly two triangles once equal positions are merged), and the camera and a
+    point of every emitter must be outside glass: their signed winding numbers over the dielectric
+    meshes sum to 0 (an outward shell counts +1 inside, an inward one -1, so the cavity of a
+    hollow globe is outside).
     """
     glass = [(shape, mesh) for shape, mesh, material in loaded if material.type == "dielectric"]
     if not glass:
         return
     reason = ("LuxCore's glass scales radiance by 1/IOR^2 per crossing and Cycles does not; the "
               "factors cancel only for paths that enter and leave closed dielectrics")
+    for shape, mesh in glass:
+        if not _is_closed(mesh):
+            _fail(f"dielectric shape {shape.name!r}", f"an open surface ({reason})")
     points = {"the camera": np.asarray(package.camera.to_world, dtype=np.float64)[:3, 3]}
     points.update({f"light {light.name!r}": np.asarray(light.to_world, dtype=np.float64)[:3, 3]
                    for light in package.lights if light.type == "area"})
     points.update({f"emissive shape {shape.name!r}": mesh.positions[mesh.faces[0, 0]]
                    for shape, mesh, material in loaded if material.type == "emission"})
-    for shape, mesh in glass:
-        what = f"dielectric shape {shape.name!r}"
-        if not _is_closed(mesh):
-            _fail(what, f"an open surface ({reason})")
-        for name, point in points.items():
-            if _inside(mesh, point):
-                _fail(what, f"{name} is inside it ({reason})")
+    for name, point in points.items():
+        windings = {shape.name: _winding(mesh, point) for shape, mesh in glass}
+        if sum(windings.values()) != 0:
+            inside = ", ".join(repr(n) for n, w in windings.items() if w)
+            _fail(name, f"inside dielectric shape(s) {inside} ({reason})")
 
 
 def _is_closed(mesh):
@@ -176,13 +179,14 @@ def _is_closed(mesh):
     return bool((counts == 2).all())
 
 
-def _inside(mesh, point):
-    """Whether ``point`` is inside the closed mesh: an odd number of crossings along one ray."""
+def _winding(mesh, point):
+    """Signed winding number of a closed mesh around ``point``: the crossings of one ray, each +1
+    where the ray leaves through a face's front (outward normal) and -1 through its back."""
     direction = np.array([0.5773, 0.5774, 0.5775])  # off every axis and diagonal
     tri = mesh.positions[mesh.faces]
     e1, e2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
     pvec = np.cross(direction, e2)
-    det = np.einsum("ij,ij->i", e1, pvec)
+    det = np.einsum("ij,ij->i", e1, pvec)   # = -direction . (e1 x e2)
     ok = np.abs(det) > 1e-300
     inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
     tvec = point - tri[:, 0]
@@ -191,7 +195,7 @@ def _inside(mesh, point):
     v = (qvec @ direction) * inv
     t = np.einsum("ij,ij->i", e2, qvec) * inv
     hits = ok & (u >= 0) & (v >= 0) & (u + v <= 1) & (t > 0)
-    return bool(hits.sum() % 2)
+    return int(-np.sign(det[hits]).sum())
 
 
 def _material(material):
