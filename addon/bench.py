@@ -19,6 +19,7 @@ the run (``fuzz_limit``).  It prints the worst scenes (stderr) and ``agreement_f
 """
 
 import argparse
+import contextlib
 import json
 import os
 import pathlib
@@ -244,9 +245,24 @@ def fuzz_judge(rows, false_failure=FUZZ_FALSE_FAILURE):
     return limit
 
 
+@contextlib.contextmanager
+def _stdout_to_stderr():
+    """Send file descriptor 1 to stderr: Blender prints each saved render there, which would
+    break the JSON lines on stdout."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    os.dup2(2, 1)
+    try:
+        yield
+    finally:
+        sys.stdout.flush()
+        os.dup2(saved, 1)
+        os.close(saved)
+
+
 def fuzz_figures(count):
     """Yield the fuzzing's ``(name, value, unit)`` rows; the worst scenes go to stderr."""
-    with tempfile.TemporaryDirectory(prefix="autoblend-fuzz-") as tmp:
+    with tempfile.TemporaryDirectory(prefix="autoblend-fuzz-") as tmp, _stdout_to_stderr():
         rows = fuzz_renders(range(count), tmp)
     limit = fuzz_judge(rows)
     accepted = [row for row in rows if row["refused"] is None]

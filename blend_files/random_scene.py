@@ -30,6 +30,8 @@ import make_scenes as blocks  # noqa: E402  (the building blocks, beside this fi
 # depending on each renderer's rounding (a glass box with a light inside, at 1e3 scale, made
 # Cycles 7% darker than Mitsuba, which normalises the scene to unit size).
 GAP = 0.002
+# Ceiling lights hang 1 cm apart in height for the same reason: two overlapping coplanar lights
+# made Cycles 5-12% brighter than Mitsuba (fuzz seed 72).
 
 
 def random_material(rng, name):
@@ -164,7 +166,7 @@ def build(seed, resolution=blocks.DEFAULT_RESOLUTION, hard=False):
         size = float(np.exp(rng.uniform(np.log(0.08), np.log(0.4 * min(width, depth)))))
         power = 40.0 * size ** 0.5 * rng.uniform(0.5, 2.0)  # small lights are brighter per area
         blocks.area_light(scene, f"Light{i}", (rng.uniform(-0.3, 0.3) * width, rng.uniform(-0.3, 0.3) * depth,
-                                               height - 0.02), power, size, disk=bool(rng.integers(2)))
+                                               height - 0.02 - 0.01 * i), power, size, disk=bool(rng.integers(2)))
     if rng.random() < 0.5:
         blocks.world_color(scene, tuple(rng.uniform(0.0, 0.05, 3)))
     distance = depth / 2 + rng.uniform(1.2, 2.0)
