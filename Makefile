@@ -17,8 +17,10 @@ $(STAMP): requirements.lock .ci/system-packages
 	$(PY) -m pip install --quiet --only-binary :all: -r requirements.lock
 	touch $(STAMP)
 
+# Two workers, one test file each at a time (module fixtures render once): the suite is half
+# Python-bound scene building and tracing, which one process cannot overlap with the renders.
 test: $(STAMP)
-	$(PY) -m pytest
+	$(PY) -m pytest -n 2 --dist loadfile
 
 # make test RUNS times in a fresh clone, with LOAD=1 while busy loops keep every core busy.
 RUNS ?= 5
