@@ -8,11 +8,13 @@ Real parts throughout: a loopback service, real EXR and model files, real scene 
 
 import io
 import json
+import multiprocessing
 import os
 import pathlib
 import subprocess
 import sys
 import threading
+import time
 
 import numpy as np
 import OpenEXR
@@ -24,6 +26,7 @@ from addon.core.model import ModelFileError, load_model
 from addon.core.scene_package import ScenePackageError, load_package
 from test_service import Client, client, running, tiny_scene, workdir, write_render  # noqa: F401 (fixtures)
 from trainer import cli, jobs, service
+from trainer.dataset import DatasetError
 from trainer.exr import ExrError, read_exr, write_exr
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
@@ -243,9 +246,59 @@ def test_case4_train_job_takes_a_cancel_while_it_reads_the_dataset(tmp_path):
             if len(reports) == 3:
                 raise jobs.Cancelled("cancelled by the test")
 
+        def check_cancelled(self):
+            pass
+
     with pytest.raises(jobs.Cancelled):
         jobs.JOB_TYPES["train"].function(Context(), dataset.root, tmp_path / "m.npz", 64, 0)
     assert reports[-1].startswith("reading ds/") and not (tmp_path / "m.npz").exists()
+    assert not multiprocessing.active_children(), "the training process outlived its job"
+
+
+def test_case4_train_job_takes_a_cancel_during_the_fit_within_a_second(tmp_path):
+    """The fit itself (seconds here, minutes on a real set) cannot be interrupted in-process: the job
+    trains in a child process and ends it at the next poll after the cancel."""
+    from trainer.synthetic import SyntheticConfig, make_dataset
+    dataset = make_dataset(tmp_path / "ds", SyntheticConfig(n_scenes=4, size=48, runs=2, seed=1))
+    asked = []
+
+    class Context:
+        """Asks for a cancel 0.5 s after the training started (the fit takes several seconds)."""
+        workdir = tmp_path
+
+        def progress(self, fraction, message=None):
+            if message.startswith("training on"):
+                asked.append(time.monotonic() + 0.5)
+
+        def check_cancelled(self):
+            if asked and time.monotonic() >= asked[0]:
+                raise jobs.Cancelled("cancelled by the test")
+
+    with pytest.raises(jobs.Cancelled):
+        jobs.JOB_TYPES["train"].function(Context(), dataset.root, tmp_path / "m.npz", 4096, 0)
+    assert asked and time.monotonic() - asked[0] < 1.0, "the cancel took more than a second"
+    assert not multiprocessing.active_children() and not (tmp_path / "m.npz").exists()
+
+
+def test_train_job_in_its_child_process_writes_the_model(tmp_path):
+    from trainer.synthetic import SyntheticConfig, make_dataset
+    dataset = make_dataset(tmp_path / "ds", SyntheticConfig(n_scenes=2, size=8, runs=1, seed=1))
+
+    class Context:
+        workdir = tmp_path
+
+        def progress(self, fraction, message=None):
+            pass
+
+        def check_cancelled(self):
+            pass
+
+    result = jobs.JOB_TYPES["train"].function(Context(), dataset.root, tmp_path / "m.npz", 64, 0)
+    model = load_model(tmp_path / "m.npz")
+    assert result["scenes"] == model.metadata["scenes"] == dataset.scenes
+    assert model.metadata["forest"]["n_trees"] == 5 and model.metadata["dataset"] == "ds"
+    with pytest.raises(DatasetError, match="no dataset index"):   # a child's error is the job's, with its message
+        jobs.JOB_TYPES["train"].function(Context(), tmp_path / "missing", tmp_path / "n.npz", 64, 0)
 
 
 # ---- case 5: one service per work directory ------------------------------------------------------

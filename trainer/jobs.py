@@ -755,23 +755,68 @@ def complete_render(path, algorithm, time_s, seed):
 
 # ---- train ----------------------------------------------------------------------------------------
 
+TRAIN_POLL_S = 0.1   # how often a train job looks for a cancel while its child process trains
+
+
 def _run_train(ctx, dataset, out, max_pixels_per_capture, seed):
-    """The same training as ``python -m trainer train``: every scene of the dataset."""
-    from addon.core.model import save_model
+    """The same training as ``python -m trainer train``: every scene of the dataset.
+
+    The training runs in a child process (``_train_child``) that reports each image it reads; the
+    job polls for a cancel every ``TRAIN_POLL_S`` and ends the child at once, so a cancel takes
+    effect in every phase, the forest fit included (scikit-learn's fit cannot be interrupted)."""
+    import multiprocessing
+    from addon.core.model import Model, save_model
+    spawn = multiprocessing.get_context("spawn")   # no fork of the service's threads
+    receive, send = spawn.Pipe(duplex=False)
+    child = spawn.Process(target=_train_child, args=(send, str(dataset), max_pixels_per_capture, seed),
+                          name="autoblend-train", daemon=True)
+    child.start()
+    send.close()
+    try:
+        while True:
+            while not receive.poll(TRAIN_POLL_S):
+                ctx.check_cancelled()
+                if not child.is_alive() and not receive.poll():
+                    raise RuntimeError(f"the training process for {dataset} ended (exit {child.exitcode}) "
+                                       "without a model")
+            kind, payload = receive.recv()
+            if kind == "error":
+                raise payload
+            if kind == "reading":   # every image read is a point where a cancel takes effect
+                ctx.progress(0.05, f"reading {_relative(pathlib.Path(payload), ctx.workdir)}")
+            elif kind == "training":
+                ctx.progress(0.1, f"training on {payload} scene(s)")
+            else:
+                model, scenes, budgets = payload
+                break
+    finally:
+        if child.is_alive():
+            child.terminate()
+        child.join()
+        receive.close()
+    ctx.progress(0.95, "writing the model")
+    metadata = {"dataset": _relative(dataset, ctx.workdir), "scenes": scenes, "budgets": budgets,
+                "max_pixels_per_capture": max_pixels_per_capture, "seed": seed, "created": time.time()}
+    save_model(out, Model(model.feature_names, model.trees, {**metadata, **model.metadata}).compacted())
+    return {"features": len(model.feature_names), "scenes": scenes}
+
+
+def _train_child(send, dataset, max_pixels_per_capture, seed):
+    """The train job's child process: ("reading", path) per image, ("training", scene count), then
+    ("model", (model, scenes, budgets)) or ("error", exception)."""
     from trainer.dataset import Dataset
     from trainer.evaluate import train_forest
-    def reading(path):  # every image read is a point where a cancel takes effect
-        ctx.progress(0.05, f"reading {_relative(path, ctx.workdir)}")
-
-    opened = Dataset.open(dataset, on_read=reading)
-    ctx.progress(0.05, f"training on {len(opened.scenes)} scene(s)")
-    forest, names = train_forest(opened, opened.scenes, max_pixels_per_capture, seed)
-    ctx.progress(0.95, "writing the model")
-    metadata = {"dataset": _relative(dataset, ctx.workdir), "scenes": opened.scenes,
-                "budgets": {scene: opened.budgets(scene) for scene in opened.scenes},
-                "max_pixels_per_capture": max_pixels_per_capture, "seed": seed, "created": time.time()}
-    save_model(out, forest.to_model(names, metadata).compacted())
-    return {"features": len(names), "scenes": opened.scenes}
+    try:
+        opened = Dataset.open(dataset, on_read=lambda path: send.send(("reading", str(path))))
+        send.send(("training", len(opened.scenes)))
+        forest, names = train_forest(opened, opened.scenes, max_pixels_per_capture, seed)
+        budgets = {scene: opened.budgets(scene) for scene in opened.scenes}
+        send.send(("model", (forest.to_model(names, {}), opened.scenes, budgets)))
+    except Exception as err:  # the job reports it; a child must not die with a traceback
+        try:
+            send.send(("error", err))
+        except Exception:   # an exception that does not pickle: its message still does
+            send.send(("error", RuntimeError(error_text(err))))
 
 
 # ---- features and blend ---------------------------------------------------------------------------
