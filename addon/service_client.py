@@ -78,8 +78,9 @@ class ServiceClient:
     def cancel(self, job_id):
         return self.request("POST", f"/jobs/{job_id}/cancel", {})
 
-    def shutdown(self):
-        return self.request("POST", "/shutdown", {})
+    def shutdown(self, when_idle=False):
+        """Stop the service; ``when_idle``: once no job is queued or running (a shared service)."""
+        return self.request("POST", "/shutdown", {"when_idle": True} if when_idle else {})
 
     def follow(self, job_id, label):
         """Yield the job's status until it ends; return its result, raise its error text.
@@ -205,12 +206,14 @@ class ServiceProcess:
             return f"(log unreadable: {err})"
 
     def stop(self, timeout_s=10.0):
-        """Ask the service to shut down, then end the process this object started."""
+        """Ask the service to shut down once it is idle, then end the process this object started;
+        a service still running jobs (another session's, sharing the work directory) is left to
+        stop by itself when they are done."""
         if self.popen.poll() is None:
             if self.client is None:
                 self.popen.terminate()  # never became ready: nothing to shut down cleanly
-            else:
-                self._shutdown_quietly()
+            elif self._shutdown_quietly().get("status") == "shutting down when idle":
+                return
         try:
             self.popen.wait(timeout=timeout_s)
         except subprocess.TimeoutExpired:
@@ -221,9 +224,9 @@ class ServiceProcess:
 
     def _shutdown_quietly(self):
         try:
-            self.client.shutdown()
+            return self.client.shutdown(when_idle=True)
         except ServiceError:
-            pass
+            return {}
 
 
 def _client_from_line(line):

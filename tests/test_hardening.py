@@ -329,6 +329,29 @@ def test_case5_a_stopped_service_is_not_reused(workdir):
         service_client.launch("/nonexistent/python", ROOT, workdir)  # nothing to reuse: it must launch
 
 
+def test_case5_shutdown_when_idle_stops_an_idle_service_at_once(running):
+    svc, client = running
+    status, _, answer = client("POST", "/shutdown", {"when_idle": True})
+    assert status == 200 and answer == {"status": "shutting down"} and svc.wait_stopped(10)
+
+
+@pytest.mark.slow
+def test_case5_shutdown_when_idle_lets_another_sessions_job_finish(running, workdir):
+    """The session that started a shared service stops it "when idle" (addon/service_client.py): a
+    job another session still runs is not cancelled, and the service ends once it is done."""
+    svc, client = running
+    tiny_scene(workdir)
+    job = client.submit("render", {"package": "cornell", "algorithm": "path", "time_s": 60, "out": "long.exr"})
+    client.wait(job, until={"running"}, timeout=60)
+    status, _, answer = client("POST", "/shutdown", {"when_idle": True})
+    assert status == 200 and answer == {"status": "shutting down when idle", "jobs": 1}
+    time.sleep(0.5)
+    assert client("GET", "/health")[0] == 200 and not svc.wait_stopped(0)
+    assert client("GET", f"/jobs/{job}")[2]["status"] == "running"
+    client("POST", f"/jobs/{job}/cancel")   # the other session's job ends: so does the service
+    assert svc.wait_stopped(30)
+
+
 # ---- case 6: outputs never overwrite inputs ------------------------------------------------------
 
 @pytest.mark.parametrize("out, weights", [("a", None), ("o", "a"), ("o", "o"), ("m", None), ("b2", None)])

@@ -190,6 +190,11 @@ class JobRunner:
         with self._lock:
             return [job.to_dict() for job in self._jobs.values()]
 
+    def busy(self):
+        """How many jobs are queued or running."""
+        with self._lock:
+            return sum(job.status in ("queued", "running") for job in self._jobs.values())
+
     def cancel(self, job_id):
         """Cancel a queued job now, or ask a running one to stop at its next progress report."""
         with self._lock:

@@ -33,6 +33,7 @@ import signal
 import socket
 import sys
 import threading
+import time
 import urllib.parse
 from importlib import metadata
 
@@ -40,6 +41,7 @@ from addon.core.atomic import atomic_path
 from trainer import jobs
 
 API_VERSION = 1
+IDLE_POLL_S = 0.1   # how often a shutdown "when idle" looks at the job table
 
 
 @dataclasses.dataclass(frozen=True)
@@ -136,7 +138,7 @@ class ServiceApp:
         self.workdir = runner.workdir
         self.token = token
         self.settings = {**DEFAULTS, **(settings or {})}
-        self._on_shutdown = on_shutdown or (lambda: None)
+        self._on_shutdown = on_shutdown or (lambda when_idle=False: None)
         # (method, path pattern) -> handler; a path matched with another method is a 405.
         self._routes = [
             ("GET", r"/health", self._health, False),
@@ -284,8 +286,14 @@ class ServiceApp:
                                       "Content-Length": str(path.stat().st_size)}, file=path)
 
     def _shutdown(self, request, query):
-        self._json_body(request)
-        self._on_shutdown()
+        """Stop now (a running job is cancelled), or with ``{"when_idle": true}`` once no job is
+        queued or running: what a client that started a service others may share asks for."""
+        body = self._json_body(request)
+        when_idle = isinstance(body, dict) and body.get("when_idle") is True
+        busy = self.runner.busy() if when_idle else 0
+        self._on_shutdown(when_idle=bool(busy))
+        if busy:
+            return json_response(200, {"status": "shutting down when idle", "jobs": busy})
         return json_response(200, {"status": "shutting down"})
 
 
@@ -438,10 +446,14 @@ class Service:
         self.httpd.server_close()
         self.lock.release()
 
-    def request_shutdown(self):
+    def request_shutdown(self, when_idle=False):
         # shutdown() blocks until serve_forever returns, so it must not run on a request thread
         # or in a signal handler on the serving thread.
-        threading.Thread(target=self.httpd.shutdown, name="autoblend-shutdown", daemon=True).start()
+        def shut():
+            while when_idle and self.runner.busy():
+                time.sleep(IDLE_POLL_S)
+            self.httpd.shutdown()
+        threading.Thread(target=shut, name="autoblend-shutdown", daemon=True).start()
 
     def wait_stopped(self, timeout=None):
         return self._stopped.wait(timeout)
