@@ -191,9 +191,10 @@ class JobRunner:
             return [job.to_dict() for job in self._jobs.values()]
 
     def busy(self):
-        """How many jobs are queued or running."""
+        """How many jobs are queued or running and not asked to cancel (those are ending anyway)."""
         with self._lock:
-            return sum(job.status in ("queued", "running") for job in self._jobs.values())
+            return sum(job.status in ("queued", "running") and not job.cancel_requested
+                       for job in self._jobs.values())
 
     def cancel(self, job_id):
         """Cancel a queued job now, or ask a running one to stop at its next progress report."""
