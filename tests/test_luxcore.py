@@ -37,10 +37,13 @@ BIAS_ALLOWANCE = {"lux_vcm": 0.01, "lux_mlt": 0.05}
 MLT_BIAS_BOUND = 0.08
 MITSUBA_PASSES, MITSUBA_SPP = 32, 256   # 8192 spp: the glass caustic's skewed samples need many
 DARKER = 0.95
-# How far past its time budget a render may stop: LuxCore's halt check (~0.03 s) and our 5 ms
-# polling per chunk, on a loaded machine; an engine's overrun past its halt time (vertex merging:
-# the rest of its pass) is taken off the later chunks (lux.halt_time).
-TIMED_S, TIMED_CHUNKS, OVERRUN_S = 1.0, 4, 0.5
+# How far past its time budget a render may stop, on a machine whose cores are busy with other
+# work: LuxCore's halt check (~0.03 s) and our 5 ms polling per chunk; vertex merging stops only at
+# the end of a pass, and its first pass in a session takes 0.2-0.45 s on a quiet machine, about
+# twice that with both cores busy (1 s in 2 chunks took 1.57 s there), so it may overrun by about two
+# such passes.  The overrun so far is taken off the later chunks (lux.halt_time).
+TIMED_S, TIMED_CHUNKS = 1.0, 4
+OVERRUN_S = {"lux_bdpt": 0.5, "lux_mlt": 0.5, "lux_vcm": 2.0}
 HEADER = ("algorithm", "time_s", "render_time", "compile_s", "samples", "seed",
           "resolution", "scene", "luxcore_version")
 
@@ -224,7 +227,7 @@ def test_time_budget_is_kept(algorithm, timed):
     """The one test of budget keeping (wall clock): LuxCore halts on the clock whatever the load."""
     header = timed[algorithm]
     assert header["budget_s"] == pytest.approx(TIMED_S)
-    assert 0.9 * TIMED_S < header["time_s"] < TIMED_S + OVERRUN_S, header
+    assert 0.9 * TIMED_S < header["time_s"] < TIMED_S + OVERRUN_S[algorithm], header
     chunks = lux.chunk_count(algorithm, TIMED_S, TIMED_CHUNKS)   # vertex merging: fewer, >= 0.5 s each
     assert header["options"] == f"chunks={chunks}, scene_scale={lux.SCENE_SCALE.get(algorithm, 1.0):g}"
 
