@@ -54,12 +54,15 @@ def test_short_budget_still_measures_compilation_separately(cornell):
                                                         ("sppm", {"photons_per_iter": 2000}, 1)])
 def test_fixed_work_renders_the_same_image_every_time(algorithm, options, per_pass, cornell, tmp_path):
     """``passes`` instead of a budget: the same samples, so the same image, on any machine."""
-    images = []
+    images, calls = [], []
     for k in range(2):
-        header = render_mod.render(cornell, algorithm, None, 5, tmp_path / f"{k}.exr", passes=3, **options)
+        header = render_mod.render(cornell, algorithm, None, 5, tmp_path / f"{k}.exr", passes=3,
+                                   progress=lambda *a: calls.append(a), **options)
         assert header["budget_passes"] == 3 and "budget_s" not in header
         assert header["samples"] == 3 * per_pass and header["compile_s"] == 0.0
         images.append(read_exr(tmp_path / f"{k}.exr").channels)
+    assert [c[2] for c in calls] == 2 * [per_pass, 2 * per_pass, 3 * per_pass]   # after every pass
+    assert all(c[1] is None for c in calls)
     assert images[0].keys() == images[1].keys()
     for name in images[0]:
         np.testing.assert_array_equal(images[0][name], images[1][name], err_msg=name)

@@ -58,13 +58,16 @@ def run_for(algo, time_s, progress=None):
             return spent, compile_s
 
 
-def run_passes(algo, passes):
-    """Step ``algo`` exactly ``passes`` times (a fixed amount of work); return the time spent."""
-    if not int(passes) >= 1:
-        raise ValueError(f"passes must be >= 1, got {passes}")
+def run_passes(algo, passes, progress=None):
+    """Step ``algo`` exactly ``passes`` times (a fixed amount of work); return the time spent.
+
+    ``progress(spent_s, None, samples)`` is called after every pass (there is no time budget).
+    """
     start = time.perf_counter()
     for _ in progress_bar(range(int(passes)), desc=f"{algo.name} {int(passes)} passes"):
         algo.step()
+        if progress is not None:
+            progress(time.perf_counter() - start, None, algo.samples)
     return time.perf_counter() - start
 
 
@@ -82,6 +85,8 @@ def render(package_dir, algorithm, time_s, seed, out_exr, progress=None, passes=
     if (time_s is None) == (passes is None):
         raise ValueError(f"give a time budget or a pass count, not both or neither (time_s={time_s}, "
                          f"passes={passes})")
+    if passes is not None and not int(passes) >= 1:
+        raise ValueError(f"passes must be >= 1, got {passes}")
     package_dir = pathlib.Path(package_dir)
     loaded = load_scene(package_dir)
     algo = algorithm_class(algorithm)(loaded, int(seed), **opts)
@@ -89,7 +94,7 @@ def render(package_dir, algorithm, time_s, seed, out_exr, progress=None, passes=
         spent, compile_s = run_for(algo, float(time_s), progress)
         budget = {"budget_s": float(time_s)}
     else:
-        spent, compile_s = run_passes(algo, passes), 0.0
+        spent, compile_s = run_passes(algo, passes, progress), 0.0
         budget = {"budget_passes": int(passes)}
     width, height = loaded.resolution
     header = {
