@@ -211,7 +211,9 @@ def water_pool(scene, assets):
     room(scene, "Pool", (2.4, 2.4, 0.8), {"floor": tiles, "back": tiles, "left": tiles, "right": tiles,
                                           "front": tiles}, omit=("ceiling",))
     bpy.data.objects["Pool"].location.z = -0.8
-    box(scene, "BackWall", (4, 0.1, 2.5), (0, 1.25, 0.45), rim)
+    # Above the pool only: its face at y = 1.2 must not overlap the pool's back wall (coplanar faces
+    # facing the same way are hit by either one, and Cycles then lost the light there).
+    box(scene, "BackWall", (4, 0.1, 1.7), (0, 1.25, 0.85), rim)
     heightfield(scene, "Water", 2.4, 24, lambda x, y: 0.04 * np.sin(5 * x + 1) * np.cos(4 * y) + 0.02 * np.sin(9 * y),
                 (0, 0, -0.08), glass("Water", 1.33))
     camera(scene, (0, -2.6, 1.6), (55, 0, 0), lens=32.0)

@@ -1,7 +1,7 @@
 """The in-job agreement check's false alarms on the ten bundled scenes (a measurement, not a test:
 about a minute per scene, so not part of ``make test``).
 
-    BLENDER_USER_RESOURCES=.blender-user .venv/bin/python tests/measure_agreement.py [--time 4] [--algorithms PAIR] [--out DIR]
+    BLENDER_USER_RESOURCES=.blender-user .venv/bin/python tests/measure_agreement.py [--time 4] [--algorithms PAIR] [--out DIR] [SCENE ...]
 
 Each ``blend_files/*.blend`` is set to RESOLUTION x RESOLUTION pixels and blended by the real batch job
 (``addon/batch.py``, Cycles + Mitsuba SPPM unless ``--algorithms`` says otherwise, the bundled model); the scenes' renderers agree (their
@@ -31,8 +31,9 @@ def _at_resolution(blend, folder):
     return copy
 
 
-def measure(time_s, algorithms, out):
-    alarms, scenes = 0, sorted((ROOT / "blend_files").glob("*.blend"))
+def measure(time_s, algorithms, out, names=()):
+    scenes = sorted(ROOT / "blend_files" / f"{n}.blend" for n in names) or sorted((ROOT / "blend_files").glob("*.blend"))
+    alarms = 0
     for blend in scenes:
         folder = out / blend.stem
         folder.mkdir(parents=True, exist_ok=True)
@@ -57,13 +58,14 @@ def main():
     parser.add_argument("--time", type=float, default=4.0, help="seconds per algorithm (the demo's budget)")
     parser.add_argument("--algorithms", default="PATH_SPPM", help="algorithm pair (batch.py --algorithms)")
     parser.add_argument("--out", help="folder for the runs (default: a temporary one)")
+    parser.add_argument("scenes", nargs="*", help="bundled scene names (default: all ten)")
     args = parser.parse_args()
     os.environ.setdefault("BLENDER_USER_RESOURCES", str(ROOT / ".blender-user"))
     if args.out:
-        measure(args.time, args.algorithms, pathlib.Path(args.out))
+        measure(args.time, args.algorithms, pathlib.Path(args.out), args.scenes)
     else:
         with tempfile.TemporaryDirectory(prefix="autoblend-agreement-") as tmp:
-            measure(args.time, args.algorithms, pathlib.Path(tmp))
+            measure(args.time, args.algorithms, pathlib.Path(tmp), args.scenes)
 
 
 if __name__ == "__main__":
