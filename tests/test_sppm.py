@@ -1,14 +1,17 @@
 """SPPM (trainer/mitsuba/sppm.py) against path tracing, on real Mitsuba renders of tiny scene packages.
 
-Convergence is judged against the noise of independent runs: the image is cut into 4x4 blocks,
-each block's mean over ``RUNS`` SPPM runs is compared with its mean over ``RUNS`` renders of the
-tagged path tracer (``trainer/mitsuba/tagged_path.py``), and the difference is expressed in standard errors from both run-to-run spreads (Welch's
-t statistic), with SPPM's density-estimation bias allowed for as ``BIAS`` of the block mean.  The path tracer needs the spread too: on the mirror scene its caustic-lit blocks stay
-noisy at thousands of samples.  Seeds are fixed, so every test is deterministic.
+Convergence is judged against the noise of independent runs: per colour channel, the means of the
+image's four quarters and of the whole image over ``RUNS`` SPPM runs are compared with one
+reference from ``REFERENCE_RUNS`` renders of the tagged path tracer (``trainer/mitsuba/tagged_path.py``).
+SPPM is consistent, not unbiased, so a difference up to ``BIAS`` of the reference is allowed and only
+the excess counts, in standard errors (``_excess``).  Every limit comes from Student's t with the
+comparison's Welch-Satterthwaite degrees of freedom and a Bonferroni split of ``FALSE_FAILURE``
+over the comparisons of a test.  Seeds and sample counts are fixed, so every test is deterministic.
 """
 
 import numpy as np
 import pytest
+from scipy import stats
 
 import mitsuba as mi
 
@@ -19,28 +22,44 @@ from trainer.mitsuba.sppm import SPPM, combined_class_id
 from trainer.mitsuba.tagged_path import TaggedPath
 
 RES = 16
-RUNS = 6
-ITERATIONS = 8
-PHOTONS = 20_000
-REFERENCE_SPP = 512  # per path-traced run
-BLOCKS = 4
-# SPPM is consistent, not unbiased: at a radius of 0.5% of the scene diagonal, photons leaking
-# around corners and discs cut by edges shift blocks by up to ~2% (measured on the Cornell box).
+RUNS = 12
+ITERATIONS = 4
+# At 16x16 pixels the noise is SPPM's one camera path per pixel and iteration, not the photons:
+# 5,000 photons per iteration gave the Cornell box the same run-to-run spread as 80,000.
+PHOTONS = 5_000
+REFERENCE_RUNS, REFERENCE_SPP = 4, 512
+# At a radius of 0.5% of the scene diagonal, photons leaking around corners and discs cut by edges
+# shift region means by up to ~2% (measured on the Cornell box).
 BIAS = 0.02
-# For t with 5 degrees of freedom, E[t^2] = 5/3 and P(|t| > 6) ~ 2e-3: the bounds leave room for
-# that spread and fail on any real error (a missing cosine, a photon power 10% off, a lost class).
-MAX_MEAN_T2 = 4.0
-MAX_ABS_T = 6.0
-
+FALSE_FAILURE = 1e-4  # per test
 
 def _rgb(channels):
     return np.stack([channels[c] for c in "RGB"], axis=-1).astype(np.float64)
 
 
-def _blocks(image):
-    """Means of BLOCKS x BLOCKS tiles of the luminance-ish channel sum."""
-    h = image.shape[0] // BLOCKS
-    return image.sum(-1).reshape(BLOCKS, h, BLOCKS, h).mean(axis=(1, 3))
+def _regions(image):
+    """(5, 3) means: the four quarters of an H x W x 3 image, then the whole image, per channel."""
+    h, w = image.shape[0] // 2, image.shape[1] // 2
+    quarters = image.reshape(2, h, 2, w, 3).mean(axis=(1, 3)).reshape(4, 3)
+    return np.concatenate([quarters, image.mean(axis=(0, 1))[None]])
+
+
+def _region_variance(variance):
+    """The variance of ``_regions``' means from per-pixel variances of independent pixels."""
+    h, w = variance.shape[0] // 2, variance.shape[1] // 2
+    quarters = variance.reshape(2, h, 2, w, 3).sum(axis=(1, 3)).reshape(4, 3) / (h * w) ** 2
+    return np.concatenate([quarters, variance.sum(axis=(0, 1))[None] / variance[..., 0].size ** 2])
+
+
+def _t_limit(df, tests):
+    """|t| that Student's t with ``df`` degrees of freedom passes with probability
+    1 - FALSE_FAILURE / tests (two-sided): Bonferroni over a test's comparisons."""
+    return stats.t.isf(FALSE_FAILURE / (2 * tests), df)
+
+
+def _welch_df(var_a, n_a, var_b, df_b=np.inf):
+    """Welch-Satterthwaite degrees of freedom of var_a + var_b (variances of two means)."""
+    return (var_a + var_b) ** 2 / np.maximum(var_a ** 2 / (n_a - 1) + var_b ** 2 / df_b, 1e-300)
 
 
 def _classes(channels):
@@ -56,19 +75,23 @@ def _sppm(loaded, seed, iterations=ITERATIONS, **options):
     return sppm
 
 
-def _mean_and_se(images):
-    blocks = np.array([_blocks(image) for image in images])
-    return blocks.mean(axis=0), blocks.std(axis=0, ddof=1) / np.sqrt(len(images))
+def _excess(runs, references, factor=1.0):
+    """(excess, limit) per lit (region, channel): how far the SPPM runs' mean (times ``factor``, for
+    the negative control) is from the reference beyond BIAS, in standard errors.
 
-
-def _t_statistics(runs, references):
-    """Welch's t per lit block: SPPM runs (channel dicts) against path-traced runs (H x W x 3)."""
-    mean, se = _mean_and_se([_rgb(r) for r in runs])
-    ref, ref_se = _mean_and_se(references)
-    scale = max(ref.max(), mean.max())
-    lit = (ref > 1e-4 * scale) | (mean > 1e-4 * scale)
-    noise = np.sqrt(se ** 2 + ref_se ** 2 + (BIAS * ref) ** 2)
-    return ((mean - ref) / np.maximum(noise, 1e-6 * scale))[lit]
+    When the true difference is at most BIAS of the reference, excess <= |t| of a Welch t statistic,
+    so excess > limit has probability at most FALSE_FAILURE.  The reference's per-pixel variance
+    comes from its thousands of samples per pixel: its degrees of freedom count as infinite.
+    """
+    sppm = factor * np.array([_regions(_rgb(r)) for r in runs])
+    ref = np.mean([_regions(_rgb(r)) for r in references], axis=0)
+    ref_var = np.mean([_region_variance(_rgb({c: r[paths.VARIANCE_PREFIX + c] for c in "RGB"}))
+                       for r in references], axis=0) / len(references)
+    sppm_var = sppm.var(axis=0, ddof=1) / len(runs)
+    lit = ref > 1e-3 * ref.max()
+    noise = np.maximum(np.sqrt(sppm_var + ref_var), 1e-6 * ref.max())
+    excess = (np.abs(sppm.mean(axis=0) - ref) - BIAS * ref) / noise
+    return excess[lit], _t_limit(_welch_df(sppm_var, len(runs), ref_var), lit.sum())[lit]
 
 
 @pytest.fixture(scope="module")
@@ -103,18 +126,13 @@ def tagged_runs(loaded_scenes):
     def get(name):
         if name not in cache:
             runs = []
-            for seed in range(RUNS):
+            for seed in range(REFERENCE_RUNS):
                 tracer = TaggedPath(loaded_scenes(name), 1000 + seed, spp_per_pass=REFERENCE_SPP)
                 tracer.step()
                 runs.append(tracer.result())
             cache[name] = runs
         return cache[name]
     return get
-
-
-@pytest.fixture(scope="module")
-def reference(tagged_runs):
-    return lambda name: [_rgb(run) for run in tagged_runs(name)]
 
 
 # diffuse box; glass caustic; mirror-lit wall; point light + world + GGX metal; emitter in glass;
@@ -126,11 +144,17 @@ CONVERGENCE_SCENES = ["cornell", "glass_caustic", "mirror_wall", "rough_metal", 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("name", CONVERGENCE_SCENES)
-def test_converges_to_tagged_path_tracing(name, sppm_runs, reference):
-    t = _t_statistics(sppm_runs(name), reference(name))
-    assert len(t) >= 4, f"{name}: too few lit blocks to compare"
-    assert np.mean(t ** 2) <= MAX_MEAN_T2, f"{name}: block t statistics {np.round(t, 2)}"
-    assert np.abs(t).max() <= MAX_ABS_T, f"{name}: block t statistics {np.round(t, 2)}"
+def test_converges_to_tagged_path_tracing(name, sppm_runs, tagged_runs):
+    excess, limit = _excess(sppm_runs(name), tagged_runs(name))
+    assert len(excess) >= 6, f"{name}: too few lit regions to compare"
+    assert np.all(excess <= limit), f"{name}: excess {np.round(excess, 2)}, limits {np.round(limit, 2)}"
+
+
+@pytest.mark.slow
+def test_a_darker_sppm_image_fails(sppm_runs, tagged_runs):
+    """Negative control: the same runs 25% darker are flagged (their image noise is ~2%)."""
+    excess, limit = _excess(sppm_runs("two_lights"), tagged_runs("two_lights"), factor=0.75)
+    assert np.any(excess > limit), np.round(excess - limit, 2)
 
 
 @pytest.mark.slow
@@ -159,11 +183,11 @@ def test_class_shares_match_tagged_path_tracing(name, sppm_runs, tagged_runs):
     assert len(major) >= 3
     for n in major:
         mine = ours.get(n, np.zeros(RUNS))
-        noise = np.sqrt((mine.var(ddof=1) + theirs[n].var(ddof=1)) / RUNS
-                        + (BIAS * theirs[n].mean()) ** 2)
-        t = (mine.mean() - theirs[n].mean()) / noise
-        assert abs(t) <= MAX_ABS_T, f"{name} {n}: share {mine.mean() / total:.4f} vs " \
-                                    f"{theirs[n].mean() / total:.4f} (t = {t:.2f})"
+        var_mine, var_theirs = mine.var(ddof=1) / RUNS, theirs[n].var(ddof=1) / REFERENCE_RUNS
+        excess = (abs(mine.mean() - theirs[n].mean()) - BIAS * theirs[n].mean()) / np.sqrt(var_mine + var_theirs)
+        limit = _t_limit(_welch_df(var_mine, RUNS, var_theirs, REFERENCE_RUNS - 1), len(major))
+        assert excess <= limit, f"{name} {n}: share {mine.mean() / total:.4f} vs " \
+                                f"{theirs[n].mean() / total:.4f} (excess {excess:.2f} > {limit:.2f})"
 
 
 @pytest.mark.slow
@@ -183,26 +207,16 @@ def test_combined_class_id_matches_heckbert_names():
         assert combined_class_id(code, len(letters), prefix) == paths.class_id(name)
 
 
-@pytest.fixture(scope="module")
-def scaled_runs(loaded_scenes):
-    cache = {}
-
-    def get(scale):
-        if scale not in cache:
-            loaded = loaded_scenes("cornell", scale=scale)
-            cache[scale] = [_sppm(loaded, seed).result() for seed in range(RUNS)]
-        return cache[scale]
-    return get
-
-
-@pytest.mark.slow
 @pytest.mark.parametrize("scale", [1e-3, 1e-2, 1e3], ids=["mm", "cm", "km"])
-def test_scale_does_not_change_the_image(scale, scaled_runs, reference):
-    """An area-lit scene scaled by s renders the same image: the loader brings every scene to
-    unit size (Mitsuba's absolute ray offsets once moved light around a mm box's corners)."""
-    t = _t_statistics(scaled_runs(scale), reference("cornell"))
-    assert np.mean(t ** 2) <= MAX_MEAN_T2, f"scale {scale}: block t statistics {np.round(t, 2)}"
-    assert np.abs(t).max() <= MAX_ABS_T, f"scale {scale}: block t statistics {np.round(t, 2)}"
+def test_scale_does_not_change_the_image(scale, loaded_scenes):
+    """An area-lit scene scaled by s renders the same image with the same seed: the loader brings
+    every scene to unit size (Mitsuba's absolute ray offsets once moved light around a mm box's
+    corners, and SPPM's radius and grid are relative to the unit scene).  Equal to float rounding;
+    1% per 4x4 block leaves room for a photon that rounding sends another way."""
+    unit = _rgb(_sppm(loaded_scenes("cornell"), 5, iterations=2).result())
+    scaled = _rgb(_sppm(loaded_scenes("cornell", scale=scale), 5, iterations=2).result())
+    blocks = [image.reshape(4, RES // 4, 4, RES // 4, 3).mean(axis=(1, 3)) for image in (unit, scaled)]
+    np.testing.assert_allclose(blocks[1], blocks[0], rtol=1e-2, atol=1e-4 * blocks[0].max())
 
 
 @pytest.mark.slow
