@@ -13,7 +13,8 @@ preview and ``summary.json``, all written atomically; the scene gets the "Auto-b
 Unless the scene's ``check_agreement`` is off, Cycles renders as two half-budget halves so that A has a
 per-pixel variance like B's, and the job checks that A and B agree within their noise
 (``addon/core/agreement.py``) and writes the disagreement map; a disagreement, a missed budget or a
-busy machine does not stop the job: each is a line of ``summary.json``'s ``warnings``.
+busy machine does not stop the job: each is a line of ``summary.json``'s ``warnings``, and so are the
+exporter's warnings (objects whose faces fight in one plane).
 A.exr / B.exr are the compositor's inputs (``compositor.finite_inputs``: a non-finite value of one
 is the other's) so that the group renders blended.exr; ``summary.json`` counts those pixels.
 """
@@ -144,7 +145,8 @@ def render_and_blend_steps(scene, workdir, time_s, model_path, service, algorith
     paths = {key: out / name for key, name in FILES.items() if check or key not in CHECK_FILES}
 
     yield Step(0.02, f"exporting scene {scene.name!r}", False)
-    package = _export(scene, paths["package"])
+    scene_warnings = []
+    package = _export(scene, paths["package"], scene_warnings)
     yield Step(0.05, f"Cycles render, {time_s:g} s", False)
     cpu = [budget.read_cpu()]
     cycles = _render_cycles(scene, paths["cycles"], time_s, seed, guiding, variance=check)
@@ -168,7 +170,7 @@ def render_and_blend_steps(scene, workdir, time_s, model_path, service, algorith
     compositor.build_blend_group(scene, paths["a"], paths["b"], paths["weights"])
     summary = _summary(scene, time_s, algorithms, model_path, cycles, mitsuba, a, b, weights, valid, blended, paths)
     summary.update(agreement=agreement, budgets=budgets,
-                   warnings=[w for w in [agreement.get("message")] if w] + budget.budget_warnings(budgets))
+                   warnings=scene_warnings + [w for w in [agreement.get("message")] if w] + budget.budget_warnings(budgets))
     _write_json(paths["summary"], summary)
     yield Step(1.0, "done", False)
     return {key: str(path) for key, path in paths.items()}
@@ -206,14 +208,14 @@ def _load_model(load_model, model_path):
         raise PipelineError(f"cannot load model {path}: {err}") from err
 
 
-def _export(scene, package_dir):
+def _export(scene, package_dir, warnings=None):
     from .export import export_scene
 
     depsgraph = bpy.context.evaluated_depsgraph_get()
     if depsgraph.scene.original != scene:
         raise PipelineError(f"scene {scene.name!r} is not the window's scene "
                             f"({depsgraph.scene.original.name!r}): make it active first")
-    return pathlib.Path(export_scene(scene, depsgraph, package_dir))
+    return pathlib.Path(export_scene(scene, depsgraph, package_dir, warnings=warnings))
 
 
 def _render_cycles(scene, out_exr, time_s, seed, guiding, variance=False):

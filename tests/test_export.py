@@ -69,6 +69,26 @@ def test_textures_and_uvs_are_exported(tmp_path):
     assert _ply_fields(package.root / panel.mesh)[-2:] == ["u", "v"]
 
 
+def test_objects_fighting_in_one_plane_are_warned_about(tmp_path):
+    """A panel laid on the Cornell box's floor, facing up like it (the water_pool defect): the export
+    goes on and names both objects; the same panel 1 mm above the floor is no defect."""
+    scene = blender_scenes.build("cornell", 16, tmp_path)
+    depsgraph, clean = bpy.context.evaluated_depsgraph_get(), []
+    export_scene(scene, depsgraph, tmp_path / "clean", warnings=clean)
+    floor = next(o for o in scene.objects if o.type == "MESH" and o.name.startswith("Walls"))
+    white = bpy.data.materials["White"]
+    rug = blender_scenes.mesh_object(scene, "Rug", [(-0.3, -0.3, 0), (0.3, -0.3, 0), (0.3, 0.3, 0), (-0.3, 0.3, 0)],
+                                     [(0, 1, 2, 3)], white)
+    fighting = []
+    export_scene(scene, bpy.context.evaluated_depsgraph_get(), tmp_path / "fighting", warnings=fighting)
+    rug.location.z = 1e-3
+    lifted = []
+    export_scene(scene, bpy.context.evaluated_depsgraph_get(), tmp_path / "lifted", warnings=lifted)
+    assert clean == [] and lifted == []
+    assert len(fighting) == 1 and "'Rug'" in fighting[0] and floor.name in fighting[0], fighting
+    assert "(0.36 square units)" in fighting[0]
+
+
 def test_hidden_objects_and_dark_lights_are_left_out(tmp_path):
     scene = blender_scenes.build("cornell", 16, tmp_path)
     bpy.data.objects["Block"].hide_render = True
