@@ -75,15 +75,10 @@ def _require_rgb(path, image):
 
 
 def _train(args):
-    from addon.core.model import save_model
-    from trainer.dataset import Dataset
-    from trainer.evaluate import train_forest
+    from trainer.evaluate import train_and_save
     check_output_file("--out", args.out)
-    dataset = Dataset.open(args.dataset)
-    forest, names = train_forest(dataset, dataset.scenes, args.max_pixels, args.seed)
-    metadata = {"dataset": str(args.dataset), "scenes": dataset.scenes, "seed": args.seed}
-    save_model(args.out, forest.to_model(names, metadata).compacted())
-    print(f"trained on {len(dataset.scenes)} scene(s), {len(names)} feature columns -> {args.out}")
+    record = train_and_save(args.dataset, args.out, args.max_pixels, args.seed)
+    print(f"trained on {len(record['scenes'])} scene(s), {record['feature_columns']} feature columns -> {args.out}")
 
 
 def _blend(args):

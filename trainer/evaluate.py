@@ -59,6 +59,34 @@ def train_forest(dataset, scenes, max_pixels_per_capture=4096, seed=0, cache=Non
     return forest, samples.feature_names
 
 
+def train_and_save(dataset, out, max_pixels_per_capture=4096, seed=0, metadata=None, on_read=None,
+                   on_train=None):
+    """Train the blend forest on every scene of the dataset at ``dataset`` and save it to ``out``;
+    return the metadata the model file records.
+
+    The one implementation behind ``python -m trainer train``, the service's train job and the
+    training-set builder.  The model records what it was trained on: the dataset (``metadata`` may
+    name it otherwise), its scenes, algorithms and budgets per scene, the pixels per capture, the
+    seed, the feature count, the training time and when; ``metadata`` adds to it.  ``on_read(path)``
+    is called before each image is read and ``on_train(scene_count)`` before the fit (the train
+    job's progress and cancel points).
+    """
+    from addon.core.model import save_model
+    from trainer.dataset import Dataset
+    opened = Dataset.open(dataset, on_read=on_read)
+    if on_train is not None:
+        on_train(len(opened.scenes))
+    start = time.perf_counter()
+    forest, names = train_forest(opened, opened.scenes, max_pixels_per_capture, seed)
+    record = {"dataset": str(dataset), "scenes": opened.scenes, "algorithms": opened.algorithms,
+              "budgets": {scene: opened.budgets(scene) for scene in opened.scenes},
+              "max_pixels_per_capture": int(max_pixels_per_capture), "seed": int(seed),
+              "feature_columns": len(names), "train_s": time.perf_counter() - start,
+              "created": time.time(), **(metadata or {})}
+    save_model(out, forest.to_model(names, record).compacted())
+    return record
+
+
 def forest_weights(forest, names, capture):
     """Per-pixel weights the forest predicts for a capture, 0.5 where it has no features."""
     columns, valid = capture.features()

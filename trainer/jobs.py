@@ -771,10 +771,10 @@ def _run_train(ctx, dataset, out, max_pixels_per_capture, seed):
     job polls for a cancel every ``TRAIN_POLL_S`` and ends the child at once, so a cancel takes
     effect in every phase, the forest fit included (scikit-learn's fit cannot be interrupted)."""
     import multiprocessing
-    from addon.core.model import Model, save_model
     spawn = multiprocessing.get_context("spawn")   # no fork of the service's threads
     receive, send = spawn.Pipe(duplex=False)
-    child = spawn.Process(target=_train_child, args=(send, str(dataset), max_pixels_per_capture, seed),
+    child = spawn.Process(target=_train_child, args=(send, str(dataset), str(out), max_pixels_per_capture, seed,
+                                                     _relative(dataset, ctx.workdir)),
                           name="autoblend-train", daemon=True)
     child.start()
     send.close()
@@ -793,31 +793,26 @@ def _run_train(ctx, dataset, out, max_pixels_per_capture, seed):
             elif kind == "training":
                 ctx.progress(0.1, f"training on {payload} scene(s)")
             else:
-                model, scenes, budgets = payload
+                record = payload
                 break
     finally:
         if child.is_alive():
             child.terminate()
         child.join()
         receive.close()
-    ctx.progress(0.95, "writing the model")
-    metadata = {"dataset": _relative(dataset, ctx.workdir), "scenes": scenes, "budgets": budgets,
-                "max_pixels_per_capture": max_pixels_per_capture, "seed": seed, "created": time.time()}
-    save_model(out, Model(model.feature_names, model.trees, {**metadata, **model.metadata}).compacted())
-    return {"features": len(model.feature_names), "scenes": scenes}
+    return {"features": record["feature_columns"], "scenes": record["scenes"]}
 
 
-def _train_child(send, dataset, max_pixels_per_capture, seed):
-    """The train job's child process: ("reading", path) per image, ("training", scene count), then
-    ("model", (model, scenes, budgets)) or ("error", exception)."""
-    from trainer.dataset import Dataset
-    from trainer.evaluate import train_forest
+def _train_child(send, dataset, out, max_pixels_per_capture, seed, label):
+    """The train job's child process: trains and saves the model (``train_and_save``; the file is
+    written atomically, so a child ended by a cancel leaves none), sending ("reading", path) per
+    image, ("training", scene count), then ("done", metadata) or ("error", exception)."""
+    from trainer.evaluate import train_and_save
     try:
-        opened = Dataset.open(dataset, on_read=lambda path: send.send(("reading", str(path))))
-        send.send(("training", len(opened.scenes)))
-        forest, names = train_forest(opened, opened.scenes, max_pixels_per_capture, seed)
-        budgets = {scene: opened.budgets(scene) for scene in opened.scenes}
-        send.send(("model", (forest.to_model(names, {}), opened.scenes, budgets)))
+        record = train_and_save(dataset, out, max_pixels_per_capture, seed, metadata={"dataset": label},
+                                on_read=lambda path: send.send(("reading", str(path))),
+                                on_train=lambda count: send.send(("training", count)))
+        send.send(("done", record))
     except Exception as err:  # the job reports it; a child must not die with a traceback
         try:
             send.send(("error", err))

@@ -323,18 +323,10 @@ def _index(dataset, config):
 def train_model(dataset, out, max_pixels_per_capture=4096, seed=0):
     """Train the blend forest on every scene of a set built here and save it with what it was
     trained on (scenes, budgets, runs, resolution, reference time) in its metadata."""
-    from addon.core.model import save_model
-    from trainer.evaluate import train_forest
+    from trainer.evaluate import train_and_save
     dataset = pathlib.Path(dataset)
-    opened = ds.Dataset.open(dataset)
-    start = time.perf_counter()
-    forest, names = train_forest(opened, opened.scenes, max_pixels_per_capture, seed)
-    metadata = {"scenes": opened.scenes, "algorithms": opened.algorithms,
-                "trainset": json.loads((dataset / CONFIG_FILE).read_text("utf-8")),
-                "max_pixels_per_capture": max_pixels_per_capture, "seed": seed,
-                "train_s": time.perf_counter() - start}
-    save_model(out, forest.to_model(names, metadata).compacted())
-    return metadata
+    trainset = json.loads((dataset / CONFIG_FILE).read_text("utf-8"))
+    return train_and_save(dataset, out, max_pixels_per_capture, seed, metadata={"trainset": trainset})
 
 
 def main(argv=None):
