@@ -68,12 +68,6 @@ def check_output_file(option, path):
         raise UsageError(f"{option} {path}: the folder {path.parent} does not exist")
 
 
-def _require_rgb(path, image):
-    missing = [c for c in "RGB" if c not in image.channels]
-    if missing:
-        raise UsageError(f"{path} lacks channel(s) {', '.join(missing)}: a render needs R, G, B")
-
-
 def _train(args):
     from trainer.evaluate import train_and_save
     check_output_file("--out", args.out)
@@ -83,31 +77,18 @@ def _train(args):
 
 def _blend(args):
     from addon.core.atomic import check_outputs
-    from addon.core.blend import blend
-    from addon.core.infer import predict_renders
-    from addon.core.model import load_model
-    from trainer.exr import read_exr, rgb, write_exr
+    from trainer.apply import blend_files
     outputs = {"--out": args.out, "--weights": args.weights}
     for option, path in outputs.items():
         if path is not None:
             check_output_file(option, path)
     check_outputs({"--a": args.a, "--b": args.b, "--model": args.model}, outputs)
     check_outputs({"--out": args.out}, {"--weights": args.weights})
-    model = load_model(args.model)
-    a, b = read_exr(args.a), read_exr(args.b)
-    if a.size != b.size:
-        raise UsageError(f"{args.a} is {a.size[0]}x{a.size[1]} but {args.b} is {b.size[0]}x{b.size[1]}")
-    _require_rgb(args.a, a)
-    _require_rgb(args.b, b)
     try:
-        w, valid = predict_renders(model, (a.channels, b.channels))
-    except ValueError as err:  # a contribution lacking a component: which one is in the message
-        raise UsageError(f"{args.a} / {args.b}: {err}") from None
-    blended = blend(w, rgb(a), rgb(b))
-    write_exr(args.out, {c: blended[..., i] for i, c in enumerate("RGB")}, {"algorithm": "autoblend"})
-    if args.weights:
-        write_exr(args.weights, {"weight": w}, {"meaning": "share of A (--a)"})
-    print(f"blended {a.size[0]}x{a.size[1]}: mean weight of A {float(w.mean()):.3f}, "
+        w, valid = blend_files(args.a, args.b, args.model, args.out, args.weights)
+    except ValueError as err:   # sizes, channels, a contribution lacking a component
+        raise UsageError(str(err)) from None
+    print(f"blended {w.shape[1]}x{w.shape[0]}: mean weight of A {float(w.mean()):.3f}, "
           f"{int((~valid).sum())} pixel(s) without features got 0.5 -> {args.out}")
 
 

@@ -822,16 +822,6 @@ def _train_child(send, dataset, out, max_pixels_per_capture, seed, label):
 
 # ---- features and blend ---------------------------------------------------------------------------
 
-def _read_pair(a, b):
-    """The two renders of one blend, which must cover the same pixels."""
-    from trainer.exr import read_exr
-    image_a, image_b = read_exr(a), read_exr(b)
-    if image_a.size != image_b.size:
-        raise ValueError(f"{a} is {image_a.size[0]}x{image_a.size[1]} but {b} is "
-                         f"{image_b.size[0]}x{image_b.size[1]}")
-    return image_a, image_b
-
-
 def _features_of(image_a, image_b, names=None):
     """(feature matrix, valid mask, column names) from both renders' contributions; only the
     columns in ``names`` are computed, block by block (all columns with energy when None)."""
@@ -845,8 +835,9 @@ def _features_of(image_a, image_b, names=None):
 def _run_features(ctx, a, b, out, feature_names):
     """The add-on's inference input: it runs the forest itself with numpy (addon/core/infer.py)."""
     from addon.core.paths import VARIANCE_PREFIX
+    from trainer.apply import read_pair
     from trainer.exr import rgb
-    image_a, image_b = _read_pair(a, b)
+    image_a, image_b = read_pair(a, b)
     X, valid, names = _features_of(image_a, image_b, feature_names)
     ctx.progress(0.8, "writing features")
     # Each render's variance.R/G/B when it has them: the add-on's agreement check needs both.
@@ -859,22 +850,9 @@ def _run_features(ctx, a, b, out, feature_names):
 
 
 def _run_blend(ctx, a, b, model, out, weights):
-    from addon.core.blend import blend
-    from addon.core.infer import predict_renders
-    from addon.core.model import load_model
-    from trainer import fastinfer
-    from trainer.exr import rgb, write_exr
-    image_a, image_b = _read_pair(a, b)
-    forest = load_model(model)
-    ctx.progress(0.3, "predicting the pixel weights")
-    # Features block by block straight into the forest; numba when present, same numbers.
-    w, valid = predict_renders(forest, (image_a.channels, image_b.channels), fastinfer.predict)
-    mixed = blend(w, rgb(image_a), rgb(image_b))
-    ctx.progress(0.9, "writing the blend")
-    header = {"algorithm": "autoblend", "a": _relative(a, ctx.workdir), "b": _relative(b, ctx.workdir),
-              "model": _relative(model, ctx.workdir)}
-    write_exr(out, {c: mixed[..., i] for i, c in enumerate("RGB")}, header)
-    write_exr(weights, {"weight": w}, header)
+    from trainer.apply import blend_files
+    labels = {key: _relative(path, ctx.workdir) for key, path in (("a", a), ("b", b), ("model", model))}
+    w, valid = blend_files(a, b, model, out, weights, labels, ctx.progress)
     return {"valid_pixels": int(valid.sum()), "mean_weight": float(w.mean())}
 
 
