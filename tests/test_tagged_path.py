@@ -14,7 +14,8 @@ from addon.core import paths
 from addon.core import scene_package as sp
 from tests import scenes
 from trainer.mitsuba.scene import load_scene
-from trainer.mitsuba.tagged_path import TaggedPath, TaggedPathIntegrator, pass_seed
+from trainer.mitsuba.tagged_path import TaggedPath, TaggedPathIntegrator
+from trainer.seeds import derived_seed
 
 # sqrt(n) mean z is not exactly N(0, 1): in skewed pixels a high mean comes with a high variance
 # estimate, which pulls z towards zero unevenly (seen: spread ~1.6 over independent runs).  The
@@ -177,8 +178,9 @@ def test_passes_use_fresh_seeds_and_runs_repeat(tmp_path):
     c, _ = _tagged(loaded, spp=4, passes=2, seed=6)
     np.testing.assert_array_equal(_rgb(a), _rgb(b))
     assert not np.array_equal(_rgb(a), _rgb(c))
-    seeds = {pass_seed(s, i) for s in range(8) for i in range(512)}
-    assert len(seeds) == 8 * 512
+    for bits in (31, 32):   # Mitsuba's passes, LuxCore's chunks
+        seeds = {derived_seed(s, i, bits) for s in range(8) for i in range(512)}
+        assert len(seeds) == 8 * 512 and max(seeds) < 2 ** bits
 
 
 def test_variance_shrinks_like_one_over_samples(tmp_path):

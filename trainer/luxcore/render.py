@@ -35,6 +35,7 @@ import time
 
 import numpy as np
 
+from trainer.seeds import derived_seed
 from trainer.versions import algorithm_version
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
@@ -139,11 +140,6 @@ def at_scale(scene, factor):
     return dataclasses.replace(scene, props=props, meshes=meshes)
 
 
-def chunk_seed(seed, index):
-    """A well-mixed seed for chunk ``index`` of a render seeded ``seed``."""
-    return (int(seed) * 0x9E3779B1 + int(index) * 0x85EBCA77 + 1) & 0x7FFFFFFF
-
-
 # ---------------------------------------------------------------------------------------------
 # Parent side
 # ---------------------------------------------------------------------------------------------
@@ -173,7 +169,7 @@ def render(package_dir, algorithm, time_s, seed, out_exr, progress=None, chunks=
     scale = SCENE_SCALE.get(algorithm, 1.0)
     scene = at_scale(convert(package_dir), scale)
     share = float(time_s) / int(chunks) if time_s is not None else 0.0
-    configs = [render_config(algorithm, scene.resolution, scene.max_path_length, share, chunk_seed(seed, k),
+    configs = [render_config(algorithm, scene.resolution, scene.max_path_length, share, derived_seed(seed, k, bits=31),
                              int(spp or 0)) for k in range(int(chunks))]
     with tempfile.TemporaryDirectory(prefix="autoblend-lux-") as job:
         job = pathlib.Path(job)

@@ -17,6 +17,7 @@ from mitsuba.ad.integrators.common import mis_weight
 from trainer import mitsuba as _variant  # noqa: F401  (selects llvm_ad_rgb)
 from trainer.mitsuba.accumulate import Accumulator, PassBuffers
 from trainer.mitsuba.scene import CAMERA_PATH_MODE, hidden_from_camera
+from trainer.seeds import derived_seed
 
 SITES = 3  # buffers.add call sites in one trace (each needs its own overflow counter)
 
@@ -212,7 +213,7 @@ class TaggedPath:
 
     def step(self):
         """One pass of ``spp_per_pass`` samples per pixel with a fresh seed."""
-        seed = mi.UInt32(pass_seed(self.seed, self.accumulator.passes))
+        seed = mi.UInt32(derived_seed(self.seed, self.accumulator.passes))
         scene = self.loaded.mi_scene
 
         def trace(buffers):
@@ -238,8 +239,3 @@ def _frozen_trace(integrator, scene, seed, spp, arrays, static):
     buffers = PassBuffers.view(arrays, static[:-1])   # the last entry only keys the scene
     integrator.trace(scene, scene.sensors()[0], seed, spp, buffers)
     return buffers.state()[0]
-
-
-def pass_seed(seed, index):
-    """A well-mixed 32-bit sampler seed for one (render seed, pass index) pair."""
-    return (int(seed) * 0x9E3779B1 + int(index) * 0x85EBCA77 + 1) & 0xFFFFFFFF
