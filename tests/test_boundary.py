@@ -101,3 +101,11 @@ def test_the_blocker_blocks():
     done = subprocess.run([sys.executable, "-c", textwrap.dedent(_BLOCKER.format(blocked=["numpy"], package="addon.core"))],
                           cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert done.returncode != 0 and "numpy is blocked" in done.stderr
+
+
+def test_luxcore_side_imports_without_mitsuba():
+    """Converting and rendering a scene for LuxCore needs no Dr.Jit: its geometry is shared through
+    trainer/geometry.py, not the Mitsuba loader (pyluxcore's child must not load Mitsuba either)."""
+    done = _import_all("trainer.luxcore", ["bpy", "mitsuba", "drjit"])
+    assert done.returncode == 0, done.stderr
+    assert int(done.stdout) >= 2

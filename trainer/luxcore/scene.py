@@ -41,7 +41,7 @@ import pathlib
 import numpy as np
 
 from addon.core import scene_package as sp
-from trainer.mitsuba.scene import EMITTER_OFFSET, _flipped_behind, _Mesh, _UnitSize, _world_mesh
+from trainer.geometry import EMITTER_OFFSET, Mesh, UnitSize, flipped_behind, world_mesh
 
 DISK_SEGMENTS = 256
 # The LuxCore material of a light object: a pass-through interface (IOR 1 on both sides, no
@@ -68,16 +68,16 @@ def convert(package_dir):
     for shape in package.shapes:
         material = package.materials[shape.material]
         _check_material(shape.material, material, shape.name)
-        mesh, dropped[shape.name] = _world_mesh(package.root / shape.mesh, shape)
+        mesh, dropped[shape.name] = world_mesh(package.root / shape.mesh, shape)
         if len(mesh.faces):
             loaded.append((shape, mesh, material))
     _check_dielectrics(package, loaded)
-    unit = _UnitSize.of([mesh.positions for _, mesh, _ in loaded])
+    unit = UnitSize.of([mesh.positions for _, mesh, _ in loaded])
     props = _camera(package.camera, unit)
     for i, (shape, mesh, material) in enumerate(loaded):
         parts = [dataclasses.replace(mesh, positions=unit.points(mesh.positions))]
         if material.type == "emission" and material.two_sided:
-            parts.append(_flipped_behind(parts[0], EMITTER_OFFSET))  # at unit size
+            parts.append(flipped_behind(parts[0], EMITTER_OFFSET))  # at unit size
         for j, part in enumerate(parts):
             _add_object(props, meshes, f"s{i}_{j}", part, f"shape{i}", _material(material))
     for i, light in enumerate(package.lights):
@@ -254,7 +254,7 @@ def _light_mesh(light, unit):
         faces = np.stack([np.zeros(n, int), (np.arange(n) + 1) % n + 1, np.arange(n) + 1], 1)
     m = unit.matrix(light.to_world)
     positions = np.column_stack([local, np.zeros(len(local))]) @ m[:3, :3].T + m[:3, 3]
-    return _Mesh(positions, faces, None, None)
+    return Mesh(positions, faces, None, None)
 
 
 def _world(world):

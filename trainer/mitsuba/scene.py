@@ -1,7 +1,7 @@
 """Scene package -> Mitsuba 3 scene, with the Cycles -> Mitsuba conversions of NOTES.md.
 
-Meshes are read with trimesh, degenerate triangles dropped, and placed in world space here (so
-the scene's bounding box and the emitter offsets below are world-space facts).  Conversions:
+Meshes are read, degenerate triangles dropped, and placed in world space by ``trainer/geometry.py`` (so
+the scene's bounding box and the emitter offsets are world-space facts).  Conversions:
 opaque BSDFs inside ``twosided``; GGX with ``alpha = roughness**2`` and smooth below
 ``SMOOTH_ALPHA``; light objects are one-sided emitters with a ``null`` BSDF (they do not block
 camera or BSDF rays; see the tracer for shadow rays); an emissive mesh emits from both sides as
@@ -24,16 +24,11 @@ import pathlib
 
 import mitsuba as mi
 import numpy as np
-import trimesh
 
 from addon.core import scene_package as sp
+from trainer.geometry import EMITTER_OFFSET, UnitSize, flipped_behind, world_mesh
 from trainer import mitsuba as _variant  # noqa: F401  (selects llvm_ad_rgb)
 
-# Offset of the back copy of a two-sided emitter, relative to the scene size: large against
-# float32 intersection error (~1e-7 relative), small against any visible feature.
-EMITTER_OFFSET = 2e-5
-# A triangle whose doubled area is below this fraction of its longest edge squared is degenerate.
-DEGENERATE = 1e-10
 # Local -Z (Blender's emitting direction) onto Mitsuba's local +Z.
 FLIP_Z = np.diag([1.0, -1.0, -1.0, 1.0])
 # Cycles' glass refracts without the 1/eta^2 radiance scaling of Mitsuba's Radiance mode (its
@@ -66,14 +61,6 @@ class LoadedScene:
     serial: int = dataclasses.field(default_factory=lambda: next(_SERIALS))
 
 
-@dataclasses.dataclass
-class _Mesh:
-    positions: np.ndarray     # world space, float64
-    faces: np.ndarray
-    normals: object
-    uvs: object
-
-
 def load_scene(package_dir):
     """Load and validate a scene package and build its Mitsuba scene."""
     package_dir = pathlib.Path(package_dir)
@@ -81,11 +68,11 @@ def load_scene(package_dir):
     root = package.root
     dropped, meshes = {}, []
     for shape in package.shapes:
-        mesh, n_dropped = _world_mesh(root / shape.mesh, shape)
+        mesh, n_dropped = world_mesh(root / shape.mesh, shape)
         dropped[shape.name] = n_dropped
         if len(mesh.faces):
             meshes.append((shape, mesh))
-    unit = _UnitSize.of([m.positions for _, m in meshes])
+    unit = UnitSize.of([m.positions for _, m in meshes])
     scene = {"type": "scene", "sensor": _sensor(package.camera, unit)}
     for i, (shape, mesh) in enumerate(meshes):
         material = package.materials[shape.material]
@@ -115,77 +102,9 @@ def hidden_from_camera(scene, si):
     return hidden
 
 
-@dataclasses.dataclass
-class _UnitSize:
-    """The similarity p -> (p - center) * scale that gives the geometry a unit diagonal."""
-
-    center: np.ndarray
-    scale: float
-    extent: float  # the geometry's diagonal after the transform
-
-    @classmethod
-    def of(cls, position_sets):
-        if not position_sets:
-            return cls(np.zeros(3), 1.0, 1.0)
-        allp = np.concatenate(position_sets)
-        lo, hi = allp.min(0), allp.max(0)
-        diag = float(np.linalg.norm(hi - lo))
-        if not diag > 0.0:  # a single point: move it to the origin, keep the units
-            return cls(lo, 1.0, 1.0)
-        return cls((lo + hi) / 2.0, 1.0 / diag, 1.0)
-
-    def points(self, p):
-        return (np.asarray(p, dtype=np.float64) - self.center) * self.scale
-
-    def matrix(self, to_world):
-        """A package to_world (4x4) followed by this transform."""
-        m = np.diag([self.scale, self.scale, self.scale, 1.0])
-        m[:3, 3] = -self.center * self.scale
-        return m @ np.asarray(to_world, dtype=np.float64)
-
-    def intensity(self, rgb):
-        """Point / spot intensity (W/sr) that keeps the irradiance I / d^2 at scaled distances."""
-        return tuple(float(c) * self.scale ** 2 for c in rgb)
-
-
 # ---------------------------------------------------------------------------------------------
 # Meshes
 # ---------------------------------------------------------------------------------------------
-def _world_mesh(path, shape):
-    """Read a PLY, check it, drop degenerate triangles, transform to world space."""
-    where = f"{path}: shape {shape.name!r}"
-    try:
-        tm = trimesh.load(str(path), file_type="ply", process=False, force="mesh")
-    except Exception as exc:  # trimesh raises many types for a corrupt file
-        raise sp.ScenePackageError(f"{where}: unreadable PLY ({exc})") from None
-    positions = np.asarray(tm.vertices, dtype=np.float64).reshape(-1, 3)
-    faces = np.asarray(tm.faces, dtype=np.int64).reshape(-1, 3)
-    raw = tm.metadata.get("_ply_raw", {}).get("vertex", {}).get("data")
-    fields = raw.dtype.names if raw is not None and raw.dtype.names else ()
-    normals = np.stack([raw[c] for c in ("nx", "ny", "nz")], 1) if "nx" in fields else None
-    uvs = np.stack([raw["u"], 1.0 - raw["v"]], 1) if "u" in fields else None  # Blender v is up
-    for name, a in (("positions", positions), ("normals", normals), ("uvs", uvs)):
-        if a is not None and not np.isfinite(a).all():
-            raise sp.ScenePackageError(f"{where}: non-finite vertex {name}")
-    if len(faces) and (faces.min() < 0 or faces.max() >= len(positions)):
-        raise sp.ScenePackageError(f"{where}: face indices outside 0..{len(positions) - 1}")
-    m = np.asarray(shape.to_world, dtype=np.float64)
-    world = positions @ m[:3, :3].T + m[:3, 3]
-    keep = _non_degenerate(world, faces)
-    if normals is not None:
-        normals = normals @ np.linalg.inv(m[:3, :3])
-        normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-30)
-    return _Mesh(world, faces[keep], normals, uvs), int((~keep).sum())
-
-
-def _non_degenerate(positions, faces):
-    tri = positions[faces]
-    e0, e1, e2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0], tri[:, 2] - tri[:, 1]
-    area2 = np.linalg.norm(np.cross(e0, e1), axis=1)
-    longest = np.max([np.einsum("ij,ij->i", e, e) for e in (e0, e1, e2)], axis=0)
-    return area2 > DEGENERATE * longest
-
-
 def _mi_mesh(name, mesh, bsdf, emitter=None):
     props = mi.Properties()
     props["bsdf"] = bsdf
@@ -204,18 +123,6 @@ def _mi_mesh(name, mesh, bsdf, emitter=None):
     return out
 
 
-def _flipped_behind(mesh, offset):
-    """The mesh with reversed winding, moved by ``offset`` against its area-weighted normals."""
-    tri = mesh.positions[mesh.faces]
-    face_n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    vertex_n = np.zeros_like(mesh.positions)
-    for k in range(3):
-        np.add.at(vertex_n, mesh.faces[:, k], face_n)
-    vertex_n /= np.maximum(np.linalg.norm(vertex_n, axis=1, keepdims=True), 1e-300)
-    normals = None if mesh.normals is None else -mesh.normals
-    return _Mesh(mesh.positions - offset * vertex_n, mesh.faces[:, ::-1].copy(), normals, mesh.uvs)
-
-
 def _shape_objects(shape, mesh, material, root):
     """The Mitsuba meshes of one package shape (two for a two-sided emitter)."""
     if material.type != "emission":
@@ -224,7 +131,7 @@ def _shape_objects(shape, mesh, material, root):
     front = _mi_mesh(shape.name, mesh, black, _area(material.radiance))
     if not material.two_sided:
         return [front]
-    back = _flipped_behind(mesh, EMITTER_OFFSET)  # the mesh is at unit size
+    back = flipped_behind(mesh, EMITTER_OFFSET)  # the mesh is at unit size
     return [front, _mi_mesh(f"{shape.name}.back", back, black, _area(material.radiance))]
 
 
