@@ -1,14 +1,17 @@
 """Cycles against Mitsuba on one exported scene, judged with limits from the statistic's own
-distribution (shared by tests/test_scenes.py and tests/test_agreement.py).
+distribution (shared by tests/test_scenes.py, tests/test_agreement.py, tests/test_agreement_fuzz.py).
 
 Cycles has no per-pixel variance output, so it renders ``runs`` independent images and a pixel's
 variance comes from their spread (``runs - 1`` degrees of freedom).  Mitsuba's tagged path tracer
 accumulates every sample's square (``TaggedPath``): one render gives each pixel's mean and the
 variance of that mean with ``spp - 1`` degrees of freedom.  A region mean's difference over the
-square root of its summed variances is Student-t with Welch-Satterthwaite degrees of freedom; the
+square root of its summed variances is (approximately) Student-t with Welch-Satterthwaite degrees
+of freedom: a region whose variance rests on a few bright pixels gets few, and a wide limit.  The
 limit is that t's quantile at ``FALSE_FAILURE / (2 m)`` for the test's ``m`` comparisons (every
 8x8 region and the whole image, per channel: Bonferroni, which holds however the channels are
 correlated).  Pure noise therefore fails a test with probability at most ``FALSE_FAILURE``.
+A fixed bound on the mean z^2 would not hold that rate: the three channels of a region are nearly
+one z, so 27 z^2 of nine regions behave like chi^2_9 / 9, which exceeds 2.5 with probability 7e-3.
 """
 
 import numpy as np

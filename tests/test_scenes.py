@@ -6,7 +6,6 @@ import json
 import pathlib
 import sys
 
-import numpy as np
 import pytest
 
 import bpy
