@@ -6,7 +6,10 @@ variance comes from their spread (``runs - 1`` degrees of freedom).  Mitsuba's t
 accumulates every sample's square (``TaggedPath``): one render gives each pixel's mean and the
 variance of that mean with ``spp - 1`` degrees of freedom.  A region mean's difference over the
 square root of its summed variances is (approximately) Student-t with Welch-Satterthwaite degrees
-of freedom: a region whose variance rests on a few bright pixels gets few, and a wide limit.  The
+of freedom: a region whose variance rests on a few bright pixels gets few, and a wide limit.  With
+few degrees of freedom per pixel the approximation is optimistic in the tail (on synthetic noise
+with lognormal pixel variances: 2.5x the nominal rate with 3 runs, 1.2x with 6;
+tests/test_agreement.py checks the rate): the tests give Cycles six runs.  The
 limit is that t's quantile at ``FALSE_FAILURE / (2 m)`` for the test's ``m`` comparisons (every
 8x8 region and the whole image, per channel: Bonferroni, which holds however the channels are
 correlated).  Pure noise therefore fails a test with probability at most ``FALSE_FAILURE``.

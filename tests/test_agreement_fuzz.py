@@ -1,6 +1,6 @@
 """Agreement fuzzing in ``make test``: four hard random scenes (``blend_files/random_scene.py``,
 ``hard=True``) export with no refusal, and Cycles and Mitsuba's tagged path tracer agree on each
-one region by region (``tests/render_agreement.py``: 24x24 px, 3 Cycles runs of 64 spp against
+one region by region (``tests/render_agreement.py``: 24x24 px, 6 Cycles runs of 32 spp against
 one Mitsuba render of 384 spp, path length 6; a false failure has probability at most 1e-4 per
 scene), while Mitsuba's image made 10% brighter fails on seed 15.
 
@@ -33,7 +33,8 @@ SEEDS = (0, 15, 18, 26)
 # its regions by more than twice the limit; the other seeds' caustics through glass do not
 # (seed 0 not even 20%: its regions' variances rest on a few pixels, with few degrees of freedom).
 CONTROL_SEED, CONTROL_ERROR = 15, 1.10
-RESOLUTION, RUNS, CYCLES_SPP, MITSUBA_SPP, LENGTH = 24, 3, 64, 384, 6
+BENCH_FALSE_FAILURE = 1e-5
+RESOLUTION, RUNS, CYCLES_SPP, MITSUBA_SPP, LENGTH = 24, 6, 32, 384, 6
 pytestmark = pytest.mark.slow
 
 
@@ -63,10 +64,12 @@ def test_bench_fuzz_runner_agrees_and_flags_a_ten_percent_error(tmp_path):
     assert row["refused"] is None and "facing_light" in row["features"]
     shape = (FUZZ["resolution"], FUZZ["resolution"], 3)
     assert [image.shape for image in row["cycles"] + row["mitsuba"]] == [shape] * (2 * FUZZ["runs"])
-    judged = judge(from_runs(row["cycles"]), from_runs(row["mitsuba"]))
+    # Three runs give 2 degrees of freedom per pixel on both sides, where the Welch limits are
+    # optimistic (2.5x at 1e-2 on synthetic caustic-like noise): judged at 1e-5 to stay below 1e-4.
+    judged = judge(from_runs(row["cycles"]), from_runs(row["mitsuba"]), BENCH_FALSE_FAILURE)
     assert judged["agree"], summary(judged)
     brighter = dict(row, mitsuba=[image * CONTROL_ERROR for image in row["mitsuba"]])
-    judged = judge(from_runs(brighter["cycles"]), from_runs(brighter["mitsuba"]))
+    judged = judge(from_runs(brighter["cycles"]), from_runs(brighter["mitsuba"]), BENCH_FALSE_FAILURE)
     assert not judged["agree"], summary(judged)
     fuzz_judge([brighter])
     assert brighter["fails"] and np.isfinite(brighter["max_z"]), brighter["max_z"]

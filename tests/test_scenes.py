@@ -71,9 +71,10 @@ def test_random_scene_is_reproducible_and_exports(seed, tmp_path):
 # ---- agreement -------------------------------------------------------------------------------------
 
 # 24x24 px: nine 8x8 regions.  Mitsuba's per-sample variance makes one render enough on its side;
-# Cycles needs three runs for a per-pixel variance.  tests/render_agreement.py states the limits
-# (false failure at most 1e-4 per test).
-RESOLUTION, RUNS, CYCLES_SPP, MITSUBA_SPP, LENGTH = 24, 3, 64, 384, 6
+# Cycles needs runs for a per-pixel variance: six, whose five degrees of freedom per pixel keep the
+# Welch-t limits honest (tests/render_agreement.py states them,
+# false failure at most 1e-4 per test).
+RESOLUTION, RUNS, CYCLES_SPP, MITSUBA_SPP, LENGTH = 24, 6, 32, 384, 6
 
 
 def _judged(name, tmp_path, cycles_length=LENGTH, mitsuba_length=LENGTH):
