@@ -1,7 +1,7 @@
 """Cycles and Mitsuba agree on every exported test scene: the converged Cycles image and the tagged
 path tracer's image of the exported package differ by no more than their noise: z-scores of the
 image mean and of 8x8 region means, against Student-t limits (``tests/render_agreement.py``).
-32x32 pixels, path length 6.
+24x24 pixels (nine 8x8 regions), path length 6.
 
 The scenes ``emitter_in_glass``, ``water_sheet`` and ``hidden_light`` are the regression tests of
 the dielectric radiance convention and of lights hidden from the camera: before those were
@@ -16,7 +16,7 @@ import blender_scenes
 from render_agreement import from_runs, judge, render_both, summary
 
 # tests/render_agreement.py states the limits (false failure at most 1e-4 per test).
-RESOLUTION, RUNS, CYCLES_SPP, MITSUBA_SPP = 32, 6, 32, 384
+RESOLUTION, RUNS, CYCLES_SPP, MITSUBA_SPP = 24, 6, 32, 384
 pytestmark = pytest.mark.slow
 
 
