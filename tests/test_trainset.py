@@ -13,11 +13,13 @@ import pytest
 
 from trainer import bench_loo, trainset
 from trainer.evaluate import expected_optimal_weights
-from trainer.dataset import Dataset
+from trainer.dataset import Dataset, render_path
 from trainer.exr import read_exr
 
 SCENES = ("cornell_diffuse", "caustic_sphere")
-TINY = trainset.Config(resolution=12, budgets=(0.1, 0.2), runs=2, reference_time_s=0.4)
+# These tests check the set's layout, resume and plumbing, not image quality: the shortest budgets
+# that still double (leave-one-out's "full time" needs 2T) keep the render time small.
+TINY = trainset.Config(resolution=12, budgets=(0.05, 0.1), runs=2, reference_time_s=0.1)
 
 
 @pytest.fixture(scope="module")
@@ -29,6 +31,31 @@ def built(tmp_path_factory):
 
 def _files(root):
     return {p: p.stat().st_mtime_ns for p in sorted(pathlib.Path(root).glob("**/*.exr")) if ".work" not in p.parts}
+
+
+def _run_pair(files, root, config, share=()):
+    """``bench_loo.run_pair`` with its figures by name and what it printed."""
+    import contextlib
+    import io
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        figures = {f["name"]: f["value"] for f in bench_loo.run_pair(files, root, config, share=share)}
+    return figures, printed.getvalue()
+
+
+@pytest.fixture(scope="module")
+def resumed(built):
+    """The built set with one Cycles and one Mitsuba render lost, resumed by the bench's per-pair
+    step (its ``trainset.build``, then the leave-one-out): one resume, checked by two tests.
+    (files before, files after, the lost files, figures, printed)."""
+    root, files, _ = built
+    before = _files(root)
+    lost = {root / render_path("caustic_sphere", TINY.budgets[1], 1, "b"),
+            root / render_path("cornell_diffuse", TINY.budgets[0], 0, "a")}
+    for path in lost:
+        path.unlink()
+    figures, printed = _run_pair(files, root, TINY)
+    return before, _files(root), lost, figures, printed
 
 
 @pytest.mark.slow
@@ -54,25 +81,18 @@ def test_set_has_every_render_in_the_dataset_layout(built):
 
 
 @pytest.mark.slow
-def test_resume_keeps_finished_renders_and_redoes_a_missing_one(built):
-    root, files, _ = built
-    before = _files(root)
-    missing_b = root / "caustic_sphere" / "budget_0.2" / "run_1" / "b.exr"
-    missing_a = root / "cornell_diffuse" / "budget_0.1" / "run_0" / "a.exr"
-    missing_b.unlink()
-    missing_a.unlink()
-    trainset.build(root, files, TINY)
-    after = _files(root)
+def test_resume_keeps_finished_renders_and_redoes_a_missing_one(resumed):
+    before, after, lost, _, _ = resumed
     assert set(after) == set(before)
     changed = {p for p in after if after[p] != before[p]}
-    assert changed == {missing_a, missing_b}
+    assert changed == lost
 
 
 @pytest.mark.slow
 def test_resume_with_other_settings_is_refused(built):
     root, files, _ = built
     with pytest.raises(trainset.TrainsetError, match="trainset.json"):
-        trainset.build(root, files, trainset.Config(resolution=16, budgets=(0.1, 0.2), runs=2, reference_time_s=0.4))
+        trainset.build(root, files, dataclasses.replace(TINY, resolution=16))
 
 
 def test_failed_capture_names_the_blend_file(tmp_path):
@@ -97,9 +117,9 @@ def _methods(results):
 
 
 @pytest.mark.slow
-def test_leave_one_out_writes_results_and_figures(built, capsys):
-    root, files, _ = built
-    figures = {f["name"]: f["value"] for f in bench_loo.run_pair(files, root, TINY)}
+def test_leave_one_out_writes_results_and_figures(built, resumed):
+    root = built[0]
+    _, _, _, figures, printed = resumed
     # The default pair keeps the issue 6 names and gives them with its tag as well.
     tagged = {f"{name}_cycles_path_sppm" for name in OWN_FIGURES}
     assert set(figures) == OWN_FIGURES | tagged | {"loo_scenes_skipped_cycles_path_sppm"}
@@ -110,7 +130,7 @@ def test_leave_one_out_writes_results_and_figures(built, capsys):
     assert {"average", "forest", "oracle", "expected_optimal", "a_full", "b_full"} <= _methods(root / "results")
     for scene in SCENES:
         assert (root / "results" / f"weights_{scene}.png").stat().st_size > 0
-    assert "forest relMSE" in capsys.readouterr().out
+    assert "forest relMSE" in printed
 
 
 @pytest.mark.slow
@@ -179,21 +199,18 @@ def test_model_trained_on_the_set_records_what_it_was_trained_on(built, tmp_path
 # ---- another pair: SPPM + LuxCore BDPT --------------------------------------------------------
 
 LUX_SCENES = ("cornell_diffuse", "caustic_sphere", "glossy_metals")  # glossy_metals: a rough conductor
-LUX = dataclasses.replace(TINY, budgets=(0.1,), pair="sppm+lux_bdpt")
+# One budget and one run: the pair's own plumbing (its members, the refused scene, the shared
+# references) needs no more, and each SPPM render costs two iterations of 100k photons whatever its budget.
+LUX = dataclasses.replace(TINY, budgets=TINY.budgets[:1], runs=1, pair="sppm+lux_bdpt")
 
 
 @pytest.fixture(scope="module")
 def lux_run(tmp_path_factory, built):
     """The set of the SPPM + BDPT pair built and evaluated by the bench's per-pair step, sharing
     the default pair's set (its references)."""
-    import contextlib
-    import io
     root = tmp_path_factory.mktemp("trainset-lux")
     files = {name: trainset.blend_scenes()[name] for name in LUX_SCENES}
-    printed = io.StringIO()
-    with contextlib.redirect_stdout(printed):
-        figures = {f["name"]: f["value"] for f in bench_loo.run_pair(files, root, LUX, share=[built[0]])}
-    return root, files, figures, printed.getvalue()
+    return root, files, *_run_pair(files, root, LUX, share=[built[0]])
 
 
 @pytest.mark.slow
@@ -261,7 +278,8 @@ def test_pair_set_copies_the_references_of_the_shared_set(lux_run, built):
         ours, theirs = root / scene / "reference.exr", built[0] / scene / "reference.exr"
         assert ours.read_bytes() == theirs.read_bytes()
     # The runs of its own members are its own renders: no other set has them.
-    assert read_exr(root / SCENES[0] / "budget_0.1" / "run_0" / "b.exr").header["algorithm"] == "lux_bdpt"
+    own = root / render_path(SCENES[0], LUX.budgets[0], 0, "b")
+    assert read_exr(own).header["algorithm"] == "lux_bdpt"
 
 
 @pytest.mark.parametrize("change", ["nothing", "resolution", "seed", "package"])
