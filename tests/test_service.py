@@ -533,7 +533,7 @@ def test_cancelling_a_finished_job_conflicts(client, workdir, rng):
 @pytest.mark.slow
 def test_render_job_writes_an_exr_that_files_serves(client, workdir):
     tiny_scene(workdir)
-    job = client.wait(client.submit("render", {"package": "cornell", "algorithm": "path", "time_s": 0.3,
+    job = client.wait(client.submit("render", {"package": "cornell", "algorithm": "path", "time_s": 0.05,
                                                "seed": 3, "out": "renders/path.exr"}), timeout=120)
     assert job["status"] == "done", job
     image = read_exr(workdir / "renders" / "path.exr")
@@ -580,22 +580,26 @@ def test_cancel_running_render_runs_the_next_job_and_leaves_no_file(client, work
 def test_dataset_job_builds_a_loadable_dataset_and_resumes(client, workdir):
     from trainer.dataset import Dataset
     tiny_scene(workdir)
-    params = {"package": "cornell", "dataset": "ds", "budgets": [0.3], "runs": 1, "reference_time_s": 0.3,
+    # The job's bookkeeping is under test, not the images: the shortest budgets do.
+    params = {"package": "cornell", "dataset": "ds", "budgets": [0.05], "runs": 1, "reference_time_s": 0.05,
               "a": "path", "b": "sppm"}
     first = client.wait(client.submit("dataset", params), timeout=180)
     assert first["status"] == "done", first
-    assert len(first["result"]["rendered"]) == 3 and first["result"]["skipped"] == []
-    capture = Dataset.open(workdir / "ds").load("cornell", 0.3, 0)
+    assert first["result"]["rendered"] == ["cornell/reference.exr", "cornell/budget_0.05/run_0/a.exr",
+                                           "cornell/budget_0.05/run_0/b.exr"] and first["result"]["skipped"] == []
+    capture = Dataset.open(workdir / "ds").load("cornell", 0.05, 0)
     assert capture.reference.shape == (16, 16, 3) and capture.a.header["algorithm"] == "path"
-    # Lose one render (an interrupted job): resubmitting renders only that one.
-    lost = first["result"]["rendered"][-1]
+    assert capture.b.header["algorithm"] == "sppm"
+    # Lose one render (an interrupted job): resubmitting renders only that one (A: path tracing
+    # costs its budget; an SPPM render costs two 100k-photon iterations whatever its budget).
+    lost = first["result"]["rendered"][1]
     (workdir / "ds" / lost).unlink()
     again = client.wait(client.submit("dataset", params), timeout=180)
     assert again["status"] == "done", again
     assert again["result"]["rendered"] == [lost] and len(again["result"]["skipped"]) == 2
     assert Dataset.open(workdir / "ds").scenes == ["cornell"]
     # A different reference budget is a different reference: it is rendered again, the rest kept.
-    longer = client.wait(client.submit("dataset", {**params, "reference_time_s": 0.4}), timeout=180)
+    longer = client.wait(client.submit("dataset", {**params, "reference_time_s": 0.1}), timeout=180)
     assert longer["result"]["rendered"] == ["cornell/reference.exr"], longer
 
 
@@ -607,15 +611,15 @@ def test_dataset_job_imports_pre_rendered_a_files(client, workdir, rng):
     groups = {f"group.{g}.{c}": rng.random((16, 16)).astype(np.float32) for g in ("DiffDir", "Emit") for c in "RGB"}
     write_exr(workdir / "cycles.exr", {**groups, **{c: rng.random((16, 16)).astype(np.float32) for c in "RGB"}})
     job = client.wait(client.submit("dataset", {
-        "package": "cornell", "dataset": "ds", "a_files": ["cycles.exr"], "b": "path", "budgets": [0.3],
-        "reference_time_s": 0.3}), timeout=120)
+        "package": "cornell", "dataset": "ds", "a_files": ["cycles.exr"], "b": "path", "budgets": [0.05],
+        "reference_time_s": 0.05}), timeout=120)
     assert job["status"] == "done", job
-    assert job["result"]["copied"] == ["cornell/budget_0.3/run_0/a.exr"]
-    assert job["result"]["rendered"] == ["cornell/reference.exr", "cornell/budget_0.3/run_0/b.exr"]
-    capture = Dataset.open(workdir / "ds").load("cornell", 0.3, 0)
-    assert capture.a.header["render_time"] == pytest.approx(0.3) and capture.a.header["algorithm"] == jobs.EXTERNAL
+    assert job["result"]["copied"] == ["cornell/budget_0.05/run_0/a.exr"]
+    assert job["result"]["rendered"] == ["cornell/reference.exr", "cornell/budget_0.05/run_0/b.exr"]
+    capture = Dataset.open(workdir / "ds").load("cornell", 0.05, 0)
+    assert capture.a.header["render_time"] == pytest.approx(0.05) and capture.a.header["algorithm"] == jobs.EXTERNAL
     np.testing.assert_array_equal(capture.a.channels["group.DiffDir.G"], groups["group.DiffDir.G"])
     assert json.loads((workdir / "ds" / "index.json").read_text())["algorithms"] == {"a": jobs.EXTERNAL, "b": "path"}
-    mixed = client.wait(client.submit("dataset", {"package": "cornell", "dataset": "ds", "budgets": [0.3],
-                                                  "reference_time_s": 0.3}))
+    mixed = client.wait(client.submit("dataset", {"package": "cornell", "dataset": "ds", "budgets": [0.05],
+                                                  "reference_time_s": 0.05}))
     assert mixed["status"] == "failed" and "use another dataset directory" in mixed["error"], mixed
