@@ -56,6 +56,12 @@ def _one_split_model(path, column, threshold=0.5, low=0.2, high=0.9):
     return path
 
 
+# Render budgets of the pipeline runs (the batch program takes only a wall-clock --time).  The runs
+# check plumbing, not images: the SPPM render always does its two passes (the first one absorbs the
+# kernel compilation) whatever its budget, so B's variance has a degree of freedom even at 0.1 s.
+TIME = 0.1
+
+
 @pytest.fixture
 def tiny_blend(tmp_path):
     sys.path.insert(0, str(ROOT / "tests"))
@@ -71,7 +77,7 @@ def tiny_blend(tmp_path):
 def test_blend_mode_writes_every_result(tiny_blend, tmp_path):
     model = _one_split_model(tmp_path / "model.npz", "group.DiffDir")
     out = tmp_path / "out"
-    answer = _batch(tiny_blend, "--time", "0.5", "--model", model, "--out", out)
+    answer = _batch(tiny_blend, "--time", TIME, "--model", model, "--out", out)
     assert answer.returncode == 0, answer.stdout[-3000:] + answer.stderr[-3000:]
     assert "[100.0%] done" in answer.stdout
     summary = json.loads((out / "summary.json").read_text())
@@ -96,10 +102,10 @@ def test_blend_mode_writes_every_result(tiny_blend, tmp_path):
     assert budgets["Cycles"]["samples"] == summary["cycles"]["samples"] > 0
     assert budgets["Mitsuba"]["samples"] == summary["mitsuba"]["header"]["samples"] > 0
     for name, record in budgets.items():
-        assert record["budget_s"] == 0.5 and record["spent_s"] > 0 and 0 <= record["other_cpu_share"] <= 1
-        assert f"{name}: {record['spent_s']:.2f} s of 0.5 s, {record['samples']} {record['unit']}" in answer.stdout
-        missed = abs(record["spent_s"] / 0.5 - 1) > 0.05
-        assert missed == (f"warning: {name} took {record['spent_s']:.2f} s of its 0.5 s budget" in answer.stderr)
+        assert record["budget_s"] == TIME and record["spent_s"] > 0 and 0 <= record["other_cpu_share"] <= 1
+        assert f"{name}: {record['spent_s']:.2f} s of {TIME:g} s, {record['samples']} {record['unit']}" in answer.stdout
+        missed = abs(record["spent_s"] / TIME - 1) > 0.05
+        assert missed == (f"warning: {name} took {record['spent_s']:.2f} s of its {TIME:g} s budget" in answer.stderr)
     assert all(f"warning: {w}" in answer.stderr for w in summary["warnings"])
     assert (out / "blended.png").stat().st_size > 0
     saved = out / "cornell_blended.blend"
@@ -113,13 +119,13 @@ def test_blend_mode_writes_every_result(tiny_blend, tmp_path):
 @pytest.mark.slow
 def test_add_to_training_then_train_gives_a_usable_model(tiny_blend, tmp_path):
     dataset, model = tmp_path / "dataset", tmp_path / "models" / "m.npz"
-    answer = _batch(tiny_blend, "--mode", "add-to-training", "--dataset", dataset, "--time", "0.3",
-                    "--reference-time", "0.6")
+    answer = _batch(tiny_blend, "--mode", "add-to-training", "--dataset", dataset, "--time", TIME,
+                    "--reference-time", TIME)
     assert answer.returncode == 0, answer.stdout[-3000:] + answer.stderr[-3000:]
     index = json.loads((dataset / "index.json").read_text())
     (key, entry), = index["scenes"].items()
     assert key == "cornell-Scene" and index["algorithms"]["b"] == "sppm"
-    assert [(r["budget"], r["run"]) for r in entry["renders"]] == [(0.3, 0)]
+    assert [(r["budget"], r["run"]) for r in entry["renders"]] == [(TIME, 0)]
     assert rgb(read_exr(dataset / entry["renders"][0]["a"])).shape == (16, 16, 3)
     answer = _batch("--mode", "train", "--dataset", dataset, "--out", model)
     assert answer.returncode == 0, answer.stdout[-3000:] + answer.stderr[-3000:]
@@ -157,7 +163,10 @@ def test_disagreement_warns_on_stderr(tiny_blend, tmp_path, monkeypatch, check):
         bpy.context.scene["autoblend"] = {"check_agreement": False}  # as a .blend saved with it off keeps it
         bpy.ops.wm.save_as_mainfile(filepath=str(tiny_blend))
     out = tmp_path / "out"
-    answer = _batch(tiny_blend, "--time", "0.5", "--model", _one_split_model(tmp_path / "m.npz", "group.DiffDir"),
+    # The check compares images made for a wall-clock budget (the batch program has no sample count):
+    # at 0.5 s its z-scores stay far past the limit on a loaded machine.  Unchecked, nothing is compared.
+    answer = _batch(tiny_blend, "--time", 0.5 if check else TIME,
+                    "--model", _one_split_model(tmp_path / "m.npz", "group.DiffDir"),
                     "--out", out, "--interpreter", interpreter, "--algorithms", "PATH_PATH")
     assert answer.returncode == 0, answer.stdout[-3000:] + answer.stderr[-3000:]
     summary = json.loads((out / "summary.json").read_text())
