@@ -47,11 +47,11 @@ def _run_pair(files, root, config, share=()):
 def resumed(built):
     """The built set with one Cycles and one Mitsuba render lost, resumed by the bench's per-pair
     step (its ``trainset.build``, then the leave-one-out): one resume, checked by two tests.
-    (files before, files after, the lost files, figures, printed)."""
+    (files before, files after, the lost files, figures, printed).  The Mitsuba file is a path-traced
+    reference: an SPPM run would cost two 100k-photon iterations whatever its budget."""
     root, files, _ = built
     before = _files(root)
-    lost = {root / render_path("caustic_sphere", TINY.budgets[1], 1, "b"),
-            root / render_path("cornell_diffuse", TINY.budgets[0], 0, "a")}
+    lost = {root / "caustic_sphere" / "reference.exr", root / render_path("cornell_diffuse", TINY.budgets[0], 0, "a")}
     for path in lost:
         path.unlink()
     figures, printed = _run_pair(files, root, TINY)
