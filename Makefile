@@ -19,7 +19,9 @@ $(STAMP): requirements.lock .ci/system-packages
 
 # Two workers, one test file each at a time (module fixtures render once): the suite is half
 # Python-bound scene building and tracing, which one process cannot overlap with the renders.
+# The numba kernel is compiled into its cache first, once, not in each worker that blends.
 test: $(STAMP)
+	$(PY) -m trainer.fastinfer
 	$(PY) -m pytest -n 2 --dist loadfile
 
 # make test RUNS times in a fresh clone, with LOAD=1 while busy loops keep every core busy.

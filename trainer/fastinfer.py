@@ -101,3 +101,16 @@ if numba is not None:
             for i in range(stop - start):
                 out[start + i] = total[i] / np.float32(roots.shape[0])
         return has_nan.any()
+
+
+def warm_up():
+    """Compile the kernel into numba's cache now (``make test`` does it once before its workers
+    start: a fresh clone otherwise compiles it in every worker that blends, ~11 s of CPU each)."""
+    from addon.core.model import Model, Tree
+    split = Tree(feature=[0, -1, -1], threshold=[0.5, 0.0, 0.0], left=[1, -1, -1], right=[2, -1, -1],
+                 value=[0.0, 0.25, 0.75])
+    predict(Model(["x"], [split]), np.array([[0.0], [1.0]], np.float32))
+
+
+if __name__ == "__main__":
+    warm_up()

@@ -72,6 +72,11 @@ from trainer.mitsuba.scene import CAMERA_PATH_MODE, LIGHT_PATH_MODE, hidden_from
 # Initial radius as a fraction of the scene's bounding-box diagonal: scale-free, so mm and km
 # scenes get the same number of photons per visible point.
 RADIUS_FRACTION = 0.005
+# Photons per iteration: what a 64x64 frame gets (25 per pixel), and never more than PHOTONS_MAX.
+# Tiny test frames then trace photons for their pixels only (16x16: 6,400, not 100,000); 64x64
+# frames (the training set) and larger are unchanged.
+PHOTONS_PER_PIXEL = 25
+PHOTONS_MAX = 100_000
 RR_DEPTH = 5
 _RR_MAX = 0.95
 # Bound on null interfaces crossed by one path: a ray grazing a stack of light rectangles.
@@ -117,6 +122,12 @@ def _scatter_add3(buffer, value, index, active):
         dr.scatter_reduce(dr.ReduceOp.Add, buffer, value[c], index * 3 + c, active)
 
 
+def default_photons(resolution):
+    """Photons per iteration for a (width, height) frame: PHOTONS_PER_PIXEL each, at most PHOTONS_MAX."""
+    width, height = (int(v) for v in resolution)
+    return max(1, min(PHOTONS_MAX, PHOTONS_PER_PIXEL * width * height))
+
+
 def _gather3(cls, buffer, index):
     return cls(*(dr.gather(mi.Float, buffer, index * 3 + c) for c in range(3)))
 
@@ -144,7 +155,8 @@ class SPPM:
     loaded                        object    ``LoadedScene``: ``.mi_scene``, ``.resolution`` (W, H),
                                             ``.max_depth`` (segments, 1..24), ``.extent`` (diagonal)
     seed                          int       base seed; iteration ``t`` uses a seed derived from both
-    photons_per_iter              int       photons emitted per iteration (100000)
+    photons_per_iter              int       photons emitted per iteration (``default_photons``:
+                                            25 per pixel, at most 100000)
     alpha                         float     radius reduction in (0, 1) (2/3)
     initial_radius                float     starting radius in Mitsuba units, i.e. package units x
                                             ``loaded.scale`` (``RADIUS_FRACTION`` x ``extent``)
@@ -160,14 +172,14 @@ class SPPM:
 
     name = "sppm"
 
-    def __init__(self, loaded, seed: int, photons_per_iter: int = 100_000, alpha: float = 2 / 3,
+    def __init__(self, loaded, seed: int, photons_per_iter: int | None = None, alpha: float = 2 / 3,
                  initial_radius: float | None = None, *, sensor=None):
         self._scene = loaded.mi_scene
         self._sensor = sensor if sensor is not None else self._first_sensor()
         self._width, self._height = (int(v) for v in loaded.resolution)
         self._max_depth = int(loaded.max_depth)
         self._seed = int(seed)
-        self._photons = int(photons_per_iter)
+        self._photons = int(default_photons(loaded.resolution) if photons_per_iter is None else photons_per_iter)
         self._alpha = float(alpha)
         self._check_config(loaded)
         r0 = RADIUS_FRACTION * float(loaded.extent) if initial_radius is None else float(initial_radius)
@@ -593,7 +605,8 @@ class SPPMIntegrator(mi.SamplingIntegrator):
     property           type    meaning (default)
     ================== ======= ===========================================================
     max_depth          int     longest path in segments, 1..24 (10)
-    photons_per_iter   int     photons emitted per iteration (100000)
+    photons_per_iter   int     photons emitted per iteration; <= 0 means
+                               ``default_photons`` of the film (-1)
     alpha              float   radius reduction in (0, 1) (2/3)
     initial_radius     float   starting radius in scene units; <= 0 means 0.005 x the
                                scene's bounding-box diagonal (-1)
@@ -607,7 +620,8 @@ class SPPMIntegrator(mi.SamplingIntegrator):
     def __init__(self, props):
         super().__init__(props)
         self.max_depth = int(props.get("max_depth", 10))
-        self.photons_per_iter = int(props.get("photons_per_iter", 100_000))
+        photons = int(props.get("photons_per_iter", -1))
+        self.photons_per_iter = photons if photons > 0 else None
         self.alpha = float(props.get("alpha", 2 / 3))
         radius = float(props.get("initial_radius", -1.0))
         self.initial_radius = radius if radius > 0 else None
@@ -627,7 +641,7 @@ class SPPMIntegrator(mi.SamplingIntegrator):
 
     def to_string(self):
         return (f"SPPMIntegrator[max_depth={self.max_depth}, photons_per_iter="
-                f"{self.photons_per_iter}, alpha={self.alpha:.4g}, initial_radius="
+                f"{self.photons_per_iter or 'auto'}, alpha={self.alpha:.4g}, initial_radius="
                 f"{self.initial_radius or 'auto'}]")
 
 
