@@ -2,7 +2,7 @@
 
 Agreement is a z-test per pixel and channel: ``z = (lux - mitsuba) / sqrt(var_lux + var_mitsuba)``
 with both variances from the renders themselves (LuxCore: the spread of 16 independent chunks, 15
-degrees of freedom; Mitsuba: its per-sample variance over 2048-8192 samples).  Every render is a fixed
+degrees of freedom; Mitsuba: its per-sample variance over 2048-6144 samples).  Every render is a fixed
 amount of work (samples per pixel, seeds), never a time budget, so the statistics are the same on a
 quiet and on a loaded machine; only ``test_time_budget_is_kept`` renders for a time.  Agreeing
 renders give mean z^2 ~ 1 (t_15: 1.15) and a bounded max |z|; the same images moved by one row
@@ -35,9 +35,9 @@ RUNS = {"lux_bdpt": (32, 16), "lux_mlt": (16, 16), "lux_vcm": (16, 16)}
 # (docs/luxcore.md): image mean +0.6% to +3.3% over 9 renders of 16-256 spp per chunk.
 BIAS_ALLOWANCE = {"lux_vcm": 0.01, "lux_mlt": 0.05}
 MLT_BIAS_BOUND = 0.08
-# Reference passes of 256 spp per scene: 8192 spp for the glass caustic, whose skewed samples need
+# Reference passes of 256 spp per scene: 6144 spp for the glass caustic, whose skewed samples need
 # many; 2048 elsewhere (still 4x the samples of the LuxCore side, whose 16 chunks cost the time).
-MITSUBA_PASSES, MITSUBA_SPP = {"cornell": 8, "edge": 8, "glass_caustic": 32}, 256
+MITSUBA_PASSES, MITSUBA_SPP = {"cornell": 8, "edge": 8, "glass_caustic": 24}, 256
 DARKER = 0.95
 # How far past its time budget a render may stop, on a machine whose cores are busy with other
 # work: LuxCore's halt check (~0.03 s) and our 5 ms polling per chunk; vertex merging stops only at

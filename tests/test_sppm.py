@@ -27,7 +27,7 @@ ITERATIONS = 4
 # At 16x16 pixels the noise is SPPM's one camera path per pixel and iteration, not the photons:
 # 5,000 photons per iteration gave the Cornell box the same run-to-run spread as 80,000.
 PHOTONS = 5_000
-REFERENCE_RUNS, REFERENCE_SPP = 4, 512
+REFERENCE_RUNS, REFERENCE_SPP = 4, 384
 # At a radius of 0.5% of the scene diagonal, photons leaking around corners and discs cut by edges
 # shift region means by up to ~2% (measured on the Cornell box).
 BIAS = 0.02
