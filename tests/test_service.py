@@ -144,6 +144,38 @@ def test_tokens_differ_per_start(workdir):
         second.close()
 
 
+# The service of ``python -m trainer serve``, with every answer held for 0.5 s after its headers: the
+# server loop stops while the answer to /shutdown is still being written.
+_SLOW_ANSWERS = """
+import sys, time
+from trainer import service
+from trainer.cli import main
+end_headers = service._Handler.end_headers
+def slow(self):
+    end_headers(self)
+    time.sleep(0.5)
+service._Handler.end_headers = slow
+sys.exit(main())
+"""
+
+
+def test_shutdown_answer_is_sent_before_the_process_ends(workdir):
+    """The process waits for the answers it is writing (before, it could end mid-answer and the
+    client saw the connection closed without one: 1 run of the suite in 5)."""
+    proc = subprocess.Popen([sys.executable, "-c", _SLOW_ANSWERS, "serve", "--workdir", str(workdir), "--port", "0"],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=dict(os.environ, PYTHONPATH=str(ROOT)))
+    try:
+        assert select.select([proc.stdout], [], [], 60)[0], "no ready line within 60 s"
+        ready = json.loads(proc.stdout.readline())
+        status, _, body = Client(ready["port"], ready["token"])("POST", "/shutdown")
+        assert status == 200 and body == {"status": "shutting down"}
+        assert proc.wait(timeout=30) == 0
+    finally:
+        proc.kill()
+        proc.communicate()
+
+
 def test_subprocess_prints_ready_line_writes_token_file_and_shuts_down(workdir, tmp_path):
     token_file = tmp_path / "secret" / "ready.json"
     proc = subprocess.Popen(

@@ -16,6 +16,7 @@ and write the same job table), and writes the ready line into it (mode 0600) so 
 reuses a running service instead of starting a second one.
 """
 
+import contextlib
 import dataclasses
 import fcntl
 import hmac
@@ -42,6 +43,7 @@ from trainer import jobs
 
 API_VERSION = 1
 IDLE_POLL_S = 0.1   # how often a shutdown "when idle" looks at the job table
+ANSWER_WAIT_S = 10.0  # how long a stopping service waits for the answers it is writing
 
 
 @dataclasses.dataclass(frozen=True)
@@ -318,6 +320,10 @@ class _Handler(http.server.BaseHTTPRequestHandler):
         super().setup()
 
     def _respond(self):
+        with self.server.answering():
+            self._answer()
+
+    def _answer(self):
         headers = {name.lower(): value for name, value in self.headers.items()}
         response = self.app.handle(Request(self.command, self.path, headers, self.rfile.read))
         self.send_response(response.status)
@@ -346,7 +352,33 @@ class _Handler(http.server.BaseHTTPRequestHandler):
 
 
 class _Server(http.server.ThreadingHTTPServer):
+    """Daemon handler threads (an idle keep-alive connection must not hold a stopping service up)
+    that count the answers being written: the service waits for those before its process ends,
+    or the answer to ``/shutdown`` itself could be cut off (a client saw the connection close
+    without an answer, 1 run in 5 of the suite)."""
+
     daemon_threads = True
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._answering = 0
+        self._answered = threading.Condition()
+
+    @contextlib.contextmanager
+    def answering(self):
+        with self._answered:
+            self._answering += 1
+        try:
+            yield
+        finally:
+            with self._answered:
+                self._answering -= 1
+                self._answered.notify_all()
+
+    def wait_answered(self, timeout):
+        """Wait until no answer is being written (at most ``timeout`` s); False if one still is."""
+        with self._answered:
+            return self._answered.wait_for(lambda: self._answering == 0, timeout)
 
 
 class WorkdirBusy(OSError):
@@ -438,6 +470,7 @@ class Service:
             self.httpd.serve_forever(poll_interval=0.05)
         finally:
             self.runner.stop(self.settings["stop_timeout_s"])
+            self.httpd.wait_answered(ANSWER_WAIT_S)
             self.close()
             self._stopped.set()
 
