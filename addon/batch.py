@@ -7,6 +7,7 @@ Inside Blender (arguments after ``--``)::
 With the bpy module (the .blend is the first argument)::
 
     python addon/batch.py scene.blend --time 4 --model M --out DIR
+    python addon/batch.py scene.blend --samples 64 --model M --out DIR     (fixed work, reproducible)
     python addon/batch.py scene.blend --mode add-to-training --dataset D --time 4
     python addon/batch.py --mode train --dataset D --out M.json
 
@@ -34,6 +35,7 @@ import traceback
 EXIT_OK, EXIT_BUG, EXIT_USAGE, EXIT_SERVICE, EXIT_FAILED, EXIT_CANCELLED = 0, 1, 2, 3, 4, 130
 MODES = ("blend", "add-to-training", "train")
 MAX_TIME_S = 24 * 3600.0  # the service's limit of one render budget (docs/service.md)
+MAX_SAMPLES = 1 << 20  # the service's limit of one fixed-work render
 SEED_LIMIT = 2 ** 31
 
 
@@ -66,6 +68,8 @@ def parse_args(args):
     parser.add_argument("blend_file", nargs="?", help=".blend to open (bpy module only; Blender opens its own)")
     parser.add_argument("--mode", choices=MODES, default="blend")
     parser.add_argument("--time", type=float, help="seconds of rendering per algorithm (blend, add-to-training)")
+    parser.add_argument("--samples", type=int, help="blend: a fixed amount of work instead of --time, the same "
+                        "images on any machine: samples per pixel (Cycles, Mitsuba path) or SPPM iterations")
     parser.add_argument("--model", help="model file for blend (default: the bundled model)")
     parser.add_argument("--out", help="output folder (blend, add-to-training) or model file (train)")
     parser.add_argument("--dataset", help="training set folder (add-to-training, train)")
@@ -85,10 +89,16 @@ def parse_args(args):
 
 
 def _missing(args):
-    needs = {"blend": ("time", "out"), "add-to-training": ("time", "dataset"), "train": ("dataset", "out")}
+    needs = {"blend": ("out",), "add-to-training": ("time", "dataset"), "train": ("dataset", "out")}
     missing = [f"--{name}" for name in needs[args.mode] if getattr(args, name) is None]
+    if args.mode == "blend" and (args.time is None) == (args.samples is None):
+        missing.append("one of --time and --samples" if args.time is None else "--time or --samples, not both")
     if missing:
         return f"mode {args.mode} needs {', '.join(missing)}"
+    if args.samples is not None and args.mode != "blend":
+        return f"--samples is for mode blend (a training set is rendered at equal time), not {args.mode}"
+    if args.samples is not None and not 2 <= args.samples <= MAX_SAMPLES:
+        return f"--samples must be a whole number from 2 to {MAX_SAMPLES}, got {args.samples}"
     for option, value in (("--time", args.time), ("--reference-time", args.reference_time)):
         if value is not None and not (math.isfinite(value) and 0 < value <= MAX_TIME_S):
             return f"{option} must be a positive number of seconds up to {MAX_TIME_S:g}, got {value}"
@@ -170,7 +180,7 @@ def run(pkg, args):
     process = _start_service(pkg, args, [out])
     try:
         files = pipeline.render_and_blend(scene, out, args.time, model, process.client, progress,
-                                          algorithms=algorithms, seed=args.seed)
+                                          algorithms=algorithms, seed=args.seed, samples=args.samples)
     finally:
         process.stop()
     saved = out / f"{pathlib.Path(bpy.data.filepath).stem or 'scene'}_blended.blend"

@@ -124,19 +124,26 @@ def service_path(service, path):
 # Render and blend
 
 def render_and_blend(scene, workdir, time_s, model_path, service, progress=None, cancelled=None,
-                     algorithms=DEFAULT_PAIR, seed=0, check_agreement=None):
+                     algorithms=DEFAULT_PAIR, seed=0, check_agreement=None, samples=None):
     """Blocking "Render and blend": return the dict of result paths (``FILES`` keys)."""
-    steps = render_and_blend_steps(scene, workdir, time_s, model_path, service, algorithms, seed, check_agreement)
+    steps = render_and_blend_steps(scene, workdir, time_s, model_path, service, algorithms, seed, check_agreement,
+                                   samples)
     return StepRunner(steps, progress, cancelled).run()
 
 
 def render_and_blend_steps(scene, workdir, time_s, model_path, service, algorithms=DEFAULT_PAIR, seed=0,
-                           check_agreement=None):
-    """The job's steps; ``check_agreement`` None follows the scene's setting (``agreement_enabled``)."""
+                           check_agreement=None, samples=None):
+    """The job's steps; ``check_agreement`` None follows the scene's setting (``agreement_enabled``).
+
+    ``time_s`` is each algorithm's equal-time budget.  ``samples`` (with ``time_s`` None) is a fixed
+    amount of work instead, the same images on every machine however busy: that many samples per
+    pixel for Cycles and the Mitsuba path tracer, that many SPPM iterations.  It is not an equal-time
+    comparison, and the model was trained at equal time: use it to reproduce a result or to test.
+    """
     from .core.model import load_model
 
     guiding, integrator = pair_settings(algorithms)
-    _check_budget(time_s)
+    work = _check_work(time_s, samples)
     check_camera(scene)
     check = agreement_enabled(scene) if check_agreement is None else bool(check_agreement)
     model = _load_model(load_model, model_path)
@@ -147,12 +154,13 @@ def render_and_blend_steps(scene, workdir, time_s, model_path, service, algorith
     yield Step(0.02, f"exporting scene {scene.name!r}", False)
     scene_warnings = []
     package = _export(scene, paths["package"], scene_warnings)
-    yield Step(0.05, f"Cycles render, {time_s:g} s", False)
+    yield Step(0.05, f"Cycles render, {work}", False)
     cpu = [budget.read_cpu()]
-    cycles = _render_cycles(scene, paths["cycles"], time_s, seed, guiding, variance=check)
+    cycles = _render_cycles(scene, paths["cycles"], time_s, seed, guiding, variance=check, samples=samples)
     cpu.append(budget.read_cpu())
     mitsuba = yield from follow_job(service, "render", {
-        "package": service_path(service, package), "algorithm": integrator, "time_s": float(time_s),
+        "package": service_path(service, package), "algorithm": integrator,
+        **({"time_s": float(time_s)} if samples is None else {"samples": int(samples)}),
         "seed": int(seed), "out": service_path(service, paths["mitsuba"])}, 0.45, 0.85)
     cpu.append(budget.read_cpu())
     yield from follow_job(service, "features", {
@@ -168,7 +176,8 @@ def render_and_blend_steps(scene, workdir, time_s, model_path, service, algorith
     budgets = {"Cycles": budget.budget_record(time_s, cycles["render_s"], cycles["samples"], "samples", *cpu[:2]),
                "Mitsuba": _mitsuba_budget(mitsuba["header"], *cpu[1:])}
     compositor.build_blend_group(scene, paths["a"], paths["b"], paths["weights"])
-    summary = _summary(scene, time_s, algorithms, model_path, cycles, mitsuba, a, b, weights, valid, blended, paths)
+    summary = _summary(scene, time_s, samples, algorithms, model_path, cycles, mitsuba, a, b, weights, valid,
+                       blended, paths)
     summary.update(agreement=agreement, budgets=budgets,
                    warnings=scene_warnings + [w for w in [agreement.get("message")] if w] + budget.budget_warnings(budgets))
     _write_json(paths["summary"], summary)
@@ -190,6 +199,19 @@ def agreement_enabled(scene):
 def _check_budget(time_s):
     if not (isinstance(time_s, (int, float)) and np.isfinite(time_s) and time_s > 0):
         raise PipelineError(f"time budget must be a positive number of seconds, got {time_s!r}")
+
+
+def _check_work(time_s, samples):
+    """Exactly one of an equal-time budget and a fixed sample count; its text for the progress lines."""
+    if samples is None:
+        _check_budget(time_s)
+        return f"{time_s:g} s"
+    if time_s is not None:
+        raise PipelineError(f"give a time budget ({time_s!r} s) or a sample count ({samples!r}), not both")
+    if not (isinstance(samples, int) and not isinstance(samples, bool) and samples >= 2):
+        # Two: the agreement check renders Cycles in two halves.
+        raise PipelineError(f"sample count must be a whole number of at least 2, got {samples!r}")
+    return f"{samples} samples"
 
 
 def check_camera(scene):
@@ -218,10 +240,11 @@ def _export(scene, package_dir, warnings=None):
     return pathlib.Path(export_scene(scene, depsgraph, package_dir, warnings=warnings))
 
 
-def _render_cycles(scene, out_exr, time_s, seed, guiding, variance=False):
+def _render_cycles(scene, out_exr, time_s, seed, guiding, variance=False, samples=None):
     from .cycles import render_cycles
 
-    return render_cycles(scene, out_exr, time_s=time_s, seed=seed, guiding=guiding, variance=variance)
+    return render_cycles(scene, out_exr, time_s=time_s, samples=samples, seed=seed, guiding=guiding,
+                         variance=variance)
 
 
 def _predict(model, features_path):
@@ -266,7 +289,7 @@ def _check_agreement(paths, a, b, variances, mitsuba_header, blended):
 
 def _mitsuba_budget(header, before, after):
     unit = "iterations" if header.get("algorithm") == "sppm" else "samples"
-    return budget.budget_record(header["budget_s"], header["time_s"], header["samples"], unit, before, after)
+    return budget.budget_record(header.get("budget_s"), header["time_s"], header["samples"], unit, before, after)
 
 
 def _write_images(paths, a, b, weights):
@@ -280,10 +303,11 @@ def _write_images(paths, a, b, weights):
     return blended
 
 
-def _summary(scene, time_s, algorithms, model_path, cycles, mitsuba, a, b, weights, valid, blended, paths):
+def _summary(scene, time_s, samples, algorithms, model_path, cycles, mitsuba, a, b, weights, valid, blended, paths):
     return {
         "format": SUMMARY_FORMAT, "version": 1,
-        "scene": scene.name, "blend_file": bpy.data.filepath, "time_s": float(time_s),
+        "scene": scene.name, "blend_file": bpy.data.filepath,
+        "time_s": None if time_s is None else float(time_s), "samples": None if samples is None else int(samples),
         "algorithms": algorithms, "model": str(model_path),
         "resolution": [int(weights.shape[1]), int(weights.shape[0])],
         "cycles": {k: v for k, v in cycles.items() if isinstance(v, (int, float, str, bool))},
@@ -309,7 +333,9 @@ def budget_lines(summary):
     lines = []
     for name, record in summary["budgets"].items():
         share = record["other_cpu_share"]
-        lines.append(f"{name}: {record['spent_s']:.2f} s of {record['budget_s']:g} s, {record['samples']} "
+        took = (f"{record['spent_s']:.2f} s (fixed work)" if record["budget_s"] is None
+                else f"{record['spent_s']:.2f} s of {record['budget_s']:g} s")
+        lines.append(f"{name}: {took}, {record['samples']} "
                      f"{record['unit']}, other processes {'unknown' if share is None else f'{share:.0%}'} of the CPU")
     return lines
 

@@ -29,6 +29,11 @@ def _batch(*args, timeout=240):
 
 @pytest.mark.parametrize("args, code, message", [
     (["--time", "1"], 2, "mode blend needs --out"),
+    (["--out", "x"], 2, "mode blend needs one of --time and --samples"),
+    (["--time", "1", "--samples", "8", "--out", "x"], 2, "mode blend needs --time or --samples, not both"),
+    (["--samples", "1", "--out", "x"], 2, "--samples must be a whole number from 2 to"),
+    (["--mode", "add-to-training", "--dataset", "d", "--time", "1", "--samples", "8"], 2,
+     "--samples is for mode blend"),
     (["--time", "-1", "--out", "x"], 2, "--time must be a positive number"),
     (["--mode", "train", "--dataset", "d"], 2, "mode train needs --out"),
     (["--mode", "add-to-training", "--time", "1"], 2, "mode add-to-training needs --dataset"),
@@ -56,10 +61,13 @@ def _one_split_model(path, column, threshold=0.5, low=0.2, high=0.9):
     return path
 
 
-# Render budgets of the pipeline runs (the batch program takes only a wall-clock --time).  The runs
-# check plumbing, not images: the SPPM render always does its two passes (the first one absorbs the
-# kernel compilation) whatever its budget, so B's variance has a degree of freedom even at 0.1 s.
+# Render budget of the pipeline runs that check plumbing and budget-keeping, not images: the SPPM
+# render always does its two passes (the first one absorbs the kernel compilation) whatever its
+# budget, so B's variance has a degree of freedom even at 0.1 s.
 TIME = 0.1
+# Samples per pixel of the runs whose images are compared (--samples: fixed work, the same on every
+# machine): 32 per Cycles half (1 dof per pixel), 64 Mitsuba path samples per pixel.
+CHECK_SAMPLES = 64
 
 
 @pytest.fixture
@@ -163,9 +171,8 @@ def test_disagreement_warns_on_stderr(tiny_blend, tmp_path, monkeypatch, check):
         bpy.context.scene["autoblend"] = {"check_agreement": False}  # as a .blend saved with it off keeps it
         bpy.ops.wm.save_as_mainfile(filepath=str(tiny_blend))
     out = tmp_path / "out"
-    # The check compares images made for a wall-clock budget (the batch program has no sample count):
-    # at 0.5 s its z-scores stay far past the limit on a loaded machine.  Unchecked, nothing is compared.
-    answer = _batch(tiny_blend, "--time", 0.5 if check else TIME,
+    # A fixed amount of work: the same images, and the same z-scores, on every machine.
+    answer = _batch(tiny_blend, "--samples", CHECK_SAMPLES,
                     "--model", _one_split_model(tmp_path / "m.npz", "group.DiffDir"),
                     "--out", out, "--interpreter", interpreter, "--algorithms", "PATH_PATH")
     assert answer.returncode == 0, answer.stdout[-3000:] + answer.stderr[-3000:]
@@ -179,6 +186,11 @@ def test_disagreement_warns_on_stderr(tiny_blend, tmp_path, monkeypatch, check):
     # Mitsuba path tracing (hundreds of samples: a variance with many degrees of freedom; SPPM's few
     # iterations at 0.5 s give too few for a 4-region image): its 2x is many standard errors off.
     assert not check["agrees"] and check["fraction"] > 0.5 and 0.4 < check["ratio"] < 0.6, check
+    assert summary["samples"] == CHECK_SAMPLES and summary["time_s"] is None
+    for name, record in summary["budgets"].items():  # fixed work: no budget to miss
+        assert (record["budget_s"], record["over_budget"], record["samples"]) == (None, None, CHECK_SAMPLES)
+        assert f"{name}: {record['spent_s']:.2f} s (fixed work), {CHECK_SAMPLES} samples" in answer.stdout
+    assert "budget" not in answer.stderr and "other processes took" not in answer.stderr
     assert check["message"] in summary["warnings"]
     assert f"warning: Cycles and Mitsuba disagree by {check['ratio']:.3g}x in {check['fraction']:.0%} of the " \
            f"image: an unsupported convention, please report it" in answer.stderr

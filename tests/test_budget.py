@@ -29,6 +29,13 @@ def test_warnings_name_missed_budgets_and_busy_machines():
     assert budget_record(4.0, 3.9, 1, "samples", None, None)["other_cpu_share"] is None
 
 
+def test_fixed_work_renders_have_no_budget_to_miss():
+    """A --samples render took what it took: neither its time nor a busy machine changes its samples."""
+    record = budget_record(None, 9.5, 64, "samples", CpuReading(0, 0, 0), CpuReading(100, 90, 10))
+    assert (record["budget_s"], record["over_budget"], record["other_cpu_share"]) == (None, None, 0.8)
+    assert budget_warnings({"Cycles": record}) == []
+
+
 def test_read_cpu_counts_this_process_and_its_children():
     before = read_cpu()
     # A child that spins for a while: its ticks are ours while it runs (it is still alive at the

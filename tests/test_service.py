@@ -275,6 +275,10 @@ def test_malformed_job_requests_get_400(client, raw, expected):
     ({"out": 7}, "out", "path string"),
     ({"colour": "red"}, "colour", "unknown"),
     ({"package": "missing"}, "package", "no directory"),
+    ({"samples": 4}, "time_s", "and samples are both given"),
+    ({"time_s": None, "samples": 0}, "samples", ">= 1"),
+    ({"time_s": None}, "time_s", "give either a time budget"),
+    ({"time_s": None, "samples": 6, "spp_per_pass": 4}, "samples", "not a whole number of passes"),
 ])
 def test_wrong_render_params_get_400_naming_the_parameter(client, workdir, change, name, words):
     tiny_scene(workdir)
@@ -575,6 +579,24 @@ def test_render_job_writes_an_exr_that_files_serves(client, workdir):
     assert status == 200 and data == (workdir / "renders" / "path.exr").read_bytes()
     assert answer.getheader("Content-Type") == "application/octet-stream"
     assert job["progress"] == 1.0 and leftovers(workdir) == []
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("algorithm, samples, passes", [("path", 6, 2), ("path", 5, 5), ("sppm", 3, 3)])
+def test_render_job_with_samples_does_that_work_and_repeats_exactly(client, workdir, algorithm, samples, passes):
+    """A fixed-work render: ``samples`` samples per pixel (path, in passes of the largest divisor up
+    to 4) or SPPM iterations, whatever the time; the same seed gives the same image."""
+    tiny_scene(workdir)
+    images = []
+    for name in ("one", "two"):
+        job = client.wait(client.submit("render", {"package": "cornell", "algorithm": algorithm, "samples": samples,
+                                                   "seed": 5, "out": f"{name}.exr"}), timeout=120)
+        assert job["status"] == "done", job
+        header = job["result"]["header"]
+        assert (header["samples"], header["budget_passes"], "budget_s" in header) == (samples, passes, False)
+        images.append(rgb(read_exr(workdir / f"{name}.exr")))
+    assert np.isfinite(images[0]).all() and images[0].mean() > 0
+    np.testing.assert_array_equal(images[0], images[1])
 
 
 @pytest.mark.slow

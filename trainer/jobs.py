@@ -122,6 +122,13 @@ class JobContext:
                           message or f"{samples} samples, {spent_s:.1f} of {budget_s:g} s")
         return report
 
+    def work_callback(self, samples):
+        """The renderer's progress callback for a fixed-work render of ``samples`` (``run_passes``
+        calls it after every pass with no budget): the fraction of the samples done."""
+        def report(spent_s, _budget_s, done):
+            self.progress(_clamp(done / samples), f"{done} of {samples} samples, {spent_s:.1f} s")
+        return report
+
     def confined(self, path):
         """``path`` resolved, checked to lie inside the work directory: call it right before writing
         any path a job builds itself (a folder on the way may be a symlink leading out)."""
@@ -435,6 +442,7 @@ REQUIRED = object()
 
 # Limits checked when a job is submitted, before anything is allocated (docs/service.md, "Limits").
 MAX_TIME_S = 24 * 3600.0          # one render budget; a longer one is a typo, not a plan
+MAX_SAMPLES = 1 << 20             # one fixed-work render (samples per pixel or SPPM iterations)
 SEED_LIMIT = 2 ** 31              # seeds are written as 32-bit EXR ints; every derived seed stays below
 MAX_DATASET_RENDERS = 1000        # budgets x runs of one dataset job (x 1 scene): 2000 renders + reference
 MAX_FEATURE_NAMES = class_count() # one column per Heckbert class up to path length 10 is already 2047
@@ -638,15 +646,32 @@ def _relative(path, workdir):
 ALGORITHM_NAMES = ("path", "sppm")
 
 
-def render_package(package, algorithm, time_s, seed, out, progress, spp_per_pass=None):
-    """Equal-time render of a scene package to ``out`` (``trainer.mitsuba.render.render``): its header."""
+# The path tracer's samples per pass when a job gives none (``TaggedPath``'s default).
+PATH_SPP_PER_PASS = 4
+
+
+def render_package(package, algorithm, time_s, seed, out, progress, spp_per_pass=None, samples=None):
+    """Render a scene package to ``out`` (``trainer.mitsuba.render.render``): its header.
+
+    ``time_s`` is an equal-time budget; ``samples`` instead is a fixed amount of work, the same image
+    on every machine: that many samples per pixel for the path tracer (passes of ``spp_per_pass``,
+    by default the largest divisor of ``samples`` up to ``PATH_SPP_PER_PASS``), that many iterations
+    for SPPM (one camera sample per pixel each).
+    """
     from trainer.mitsuba.render import render
+    passes = None
+    if samples is not None and algorithm == "path":
+        spp_per_pass = spp_per_pass or max(d for d in range(1, PATH_SPP_PER_PASS + 1) if samples % d == 0)
+        passes = samples // spp_per_pass
+    elif samples is not None:
+        passes = samples
     options = {} if spp_per_pass is None else {"spp_per_pass": spp_per_pass}
-    return render(package, algorithm, time_s, seed, out, progress=progress, **options)
+    return render(package, algorithm, time_s, seed, out, progress=progress, passes=passes, **options)
 
 
-def _run_render(ctx, package, algorithm, time_s, out, seed, spp_per_pass):
-    return {"header": render_package(package, algorithm, time_s, seed, out, ctx.render_callback(), spp_per_pass)}
+def _run_render(ctx, package, algorithm, time_s, out, seed, spp_per_pass, samples):
+    progress = ctx.render_callback() if samples is None else ctx.work_callback(samples)
+    return {"header": render_package(package, algorithm, time_s, seed, out, progress, spp_per_pass, samples)}
 
 
 # ---- dataset --------------------------------------------------------------------------------------
@@ -876,8 +901,15 @@ def _check_dataset_params(params, workdir):
 
 
 def _check_render_params(params, workdir):
+    if (params["time_s"] is None) == (params["samples"] is None):
+        raise ParamError("time_s", "give either a time budget (time_s) or a fixed amount of work (samples)"
+                         if params["time_s"] is None else "and samples are both given: give one of them")
     if params["spp_per_pass"] is not None and params["algorithm"] != "path":
         raise ParamError("spp_per_pass", f"only the path tracer takes it, not {params['algorithm']!r}")
+    if params["spp_per_pass"] is not None and params["samples"] is not None \
+            and params["samples"] % params["spp_per_pass"]:
+        raise ParamError("samples", f"{params['samples']} is not a whole number of passes of "
+                                    f"spp_per_pass = {params['spp_per_pass']}")
     _check_apart(params, workdir, ("package",), ("out",))
 
 
@@ -904,8 +936,8 @@ def _seed(meaning):
     return Param("seed", "int", meaning, 0, minimum=0, maximum=SEED_LIMIT - 1)
 
 
-def _seconds(name, meaning, kind="number", max_items=None):
-    return Param(name, kind, meaning, minimum=0.01, maximum=MAX_TIME_S, max_items=max_items)
+def _seconds(name, meaning, kind="number", max_items=None, default=REQUIRED):
+    return Param(name, kind, meaning, default, minimum=0.01, maximum=MAX_TIME_S, max_items=max_items)
 
 
 def _reserved(path, workdir):
@@ -922,10 +954,14 @@ def _short(value, limit=80):
 
 
 JOB_TYPES = {job_type.name: job_type for job_type in (
-    JobType("render", "render a scene package with one algorithm for a wall-clock budget -> EXR", (
+    JobType("render", "render a scene package with one algorithm for a wall-clock budget or a fixed "
+                      "number of samples -> EXR", (
         Param("package", "package", "scene package directory (addon/core/SCENE_PACKAGE.md)"),
         Param("algorithm", "choice", "Mitsuba algorithm", choices=ALGORITHM_NAMES),
-        _seconds("time_s", "render time budget in seconds (kernel compilation excluded)"),
+        _seconds("time_s", "render time budget in seconds (kernel compilation excluded); or give samples",
+                 default=None),
+        Param("samples", "int", "fixed work instead of time_s: samples per pixel (path), iterations (sppm)",
+              None, minimum=1, maximum=MAX_SAMPLES),
         Param("out", "out", "EXR file to write", suffix=".exr"),
         _seed("seed of the render"),
         Param("spp_per_pass", "int", "samples per pixel of one progressive pass (default: renderer's)",

@@ -85,17 +85,23 @@ def _tree_ticks(proc, root_pid):
 
 
 def budget_record(budget_s, spent_s, samples, unit, before, after):
-    """What ``summary.json`` records for one algorithm's render (README, "Budget honesty")."""
+    """What ``summary.json`` records for one algorithm's render (README, "Budget honesty").
+
+    ``budget_s`` None is a fixed-work render: it has no budget to keep (``over_budget`` None)."""
     share = other_share(before, after) if before is not None and after is not None else None
-    return {"budget_s": float(budget_s), "spent_s": float(spent_s), "samples": int(samples), "unit": unit,
-            "over_budget": float(spent_s) / float(budget_s) - 1.0, "other_cpu_share": share}
+    over = None if budget_s is None else float(spent_s) / float(budget_s) - 1.0
+    return {"budget_s": None if budget_s is None else float(budget_s), "spent_s": float(spent_s),
+            "samples": int(samples), "unit": unit, "over_budget": over, "other_cpu_share": share}
 
 
 def budget_warnings(records, tolerance=TOLERANCE):
     """Warnings for ``{name: budget_record}``: a time off its budget by more than ``tolerance``, or
-    other processes that took more than ``tolerance`` of the CPU during the render."""
+    other processes that took more than ``tolerance`` of the CPU during the render.  A fixed-work
+    render gets neither: its samples do not depend on the time or the machine's load."""
     warnings = []
     for name, record in records.items():
+        if record["over_budget"] is None:
+            continue
         if abs(record["over_budget"]) > tolerance:
             warnings.append(f"{name} took {record['spent_s']:.2f} s of its {record['budget_s']:g} s budget "
                             f"({record['over_budget']:+.0%}): the comparison is not at equal time")
