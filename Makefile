@@ -21,7 +21,7 @@ $(STAMP): requirements.lock .ci/system-packages
 # Python-bound scene building and tracing, which one process cannot overlap with the renders.
 # The numba kernel is compiled into its cache first, once, not in each worker that blends.
 test: $(STAMP)
-	$(PY) -m trainer.fastinfer
+	$(PY) -m trainer.learn.fastinfer
 	$(PY) -m pytest -n 2 --dist loadfile
 
 # make test RUNS times in a fresh clone, with LOAD=1 while busy loops keep every core busy.
@@ -44,7 +44,7 @@ fuzz-service: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) -m trainer bench
-	$(PY) -m addon.bench
+	$(PY) -m bench.blender
 
 clean:
 	rm -rf $(VENV) .blender-user .pytest_cache build out bench-out

@@ -27,7 +27,7 @@ import urllib.error
 import urllib.request
 
 _LOG_TAIL_CHARS = 2000
-LOCK_FILE = "service.lock"  # trainer/jobs.py LOCK_NAME: the running service's ready line
+LOCK_FILE = "service.lock"  # trainer/service/params.py LOCK_NAME: the running service's ready line
 _ATTACH_TIMEOUT_S = 5.0
 
 

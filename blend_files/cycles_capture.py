@@ -1,9 +1,9 @@
 """The Blender half of a training-set capture: export a .blend to a scene package, render Cycles.
 
-    python blend_files/cycles_capture.py SCENE.blend --package DIR --resolution 64 \
+    python -m blend_files.cycles_capture SCENE.blend --package DIR --resolution 64 \
         --max-path-length 10 [--plan PLAN.json]
 
-``trainer/trainset.py`` runs this in a subprocess (the trainer never imports bpy).  The scene is
+``trainer/data/trainset.py`` runs this in a subprocess (the trainer never imports bpy).  The scene is
 rendered at ``--resolution`` x ``--resolution`` pixels; the package is exported at that resolution
 so that Mitsuba renders the same pixels.  ``PLAN.json`` lists the Cycles renders to make, one at a
 time, as ``[{"out": "x.exr", "time_s": 0.5, "seed": 3}, ...]``; each EXR (addon/cycles.py) is written
@@ -17,7 +17,6 @@ import os
 import pathlib
 import sys
 
-ROOT = pathlib.Path(__file__).resolve().parent.parent
 
 
 def parse_args(argv):
@@ -42,7 +41,6 @@ def main(argv):
     if not args.blend_file.is_file():
         print(f"error: blend file not found: {args.blend_file}", file=sys.stderr)
         return 2
-    sys.path.insert(0, str(ROOT))
     import bpy
     from addon.cycles import render_cycles
     from addon.export import export_scene

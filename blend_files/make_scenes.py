@@ -1,7 +1,10 @@
 """Build the ten training scenes of Auto-blend and save each as ``blend_files/<name>.blend``.
 
-    python blend_files/make_scenes.py [--out DIR] [--resolution 64] [name ...]     (bpy module)
-    blender -b --python-exit-code 1 --python blend_files/make_scenes.py -- [...]   (Blender)
+    python -m blend_files.make_scenes [--out DIR] [--resolution 64] [name ...]     (bpy module)
+    PYTHONPATH=. blender -b --python-use-system-env --python-exit-code 1 \
+        --python blend_files/make_scenes.py -- [...]                               (Blender)
+
+from the repository root (the building blocks are ``testing/blender_parts.py``).
 
 Every scene is built procedurally here (a few thousand triangles at most) and uses only what the
 exporter translates exactly (addon/core/SCENE_PACKAGE.md): Diffuse, Glossy (GGX) and Glass BSDFs,
@@ -9,167 +12,21 @@ area lights with Normalize on, a constant or azimuth-only environment world.  No
 light appears next to a delta surface: a delta light seen through glass or a mirror (LS+DE with a
 point light) is a path no path tracer can find, so the reference would lack light that SPPM shows.
 Lights mix small bright ones (where photon mapping tends to win on caustics) and large ones (where
-path tracing tends to win).  The module's building blocks are reused by ``random_scene.py``.
+path tracing tends to win).
 """
 
-import math
 import pathlib
 import sys
 
 import bpy
-import bmesh  # importable only once bpy is
 import numpy as np
 
+from testing.blender_parts import (DEFAULT_RESOLUTION, area_light, box, camera, cornell_box, diffuse,
+                                   environment_world, glass, heightfield, metal, new_scene, room, save,
+                                   sphere, torus, world_color, write_image)
+
 HERE = pathlib.Path(__file__).resolve().parent
-DEFAULT_RESOLUTION = 64
 SKY_FILE = "sky.exr"
-
-
-# ---- building blocks --------------------------------------------------------------------------
-
-def new_scene(resolution=DEFAULT_RESOLUTION):
-    """An empty Cycles scene of ``resolution`` x ``resolution`` pixels (Blender reset to factory)."""
-    bpy.ops.wm.read_factory_settings(use_empty=True)
-    scene = bpy.context.scene
-    scene.render.engine = "CYCLES"
-    scene.render.resolution_x = scene.render.resolution_y = int(resolution)
-    scene.render.resolution_percentage = 100
-    return scene
-
-
-def mesh_object(scene, name, vertices, faces, material, location=(0, 0, 0), rotation_deg=(0, 0, 0)):
-    mesh = bpy.data.meshes.new(name)
-    mesh.from_pydata([tuple(map(float, v)) for v in vertices], [], [tuple(map(int, f)) for f in faces])
-    mesh.shade_flat()
-    mesh.materials.append(material)
-    obj = bpy.data.objects.new(name, mesh)
-    obj.location = location
-    obj.rotation_euler = [math.radians(a) for a in rotation_deg]
-    scene.collection.objects.link(obj)
-    return obj
-
-
-def bsdf(name, idname, **inputs):
-    """A material whose surface is one BSDF node with the given socket values (GGX if it has one)."""
-    material = bpy.data.materials.new(name)
-    tree = material.node_tree
-    tree.nodes.clear()
-    node = tree.nodes.new(idname)
-    if "distribution" in node.bl_rna.properties:
-        node.distribution = "GGX"
-    for socket, value in inputs.items():
-        node.inputs[socket].default_value = value
-    tree.links.new(node.outputs[0], tree.nodes.new("ShaderNodeOutputMaterial").inputs["Surface"])
-    return material
-
-
-def diffuse(name, rgb):
-    return bsdf(name, "ShaderNodeBsdfDiffuse", Color=(*rgb, 1.0))
-
-
-def metal(name, rgb, roughness):
-    return bsdf(name, "ShaderNodeBsdfGlossy", Color=(*rgb, 1.0), Roughness=float(roughness))
-
-
-def glass(name, ior=1.5, rgb=(1.0, 1.0, 1.0)):
-    return bsdf(name, "ShaderNodeBsdfGlass", Color=(*rgb, 1.0), IOR=float(ior), Roughness=0.0)
-
-
-def world_color(scene, rgb):
-    world = bpy.data.worlds.new("World")
-    world.node_tree.nodes["Background"].inputs["Color"].default_value = (*rgb, 1.0)
-    world.node_tree.nodes["Background"].inputs["Strength"].default_value = 1.0
-    scene.world = world
-
-
-def camera(scene, location, rotation_deg, lens=35.0):
-    obj = bpy.data.objects.new("Camera", bpy.data.cameras.new("Camera"))
-    obj.data.lens = lens
-    obj.location = location
-    obj.rotation_euler = [math.radians(a) for a in rotation_deg]
-    scene.collection.objects.link(obj)
-    scene.camera = obj
-
-
-def area_light(scene, name, location, power, size, rotation_deg=(0, 0, 0), color=(1, 1, 1), disk=False):
-    """An area light emitting along its local -Z (down when not rotated)."""
-    data = bpy.data.lights.new(name, "AREA")
-    data.energy, data.color, data.size = float(power), color, float(size)
-    data.shape = "DISK" if disk else "SQUARE"
-    obj = bpy.data.objects.new(name, data)
-    obj.location = location
-    obj.rotation_euler = [math.radians(a) for a in rotation_deg]
-    obj.visible_camera = True  # Mitsuba always shows emitters to the camera
-    scene.collection.objects.link(obj)
-
-
-def box(scene, name, size, location, material, rotation_deg=(0, 0, 0)):
-    sx, sy, sz = (s / 2 for s in size)
-    vertices = [(x, y, z) for x in (-sx, sx) for y in (-sy, sy) for z in (-sz, sz)]
-    faces = [(0, 1, 3, 2), (4, 6, 7, 5), (0, 4, 5, 1), (2, 3, 7, 6), (0, 2, 6, 4), (1, 5, 7, 3)]
-    return mesh_object(scene, name, vertices, faces, material, location, rotation_deg)
-
-
-def sphere(scene, name, radius, location, material, subdivisions=3, inward=False):
-    """A flat-shaded icosphere; ``inward`` flips its faces (the inner wall of a hollow shell)."""
-    bm = bmesh.new()
-    bmesh.ops.create_icosphere(bm, subdivisions=subdivisions, radius=radius)
-    if inward:
-        bmesh.ops.reverse_faces(bm, faces=bm.faces)
-    vertices = [v.co[:] for v in bm.verts]
-    faces = [[v.index for v in f.verts] for f in bm.faces]
-    bm.free()
-    return mesh_object(scene, name, vertices, faces, material, location)
-
-
-def torus(scene, name, major, minor, location, material, rotation_deg=(0, 0, 0), segments=(32, 12)):
-    u = np.linspace(0, 2 * np.pi, segments[0], endpoint=False)[:, None]
-    v = np.linspace(0, 2 * np.pi, segments[1], endpoint=False)[None, :]
-    ring = major + minor * np.cos(v)
-    points = np.stack(np.broadcast_arrays(ring * np.cos(u), ring * np.sin(u), minor * np.sin(v)), -1)
-    n, m = segments
-    faces = [(i * m + j, ((i + 1) % n) * m + j, ((i + 1) % n) * m + (j + 1) % m, i * m + (j + 1) % m)
-             for i in range(n) for j in range(m)]
-    return mesh_object(scene, name, points.reshape(-1, 3), faces, material, location, rotation_deg)
-
-
-def heightfield(scene, name, size, cells, height, location, material):
-    """A square sheet of ``cells`` x ``cells`` quads displaced by ``height(x, y)`` (faces up)."""
-    xs = np.linspace(-size / 2, size / 2, cells + 1)
-    x, y = np.meshgrid(xs, xs, indexing="ij")
-    vertices = np.stack([x, y, height(x, y)], -1).reshape(-1, 3)
-    k = cells + 1
-    faces = [(i * k + j, (i + 1) * k + j, (i + 1) * k + j + 1, i * k + j + 1)
-             for i in range(cells) for j in range(cells)]
-    return mesh_object(scene, name, vertices, faces, material, location)
-
-
-def room(scene, name, size, materials, omit=("front",)):
-    """An axis-aligned box, floor at z = 0, centred on x = y = 0, without the faces in ``omit``;
-    ``materials`` maps each face kept (floor, ceiling, back +y, left -x, right +x, front -y)."""
-    sx, sy, sz = size[0] / 2, size[1] / 2, size[2]
-    vertices = [(-sx, -sy, 0), (sx, -sy, 0), (sx, sy, 0), (-sx, sy, 0),
-                (-sx, -sy, sz), (sx, -sy, sz), (sx, sy, sz), (-sx, sy, sz)]
-    faces = {"floor": (0, 1, 2, 3), "ceiling": (4, 7, 6, 5), "back": (3, 2, 6, 7),
-             "left": (0, 3, 7, 4), "right": (1, 5, 6, 2), "front": (0, 4, 5, 1)}
-    faces = {face: corners for face, corners in faces.items() if face not in omit}
-    slots = list(dict.fromkeys(materials[face] for face in faces))
-    obj = mesh_object(scene, name, vertices, list(faces.values()), slots[0])
-    for material in slots[1:]:
-        obj.data.materials.append(material)
-    obj.data.polygons.foreach_set("material_index", [slots.index(materials[face]) for face in faces])
-    return obj
-
-
-def cornell_box(scene, light_power=None, light_size=0.5):
-    """The 2 x 2 x 2 open-front Cornell box seen from the front; returns its white material."""
-    white, red, green = diffuse("White", (0.8, 0.8, 0.8)), diffuse("Red", (0.8, 0.1, 0.1)), diffuse("Green", (0.1, 0.7, 0.1))
-    room(scene, "Walls", (2, 2, 2), {"floor": white, "ceiling": white, "back": white, "left": red, "right": green})
-    camera(scene, (0, -3.6, 1.0), (90, 0, 0))
-    if light_power:
-        area_light(scene, "Key", (0, 0, 1.98), light_power, light_size)
-    world_color(scene, (0.02, 0.025, 0.03))
-    return white
 
 
 # ---- the ten scenes ---------------------------------------------------------------------------
@@ -292,29 +149,18 @@ def sky_world(scene, path):
     """An equirectangular sky that varies with azimuth only, bright towards +Y (the window).
 
     Azimuth only: Mitsuba and Blender place envmap texel rows half a texel apart, so variation with
-    elevation would differ between them (tests/blender_scenes.py, docs/conventions.md).
+    elevation would differ between them (testing/blender_scenes.py, docs/conventions.md).
     """
     path = pathlib.Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     width, height = 64, 32
-    image = bpy.data.images.new("sky", width, height, alpha=False, float_buffer=True)
     phi = (0.5 - (np.arange(width) + 0.5) / width) * 2 * np.pi  # Blender: u = 0.5 - atan2(y, x) / 2pi
     toward_y = np.clip(np.sin(phi), 0, None)
     rgba = np.ones((height, width, 4), np.float32)
     rgba[..., 0] = 0.2 + 3.0 * toward_y[None, :] ** 8
     rgba[..., 1] = 0.3 + 2.8 * toward_y[None, :] ** 8
     rgba[..., 2] = 0.6 + 2.0 * toward_y[None, :] ** 8
-    image.pixels.foreach_set(rgba.ravel())
-    image.filepath_raw = str(path)
-    image.file_format = "OPEN_EXR"
-    image.save()
-    bpy.data.images.remove(image)
-    world = bpy.data.worlds.new("Sky")
-    environment = world.node_tree.nodes.new("ShaderNodeTexEnvironment")
-    environment.image = bpy.data.images.load(str(path))
-    environment.image.colorspace_settings.name = "Linear Rec.709"
-    world.node_tree.links.new(environment.outputs["Color"], world.node_tree.nodes["Background"].inputs["Color"])
-    scene.world = world
+    environment_world(scene, write_image(path, rgba, "OPEN_EXR"))
 
 
 SCENES = {
@@ -340,14 +186,6 @@ def build(name, resolution=DEFAULT_RESOLUTION, assets=HERE):
     scene.name = name
     SCENES[name](scene, pathlib.Path(assets))
     return scene
-
-
-def save(path):
-    """Save the open file compressed, with paths relative to it (the sky map is found beside it)."""
-    path = pathlib.Path(path).resolve()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    bpy.ops.wm.save_as_mainfile(filepath=str(path), compress=True, relative_remap=True)
-    return path
 
 
 def main(argv):

@@ -1,15 +1,16 @@
 """Procedural random training scenes: geometry, materials, lights and camera drawn from one seed.
 
-    python blend_files/random_scene.py --seed 7 [--out DIR] [--resolution 64] [--count 1] [--hard]
+    python -m blend_files.random_scene --seed 7 [--out DIR] [--resolution 64] [--count 1] [--hard]
 
 The paper names random scenes as future work; these give the forest more variety than ten hand-made
 scenes.  A scene is a room (open front, random size and wall colours) with 2-6 objects (box, ball,
 torus) of random materials - diffuse, smooth or rough metal, glass - standing on the floor, lit by
 one or two area lights of random size (small bright to large dim) and, half of the time, a dim
 constant world, seen by a camera at the open front looking in.  Only exactly translatable materials
-and lights are drawn (see ``make_scenes.py``); the same seed always gives the same scene.
+and lights are drawn (see ``make_scenes.py``), with the building blocks of
+``testing/blender_parts.py``; the same seed always gives the same scene.
 
-``hard=True`` (the agreement fuzzing's scenes, ``python -m addon.bench --suite fuzz``) adds one to
+``hard=True`` (the agreement fuzzing's scenes, ``python -m bench.blender --suite fuzz``) adds one to
 three of ``HARD_FEATURES``, the conventions where Cycles and a Mitsuba translation can part:
 an area light inside a closed glass box, an open water sheet over part of the floor, a light
 facing the camera, nested glass, a thin glass slab, two mirrors facing each other; it also draws
@@ -23,8 +24,9 @@ import sys
 
 import numpy as np
 
-sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
-import make_scenes as blocks  # noqa: E402  (the building blocks, beside this file)
+from testing import blender_parts as blocks
+
+HERE = pathlib.Path(__file__).resolve().parent
 
 # Boxes stand this far above the floor: a bottom face coplanar with the floor is hit by either,
 # depending on each renderer's rounding (a glass box with a light inside, at 1e3 scale, made
@@ -182,7 +184,7 @@ def main(argv):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seed", type=int, default=0, help="seed of the first scene")
     parser.add_argument("--count", type=int, default=1, help="number of scenes (seeds seed, seed+1, ...)")
-    parser.add_argument("--out", type=pathlib.Path, default=blocks.HERE / "random")
+    parser.add_argument("--out", type=pathlib.Path, default=HERE / "random")
     parser.add_argument("--resolution", type=int, default=blocks.DEFAULT_RESOLUTION)
     parser.add_argument("--hard", action="store_true", help="add the agreement fuzzing's hard features")
     args = parser.parse_args(argv)

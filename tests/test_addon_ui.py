@@ -5,7 +5,6 @@ the operators' error paths, the modal job session stepped by hand, Show weights 
 import json
 import os
 import pathlib
-import sys
 import time
 
 import numpy as np
@@ -17,8 +16,7 @@ import addon  # noqa: E402
 from addon import images, operators, pipeline, preferences, properties, ui  # noqa: E402
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT / "tests"))
-import scenes  # noqa: E402
+from testing import packages as scenes
 
 
 @pytest.fixture
@@ -244,7 +242,7 @@ def cornell_with_addon(tmp_path):
     """A tiny scene, then the add-on enabled the way Blender does it, so its preferences exist
     (a factory reset, as building the scene does, would disable it again)."""
     import addon_utils
-    import blender_scenes
+    from testing import blender_scenes
 
     scene = blender_scenes.build("cornell", resolution=16)
     addon_utils.enable("addon", default_set=True)

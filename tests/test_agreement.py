@@ -1,6 +1,6 @@
 """Cycles and Mitsuba agree on every exported test scene: the converged Cycles image and the tagged
 path tracer's image of the exported package differ by no more than their noise: z-scores of the
-image mean and of 8x8 region means, against Student-t limits (``tests/render_agreement.py``).
+image mean and of 8x8 region means, against Student-t limits (``testing/agreement.py``).
 24x24 pixels (nine 8x8 regions), path length 6.
 
 The scenes ``emitter_in_glass``, ``water_sheet`` and ``hidden_light`` are the regression tests of
@@ -12,10 +12,10 @@ in Mitsuba only.
 import numpy as np
 import pytest
 
-import blender_scenes
-from render_agreement import from_runs, judge, render_both, summary
+from testing import blender_scenes
+from testing.agreement import from_runs, judge, render_both, summary
 
-# tests/render_agreement.py states the limits (false failure at most 1e-4 per test).
+# testing/agreement.py states the limits (false failure at most 1e-4 per test).
 RESOLUTION, RUNS, CYCLES_SPP, MITSUBA_SPP = 24, 6, 32, 384
 pytestmark = pytest.mark.slow
 

@@ -1,6 +1,6 @@
 """Agreement fuzzing in ``make test``: four hard random scenes (``blend_files/random_scene.py``,
 ``hard=True``) export with no refusal, and Cycles and Mitsuba's tagged path tracer agree on each
-one region by region (``tests/render_agreement.py``: 24x24 px, 6 Cycles runs of 32 spp against
+one region by region (``testing/agreement.py``: 24x24 px, 6 Cycles runs of 32 spp against
 one Mitsuba render of 384 spp, path length 6; a false failure has probability at most 1e-4 per
 scene), while Mitsuba's image made 10% brighter fails on seed 15.
 
@@ -9,24 +9,21 @@ mirrors facing each other), 15 (mirrors, a light facing the camera, a thin slab,
 18 (a slab, an emitter inside glass, an open water sheet, scale 1e3), 26 (a water sheet, a facing
 light); their lights are seen or hidden by the camera (``visible_camera`` drawn per light).
 
-The benchmark's own runner (``python -m addon.bench --suite fuzz``: ``addon.bench.fuzz_renders``
-at ``addon.bench.FUZZ``'s sample counts, 3 runs of 128 and 256 spp) renders the control seed:
+The benchmark's own runner (``python -m bench.blender --suite fuzz``: ``bench.blender.fuzz_renders``
+at ``bench.blender.FUZZ``'s sample counts, 3 runs of 128 and 256 spp) renders the control seed:
 one Mitsuba subprocess costs about what the other three scenes cost in this process.
 """
 
-import pathlib
-import sys
 
 import numpy as np
 import pytest
 
 import bpy
-from addon.bench import FUZZ, fuzz_judge, fuzz_renders
+from bench.blender import FUZZ, fuzz_judge, fuzz_renders
 from addon.export import export_scene
-from render_agreement import from_runs, judge, render_both, summary
+from testing.agreement import from_runs, judge, render_both, summary
 
-sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent / "blend_files"))
-import random_scene  # noqa: E402
+from blend_files import random_scene
 
 SEEDS = (0, 15, 18, 26)
 # The negative control's scene and error: seed 15's noise at these sample counts resolves 10% in

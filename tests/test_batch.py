@@ -15,7 +15,7 @@ import pytest
 bpy = pytest.importorskip("bpy")
 
 from addon.core.model import Model, Tree, save_model  # noqa: E402
-from trainer.exr import read_exr, rgb  # noqa: E402
+from trainer.data.exr import read_exr, rgb  # noqa: E402
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 BATCH = ROOT / "addon" / "batch.py"
@@ -72,8 +72,7 @@ CHECK_SAMPLES = 64
 
 @pytest.fixture
 def tiny_blend(tmp_path):
-    sys.path.insert(0, str(ROOT / "tests"))
-    import blender_scenes
+    from testing import blender_scenes
 
     blender_scenes.build("cornell", resolution=16)
     path = tmp_path / "cornell.blend"
@@ -147,9 +146,9 @@ def test_add_to_training_then_train_gives_a_usable_model(tiny_blend, tmp_path):
 _SCALED_SERVICE = """
 import os, runpy, sys
 sys.path.insert(0, os.getcwd())
-import trainer.mitsuba.render as render
-write, scale = render.write_exr, float(os.environ["AUTOBLEND_TEST_SCALE"])
-render.write_exr = lambda path, channels, header: write(path, {
+import trainer.data.exr as exr
+write, scale = exr.write_exr, float(os.environ["AUTOBLEND_TEST_SCALE"])
+exr.write_exr = lambda path, channels, header: write(path, {
     name: value * (scale ** 2 if name.startswith("variance.") else scale) for name, value in channels.items()}, header)
 sys.argv = ["trainer", *sys.argv[3:]]  # the service is started as "<python> -m trainer serve ..."
 runpy.run_module("trainer", run_name="__main__", alter_sys=True)

@@ -105,7 +105,40 @@ def test_the_blocker_blocks():
 
 def test_luxcore_side_imports_without_mitsuba():
     """Converting and rendering a scene for LuxCore needs no Dr.Jit: its geometry is shared through
-    trainer/geometry.py, not the Mitsuba loader (pyluxcore's child must not load Mitsuba either)."""
-    done = _import_all("trainer.luxcore", ["bpy", "mitsuba", "drjit"])
+    trainer/render/geometry.py, not the Mitsuba loader (pyluxcore's child must not load Mitsuba either)."""
+    done = _import_all("trainer.render.luxcore", ["bpy", "mitsuba", "drjit"])
     assert done.returncode == 0, done.stderr
     assert int(done.stdout) >= 2
+
+
+# ---- one table of algorithms -----------------------------------------------------------------------
+
+def _algorithm_lists(path, names):
+    """(line, names) of every literal tuple, list, set or dict (its keys) naming 2+ algorithms."""
+    found = []
+    for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+        items = node.keys if isinstance(node, ast.Dict) else getattr(node, "elts", None)
+        if not isinstance(node, (ast.Tuple, ast.List, ast.Set, ast.Dict)) or items is None:
+            continue
+        listed = {item.value for item in items if isinstance(item, ast.Constant) and item.value in names}
+        if len(listed) >= 2:
+            found.append((node.lineno, sorted(listed)))
+    return found
+
+
+def test_algorithms_py_is_the_only_table_of_algorithm_names():
+    """No literal list, tuple, set or dict of two or more algorithm names outside trainer/algorithms.py
+    (the add-on's pair table names one Mitsuba algorithm per pair: it may not import the trainer)."""
+    from trainer.algorithms import names
+    known = set(names())
+    tables = {str(path.relative_to(ROOT)): hits
+              for folder in ("trainer", "addon", "bench") for path in _modules(folder)
+              if path != ROOT / "trainer" / "algorithms.py"
+              for hits in [_algorithm_lists(path, known)] if hits}
+    assert tables == {}, tables
+
+
+def test_the_table_scan_finds_a_second_table(tmp_path):
+    second = tmp_path / "second.py"
+    second.write_text('ENGINES = {"lux_bdpt": 1, "lux_mlt": 2}\nONE = ("sppm",)\n')
+    assert _algorithm_lists(second, {"lux_bdpt", "lux_mlt", "sppm"}) == [(1, ["lux_bdpt", "lux_mlt"])]

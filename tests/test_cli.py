@@ -9,8 +9,8 @@ import pytest
 
 from addon.core.blend import blend
 from trainer.cli import COMMANDS, build_parser, main
-from trainer.exr import read_exr, rgb, write_exr
-from trainer.synthetic import SyntheticConfig, make_dataset
+from trainer.data.exr import read_exr, rgb, write_exr
+from trainer.data.synthetic import SyntheticConfig, make_dataset
 
 TINY = SyntheticConfig(n_scenes=2, size=16, budgets=(1.0, 2.0), runs=2, seed=3)
 
@@ -28,7 +28,7 @@ def _subparsers():
 
 def test_every_subcommand_and_option_has_help():
     subparsers = _subparsers()
-    assert set(subparsers) == {"train", "blend", "evaluate", "synth", "demo", "bench", "render", "serve"}
+    assert set(subparsers) == {"train", "blend", "evaluate", "synth", "demo", "bench", "trainset", "render", "serve"}
     for name, sub in subparsers.items():
         assert sub.description, name
         for action in sub._actions:
@@ -99,7 +99,7 @@ def test_demo_prints_the_error_table(tmp_path, capsys):
 
 def test_bench_json_lines_have_stable_names(capsys):
     # The core suite only: the render and leave-one-out suites belong to make bench, not make test.
-    assert main(["bench", "--json", "--quick", "--suite", "trainer.bench_core"]) == 0
+    assert main(["bench", "--json", "--quick", "--suite", "bench.core"]) == 0
     captured = capsys.readouterr()
     figures = [json.loads(line) for line in captured.out.splitlines()]
     assert all(set(f) == {"name", "value", "unit"} for f in figures)

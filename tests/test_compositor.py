@@ -11,7 +11,7 @@ import pytest
 bpy = pytest.importorskip("bpy")
 
 from addon import compositor, images  # noqa: E402
-from trainer.exr import read_exr, rgb  # noqa: E402
+from trainer.data.exr import read_exr, rgb  # noqa: E402
 
 H, W = 12, 16
 

@@ -5,10 +5,10 @@ import numpy as np
 import pytest
 
 import bpy
-import blender_scenes
+from testing import blender_scenes
 from addon import cycles
 from addon.core.paths import GROUPS
-from trainer.exr import read_exr, rgb
+from trainer.data.exr import read_exr, rgb
 
 
 def _render(scene, path, **kwargs):

@@ -6,10 +6,10 @@ import pytest
 
 from addon.core.blend import optimal_weights, weight_defined
 from addon.core.features import luminance
-from trainer.dataset import (INDEX, RELMSE_EPSILON, Dataset, DatasetError, DatasetWriter, _training_columns,
+from trainer.data.dataset import (INDEX, RELMSE_EPSILON, Dataset, DatasetError, DatasetWriter, _training_columns,
                              sample_weights, training_set)
-from trainer.exr import read_exr, write_exr
-from trainer.synthetic import SyntheticConfig, make_dataset
+from trainer.data.exr import read_exr, write_exr
+from trainer.data.synthetic import SyntheticConfig, make_dataset
 
 TINY = SyntheticConfig(n_scenes=2, size=12, budgets=(1.0, 2.0), runs=2)
 
@@ -47,7 +47,7 @@ def test_training_set_samples_valid_pixels_with_a_cap(tiny):
 
 def test_training_weights_are_the_relmse_cost_of_a_wrong_weight(tiny):
     """Each sample weighs what a wrong weight costs, and its target is the unclamped ratio
-    (I - Ib) / (Ia - Ib), whose clamp is w_opt (the exact leaf target, trainer/forest.py)."""
+    (I - Ib) / (Ia - Ib), whose clamp is w_opt (the exact leaf target, trainer/learn/forest.py)."""
     samples = training_set(tiny, max_pixels_per_capture=10 ** 6)
     expected, targets, optimal = [], [], []
     for capture in tiny.captures():

@@ -6,10 +6,12 @@ import numpy as np
 import pytest
 
 from addon.core import paths
-from tests import scenes
-from trainer.exr import read_exr
-from trainer.mitsuba import render as render_mod
-from trainer.mitsuba.tagged_path import TaggedPath
+from testing import packages as scenes
+from trainer.data.exr import read_exr
+from trainer.render import dispatch as render_mod
+from trainer.render.equal_time import run_for
+from trainer.render.mitsuba.scene import load_scene
+from trainer.render.mitsuba.tagged_path import TaggedPath
 
 HEADER_FIELDS = {"algorithm", "algorithm_version", "budget_s", "time_s", "compile_s", "samples", "seed", "resolution",
                  "scene", "mitsuba_version"}
@@ -45,8 +47,8 @@ def test_one_second_budget_is_held_and_recorded(cornell, tmp_path):
 
 
 def test_short_budget_still_measures_compilation_separately(cornell):
-    algo = TaggedPath(render_mod.load_scene(cornell), 0, spp_per_pass=4)
-    spent, compile_s = render_mod.run_for(algo, 0.05)
+    algo = TaggedPath(load_scene(cornell), 0, spp_per_pass=4)
+    spent, compile_s = run_for(algo, 0.05)
     assert algo.accumulator.passes >= 2 and spent > 0.0 and compile_s >= 0.0
 
 
@@ -89,5 +91,6 @@ def test_bad_requests_fail_before_rendering(cornell, tmp_path):
 
 
 def test_sppm_is_registered_lazily():
+    import sys
     cls = render_mod.algorithm_class("sppm")
-    assert cls.name == "sppm" and isinstance(render_mod.ALGORITHMS["sppm"], str)
+    assert cls.name == "sppm" and "trainer.render.mitsuba.sppm" in sys.modules

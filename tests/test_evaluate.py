@@ -5,10 +5,12 @@ import json
 import numpy as np
 import pytest
 
-from trainer.dataset import DatasetError, DatasetWriter
-from trainer.evaluate import (METHODS, errors, format_table, leave_one_out, scaled, scene_errors,
-                              train_forest, write_results)
-from trainer.synthetic import SyntheticConfig, make_dataset, noisy_render, scene_contributions, to_channels
+from trainer.data.dataset import DatasetError, DatasetWriter
+from trainer.evaluate.loo import leave_one_out
+from trainer.evaluate.records import METHODS, errors, scaled, scene_errors
+from trainer.evaluate.report import format_table, write_results
+from trainer.learn.train import train_forest
+from trainer.data.synthetic import SyntheticConfig, make_dataset, noisy_render, scene_contributions, to_channels
 
 SMALL = SyntheticConfig(n_scenes=3, size=16, budgets=(1.0, 2.0, 4.0), runs=2, seed=5)
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import bpy
-import blender_scenes
+from testing import blender_scenes
 from addon.core import scene_package as sp
 from addon.export import ExportError, export_scene
 from addon.export.gather import mesh_arrays

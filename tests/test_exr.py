@@ -3,7 +3,7 @@ import numpy as np
 import OpenEXR
 import pytest
 
-from trainer.exr import ExrError, read_exr, rgb, write_exr
+from trainer.data.exr import ExrError, read_exr, rgb, write_exr
 
 
 def _channels(rng, h=5, w=7):

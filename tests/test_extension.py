@@ -32,7 +32,7 @@ def test_zip_has_the_addon_at_its_root(extension_zip):
                      "operators.py", "ui.py", "pipeline.py", "compositor.py", "batch.py"):
         assert required in names
     assert not [n for n in names if "__pycache__" in n or n.endswith(".pyc") or n.startswith("addon/")]
-    assert "build_extension.py" not in names
+    assert "build_extension.py" not in names and "bench.py" not in names  # benches live in bench/
 
 
 def _absolute_imports(source):

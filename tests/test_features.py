@@ -259,10 +259,10 @@ def test_blocks_cover_every_row_once_with_the_names_order(rng):
 
 
 def test_blocks_of_real_renders_equal_the_full_computation(tmp_path):
-    from tests import scenes
-    from trainer.exr import read_exr, write_exr
-    from trainer.mitsuba.scene import load_scene
-    from trainer.mitsuba.tagged_path import TaggedPath
+    from testing import packages as scenes
+    from trainer.data.exr import read_exr, write_exr
+    from trainer.render.mitsuba.scene import load_scene
+    from trainer.render.mitsuba.tagged_path import TaggedPath
     loaded = load_scene(scenes.write(tmp_path / "caustic", scenes.glass_caustic, res=24))
     renders = []
     for seed in (0, 1):

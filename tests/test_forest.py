@@ -3,8 +3,8 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose, assert_array_equal
 
-from trainer.bench_forest import synthetic_features
-from trainer.forest import BlendForest, cap_weights, refine_leaves, theta_of, tree_rows
+from bench.forest import synthetic_features
+from trainer.learn.forest import BlendForest, cap_weights, refine_leaves, theta_of, tree_rows
 
 
 def small_data(seed, n=3000):

@@ -26,11 +26,12 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-import scenes
+from testing import packages as scenes
 from addon.core.model import Model, ModelFileError, Tree, load_model, save_model
 from addon.core.scene_package import ScenePackageError, load_package
-from trainer import cli, jobs, service
-from trainer.exr import ExrError, read_exr, write_exr
+from trainer import cli
+from trainer.service import app as http_app, job_types, runner as job_runner, server
+from trainer.data.exr import ExrError, read_exr, write_exr
 
 EXAMPLES = int(os.environ.get("AUTOBLEND_FUZZ_EXAMPLES", "0"))
 settings.register_profile("ci", max_examples=30, derandomize=True, deadline=None,
@@ -94,13 +95,13 @@ def arena(tmp_path_factory):
 @pytest.fixture(scope="module")
 def app(arena):
     """The service app in-process with a runner that never starts: submit validates and stores only."""
-    runner = jobs.JobRunner(arena.workdir, {name: t.run for name, t in jobs.JOB_TYPES.items()}, history_limit=50)
-    return service.ServiceApp(runner, "t")
+    runner = job_runner.JobRunner(arena.workdir, {name: t.run for name, t in job_types.JOB_TYPES.items()}, history_limit=50)
+    return http_app.ServiceApp(runner, "t")
 
 
 def _post(app, payload):
     raw = payload if isinstance(payload, bytes) else json.dumps(payload, allow_nan=True).encode()
-    return app.handle(service.Request("POST", "/jobs", {"authorization": "Bearer t", "content-length": str(len(raw))},
+    return app.handle(http_app.Request("POST", "/jobs", {"authorization": "Bearer t", "content-length": str(len(raw))},
                                       io.BytesIO(raw).read))
 
 
@@ -127,9 +128,9 @@ def _values_for(param):
 
 @st.composite
 def job_requests(draw):
-    job_type = draw(st.sampled_from(sorted(jobs.JOB_TYPES)))
+    job_type = draw(st.sampled_from(sorted(job_types.JOB_TYPES)))
     params = {}
-    for param in jobs.JOB_TYPES[job_type].params:
+    for param in job_types.JOB_TYPES[job_type].params:
         if draw(st.booleans()):
             params[param.name] = draw(_values_for(param))
     if draw(st.integers(0, 9)) == 0:
@@ -223,7 +224,7 @@ def test_fuzz_job_parameters_get_202_or_400(arena, app):
 
 def test_fuzz_raw_requests_never_stop_the_service(arena, tmp_path_factory):
     workdir = tmp_path_factory.mktemp("raw") / "work"
-    svc = service.Service(workdir, settings={"request_timeout_s": 0.5})
+    svc = server.Service(workdir, settings={"request_timeout_s": 0.5})
     thread = threading.Thread(target=svc.serve_forever, daemon=True)
     thread.start()
     methods = st.sampled_from(["GET", "POST", "PUT", "DELETE", "PATCH", "HEAD", "OPTIONS", "G\x00T", ""])
@@ -312,7 +313,7 @@ def test_fuzz_jobs_run_on_damaged_files_fail_cleanly(arena, tmp_path_factory):
     workdir.mkdir()
     shutil.copy(arena.workdir / "b.exr", workdir / "b.exr")
     originals = {"a.exr": arena.exr.read_bytes(), "m2.npz": (arena.workdir / "m.npz").read_bytes()}
-    runner = jobs.JobRunner(workdir, {name: t.run for name, t in jobs.JOB_TYPES.items()}, history_limit=5).start()
+    runner = job_runner.JobRunner(workdir, {name: t.run for name, t in job_types.JOB_TYPES.items()}, history_limit=5).start()
 
     try:
         @PROFILE
@@ -326,7 +327,7 @@ def test_fuzz_jobs_run_on_damaged_files_fail_cleanly(arena, tmp_path_factory):
             params = {"a": "a.exr", "b": "b.exr", "out": "o.npz" if job_type == "features" else "o.exr"}
             if job_type == "blend":
                 params.update(model="m2.npz", weights="w.exr")
-            job = runner.wait(runner.submit(job_type, jobs.JOB_TYPES[job_type].validate(params, workdir))["id"], 120)
+            job = runner.wait(runner.submit(job_type, job_types.JOB_TYPES[job_type].validate(params, workdir))["id"], 120)
             assert job["status"] in ("done", "failed"), job
             assert not [p for p in workdir.rglob("*") if ".part" in p.name or p.name.endswith(".tmp")]
 

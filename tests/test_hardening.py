@@ -20,14 +20,15 @@ import numpy as np
 import OpenEXR
 import pytest
 
-import scenes
+from testing import packages as scenes
 from addon import service_client
 from addon.core.model import ModelFileError, load_model
 from addon.core.scene_package import ScenePackageError, load_package
 from test_service import Client, client, running, tiny_scene, workdir, write_render  # noqa: F401 (fixtures)
-from trainer import cli, jobs, service
-from trainer.dataset import DatasetError
-from trainer.exr import ExrError, read_exr, write_exr
+from trainer import cli
+from trainer.service import app as http_app, job_types, params as job_params, runner as job_runner, server
+from trainer.data.dataset import DatasetError
+from trainer.data.exr import ExrError, read_exr, write_exr
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 BATCH = ROOT / "addon" / "batch.py"
@@ -44,12 +45,12 @@ def rng():
 def submit(workdir):
     """POST /jobs to the app in-process with a runner that never starts: what submit accepts (202)
     or refuses (400), without running anything (a job that would exhaust memory stays queued)."""
-    runner = jobs.JobRunner(workdir, {name: t.run for name, t in jobs.JOB_TYPES.items()})
-    app = service.ServiceApp(runner, "t")
+    runner = job_runner.JobRunner(workdir, {name: t.run for name, t in job_types.JOB_TYPES.items()})
+    app = http_app.ServiceApp(runner, "t")
 
     def post(job_type, params):
         raw = json.dumps({"type": job_type, "params": params}).encode()
-        answer = app.handle(service.Request("POST", "/jobs", {"authorization": "Bearer t",
+        answer = app.handle(http_app.Request("POST", "/jobs", {"authorization": "Bearer t",
                                                               "content-length": str(len(raw))}, io.BytesIO(raw).read))
         return answer.status, answer.json()
     return post
@@ -121,7 +122,7 @@ def test_case1_symlinked_mesh_files_are_refused(submit, workdir, tmp_path):
     with pytest.raises(ScenePackageError, match="symlink"):
         load_package(package)
     status, answer = submit("render", {"package": "cornell", "algorithm": "path", "time_s": 0.1, "out": "r.exr"})
-    assert status == 400 and "symlink" in answer["error"]
+    assert status == 400 and "symlink" in answer["error"], answer
 
 
 # ---- case 2: the job table is data, not a list of files to delete --------------------------------
@@ -156,8 +157,8 @@ def test_case2_restart_deletes_only_its_own_staged_files(workdir, tmp_path):
         release.wait(60)
         raise RuntimeError("the test ends the job")
 
-    job_type = jobs.JobType("block", "waits", (jobs.Param("out", "out", "output", suffix=".exr"),), blocking)
-    first = jobs.JobRunner(workdir, {"block": job_type.run}).start()
+    job_type = job_params.JobType("block", "waits", (job_params.Param("out", "out", "output", suffix=".exr"),), blocking)
+    first = job_runner.JobRunner(workdir, {"block": job_type.run}).start()
     job_id = first.submit("block", job_type.validate({"out": "o.exr"}, workdir))["id"]
     assert started.wait(30)
     staged = first.get(job_id)["staged"]
@@ -165,9 +166,9 @@ def test_case2_restart_deletes_only_its_own_staged_files(workdir, tmp_path):
     try:
         # The state a killed service leaves (kill -9: the job still running), with the staged list
         # edited on disk to name files that are not staged outputs.
-        _edit_job_on_disk(workdir / jobs.TABLE_NAME if (workdir / jobs.TABLE_NAME).is_dir() else workdir,
+        _edit_job_on_disk(workdir / job_params.TABLE_NAME if (workdir / job_params.TABLE_NAME).is_dir() else workdir,
                           job_id, staged=[*staged, str(outside), str(inside)])
-        second = jobs.JobRunner(workdir, {"block": job_type.run})
+        second = job_runner.JobRunner(workdir, {"block": job_type.run})
         assert second.get(job_id)["status"] == "failed"
     finally:
         release.set()
@@ -228,12 +229,12 @@ def test_case4_dataset_job_size_is_refused_at_submit(submit, workdir, change, na
     params = {"package": "cornell", "dataset": "ds", "budgets": [1], "reference_time_s": 1, **change}
     status, answer = submit("dataset", params)
     assert status == 400 and name in answer["error"], answer
-    largest = {**params, "runs": jobs.MAX_DATASET_RENDERS, "budgets": [1], "seed": 2 ** 31 - 1 - 2000}
-    assert jobs.JOB_TYPES["dataset"].validate(largest, workdir)["runs"] == 1000  # control: the limits are inclusive
+    largest = {**params, "runs": job_params.MAX_DATASET_RENDERS, "budgets": [1], "seed": 2 ** 31 - 1 - 2000}
+    assert job_types.JOB_TYPES["dataset"].validate(largest, workdir)["runs"] == 1000  # control: the limits are inclusive
 
 
 def test_case4_train_job_takes_a_cancel_while_it_reads_the_dataset(tmp_path):
-    from trainer.synthetic import SyntheticConfig, make_dataset
+    from trainer.data.synthetic import SyntheticConfig, make_dataset
     dataset = make_dataset(tmp_path / "ds", SyntheticConfig(n_scenes=2, size=8, runs=1, seed=1))
     reports = []
 
@@ -244,13 +245,13 @@ def test_case4_train_job_takes_a_cancel_while_it_reads_the_dataset(tmp_path):
         def progress(self, fraction, message=None):
             reports.append(message)
             if len(reports) == 3:
-                raise jobs.Cancelled("cancelled by the test")
+                raise job_runner.Cancelled("cancelled by the test")
 
         def check_cancelled(self):
             pass
 
-    with pytest.raises(jobs.Cancelled):
-        jobs.JOB_TYPES["train"].function(Context(), dataset.root, tmp_path / "m.npz", 64, 0)
+    with pytest.raises(job_runner.Cancelled):
+        job_types.JOB_TYPES["train"].function(Context(), dataset.root, tmp_path / "m.npz", 64, 0)
     assert reports[-1].startswith("reading ds/") and not (tmp_path / "m.npz").exists()
     assert not multiprocessing.active_children(), "the training process outlived its job"
 
@@ -258,7 +259,7 @@ def test_case4_train_job_takes_a_cancel_while_it_reads_the_dataset(tmp_path):
 def test_case4_train_job_takes_a_cancel_during_the_fit_within_a_second(tmp_path):
     """The fit itself (seconds here, minutes on a real set) cannot be interrupted in-process: the job
     trains in a child process and ends it at the next poll after the cancel."""
-    from trainer.synthetic import SyntheticConfig, make_dataset
+    from trainer.data.synthetic import SyntheticConfig, make_dataset
     dataset = make_dataset(tmp_path / "ds", SyntheticConfig(n_scenes=4, size=48, runs=2, seed=1))
     asked = []
 
@@ -272,16 +273,16 @@ def test_case4_train_job_takes_a_cancel_during_the_fit_within_a_second(tmp_path)
 
         def check_cancelled(self):
             if asked and time.monotonic() >= asked[0]:
-                raise jobs.Cancelled("cancelled by the test")
+                raise job_runner.Cancelled("cancelled by the test")
 
-    with pytest.raises(jobs.Cancelled):
-        jobs.JOB_TYPES["train"].function(Context(), dataset.root, tmp_path / "m.npz", 4096, 0)
+    with pytest.raises(job_runner.Cancelled):
+        job_types.JOB_TYPES["train"].function(Context(), dataset.root, tmp_path / "m.npz", 4096, 0)
     assert asked and time.monotonic() - asked[0] < 1.0, "the cancel took more than a second"
     assert not multiprocessing.active_children() and not (tmp_path / "m.npz").exists()
 
 
 def test_train_job_in_its_child_process_writes_the_model(tmp_path):
-    from trainer.synthetic import SyntheticConfig, make_dataset
+    from trainer.data.synthetic import SyntheticConfig, make_dataset
     dataset = make_dataset(tmp_path / "ds", SyntheticConfig(n_scenes=2, size=8, runs=1, seed=1))
 
     class Context:
@@ -293,20 +294,20 @@ def test_train_job_in_its_child_process_writes_the_model(tmp_path):
         def check_cancelled(self):
             pass
 
-    result = jobs.JOB_TYPES["train"].function(Context(), dataset.root, tmp_path / "m.npz", 64, 0)
+    result = job_types.JOB_TYPES["train"].function(Context(), dataset.root, tmp_path / "m.npz", 64, 0)
     model = load_model(tmp_path / "m.npz")
     assert result["scenes"] == model.metadata["scenes"] == dataset.scenes
     assert model.metadata["forest"]["n_trees"] == 5 and model.metadata["dataset"] == "ds"
     with pytest.raises(DatasetError, match="no dataset index"):   # a child's error is the job's, with its message
-        jobs.JOB_TYPES["train"].function(Context(), tmp_path / "missing", tmp_path / "n.npz", 64, 0)
+        job_types.JOB_TYPES["train"].function(Context(), tmp_path / "missing", tmp_path / "n.npz", 64, 0)
 
 
 # ---- case 5: one service per work directory ------------------------------------------------------
 
 def test_case5_second_service_on_a_workdir_is_refused_naming_the_first(running, workdir):
     first, _ = running
-    with pytest.raises(service.WorkdirBusy, match=f"pid {os.getpid()}, port {first.port}"):
-        service.Service(workdir)
+    with pytest.raises(server.WorkdirBusy, match=f"pid {os.getpid()}, port {first.port}"):
+        server.Service(workdir)
     done = subprocess.run([sys.executable, "-m", "trainer", "serve", "--workdir", str(workdir)], cwd=ROOT,
                           capture_output=True, text=True, timeout=120, env=dict(os.environ, PYTHONPATH=str(ROOT)))
     assert done.returncode == 2 and done.stdout == ""
@@ -323,7 +324,7 @@ def test_case5_the_add_on_reuses_the_running_service(running, workdir):
 
 
 def test_case5_a_stopped_service_is_not_reused(workdir):
-    first = service.Service(workdir)
+    first = server.Service(workdir)
     first.close()
     with pytest.raises(service_client.ServiceError, match="interpreter not found"):
         service_client.launch("/nonexistent/python", ROOT, workdir)  # nothing to reuse: it must launch
@@ -431,7 +432,7 @@ def test_case7_too_many_feature_names_are_refused(submit, workdir, rng):
 
 
 def test_case7_a_change_costs_the_same_however_large_the_table(workdir):
-    runner = jobs.JobRunner(workdir, {"noop": lambda ctx: {}})  # not started: jobs stay queued
+    runner = job_runner.JobRunner(workdir, {"noop": lambda ctx: {}})  # not started: jobs stay queued
 
     def bytes_written_by_a_submit():
         before = snapshot(workdir)
@@ -448,7 +449,7 @@ def test_case7_a_change_costs_the_same_however_large_the_table(workdir):
 @pytest.mark.parametrize("value", ["nan", "inf", "-inf"])
 def test_case7_non_finite_settings_are_refused(value):
     with pytest.raises(ValueError, match="finite"):
-        service.parse_settings([("request_timeout_s", value)])
+        http_app.parse_settings([("request_timeout_s", value)])
 
 
 # ---- case 8: one line and exit code 2 for every user error ---------------------------------------
@@ -538,8 +539,8 @@ def _program(*argv, timeout=120):
     ([BUILD_EXTENSION, "--out", "/tmp"], ["--out"]),
     ([BUILD_EXTENSION, "--blender-ext", "/nonexistent/blender_ext.py"], ["--blender-ext"]),
     (["-m", "trainer", "render", "--scene", "x", "--algorithm", "bdpt", "--time", "1", "--out", "x.exr"], ["bdpt"]),
-    (["-m", "trainer.trainset", "--out", "/tmp/x", "--budgets", "nan"], ["--budgets"]),
-    (["-m", "trainer.trainset", "--out", "/tmp/x", "--blend-files", "/nonexistent"], ["no .blend files"]),
+    (["-m", "trainer", "trainset", "--out", "/tmp/x", "--budgets", "nan"], ["--budgets"]),
+    (["-m", "trainer", "trainset", "--out", "/tmp/x", "--blend-files", "/nonexistent"], ["no .blend files"]),
 ])
 def test_case8_every_program_gives_one_line_and_exit_2(argv, words):
     done = _program(*argv)
@@ -550,10 +551,10 @@ def test_case8_every_program_gives_one_line_and_exit_2(argv, words):
 # ---- the smaller ones ----------------------------------------------------------------------------
 
 def test_cancelling_a_cancelled_job_conflicts(workdir):
-    runner = jobs.JobRunner(workdir, {"noop": lambda ctx: {}})  # not started: the job stays queued
+    runner = job_runner.JobRunner(workdir, {"noop": lambda ctx: {}})  # not started: the job stays queued
     job_id = runner.submit("noop", {})["id"]
     assert runner.cancel(job_id)["status"] == "cancelled"
-    with pytest.raises(jobs.JobStateError, match="already cancelled"):
+    with pytest.raises(job_runner.JobStateError, match="already cancelled"):
         runner.cancel(job_id)
 
 

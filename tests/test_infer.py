@@ -5,9 +5,9 @@ from numpy.testing import assert_allclose, assert_array_equal
 
 from addon.core import infer
 from addon.core.model import Model, Tree
-from trainer import fastinfer
-from trainer.bench_forest import synthetic_features
-from trainer.forest import BlendForest
+from trainer.learn import fastinfer
+from bench.forest import synthetic_features
+from trainer.learn.forest import BlendForest
 
 PREDICTORS = {"numpy": infer.predict, "numba": fastinfer.predict}
 N_COLUMNS = 16

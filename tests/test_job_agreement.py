@@ -6,14 +6,14 @@ import numpy as np
 import pytest
 
 import bpy
-import blender_scenes
+from testing import blender_scenes
 import mitsuba as mi
-import trainer.mitsuba.tagged_path  # noqa: F401  (registers autoblend_path)
+import trainer.render.mitsuba.tagged_path  # noqa: F401  (registers autoblend_path)
 from addon.core import agreement
 from addon.cycles import render_cycles
 from addon.export import export_scene
-from trainer.exr import read_exr, rgb
-from trainer.mitsuba.scene import load_scene
+from trainer.data.exr import read_exr, rgb
+from trainer.render.mitsuba.scene import load_scene
 
 RESOLUTION, CYCLES_SPP, MITSUBA_RUNS, MITSUBA_SPP, LENGTH = 32, 512, 8, 256, 6
 pytestmark = pytest.mark.slow

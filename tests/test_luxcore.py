@@ -9,16 +9,18 @@ renders give mean z^2 ~ 1 (t_15: 1.15) and a bounded max |z|; the same images mo
 (LuxCore's uncorrected camera offset) or one column, or made ``DARKER``, must fail the same test.
 """
 
+import dataclasses
+
 import numpy as np
 import pytest
 from scipy import stats
 
-import scenes
+from testing import packages as scenes
 from addon.core import scene_package as sp
-from trainer.exr import read_exr, rgb
-from trainer.luxcore import render as lux
-from trainer.luxcore.scene import convert, luxcore_fov, screen_window
-from trainer.mitsuba.render import render as render_any
+from trainer.data.exr import read_exr, rgb
+from trainer.render.luxcore import render as lux
+from trainer.render.luxcore.scene import convert, luxcore_fov, screen_window
+from trainer.render.dispatch import render as render_any
 
 RES = 16
 # algorithm -> (samples per pixel per chunk, chunks): a fixed amount of work, so that every machine,
@@ -169,8 +171,9 @@ def test_vcm_pass_covers_the_image(bucket, covered, packages, reference, tmp_pat
     """One pass (the shortest halt): with one-pixel Sobol buckets every pixel has eye samples and
     the image is right on average; LuxCore's default 16-pixel buckets (the negative control) leave
     15 pixels in 16 without one, far too dark."""
-    monkeypatch.setitem(lux.ALGORITHMS, "lux_vcm",
-                        {**lux.ALGORITHMS["lux_vcm"], "sampler.sobol.bucketsize": bucket})
+    vcm = lux.ALGORITHMS["lux_vcm"]
+    monkeypatch.setitem(lux.ALGORITHMS, "lux_vcm", dataclasses.replace(
+        vcm, settings={**vcm.settings, "sampler.sobol.bucketsize": bucket}))
     lux.render(packages["cornell"], "lux_vcm", None, 5, tmp_path / "pass.exr", chunks=1, spp=1)
     ratio = rgb(read_exr(tmp_path / "pass.exr")).mean() / reference("cornell")[0].mean()
     assert (0.9 < ratio < 1.1) if covered else (ratio < 0.6), ratio

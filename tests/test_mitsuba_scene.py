@@ -10,10 +10,10 @@ import pytest
 import drjit as dr
 import mitsuba as mi
 from addon.core import scene_package as sp
-from tests import scenes
-from trainer.mitsuba.scene import load_scene
-from trainer.mitsuba.sppm import SPPM
-from trainer.mitsuba.tagged_path import TaggedPath
+from testing import packages as scenes
+from trainer.render.mitsuba.scene import load_scene
+from trainer.render.mitsuba.sppm import SPPM
+from trainer.render.mitsuba.tagged_path import TaggedPath
 
 
 def _render(loaded, spp=4, depth=None, integrator="path"):

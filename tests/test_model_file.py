@@ -9,8 +9,8 @@ from numpy.testing import assert_array_equal
 
 from addon.core.infer import predict
 from addon.core.model import FORMAT_VERSION, Model, ModelFileError, Tree, load_model, save_model
-from trainer.bench_forest import synthetic_features
-from trainer.forest import BlendForest
+from bench.forest import synthetic_features
+from trainer.learn.forest import BlendForest
 
 
 @pytest.fixture(scope="module")

@@ -2,10 +2,10 @@
 
 import pytest
 
-from trainer import pairs
+from trainer import algorithms as pairs
+from trainer.algorithms import PairError, parse_pair
 from trainer.cli import build_parser
-from trainer.mitsuba.render import ALGORITHMS as MITSUBA, LUXCORE
-from trainer.pairs import PairError, parse_pair
+from trainer.render.dispatch import algorithm_class
 
 
 def test_paper_and_default_pairs():
@@ -33,11 +33,12 @@ def test_bad_pairs_are_errors_naming_them(text, message):
 
 def test_table_is_complete_and_every_non_blender_algorithm_renders_here():
     for name, row in pairs.ALGORITHMS.items():
-        assert row["renderer"] in pairs.RENDERERS and row["info"] in pairs.INFO and row["what"]
-        if row["renderer"] == "mitsuba":
-            assert name in MITSUBA
-        if row["renderer"] == "luxcore":
-            assert name in LUXCORE
+        assert row.name == name and row.renderer in pairs.RENDERERS and row.info in pairs.INFO and row.what
+        assert (row.version is None) == (row.renderer == "blender")
+        if row.renderer == "mitsuba":
+            assert algorithm_class(name).name == name and not row.settings
+        if row.renderer == "luxcore":
+            assert row.settings["renderengine.type"] and row.implementation is None
 
 
 def test_cli_render_accepts_luxcore_algorithms(tmp_path):

@@ -9,7 +9,7 @@ import pytest
 import trimesh
 
 from addon.core import scene_package as sp
-from tests import scenes
+from testing import packages as scenes
 
 
 @pytest.fixture

@@ -4,19 +4,17 @@ passes the Cycles/Mitsuba agreement check at 24x24 pixels (one to three seconds 
 
 import json
 import pathlib
-import sys
 
 import pytest
 
 import bpy
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT / "blend_files"))
-import make_scenes  # noqa: E402
-import random_scene  # noqa: E402
+from blend_files import make_scenes
+from blend_files import random_scene
 
 from addon.export import export_scene  # noqa: E402
-from render_agreement import judge, render_both, summary  # noqa: E402
+from testing.agreement import judge, render_both, summary
 
 TRANSLATABLE = {"diffuse", "conductor", "dielectric", "emission"}
 MAX_BLEND_BYTES = 200_000
@@ -44,7 +42,7 @@ def test_generator_builds_a_lit_exportable_scene(name, tmp_path):
 @pytest.mark.parametrize("name", list(make_scenes.SCENES))
 def test_committed_blend_file_is_small_and_exports(name, tmp_path):
     path = ROOT / "blend_files" / f"{name}.blend"
-    assert path.is_file(), f"{path} missing: run python blend_files/make_scenes.py"
+    assert path.is_file(), f"{path} missing: run python -m blend_files.make_scenes"
     assert path.stat().st_size < MAX_BLEND_BYTES
     bpy.ops.wm.open_mainfile(filepath=str(path))
     assert _lit(_export(bpy.context.scene, tmp_path / "pkg"))
@@ -72,7 +70,7 @@ def test_random_scene_is_reproducible_and_exports(seed, tmp_path):
 
 # 24x24 px: nine 8x8 regions.  Mitsuba's per-sample variance makes one render enough on its side;
 # Cycles needs runs for a per-pixel variance: six, whose five degrees of freedom per pixel keep the
-# Welch-t limits honest (tests/render_agreement.py states them,
+# Welch-t limits honest (testing/agreement.py states them,
 # false failure at most 1e-4 per test).
 RESOLUTION, RUNS, CYCLES_SPP, MITSUBA_SPP, LENGTH = 24, 6, 32, 384, 6
 

@@ -1,6 +1,6 @@
 """The training service over a real loopback socket (thread and subprocess) and in-process.
 
-Real parts throughout: Mitsuba renders of tiny scene packages, EXRs written with trainer/exr.py,
+Real parts throughout: Mitsuba renders of tiny scene packages, EXRs written with trainer/data/exr.py,
 a forest trained on real features, the job table on disk.
 """
 
@@ -20,10 +20,10 @@ import time
 import numpy as np
 import pytest
 
-import scenes
+from testing import packages as scenes
 from addon.core.features import path_features, used_columns
-from trainer import jobs, service
-from trainer.exr import read_exr, rgb, write_exr
+from trainer.service import app as http_app, job_types, params as job_params, runner as job_runner, server
+from trainer.data.exr import read_exr, rgb, write_exr
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 OWN = object()
@@ -57,7 +57,7 @@ class Client:
         assert status == 202, payload
         return payload["id"]
 
-    def wait(self, job_id, until=jobs.FINISHED, timeout=60.0):
+    def wait(self, job_id, until=job_runner.FINISHED, timeout=60.0):
         deadline = time.monotonic() + timeout
         while True:
             status, _, job = self("GET", f"/jobs/{job_id}")
@@ -84,7 +84,7 @@ def workdir(tmp_path):
 @pytest.fixture
 def running(workdir):
     """A service serving on a thread of this process; shut down (and checked stopped) afterwards."""
-    svc = service.Service(workdir)
+    svc = server.Service(workdir)
     thread = threading.Thread(target=svc.serve_forever, daemon=True)
     thread.start()
     yield svc, Client(svc.port, svc.token)
@@ -129,14 +129,14 @@ def test_health_is_open_and_every_other_endpoint_needs_the_token(client):
             assert status == 401, (method, path, token, payload)
             assert answer.getheader("WWW-Authenticate", "").startswith("Bearer")
     status, _, version = client("GET", "/version")
-    assert status == 200 and version["api_version"] == service.API_VERSION
+    assert status == 200 and version["api_version"] == http_app.API_VERSION
     assert set(version["job_types"]) == {"render", "dataset", "train", "blend", "features"}
 
 
 def test_tokens_differ_per_start(workdir):
-    first = service.Service(workdir)
+    first = server.Service(workdir)
     first.close()  # gives the work directory up: the next start on it is allowed
-    second = service.Service(workdir)
+    second = server.Service(workdir)
     try:
         assert first.token != second.token and len(first.token) >= 32
         assert first.port > 0 and second.port > 0
@@ -148,13 +148,13 @@ def test_tokens_differ_per_start(workdir):
 # server loop stops while the answer to /shutdown is still being written.
 _SLOW_ANSWERS = """
 import sys, time
-from trainer import service
+from trainer.service import server
 from trainer.cli import main
-end_headers = service._Handler.end_headers
+end_headers = server._Handler.end_headers
 def slow(self):
     end_headers(self)
     time.sleep(0.5)
-service._Handler.end_headers = slow
+server._Handler.end_headers = slow
 sys.exit(main())
 """
 
@@ -203,43 +203,43 @@ def test_subprocess_prints_ready_line_writes_token_file_and_shuts_down(workdir, 
             proc.wait()
         proc.stdout.close()
         proc.stderr.close()
-    assert (workdir / jobs.TABLE_NAME).is_dir() and (workdir / jobs.LOCK_NAME).read_text() == ""
+    assert (workdir / job_params.TABLE_NAME).is_dir() and (workdir / job_params.LOCK_NAME).read_text() == ""
 
 
 def _serve_args(workdir, **changes):
     parser = argparse.ArgumentParser()
-    service.add_serve_parser(parser.add_subparsers())
+    server.add_serve_parser(parser.add_subparsers())
     args = parser.parse_args(["serve", "--workdir", str(workdir)])
     vars(args).update(changes)
     return args
 
 
 def test_non_loopback_host_is_refused_unless_allowed(workdir, capsys):
-    assert service.serve_main(_serve_args(workdir, host="0.0.0.0")) == 2
+    assert server.serve_main(_serve_args(workdir, host="0.0.0.0")) == 2
     assert "--allow-remote" in capsys.readouterr().err
-    assert service.check_host("127.0.0.1", False) == service.check_host("localhost", False)
-    service.check_host("0.0.0.0", True)
+    assert server.check_host("127.0.0.1", False) == server.check_host("localhost", False)
+    server.check_host("0.0.0.0", True)
     assert "WARNING" in capsys.readouterr().err
 
 
 def test_settings_parse_with_types_and_reject_unknown_ones():
-    settings = service.parse_settings([("max_body_bytes", "2048"), ("log_requests", "true")])
+    settings = http_app.parse_settings([("max_body_bytes", "2048"), ("log_requests", "true")])
     assert settings["max_body_bytes"] == 2048 and settings["log_requests"] is True
-    assert settings["history_limit"] == service.DEFAULTS["history_limit"]
+    assert settings["history_limit"] == http_app.DEFAULTS["history_limit"]
     for pair, word in [(("nonsense", "1"), "unknown"), (("max_body_bytes", "big"), "int"),
                        (("request_timeout_s", "-1"), "positive"), (("log_requests", "maybe"), "true")]:
         with pytest.raises(ValueError, match=word):
-            service.parse_settings([pair])
+            http_app.parse_settings([pair])
 
 
 def test_every_setting_option_job_type_and_parameter_is_documented():
     doc = (ROOT / "docs" / "service.md").read_text()
-    for setting in service.SETTINGS:
+    for setting in http_app.SETTINGS:
         assert f"`{setting.name}`" in doc, setting.name
         assert setting.help in doc, setting.help
     for option in ("--workdir", "--host", "--port", "--token-file", "--allow-remote", "--setting"):
         assert f"`{option}" in doc, option
-    for name, job_type in jobs.JOB_TYPES.items():
+    for name, job_type in job_types.JOB_TYPES.items():
         assert f'"type": "{name}"' in doc, name
         for param in job_type.params:
             assert f"`{param.name}`" in doc, (name, param.name)
@@ -323,19 +323,19 @@ def test_no_parameter_value_breaks_validation(workdir, rng):
         "blend": {"a": "a.exr", "b": "a.exr", "model": "a.exr", "out": "o.exr", "weights": "w.exr"},
         "features": {"a": "a.exr", "b": "a.exr", "out": "f.npz"},
     }
-    assert set(valid) == set(jobs.JOB_TYPES)
-    runner = jobs.JobRunner(workdir, {name: t.run for name, t in jobs.JOB_TYPES.items()})  # never started
-    app = service.ServiceApp(runner, "t")
+    assert set(valid) == set(job_types.JOB_TYPES)
+    runner = job_runner.JobRunner(workdir, {name: t.run for name, t in job_types.JOB_TYPES.items()})  # never started
+    app = http_app.ServiceApp(runner, "t")
 
     def status(payload):
         raw = json.dumps(payload).encode()
-        return app.handle(service.Request("POST", "/jobs", {"authorization": "Bearer t",
+        return app.handle(http_app.Request("POST", "/jobs", {"authorization": "Bearer t",
                                                             "content-length": str(len(raw))},
                                           io.BytesIO(raw).read)).status
 
     for job_type, params in valid.items():
         assert status({"type": job_type, "params": params}) == 202, job_type
-        for param in jobs.JOB_TYPES[job_type].params:
+        for param in job_types.JOB_TYPES[job_type].params:
             for value in WEIRD_VALUES:
                 assert status({"type": job_type, "params": {**params, param.name: value}}) in (202, 400), \
                     (job_type, param.name, value)
@@ -356,7 +356,7 @@ def test_unknown_ids_endpoints_and_wrong_methods(client):
 
 
 def test_body_over_the_limit_gets_413_and_the_service_keeps_working(client):
-    big = json.dumps({"type": "render", "params": {"pad": "x" * (service.DEFAULTS["max_body_bytes"] + 10)}})
+    big = json.dumps({"type": "render", "params": {"pad": "x" * (http_app.DEFAULTS["max_body_bytes"] + 10)}})
     status, _, payload = client("POST", "/jobs", raw=big.encode())
     assert status == 413 and "max_body_bytes" in payload["error"]
     status, _, payload = client("POST", "/jobs", raw=b"{}", headers={"Transfer-Encoding": "chunked"})
@@ -366,7 +366,7 @@ def test_body_over_the_limit_gets_413_and_the_service_keeps_working(client):
 
 def test_huge_declared_body_is_refused_without_reading_it(running):
     svc, _ = running
-    request = service.Request("POST", "/jobs", {"authorization": f"Bearer {svc.token}",
+    request = http_app.Request("POST", "/jobs", {"authorization": f"Bearer {svc.token}",
                                                 "content-length": str(1 << 40)},
                               io.BytesIO(b"{}").read)
     response = svc.app.handle(request)
@@ -426,7 +426,7 @@ def train_model(workdir, rng):
     """A real model file, fitted on features of renders like the ones the blend test uses."""
     from addon.core.features import feature_matrix
     from addon.core.model import save_model
-    from trainer.forest import BlendForest
+    from trainer.learn.forest import BlendForest
     a = read_exr(write_render(workdir / "train_a.exr", rng, shape=(32, 32)))
     b = read_exr(write_render(workdir / "train_b.exr", rng, shape=(32, 32)))
     columns, _ = path_features(a.channels, b.channels)
@@ -467,8 +467,8 @@ def test_blend_job_blends_with_the_model_weights(client, workdir, rng):
 
 def test_train_job_writes_a_model_of_the_datasets_features(client, workdir):
     from addon.core.model import load_model
-    from trainer.dataset import training_set
-    from trainer.synthetic import SyntheticConfig, make_dataset
+    from trainer.data.dataset import training_set
+    from trainer.data.synthetic import SyntheticConfig, make_dataset
     dataset = make_dataset(workdir / "synth", SyntheticConfig(n_scenes=2, size=16, budgets=(1.0,), runs=1))
     job = client.wait(client.submit("train", {"dataset": "synth", "out": "models/m.npz",
                                               "max_pixels_per_capture": 256}))
@@ -503,9 +503,9 @@ def test_crash_after_writing_discards_every_staged_output(workdir):
         pathlib.Path(weights).write_bytes(b"partial")
         raise RuntimeError("disk on fire")
 
-    crashing = jobs.JobType("crash", "test job", (jobs.Param("out", "out", "file"),
-                                                  jobs.Param("weights", "out", "file")), write_then_crash)
-    runner = jobs.JobRunner(workdir, {"crash": crashing.run}).start()
+    crashing = job_params.JobType("crash", "test job", (job_params.Param("out", "out", "file"),
+                                                  job_params.Param("weights", "out", "file")), write_then_crash)
+    runner = job_runner.JobRunner(workdir, {"crash": crashing.run}).start()
     try:
         params = crashing.validate({"out": "sub/model.npz", "weights": "w.exr"}, workdir)
         job = runner.wait(runner.submit("crash", params)["id"])
@@ -526,17 +526,17 @@ def test_restart_keeps_finished_jobs_and_fails_interrupted_ones(workdir, rng):
             ctx.progress(0.5)
         return {}
 
-    types = {"features": jobs.JOB_TYPES["features"].run,
-             "block": jobs.JobType("block", "test job", (jobs.Param("out", "out", "file"),), blocking).run}
-    first = jobs.JobRunner(workdir, types).start()
-    params = jobs.JOB_TYPES["features"].validate({"a": "a.exr", "b": "a.exr", "out": "f.npz"}, workdir)
+    types = {"features": job_types.JOB_TYPES["features"].run,
+             "block": job_params.JobType("block", "test job", (job_params.Param("out", "out", "file"),), blocking).run}
+    first = job_runner.JobRunner(workdir, types).start()
+    params = job_types.JOB_TYPES["features"].validate({"a": "a.exr", "b": "a.exr", "out": "f.npz"}, workdir)
     done = first.wait(first.submit("features", params)["id"])
     blocked = first.submit("block", {"out": "b.bin"})["id"]
     queued = first.submit("features", params)["id"]
     while first.get(blocked)["progress"] == 0:
         time.sleep(0.01)  # running, its staged file recorded in the table and written
     # A second runner reading the table now sees what a killed service would have left behind.
-    second = jobs.JobRunner(workdir, types)
+    second = job_runner.JobRunner(workdir, types)
     assert second.get(done["id"]) == done
     for job_id in (blocked, queued):
         job = second.get(job_id)
@@ -544,14 +544,14 @@ def test_restart_keeps_finished_jobs_and_fails_interrupted_ones(workdir, rng):
     assert leftovers(workdir) == []
     release.set()
     first.stop()
-    third = jobs.JobRunner(workdir, types)
+    third = job_runner.JobRunner(workdir, types)
     assert third.get(done["id"])["result"] == done["result"]
 
 
 def test_corrupt_job_table_is_an_error_naming_the_file(workdir):
-    (workdir / jobs.TABLE_NAME).write_text('{"format": "autoblend-jobs", "version": 1, "jobs": [{"id": 1}]}')
-    with pytest.raises(jobs.JobTableError, match=jobs.TABLE_NAME):
-        jobs.JobRunner(workdir, {})
+    (workdir / job_params.TABLE_NAME).write_text('{"format": "autoblend-jobs", "version": 1, "jobs": [{"id": 1}]}')
+    with pytest.raises(job_runner.JobTableError, match=job_params.TABLE_NAME):
+        job_runner.JobRunner(workdir, {})
 
 
 def test_cancelling_a_finished_job_conflicts(client, workdir, rng):
@@ -632,7 +632,7 @@ def test_cancel_running_render_runs_the_next_job_and_leaves_no_file(client, work
 
 @pytest.mark.slow
 def test_dataset_job_builds_a_loadable_dataset_and_resumes(client, workdir):
-    from trainer.dataset import Dataset
+    from trainer.data.dataset import Dataset
     tiny_scene(workdir)
     # The job's bookkeeping is under test, not the images: the shortest budgets do.
     params = {"package": "cornell", "dataset": "ds", "budgets": [0.05], "runs": 1, "reference_time_s": 0.05,
@@ -659,7 +659,7 @@ def test_dataset_job_builds_a_loadable_dataset_and_resumes(client, workdir):
 
 @pytest.mark.slow
 def test_dataset_job_imports_pre_rendered_a_files(client, workdir, rng):
-    from trainer.dataset import Dataset
+    from trainer.data.dataset import Dataset
     tiny_scene(workdir)
     # Like the add-on's Cycles file: group contributions and no header (Blender writes none).
     groups = {f"group.{g}.{c}": rng.random((16, 16)).astype(np.float32) for g in ("DiffDir", "Emit") for c in "RGB"}
@@ -671,9 +671,9 @@ def test_dataset_job_imports_pre_rendered_a_files(client, workdir, rng):
     assert job["result"]["copied"] == ["cornell/budget_0.05/run_0/a.exr"]
     assert job["result"]["rendered"] == ["cornell/reference.exr", "cornell/budget_0.05/run_0/b.exr"]
     capture = Dataset.open(workdir / "ds").load("cornell", 0.05, 0)
-    assert capture.a.header["render_time"] == pytest.approx(0.05) and capture.a.header["algorithm"] == jobs.EXTERNAL
+    assert capture.a.header["render_time"] == pytest.approx(0.05) and capture.a.header["algorithm"] == job_types.EXTERNAL
     np.testing.assert_array_equal(capture.a.channels["group.DiffDir.G"], groups["group.DiffDir.G"])
-    assert json.loads((workdir / "ds" / "index.json").read_text())["algorithms"] == {"a": jobs.EXTERNAL, "b": "path"}
+    assert json.loads((workdir / "ds" / "index.json").read_text())["algorithms"] == {"a": job_types.EXTERNAL, "b": "path"}
     mixed = client.wait(client.submit("dataset", {"package": "cornell", "dataset": "ds", "budgets": [0.05],
                                                   "reference_time_s": 0.05}))
     assert mixed["status"] == "failed" and "use another dataset directory" in mixed["error"], mixed

@@ -1,8 +1,8 @@
-"""SPPM (trainer/mitsuba/sppm.py) against path tracing, on real Mitsuba renders of tiny scene packages.
+"""SPPM (trainer/render/mitsuba/sppm.py) against path tracing, on real Mitsuba renders of tiny scene packages.
 
 Convergence is judged against the noise of independent runs: per colour channel, the means of the
 image's four quarters and of the whole image over ``RUNS`` SPPM runs are compared with one
-reference from ``REFERENCE_RUNS`` renders of the tagged path tracer (``trainer/mitsuba/tagged_path.py``).
+reference from ``REFERENCE_RUNS`` renders of the tagged path tracer (``trainer/render/mitsuba/tagged_path.py``).
 SPPM is consistent, not unbiased, so a difference up to ``BIAS`` of the reference is allowed and only
 the excess counts, in standard errors (``_excess``).  Every limit comes from Student's t with the
 comparison's Welch-Satterthwaite degrees of freedom and a Bonferroni split of ``FALSE_FAILURE``
@@ -15,11 +15,11 @@ from scipy import stats
 
 import mitsuba as mi
 
-import scenes
+from testing import packages as scenes
 from addon.core import paths
-from trainer.mitsuba.scene import load_scene
-from trainer.mitsuba.sppm import SPPM, combined_class_id
-from trainer.mitsuba.tagged_path import TaggedPath
+from trainer.render.mitsuba.scene import load_scene
+from trainer.render.mitsuba.sppm import SPPM, combined_class_id
+from trainer.render.mitsuba.tagged_path import TaggedPath
 
 RES = 16
 RUNS = 12

@@ -3,8 +3,9 @@ import numpy as np
 import pytest
 
 from addon.core.features import luminance
-from trainer.evaluate import forest_weights, leave_one_out, train_forest
-from trainer.synthetic import CAUSTIC, DIFFUSE, NOISE, SyntheticConfig, make_dataset, noisy_render, scene_contributions
+from trainer.evaluate.loo import leave_one_out
+from trainer.learn.train import forest_weights, train_forest
+from trainer.data.synthetic import CAUSTIC, DIFFUSE, NOISE, SyntheticConfig, make_dataset, noisy_render, scene_contributions
 
 E2E = SyntheticConfig(n_scenes=4, size=24, budgets=(1.0, 2.0, 4.0), runs=2, seed=11)
 

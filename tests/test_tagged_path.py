@@ -12,10 +12,10 @@ import pytest
 import mitsuba as mi
 from addon.core import paths
 from addon.core import scene_package as sp
-from tests import scenes
-from trainer.mitsuba.scene import load_scene
-from trainer.mitsuba.tagged_path import TaggedPath, TaggedPathIntegrator
-from trainer.seeds import derived_seed
+from testing import packages as scenes
+from trainer.render.mitsuba.scene import load_scene
+from trainer.render.mitsuba.tagged_path import TaggedPath, TaggedPathIntegrator
+from trainer.render.seeds import derived_seed
 
 # sqrt(n) mean z is not exactly N(0, 1): in skewed pixels a high mean comes with a high variance
 # estimate, which pulls z towards zero unevenly (seen: spread ~1.6 over independent runs).  The

@@ -11,10 +11,11 @@ import shutil
 import numpy as np
 import pytest
 
-from trainer import bench_loo, trainset
-from trainer.evaluate import expected_optimal_weights
-from trainer.dataset import Dataset, render_path
-from trainer.exr import read_exr
+from bench import loo as bench_loo
+from trainer.data import trainset
+from trainer.evaluate.records import expected_optimal_weights
+from trainer.data.dataset import Dataset, render_path
+from trainer.data.exr import read_exr
 
 SCENES = ("cornell_diffuse", "caustic_sphere")
 # These tests check the set's layout, resume and plumbing, not image quality: the shortest budgets

@@ -16,11 +16,12 @@ import sys
 import tempfile
 import traceback
 
-import numpy as np
 
-from trainer.jobs import MAX_TIME_S, SEED_LIMIT  # the service's limits hold on the command line too
+from trainer.algorithms import names
+from trainer.service.params import MAX_TIME_S, SEED_LIMIT  # the service's limits hold on the command line too
 
 DEFAULT_MAX_PIXELS = 4096
+BLEND_FILES = pathlib.Path(__file__).resolve().parent.parent / "blend_files"
 EXIT_USAGE, EXIT_BUG, EXIT_INTERRUPTED = 2, 1, 130
 BUG_LINE = ("This is a bug in Auto-blend, not a problem with the input: please report it with the "
             "traceback above and the command line.")
@@ -69,7 +70,7 @@ def check_output_file(option, path):
 
 
 def _train(args):
-    from trainer.evaluate import train_and_save
+    from trainer.learn.train import train_and_save
     check_output_file("--out", args.out)
     record = train_and_save(args.dataset, args.out, args.max_pixels, args.seed)
     print(f"trained on {len(record['scenes'])} scene(s), {record['feature_columns']} feature columns -> {args.out}")
@@ -77,7 +78,7 @@ def _train(args):
 
 def _blend(args):
     from addon.core.atomic import check_outputs
-    from trainer.apply import blend_files
+    from trainer.learn.apply import blend_files
     outputs = {"--out": args.out, "--weights": args.weights}
     for option, path in outputs.items():
         if path is not None:
@@ -93,8 +94,9 @@ def _blend(args):
 
 
 def _evaluate(args):
-    from trainer.dataset import Dataset
-    from trainer.evaluate import format_table, leave_one_out, write_results
+    from trainer.data.dataset import Dataset
+    from trainer.evaluate.loo import leave_one_out
+    from trainer.evaluate.report import format_table, write_results
     records = leave_one_out(Dataset.open(args.dataset), args.max_pixels, args.seed)
     write_results(records, args.out)
     print(format_table(records))
@@ -102,15 +104,16 @@ def _evaluate(args):
 
 
 def _synth(args):
-    from trainer.synthetic import SyntheticConfig, make_dataset
+    from trainer.data.synthetic import SyntheticConfig, make_dataset
     config = SyntheticConfig(n_scenes=args.scenes, size=args.size, runs=args.runs, seed=args.seed)
     dataset = make_dataset(args.out, config)
     print(f"wrote {len(dataset.scenes)} synthetic scene(s) to {args.out}")
 
 
 def _demo(args):
-    from trainer.evaluate import format_table, leave_one_out, write_results
-    from trainer.synthetic import SyntheticConfig, make_dataset
+    from trainer.evaluate.loo import leave_one_out
+    from trainer.evaluate.report import format_table, write_results
+    from trainer.data.synthetic import SyntheticConfig, make_dataset
     with tempfile.TemporaryDirectory(prefix="autoblend-demo-") as scratch:
         out = pathlib.Path(args.out) if args.out else pathlib.Path(scratch)
         print(f"1/3 synthetic dataset ({args.scenes} scenes) in {out / 'dataset'}", flush=True)
@@ -124,14 +127,26 @@ def _demo(args):
 
 
 def _bench(args):
-    from trainer.bench import main
+    from bench.suites import main
     main(json_lines=args.json, quick=args.quick, suites=args.suite)
+
+
+def _trainset(args):
+    from trainer.data.trainset import Config, build_from_folder
+    given = {"resolution": args.resolution, "budgets": args.budgets, "runs": args.runs,
+             "reference_time_s": args.reference_time, "max_path_length": args.max_path_length,
+             "seed": args.seed, "pair": args.pair}
+    try:
+        config = Config(**{name: value for name, value in given.items() if value is not None})
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+    build_from_folder(args.out, args.blend_files, args.scenes, config, args.scheduler, args.share, args.model)
 
 
 def _render(args):
     from addon.core.atomic import check_outputs
     from addon.core.scene_package import load_package
-    from trainer.mitsuba.render import render_cli
+    from trainer.render.dispatch import render_cli
     check_output_file("--out", args.out)
     check_outputs({"--scene": args.scene}, {"--out": args.out})
     load_package(args.scene)  # a bad package is refused before the renderer starts
@@ -141,10 +156,11 @@ def _render(args):
 _MAX_PIXELS = (("--max-pixels",), dict(type=positive(2 ** 27), default=DEFAULT_MAX_PIXELS,
                                         help="training pixels sampled per capture (speed cap)"))
 _SEED = (("--seed",), dict(type=SEED, default=0, help="random seed, in [0, 2^31)"))
+_DATASET = (("--dataset",), dict(required=True, type=pathlib.Path, help="dataset folder (with index.json)"))
 
 COMMANDS = [
     ("train", _train, "train a blend forest on every scene of a dataset", [
-        (("--dataset",), dict(required=True, type=pathlib.Path, help="dataset folder (with index.json)")),
+        _DATASET,
         (("--out",), dict(required=True, type=pathlib.Path, help="model file to write (.npz)")),
         _MAX_PIXELS, _SEED]),
     ("blend", _blend, "blend two renders with a trained model", [
@@ -154,7 +170,7 @@ COMMANDS = [
         (("--out",), dict(required=True, type=pathlib.Path, help="blended EXR to write")),
         (("--weights",), dict(type=pathlib.Path, help="also write the weight map to this EXR"))]),
     ("evaluate", _evaluate, "leave-one-scene-out errors of every blending method", [
-        (("--dataset",), dict(required=True, type=pathlib.Path, help="dataset folder (with index.json)")),
+        _DATASET,
         (("--out",), dict(required=True, type=pathlib.Path, help="folder for errors.csv/json/png")),
         _MAX_PIXELS, _SEED]),
     ("synth", _synth, "write a synthetic dataset", [
@@ -172,9 +188,25 @@ COMMANDS = [
         (("--quick",), dict(action="store_true", help="smaller workloads (for tests)")),
         (("--suite",), dict(action="append", metavar="MODULE",
                             help="run only this suite module (repeatable; default: every suite)"))]),
+    ("trainset", _trainset, "build (or resume) the training set of the .blend scenes, then train a model", [
+        (("--out",), dict(required=True, type=pathlib.Path, help="dataset folder (created or resumed)")),
+        (("--blend-files",), dict(type=pathlib.Path, default=BLEND_FILES, help="folder of .blend scenes")),
+        (("--scenes",), dict(nargs="*", help="scene names (default: every .blend in the folder)")),
+        # Unset options take trainer.data.trainset.Config's defaults.
+        (("--resolution",), dict(type=positive(1 << 13), help="image width and height in pixels")),
+        (("--budgets",), dict(type=SECONDS, nargs="+", help="render time budgets in seconds")),
+        (("--runs",), dict(type=positive(1000), help="independent runs per budget")),
+        (("--reference-time",), dict(type=SECONDS, help="seconds of each reference render")),
+        (("--max-path-length",), dict(type=positive(24), help="longest path in segments")),
+        (("--seed",), dict(type=SEED, help="base seed, in [0, 2^31)")),
+        (("--pair",), dict(help="algorithms A+B (trainer/algorithms.py), e.g. sppm+lux_bdpt")),
+        (("--model",), dict(type=pathlib.Path, help="then train on the whole set and write this model")),
+        (("--share",), dict(type=pathlib.Path, nargs="*", default=[],
+                            help="other sets to copy identical renders from (references, a shared member)")),
+        (("--scheduler",), dict(help="address of a Dask scheduler (default: a local one-worker cluster)"))]),
     ("render", _render, "render a scene package with Mitsuba 3 or LuxCore for a time budget", [
         (("--scene",), dict(required=True, type=pathlib.Path, help="scene package folder (scene.json)")),
-        (("--algorithm",), dict(required=True, choices=["path", "sppm", "lux_bdpt", "lux_mlt", "lux_vcm"],
+        (("--algorithm",), dict(required=True, choices=names("mitsuba") + names("luxcore"),
                                        help="rendering algorithm (lux_*: LuxCore)")),
         (("--time",), dict(required=True, type=SECONDS, help=f"time budget in seconds, at most {MAX_TIME_S:g}")),
         (("--seed",), dict(type=SEED, default=0, help="seed of the first pass, in [0, 2^31)")),
@@ -193,7 +225,7 @@ def build_parser():
         for flags, kwargs in options:
             sub.add_argument(*flags, **kwargs)
         sub.set_defaults(handler=handler)
-    from trainer.service import add_serve_parser  # the service's options live beside its settings table
+    from trainer.service.server import add_serve_parser  # the service's options live beside its settings table
     add_serve_parser(commands)
     return parser
 
@@ -203,9 +235,10 @@ def user_errors():
     from addon.core.atomic import AliasError
     from addon.core.model import ModelFileError
     from addon.core.scene_package import ScenePackageError
-    from trainer.dataset import DatasetError
-    from trainer.exr import ExrError
-    return (UsageError, AliasError, DatasetError, ExrError, ModelFileError, ScenePackageError, OSError)
+    from trainer.data.dataset import DatasetError
+    from trainer.data.exr import ExrError
+    from trainer.data.trainset import TrainsetError
+    return (UsageError, AliasError, DatasetError, ExrError, ModelFileError, ScenePackageError, TrainsetError, OSError)
 
 
 def run_guarded(function, *args, expected=()):

@@ -42,7 +42,7 @@ def optimal_weights(I, Ia, Ib, per_channel=False):
 
 def optimal_ratio(I, Ia, Ib):
     """The unclamped luminance ratio (I - Ib) / (Ia - Ib) where ``weight_defined``, NaN elsewhere
-    (inf where the quotient overflows): the training target of the exact leaf (``trainer/forest.py``)."""
+    (inf where the quotient overflows): the training target of the exact leaf (``trainer/learn/forest.py``)."""
     I, Ia, Ib = (luminance(x) for x in (I, Ia, Ib))
     defined = np.isfinite(I) & np.isfinite(Ia) & np.isfinite(Ib) & (Ia != Ib)
     with np.errstate(invalid="ignore", divide="ignore", over="ignore"):

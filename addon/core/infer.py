@@ -1,6 +1,6 @@
 """Blend weights from a forest with numpy alone: what the add-on runs inside Blender's Python.
 
-Layout (``compile_forest``, shared with the numba kernel of ``trainer.fastinfer``): every tree's
+Layout (``compile_forest``, shared with the numba kernel of ``trainer.learn.fastinfer``): every tree's
 nodes renumbered level by level, so that a node's right child is its left child + 1, all trees in
 one set of arrays.  A step is ``k = left[k] + (x[feature[k]] >= threshold[k])``, branch-free; a leaf
 points at itself with a NaN threshold (``x >= NaN`` is false), so every row takes the same number
@@ -17,7 +17,7 @@ Numerics: X is compared as float32 (any real dtype is cast to float32, as scikit
 pixel goes right when ``x >= threshold``; +-Inf compares like the largest / smallest finite value
 (it goes to the side a huge value goes).  NaN in a column the model reads raises ``ValueError``;
 columns the model never reads are not inspected.  Tree values are summed in float32 in tree order
-and divided by the tree count, so ``trainer.fastinfer`` reproduces the result bit for bit.
+and divided by the tree count, so ``trainer.learn.fastinfer`` reproduces the result bit for bit.
 """
 
 import os
@@ -123,7 +123,7 @@ def predict_pixels(model, X, valid, predict_rows=None):
 
     Rows of pixels without feature information are never evaluated (a black background costs
     nothing).  ``predict_rows(model, rows)`` swaps in a faster predictor giving the same numbers
-    (``trainer.fastinfer.predict``); the default is ``predict``.
+    (``trainer.learn.fastinfer.predict``); the default is ``predict``.
     """
     rows = np.asarray(valid, dtype=bool).ravel()
     predicted = np.full(rows.size, 0.5, dtype=np.float32)

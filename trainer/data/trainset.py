@@ -1,0 +1,349 @@
+"""The training-set builder: per scene a reference and the pair's A and B at budgets x runs.
+
+``build(dataset, blend_files, config)`` fills a dataset folder in the layout of docs/dataset.md from
+``.blend`` files (``blend_files/make_scenes.py`` makes the bundled ten) for ``config.pair``
+(``trainer/algorithms.py``, default Cycles path tracing + SPPM).  Per scene, one Dask task:
+
+1. a bpy subprocess (``blend_files/cycles_capture.py``; the trainer never imports bpy) exports the
+   scene package at ``config.resolution`` and renders the Cycles runs of the pair's Cycles members
+   (``cycles_path``, ``cycles_guiding``) that are not complete yet; a pair without Cycles only
+   exports the package;
+2. each Cycles file is filed as ``a.exr`` / ``b.exr`` with a header naming its algorithm, budget and seed;
+3. the Mitsuba reference (``path``, ``reference_time_s``) and every non-Cycles member's runs are
+   rendered here (``trainer.jobs.render_package``: Mitsuba, or LuxCore for ``lux_*``).
+A scene a member's renderer refuses (LuxCore: textures, rough lobes, point / spot lights,
+environment maps; a ``ScenePackageError``, checked before any render) is skipped for that pair with
+a note naming the scene and the reason; ``skipped.json`` in the set lists them.
+Seeds and file names come from the dataset job's plan (``trainer/jobs.py``), so a set built here and
+one filled by the service's ``dataset`` job number their renders the same way.
+
+One render at a time, by default: equal-time budgets mean nothing when two renders share the two
+cores, so the default cluster is a local one with one worker of one thread (in this process), and
+each task renders its scene's files one after another.  Pass a ``dask.distributed.Client`` of a
+real cluster (one single-threaded worker per machine, a shared file system) to spread scenes out.
+
+Resumable: a render whose file already holds the same algorithm, budget and seed is kept; the index
+lists a scene only once all its files exist, and is rewritten (atomically) after every scene.
+``trainset.json`` records the configuration; resuming with a different one is refused.
+
+Shared renders: ``build(..., share=[other sets])`` copies a missing file from another set instead
+of rendering it when that set has the same file (same relative path, algorithm, budget, seed and
+algorithm version), the same resolution, path length and seed in its ``trainset.json``, and a
+byte-identical scene package of the scene.  Sets of different pairs share their references this way
+(``scene/reference.exr`` is the same render whatever the pair), and pairs with the same member at
+the same place (SPPM as A of ``sppm+lux_bdpt`` and ``sppm+lux_mlt``) share its runs too.
+"""
+
+import dataclasses
+import hashlib
+import json
+import os
+import pathlib
+import subprocess
+import sys
+import tempfile
+import time
+
+from addon.core.atomic import write_bytes
+from addon.core.scene_package import ScenePackageError
+from trainer.data import dataset as ds
+from trainer.data.exr import read_exr, write_exr
+from trainer.algorithms import ALGORITHMS, DEFAULT_PAIR, parse_pair
+from trainer.data import assemble
+from trainer.render.dispatch import render_package
+from trainer.progress import progress
+
+ROOT = pathlib.Path(__file__).resolve().parents[2]
+BLEND_FILES = ROOT / "blend_files"
+CAPTURE_MODULE = "blend_files.cycles_capture"  # run with ROOT on PYTHONPATH
+# The header / index name of a pair member where it is not the member's own name: sets built
+# before pairs were configurable call Cycles path tracing "cycles"; keeping it lets them resume.
+FILE_NAMES = {"cycles_path": "cycles"}
+REFERENCE_ALGORITHM = "path"
+CONFIG_FILE = "trainset.json"
+SKIPPED_FILE = "skipped.json"
+WORK = ".work"  # per-scene package and raw Cycles files, inside the dataset folder
+
+
+class TrainsetError(RuntimeError):
+    """A capture that failed or a dataset folder that cannot be resumed; the message names it."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    """What a training set is made of.  Budgets double so that "A alone with the full time 2T" of
+    a blend at budget T is the render at the next budget (trainer/evaluate/records.py)."""
+
+    resolution: int = 64
+    budgets: tuple = (0.5, 1.0, 2.0, 4.0)
+    runs: int = 5
+    reference_time_s: float = 60.0
+    max_path_length: int = 10
+    seed: int = 0
+    pair: str = DEFAULT_PAIR.name
+
+    def __post_init__(self):
+        parse_pair(self.pair)  # a PairError (a ValueError) names a bad pair
+        if self.resolution < 1 or self.runs < 1 or self.max_path_length < 2:
+            raise ValueError(f"resolution and runs must be >= 1, max_path_length >= 2: {self}")
+        if not self.budgets or min(self.budgets) <= 0 or self.reference_time_s <= 0:
+            raise ValueError(f"budgets and reference_time_s must be positive: {self}")
+        object.__setattr__(self, "budgets", tuple(float(b) for b in self.budgets))
+
+    def as_dict(self):
+        return {**dataclasses.asdict(self), "budgets": list(self.budgets)}
+
+    def render_seconds(self, n_scenes):
+        """Render time the set asks for (compilation, scene loading and start-up come on top)."""
+        return n_scenes * (self.reference_time_s + 2 * self.runs * sum(self.budgets))
+
+
+def algorithms(pair):
+    """{"a": name, "b": name} a pair's files carry in their header and the index lists."""
+    pair = parse_pair(pair)
+    return {key: FILE_NAMES.get(member, member) for key, member in (("a", pair.a), ("b", pair.b))}
+
+
+def skipped(dataset):
+    """{scene: reason} of the scenes a set's pair refused (empty when none, or nothing built)."""
+    path = pathlib.Path(dataset) / SKIPPED_FILE
+    return json.loads(path.read_text("utf-8")) if path.exists() else {}
+
+
+def blend_scenes(folder=BLEND_FILES):
+    """{scene name: .blend path} of every .blend in ``folder``."""
+    return {path.stem: path for path in sorted(pathlib.Path(folder).glob("*.blend"))}
+
+
+def _log(message):
+    print(message, file=sys.stderr, flush=True)
+
+
+# ---- one scene (one Dask task) ------------------------------------------------------------------
+
+def build_scene(blend, dataset, scene, config, python=sys.executable, share=()):
+    """Render (or copy from a ``share`` set) every missing file of one scene; return its index entry
+    (None when the pair refuses the scene, with the reason in ``refused``) and what was done."""
+    dataset, start = pathlib.Path(dataset), time.perf_counter()
+    pair = parse_pair(config.pair)
+    members = {"a": pair.a, "b": pair.b}
+    plan = assemble.plan(scene, algorithms(pair.name), config.budgets, config.runs, config.reference_time_s,
+                         REFERENCE_ALGORITHM, config.seed)
+    todo = [step for step in plan if not assemble.complete_render(dataset / step.relative, step)]
+    work = dataset / WORK / scene
+    cycles = [step for step in todo if step.key in members and _renderer(members[step.key]) == "blender"]
+    raw = [_raw_step(work, step, members[step.key]) for step in cycles]
+    checked = "luxcore" in {_renderer(member) for member in members.values()}
+    if checked or not raw:
+        _capture(python, blend, work, config, [])  # the package alone: checked before Cycles renders
+    result = {"scene": scene, "refused": _refusal(work / "package") if checked else None, "entry": None,
+              "skipped": len(plan) - len(todo)}
+    if result["refused"]:
+        return {**result, "rendered": 0, "copied": 0, "seconds": time.perf_counter() - start}
+    if raw:
+        _capture(python, blend, work, config, raw)
+    for step, raw_step in zip(cycles, raw):
+        _file_cycles(raw_step, dataset / step.relative, step)
+    sources = _share_sources(share, scene, config, work / "package")
+
+    def out_path(step):
+        (dataset / step.relative).parent.mkdir(parents=True, exist_ok=True)
+        return dataset / step.relative
+
+    def shared(step):
+        return next((s / step.relative for s in sources if assemble.complete_render(s / step.relative, step)), None)
+
+    def copy(source, out, step):
+        _log(f"{scene}: {step.algorithm} {step.time_s:g} s <- {source}")
+        write_bytes(out, source.read_bytes())
+
+    def render(step, out, _start, _end):
+        _log(f"{scene}: {step.algorithm} {step.time_s:g} s -> {step.relative}")
+        render_package(work / "package", step.algorithm, step.time_s, step.seed, out)
+
+    made = assemble.assemble([step for step in todo if step not in cycles], out_path, render, shared, copy)
+    return {**result, "entry": assemble.scene_entry(scene, config.budgets, config.runs, plan[0].relative),
+            "rendered": len(todo) - len(made["copied"]), "copied": len(made["copied"]),
+            "seconds": time.perf_counter() - start}
+
+
+def _share_sources(share, scene, config, package):
+    """The ``share`` sets whose renders of ``scene`` are interchangeable with this set's: same
+    resolution, path length and seed, and a byte-identical scene package."""
+    same = ("resolution", "max_path_length", "seed")
+    ours, sources = None, []
+    for other in map(pathlib.Path, share):
+        settings = other / CONFIG_FILE
+        if not settings.is_file() or not (other / WORK / scene / "package").is_dir():
+            continue
+        theirs = json.loads(settings.read_text("utf-8"))
+        if not all(theirs.get(key) == getattr(config, key) for key in same):
+            continue
+        ours = ours or _digest(package)
+        if _digest(other / WORK / scene / "package") == ours:
+            sources.append(other)
+    return sources
+
+
+def _digest(folder):
+    """SHA-256 over the relative paths and bytes of every file in ``folder``."""
+    digest = hashlib.sha256()
+    for path in sorted(p for p in pathlib.Path(folder).rglob("*") if p.is_file()):
+        digest.update(str(path.relative_to(folder)).encode("utf-8") + b"\0" + path.read_bytes())
+    return digest.hexdigest()
+
+
+def _renderer(member):
+    return ALGORITHMS[member].renderer
+
+
+def _refusal(package):
+    """Why LuxCore cannot render ``package`` (its ScenePackageError), or None; checked before any
+    render so that a refused scene costs no render time."""
+    from trainer.render.luxcore.scene import convert
+    try:
+        convert(package)
+    except ScenePackageError as err:
+        return str(err)
+    return None
+
+
+def _raw_step(work, step, member):
+    return {"out": str(work / "cycles" / step.relative.replace("/", "_")), "time_s": step.time_s, "seed": step.seed,
+            "guiding": member == "cycles_guiding"}
+
+
+def _capture(python, blend, work, config, steps):
+    """Export the package and render ``steps`` (none: export only) with Cycles in a bpy subprocess."""
+    (work / "cycles").mkdir(parents=True, exist_ok=True)
+    plan = work / "cycles_plan.json"
+    ds.write_json(plan, steps)
+    command = [str(python), "-m", CAPTURE_MODULE, str(blend), "--package", str(work / "package"),
+               "--resolution", str(config.resolution), "--max-path-length", str(config.max_path_length),
+               "--plan", str(plan)]
+    env = {**os.environ, "BLENDER_USER_RESOURCES": os.environ.get("BLENDER_USER_RESOURCES", str(ROOT / ".blender-user")),
+           "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))}
+    with tempfile.TemporaryFile("w+") as errors:
+        # stdout is read as it comes (one line per render: the progress); stderr only on failure.
+        process = subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=errors, text=True)
+        for line in process.stdout:
+            if line.startswith("cycles "):
+                _log(f"{pathlib.Path(blend).stem}: {line.rstrip()}")
+        if process.wait() != 0:
+            errors.seek(0)
+            tail = "\n".join(errors.read().strip().splitlines()[-15:])
+            raise TrainsetError(f"Cycles capture of {blend} failed (exit {process.returncode}):\n{tail}")
+
+
+def _file_cycles(raw, target, step):
+    """Write a Cycles render into the dataset with the header the dataset and resume need."""
+    info = json.loads(pathlib.Path(f"{raw['out']}.json").read_text("utf-8"))
+    if bool(info.get("guiding")) != raw["guiding"]:
+        # The render must be what its header will say: a guiding render filed as plain path
+        # tracing (or the reverse) would poison the set silently.
+        raise TrainsetError(f"{raw['out']}: Cycles rendered with guiding={info.get('guiding')}, the plan asked for "
+                            f"guiding={raw['guiding']} ({CAPTURE_MODULE} must pass the plan's 'guiding')")
+    image = read_exr(raw["out"])
+    header = {**image.header, "algorithm": step.algorithm, "budget_s": float(step.time_s), "seed": int(step.seed),
+              "render_time": float(info["render_s"]), "samples": int(info["samples"]), "source": "cycles"}
+    target.parent.mkdir(parents=True, exist_ok=True)
+    write_exr(target, image.channels, header)
+    os.unlink(raw["out"])
+    os.unlink(f"{raw['out']}.json")
+
+
+# ---- the whole set ------------------------------------------------------------------------------
+
+def build(dataset, blend_files, config=Config(), client=None, share=()):
+    """Build (or resume) the set of ``blend_files`` ({scene: path}) in ``dataset``; return it opened.
+    Scenes the pair refuses are left out of it and listed in ``skipped.json`` (``skipped()``);
+    renders the ``share`` sets already have are copied (module docstring)."""
+    dataset = pathlib.Path(dataset)
+    dataset.mkdir(parents=True, exist_ok=True)
+    _check_config(dataset, config)
+    index = _index(dataset, config)
+    refused = {}
+    own_client = client is None
+    if own_client:
+        client = _local_client()
+    try:
+        futures = [client.submit(build_scene, path, dataset, name, config, share=tuple(map(str, share)),
+                                 key=f"scene-{name}", pure=False)
+                   for name, path in sorted(blend_files.items())]
+        from dask.distributed import as_completed
+        for future in progress(as_completed(futures), desc="training set", total=len(futures)):
+            done = future.result()
+            if done["refused"]:
+                refused[done["scene"]] = done["refused"]
+                print(f"note: {done['scene']} skipped for {config.pair}: {done['refused']}", flush=True)
+                continue
+            index["scenes"][done["scene"]] = done["entry"]
+            ds.write_json(dataset / ds.INDEX, index)
+            _log(f"{done['scene']}: {done['rendered']} rendered, {done['copied']} copied, {done['skipped']} kept, "
+                 f"{done['seconds']:.0f} s")
+    finally:
+        if own_client:
+            client.close()
+            client.cluster.close()
+    ds.write_json(dataset / SKIPPED_FILE, dict(sorted(refused.items())))
+    if not index["scenes"]:
+        raise TrainsetError(f"{dataset}: no scene could be built for {config.pair} (skipped: {refused})")
+    ds.write_json(dataset / ds.INDEX, index)
+    return ds.Dataset.open(dataset)
+
+
+def _local_client():
+    from dask.distributed import Client, LocalCluster
+    # One worker, one thread, in this process: one render at a time (see the module docstring).
+    # Port 0: the scheduler's HTTP server always starts; a fixed port would clash between builds.
+    cluster = LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=":0")
+    return Client(cluster)
+
+
+def _check_config(dataset, config):
+    path = dataset / CONFIG_FILE
+    if path.exists():
+        # Sets started before pairs were configurable are the default pair.
+        previous = {"pair": DEFAULT_PAIR.name, **json.loads(path.read_text("utf-8"))}
+        if previous != config.as_dict():
+            raise TrainsetError(f"{path}: the set was started with {previous}; this build asks for "
+                                f"{config.as_dict()}; use another folder or the same settings")
+    else:
+        ds.write_json(path, config.as_dict())
+
+
+def _index(dataset, config):
+    return assemble.open_index(dataset, algorithms(config.pair), TrainsetError, pair=config.pair)
+
+
+def train_model(dataset, out, max_pixels_per_capture=4096, seed=0):
+    """Train the blend forest on every scene of a set built here and save it with what it was
+    trained on (scenes, budgets, runs, resolution, reference time) in its metadata."""
+    from trainer.learn.train import train_and_save
+    dataset = pathlib.Path(dataset)
+    trainset = json.loads((dataset / CONFIG_FILE).read_text("utf-8"))
+    return train_and_save(dataset, out, max_pixels_per_capture, seed, metadata={"trainset": trainset})
+
+
+def build_from_folder(out, blend_files, scenes, config, scheduler=None, share=(), model=None):
+    """``python -m trainer trainset``: build (or resume) the set of the .blend files in
+    ``blend_files`` (only ``scenes`` when given) into ``out``, then train ``model`` if given."""
+    files = blend_scenes(blend_files)
+    if not files:
+        raise TrainsetError(f"no .blend files in {blend_files}")
+    unknown = sorted(set(scenes or []) - set(files))
+    if unknown:
+        raise TrainsetError(f"no .blend for scene(s) {', '.join(unknown)} in {blend_files}")
+    client = None
+    if scheduler:
+        from dask.distributed import Client
+        client = Client(scheduler)
+    start = time.perf_counter()
+    chosen = {name: files[name] for name in scenes} if scenes else files
+    built = build(out, chosen, config, client, share)
+    print(f"{len(built.scenes)} scene(s) in {out} ({len(skipped(out))} skipped); "
+          f"{time.perf_counter() - start:.0f} s "
+          f"({config.render_seconds(len(chosen)):.0f} s of render budgets)")
+    if model:
+        trained = train_model(out, model, seed=config.seed)
+        print(f"model {model}: {model.stat().st_size} bytes, trained in {trained['train_s']:.1f} s")

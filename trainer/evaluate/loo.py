@@ -1,0 +1,29 @@
+"""Leave-one-scene-out: one forest per held-out scene, trained on all the others, and the error
+records of every method on the held-out scene (``trainer.evaluate.records``)."""
+
+import time
+
+from trainer.data.dataset import DatasetError
+from trainer.evaluate.records import scene_errors
+from trainer.learn.train import train_forest
+from trainer.progress import progress
+
+
+def leave_one_out(dataset, max_pixels_per_capture=4096, seed=0, on_forest=None):
+    """Records of every scene, each evaluated with a forest trained on all the other scenes.
+
+    ``on_forest(held_out, forest, names, train_s)``, if given, is called with each forest and the
+    seconds it took to train (the bench's weight maps and timings)."""
+    scenes = dataset.scenes
+    if len(scenes) < 2:
+        raise DatasetError(f"{dataset.root}: leave-one-scene-out needs 2+ scenes, found {len(scenes)}")
+    records, cache = [], {}
+    for held_out in progress(scenes, desc="leave-one-scene-out"):
+        start = time.perf_counter()
+        forest, names = train_forest(dataset, [s for s in scenes if s != held_out], max_pixels_per_capture, seed,
+                                     cache)
+        if on_forest is not None:
+            on_forest(held_out, forest, names, time.perf_counter() - start)
+        records += scene_errors(dataset, held_out, forest, names)
+    return records
+

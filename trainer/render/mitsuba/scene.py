@@ -1,0 +1,229 @@
+"""Scene package -> Mitsuba 3 scene, with the Cycles -> Mitsuba conversions of NOTES.md.
+
+Meshes are read, degenerate triangles dropped, and placed in world space by ``trainer/render/geometry.py`` (so
+the scene's bounding box and the emitter offsets are world-space facts).  Conversions:
+opaque BSDFs inside ``twosided``; GGX with ``alpha = roughness**2`` and smooth below
+``SMOOTH_ALPHA``; light objects are one-sided emitters with a ``null`` BSDF (they do not block
+camera or BSDF rays; see the tracer for shadow rays); an emissive mesh emits from both sides as
+two copies, the second flipped and moved behind the first by a tiny world-space offset, because a
+Mitsuba ``area`` emitter emits from its front side only.
+
+Unit size: the Mitsuba scene is the package's scene moved and scaled so that its geometry's
+bounding box is centred on the origin with a diagonal of 1 (``p_mi = (p - center) * scale``).
+Mitsuba offsets spawned rays by ~1e-4 x (1 + |p|), an absolute amount below unit coordinates, so a
+mm-sized scene leaked light around every corner (its ``path`` lost half a 1e-3 Cornell box); at
+unit size every scene gets the same relative precision.  The image does not change: radiance
+(area lights, emissive meshes, the world) is scale-free, and point / spot intensities (W/sr, whose
+irradiance falls as I / d^2) are multiplied by ``scale**2``.  Camera positions and clip distances
+are scaled too; directions (camera axes, envmap rotation) are unchanged.
+"""
+
+import dataclasses
+import itertools
+import pathlib
+
+import mitsuba as mi
+import numpy as np
+
+from addon.core import scene_package as sp
+from trainer.render.geometry import EMITTER_OFFSET, UnitSize, flipped_behind, world_mesh
+from trainer.render import mitsuba as _variant  # noqa: F401  (selects llvm_ad_rgb)
+
+# Local -Z (Blender's emitting direction) onto Mitsuba's local +Z.
+FLIP_Z = np.diag([1.0, -1.0, -1.0, 1.0])
+# Cycles' glass refracts without the 1/eta^2 radiance scaling of Mitsuba's Radiance mode (its
+# transmission throughput is 1 - F, smooth or rough): Cycles' camera paths carry Mitsuba's
+# *Importance*-mode BSDFs, the only mode-dependent factor of Mitsuba's dielectrics.  Particles
+# traced from the lights (photons) need the adjoint of that, which is Mitsuba's Radiance mode.
+CAMERA_PATH_MODE = mi.TransportMode.Importance
+LIGHT_PATH_MODE = mi.TransportMode.Radiance
+# Id suffix of a light shape that camera rays do not see (Blender's ``visible_camera`` off): the
+# tag travels with the Mitsuba scene, so ``mi.render`` with either integrator honours it.
+CAMERA_HIDDEN = "_camera_hidden"
+_SERIALS = itertools.count()
+
+
+@dataclasses.dataclass
+class LoadedScene:
+    mi_scene: object          # mi.Scene
+    package: sp.ScenePackage
+    resolution: tuple         # (W, H)
+    max_depth: int            # Mitsuba max_depth = scene package max_path_length (segments)
+    # Bounding-box diagonal of the geometry in Mitsuba units: what SPPM's radius is relative to.
+    # 1.0 after normalisation (and for a scene without geometry).
+    extent: float
+    package_dir: pathlib.Path
+    dropped_triangles: dict   # shape name -> degenerate triangles dropped
+    scale: float = 1.0        # Mitsuba units per package unit (1 / the package's diagonal)
+    center: tuple = (0.0, 0.0, 0.0)  # package point at the Mitsuba origin
+    # Unique per load in this process: keys recorded kernels (dr.freeze) to this very scene,
+    # where id() could be reused by a later scene once this one is freed.
+    serial: int = dataclasses.field(default_factory=lambda: next(_SERIALS))
+
+
+def load_scene(package_dir):
+    """Load and validate a scene package and build its Mitsuba scene."""
+    package_dir = pathlib.Path(package_dir)
+    package = sp.load_package(package_dir)
+    root = package.root
+    dropped, meshes = {}, []
+    for shape in package.shapes:
+        mesh, n_dropped = world_mesh(root / shape.mesh, shape)
+        dropped[shape.name] = n_dropped
+        if len(mesh.faces):
+            meshes.append((shape, mesh))
+    unit = UnitSize.of([m.positions for _, m in meshes])
+    scene = {"type": "scene", "sensor": _sensor(package.camera, unit)}
+    for i, (shape, mesh) in enumerate(meshes):
+        material = package.materials[shape.material]
+        mesh = dataclasses.replace(mesh, positions=unit.points(mesh.positions))
+        for j, obj in enumerate(_shape_objects(shape, mesh, material, root)):
+            scene[f"shape{i}_{j}"] = obj
+    for i, light in enumerate(package.lights):
+        scene[f"light{i}" + ("" if light.visible_camera else CAMERA_HIDDEN)] = _light(light, unit)
+    if package.world is not None:
+        scene["world"] = _world(package.world, root)
+    return LoadedScene(mi.load_dict(scene), package, tuple(package.camera.resolution),
+                       package.max_path_length, unit.extent, package_dir, dropped,
+                       unit.scale, tuple(unit.center))
+
+
+def hidden_from_camera(scene, si):
+    """Mask of the lanes of ``si`` that hit a light hidden from the camera.
+
+    Cycles skips such a light on camera rays only (``PATH_RAY_CAMERA``: the first segment, which
+    passes through other lights); after any reflection or refraction it is seen as usual.  The
+    caller applies this to the camera segment.  One comparison per hidden light.
+    """
+    hidden = mi.Bool(False)
+    for shape in scene.shapes():
+        if shape.id().endswith(CAMERA_HIDDEN):
+            hidden |= si.shape == mi.ShapePtr(shape)
+    return hidden
+
+
+# ---------------------------------------------------------------------------------------------
+# Meshes
+# ---------------------------------------------------------------------------------------------
+def _mi_mesh(name, mesh, bsdf, emitter=None):
+    props = mi.Properties()
+    props["bsdf"] = bsdf
+    if emitter is not None:
+        props["emitter"] = emitter
+    out = mi.Mesh(name, len(mesh.positions), len(mesh.faces), props,
+                  mesh.normals is not None, mesh.uvs is not None)
+    params = mi.traverse(out)
+    params["vertex_positions"] = mesh.positions.astype(np.float32).ravel()
+    params["faces"] = mesh.faces.astype(np.uint32).ravel()
+    if mesh.normals is not None:
+        params["vertex_normals"] = mesh.normals.astype(np.float32).ravel()
+    if mesh.uvs is not None:
+        params["vertex_texcoords"] = mesh.uvs.astype(np.float32).ravel()
+    params.update()
+    return out
+
+
+def _shape_objects(shape, mesh, material, root):
+    """The Mitsuba meshes of one package shape (two for a two-sided emitter)."""
+    if material.type != "emission":
+        return [_mi_mesh(shape.name, mesh, mi.load_dict(_bsdf(material, root)))]
+    black = mi.load_dict({"type": "twosided", "bsdf": {"type": "diffuse", "reflectance": 0.0}})
+    front = _mi_mesh(shape.name, mesh, black, _area(material.radiance))
+    if not material.two_sided:
+        return [front]
+    back = flipped_behind(mesh, EMITTER_OFFSET)  # the mesh is at unit size
+    return [front, _mi_mesh(f"{shape.name}.back", back, black, _area(material.radiance))]
+
+
+# ---------------------------------------------------------------------------------------------
+# Materials, lights, camera, world
+# ---------------------------------------------------------------------------------------------
+def _rgb(value):
+    return {"type": "rgb", "value": [float(c) for c in value]}
+
+
+def _color(value, root):
+    if isinstance(value, sp.Texture):
+        return {"type": "bitmap", "filename": str(root / value.path),
+                "raw": value.colorspace == "linear"}
+    return _rgb(value)
+
+
+def _bsdf(material, root):
+    color = _color(material.color, root)
+    alpha = material.alpha()
+    if material.type == "diffuse":
+        return {"type": "twosided", "bsdf": {"type": "diffuse", "reflectance": color}}
+    if material.type == "conductor":
+        lobe = {"type": "conductor", "material": "none", "specular_reflectance": color}
+        if alpha > 0.0:
+            lobe.update(type="roughconductor", distribution="ggx", alpha=alpha)
+        return {"type": "twosided", "bsdf": lobe}
+    lobe = {"type": "dielectric", "int_ior": material.ior, "ext_ior": 1.0,
+            "specular_reflectance": color, "specular_transmittance": _color(material.color, root)}
+    if alpha > 0.0:
+        lobe.update(type="roughdielectric", distribution="ggx", alpha=alpha)
+    return lobe
+
+
+def _area(radiance):
+    return mi.load_dict({"type": "area", "radiance": _rgb(radiance)})
+
+
+def _light(light, unit):
+    m = unit.matrix(light.to_world)
+    if light.type == "point":
+        return {"type": "point", "position": unit.points(light.position).tolist(),
+                "intensity": _rgb(unit.intensity(light.intensity))}
+    if light.type == "spot":
+        origin, forward, up = m[:3, 3], -m[:3, 2], m[:3, 1]
+        return {"type": "spot", "intensity": _rgb(unit.intensity(light.intensity)),
+                "cutoff_angle": light.cutoff_deg, "beam_width": light.beam_width_deg,
+                "to_world": mi.ScalarTransform4f().look_at(origin, origin + forward, up)}
+    half = np.array(light.size, dtype=np.float64) / 2.0
+    sx, sy = (half[0], half[1]) if light.shape == "rectangle" else (half[0], half[0])
+    to_world = m @ np.diag([sx, sy, 1.0, 1.0]) @ FLIP_Z
+    return {"type": light.shape, "to_world": mi.ScalarTransform4f(to_world.tolist()),
+            "bsdf": {"type": "null"}, "emitter": {"type": "area", "radiance": _rgb(light.radiance)}}
+
+
+def _sensor(cam, unit):
+    m = unit.matrix(cam.to_world)
+    origin, forward, up = m[:3, 3], -m[:3, 2], m[:3, 1]
+    width, height = cam.resolution
+    return {"type": "perspective", "fov": cam.fov_deg, "fov_axis": cam.fov_axis,
+            "near_clip": cam.near * unit.scale, "far_clip": cam.far * unit.scale,
+            "to_world": mi.ScalarTransform4f().look_at(origin, origin + forward, up),
+            "film": {"type": "hdrfilm", "width": width, "height": height,
+                     "rfilter": {"type": "box"}, "pixel_format": "rgb"},
+            "sampler": {"type": "independent", "sample_count": 1}}
+
+
+def _world(world, root):
+    if world.type == "constant":
+        return {"type": "constant", "radiance": _rgb(world.radiance)}
+    return {"type": "envmap", "bitmap": _blender_rows(root / world.texture),
+            "scale": world.strength,
+            "to_world": mi.ScalarTransform4f(np.asarray(world.to_world).tolist())}
+
+
+def _blender_rows(path):
+    """The equirectangular map resampled so that Mitsuba's row lookup gives Blender's.
+
+    Cycles interpolates rows centred at ``v H - 0.5`` (``v`` from the top) and wraps across the
+    poles (within half a texel of a pole it blends the first and the last row: measured with a
+    ramp map), Mitsuba's envmap at ``v (H' - 1)``.  With H' = 2H + 1 rows, Mitsuba's rows fall at
+    v = j / 2H: the odd ones on Blender's texel centres (the texels themselves), the even ones
+    half-way between (the mean of the two neighbours), the first and last on the poles (the mean
+    of the first and last texel).  Both are linear between those points, so the lookups agree
+    exactly; columns already agree ((i + 0.5) / W in both) and are kept.
+    """
+    rgb = mi.Bitmap(str(path)).convert(mi.Bitmap.PixelFormat.RGB, mi.Struct.Type.Float32,
+                                       srgb_gamma=False)
+    rows = np.asarray(rgb, dtype=np.float32)
+    height = rows.shape[0]
+    out = np.empty((2 * height + 1,) + rows.shape[1:], np.float32)
+    out[1::2] = rows
+    out[2:-1:2] = 0.5 * (rows[:-1] + rows[1:])
+    out[0] = out[-1] = 0.5 * (rows[0] + rows[-1])
+    return mi.Bitmap(out)
