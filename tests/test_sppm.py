@@ -317,3 +317,23 @@ def test_variance_needs_two_iterations(loaded_scenes):
 def test_result_before_step_is_an_error(loaded_scenes):
     with pytest.raises(RuntimeError, match="step"):
         SPPM(loaded_scenes("cornell"), 0).result()
+
+
+@pytest.mark.parametrize("max_pairs", [1, 37, None])
+def test_hash_grid_finds_exactly_the_pairs_within_each_radius_in_bounded_chunks(max_pairs):
+    """Against brute force: every (point, photon) pair closer than the point's radius, once, however
+    the photons are chunked; no chunk holds more than max_pairs pairs unless it is one photon."""
+    from trainer.render.mitsuba.hash_grid import HashGrid
+    rng = np.random.default_rng(4)
+    points, photons = rng.uniform(0, 1, (300, 3)), rng.uniform(0, 1, (200, 3))
+    radius = rng.uniform(0.05, 0.2, len(points))
+    pixels = np.flatnonzero(rng.uniform(size=len(points)) < 0.8)  # some pixels found no visible point
+    as_mi = lambda a: mi.Point3f(*(mi.Float(a[:, c].astype(np.float32)) for c in range(3)))
+    chunks = list(HashGrid().pairs(as_mi(points), pixels, radius, as_mi(photons), max_pairs))
+    found = sorted(zip(*(np.concatenate(side) for side in zip(*chunks))))
+    d2 = ((points[pixels, None, :].astype(np.float32) - photons[None].astype(np.float32)) ** 2).sum(-1)
+    vp, ph = np.nonzero(d2 <= (radius[pixels, None] ** 2).astype(np.float32))
+    assert found == sorted(zip(pixels[vp], ph)) and len(found) > 200
+    for vp_chunk, ph_chunk in chunks:
+        assert len(vp_chunk) <= (max_pairs or len(found)) or len(set(ph_chunk)) == 1
+    assert len(chunks) > 1 if max_pairs == 37 else True

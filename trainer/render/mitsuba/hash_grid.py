@@ -17,12 +17,17 @@ def cell_hash(cell):
     return (cell[0] * 73856093) ^ (cell[1] * 19349663) ^ (cell[2] * 83492791)
 
 
+# Pairs per gather chunk: the Dr.Jit gathers of a pair (interaction, BSDF, throughput, photon)
+# take a few hundred bytes, so a chunk stays near a gigabyte at most.
+MAX_PAIRS = 2_000_000
+
+
 class HashGrid:
     """Fixed-radius neighbours between visible points and photons: a hash grid in Dr.Jit.
 
     The visible points (one per pixel) are bucketed by cell in numpy; each photon then walks the
     2x2x2 cells that can hold a point within the largest radius, in one Dr.Jit kernel that counts
-    its pairs and, after a prefix sum, a second one that writes them.  A point is taken only from
+    its pairs and, after a prefix sum, a second one that writes them, chunk by chunk of photons.  A point is taken only from
     its own cell (so colliding hashes never count it twice) and only within its own radius.
     """
 
@@ -31,29 +36,36 @@ class HashGrid:
     _CELL = 2.01
     _REACH = 1.001
 
-    def __init__(self):
-        self._pair_vp = self._pair_ph = None
-
-    def pairs(self, position, pixels, radius, photons):
-        """(pixel, photon) index pairs closer than the pixel's radius; numpy int64 arrays."""
+    def pairs(self, position, pixels, radius, photons, max_pairs=None):
+        """(pixel, photon) index pairs closer than the pixel's radius, as numpy int64 arrays, in
+        chunks of consecutive photons holding at most ``max_pairs`` pairs each (``MAX_PAIRS``; a
+        chunk is never less than one photon): the memory of a gather is bounded however wide the
+        radius and however many photons land near the visible points."""
+        max_pairs = MAX_PAIRS if max_pairs is None else int(max_pairs)
         if len(pixels) == 0:
-            return np.zeros(0, np.int64), np.zeros(0, np.int64)
+            return
         reach = float(radius[pixels].max())
         size = self._CELL * reach
         points = dr.gather(mi.Point3f, position, mi.UInt32(pixels.astype(np.uint32)))
         lo = mi.Point3f(*(dr.min(points[c]) - size for c in range(3)))
         grid = self._build(points, pixels, radius, lo, size)
         grid.update(photons=photons, reach=dr.opaque(mi.Float, self._REACH * reach))
-        counts = self._walk(grid, write=False)
-        offsets = dr.prefix_sum(counts)
-        total = int(np.asarray(offsets)[-1] + np.asarray(counts)[-1])
-        if total == 0:
-            return np.zeros(0, np.int64), np.zeros(0, np.int64)
-        grid.update(offsets=offsets, pair_vp=dr.zeros(mi.UInt32, total),
-                    pair_ph=dr.zeros(mi.UInt32, total))
-        self._walk(grid, write=True)
-        return (np.asarray(grid["pair_vp"]).astype(np.int64),
-                np.asarray(grid["pair_ph"]).astype(np.int64))
+        counts = np.asarray(self._walk(grid, write=False)).astype(np.int64)
+        ends = np.cumsum(counts)  # pairs of photons 0..i
+        start = 0
+        while start < len(counts):
+            before = ends[start - 1] if start else 0
+            stop = max(int(np.searchsorted(ends, before + max_pairs, side="right")), start + 1)
+            chunk_counts = counts[start:stop]
+            total = int(chunk_counts.sum())
+            if total:
+                grid.update(photons=dr.gather(mi.Point3f, photons, dr.arange(mi.UInt32, start, stop)),
+                            offsets=mi.UInt32((np.cumsum(chunk_counts) - chunk_counts).astype(np.uint32)),
+                            pair_vp=dr.zeros(mi.UInt32, total), pair_ph=dr.zeros(mi.UInt32, total))
+                self._walk(grid, write=True)
+                yield (np.asarray(grid["pair_vp"]).astype(np.int64),
+                       np.asarray(grid["pair_ph"]).astype(np.int64) + start)
+            start = stop
 
     def _build(self, points, pixels, radius, lo, size):
         cell = mi.Vector3i(dr.floor((points - lo) / dr.opaque(mi.Float, size)))

@@ -266,14 +266,16 @@ class SPPM:
         """Pair photons with visible points, accumulate per class, shrink radii; per-pixel estimate."""
         npix = self._width * self._height
         estimate = np.zeros((npix, 3))
-        vp, ph = self._grid.pairs(vps.si.p, np.flatnonzero(vps.found), self._radius, photons.position)
-        counts = np.bincount(vp, minlength=npix)
-        fits = photons.segments[ph] + vps.prefix[vp] + 1 <= self._max_depth
-        vp, ph = vp[fits], ph[fits]
-        if len(vp):
-            flux = self._pair_flux(vps, photons, vp, ph)
-            classes = combined_class_id(photons.code[ph], photons.letters[ph], vps.prefix[vp])
-            estimate = self._accumulate(vp, classes, flux / (np.pi * self._radius[vp] ** 2)[:, None])
+        counts = np.zeros(npix, np.int64)
+        # Chunk by chunk of photons (``HashGrid.pairs``): the radii change only after all of them.
+        for vp, ph in self._grid.pairs(vps.si.p, np.flatnonzero(vps.found), self._radius, photons.position):
+            counts += np.bincount(vp, minlength=npix)
+            fits = photons.segments[ph] + vps.prefix[vp] + 1 <= self._max_depth
+            vp, ph = vp[fits], ph[fits]
+            if len(vp):
+                flux = self._pair_flux(vps, photons, vp, ph)
+                classes = combined_class_id(photons.code[ph], photons.letters[ph], vps.prefix[vp])
+                estimate += self._accumulate(vp, classes, flux / (np.pi * self._radius[vp] ** 2)[:, None])
         self._shrink(counts)
         return estimate
 
@@ -309,13 +311,13 @@ class SPPM:
         """Sparse (pixel, class) sums of this iteration's contributions; per-pixel estimate."""
         npix = self._width * self._height
         rgb = self._finite(rgb)
-        ids, inverse = np.unique(classes, return_inverse=True)
-        key = inverse * npix + pix
-        sums = np.stack([np.bincount(key, weights=rgb[:, c], minlength=len(ids) * npix)
-                         for c in range(3)], axis=1).reshape(len(ids), npix, 3)
-        for cid, image in zip(ids, sums):
-            self._add_class(int(cid), image)
-        return sums.sum(axis=0)
+        order = np.argsort(classes, kind="stable")
+        ids, starts = np.unique(classes[order], return_index=True)
+        # Added in place, pair by pair: the cost and the memory follow the pairs, not classes x pixels.
+        for cid, rows in zip(ids, np.split(order, starts[1:])):
+            if rgb[rows].any():
+                np.add.at(self._class_sums(int(cid)), pix[rows], rgb[rows])
+        return np.stack([np.bincount(pix, weights=rgb[:, c], minlength=npix) for c in range(3)], axis=1)
 
     def _finite(self, values):
         bad = ~np.isfinite(values)
@@ -325,12 +327,14 @@ class SPPM:
         return values
 
     def _add_class(self, cid, image):
-        if not image.any():
-            return
-        if cid in self._classes:
-            self._classes[cid] += image
-        else:
-            self._classes[cid] = image.copy()
+        if image.any():
+            self._class_sums(cid)[:] += image
+
+    def _class_sums(self, cid):
+        """The (npix, 3) sum over iterations of class ``cid``, made when the class first appears."""
+        if cid not in self._classes:
+            self._classes[cid] = np.zeros((self._width * self._height, 3))
+        return self._classes[cid]
 
     # ------------------------------------------------------------------ output
     def result(self) -> dict[str, np.ndarray]:
