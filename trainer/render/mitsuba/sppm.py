@@ -149,7 +149,9 @@ class SPPM:
         npix = self._width * self._height
         self._radius = np.full(npix, r0)
         self._count = np.zeros(npix)
-        self._classes = {}  # class id -> (npix, 3) float64 sum over iterations
+        # class id -> (npix, 3) sum over iterations, float32 like the EXR it goes to (the image sums
+        # stay float64); a scene at 720p can hold hundreds of classes.
+        self._classes = {}
         self._sum = np.zeros((npix, 3))
         self._sum_sq = np.zeros((npix, 3))
         self.samples = 0
@@ -333,7 +335,7 @@ class SPPM:
     def _class_sums(self, cid):
         """The (npix, 3) sum over iterations of class ``cid``, made when the class first appears."""
         if cid not in self._classes:
-            self._classes[cid] = np.zeros((self._width * self._height, 3))
+            self._classes[cid] = np.zeros((self._width * self._height, 3), np.float32)
         return self._classes[cid]
 
     # ------------------------------------------------------------------ output
@@ -358,8 +360,8 @@ class SPPM:
         for cid in sorted(self._classes):
             name = paths.class_name(cid)
             for i, comp in enumerate("RGB"):
-                image = self._classes[cid][:, i] / n
-                out[paths.class_channel(name, comp)] = image.reshape(shape).astype(np.float32)
+                image = self._classes[cid][:, i] / np.float32(n)
+                out[paths.class_channel(name, comp)] = image.reshape(shape)
         return out
 
 
