@@ -50,21 +50,25 @@ class HashGrid:
         lo = mi.Point3f(*(dr.min(points[c]) - size for c in range(3)))
         grid = self._build(points, pixels, radius, lo, size)
         grid.update(photons=photons, reach=dr.opaque(mi.Float, self._REACH * reach))
-        counts = np.asarray(self._walk(grid, write=False)).astype(np.int64)
+        counts_dr = self._walk(grid, write=False)
+        dr.eval(counts_dr)
+        counts = np.array(counts_dr, dtype=np.int64)  # a copy: nothing below points into Dr.Jit's memory
         ends = np.cumsum(counts)  # pairs of photons 0..i
         start = 0
         while start < len(counts):
             before = ends[start - 1] if start else 0
             stop = max(int(np.searchsorted(ends, before + max_pairs, side="right")), start + 1)
-            chunk_counts = counts[start:stop]
-            total = int(chunk_counts.sum())
+            total = int(ends[stop - 1] - before)
             if total:
-                grid.update(photons=dr.gather(mi.Point3f, photons, dr.arange(mi.UInt32, start, stop)),
-                            offsets=mi.UInt32((np.cumsum(chunk_counts) - chunk_counts).astype(np.uint32)),
-                            pair_vp=dr.zeros(mi.UInt32, total), pair_ph=dr.zeros(mi.UInt32, total))
+                # Offsets and limits stay Dr.Jit arrays: no kernel reads a temporary numpy buffer.
+                lanes = dr.arange(mi.UInt32, start, stop)
+                limit = dr.gather(mi.UInt32, counts_dr, lanes)
+                grid.update(photons=dr.gather(mi.Point3f, photons, lanes), offsets=dr.prefix_sum(limit),
+                            limit=limit, pair_vp=dr.zeros(mi.UInt32, total), pair_ph=dr.zeros(mi.UInt32, total))
                 self._walk(grid, write=True)
-                yield (np.asarray(grid["pair_vp"]).astype(np.int64),
-                       np.asarray(grid["pair_ph"]).astype(np.int64) + start)
+                pair_vp, pair_ph = grid["pair_vp"], grid["pair_ph"]
+                dr.eval(pair_vp, pair_ph)
+                yield np.array(pair_vp, dtype=np.int64), np.array(pair_ph, dtype=np.int64) + start
             start = stop
 
     def _build(self, points, pixels, radius, lo, size):
@@ -76,11 +80,15 @@ class HashGrid:
         start = np.zeros(table + 1, np.uint32)
         np.cumsum(np.bincount(key, minlength=table), out=start[1:])
         sorted_cells = cells[:, order].astype(np.int32)
-        return {"lo": lo, "size": dr.opaque(mi.Float, size), "mask": dr.opaque(mi.UInt32, table - 1),
-                "start": mi.UInt32(start), "pixel": mi.UInt32(pixels[order].astype(np.uint32)),
+        sorted_pixels = pixels[order].astype(np.uint32)
+        r2 = (radius[pixels[order]] ** 2).astype(np.float32)
+        order = order.astype(np.uint32)
+        return {"_numpy": (start, sorted_cells, sorted_pixels, r2, order),  # alive as long as the grid
+                "lo": lo, "size": dr.opaque(mi.Float, size), "mask": dr.opaque(mi.UInt32, table - 1),
+                "start": mi.UInt32(start), "pixel": mi.UInt32(sorted_pixels),
                 "cell": mi.Vector3i(*(mi.Int32(sorted_cells[c]) for c in range(3))),
-                "point": dr.gather(mi.Point3f, points, mi.UInt32(order.astype(np.uint32))),
-                "r2": mi.Float((radius[pixels[order]] ** 2).astype(np.float32))}
+                "point": dr.gather(mi.Point3f, points, mi.UInt32(order)),
+                "r2": mi.Float(r2)}
 
     @dr.syntax
     def _walk(self, grid, write):
@@ -111,9 +119,11 @@ class HashGrid:
             hit = (test & dr.all(dr.gather(mi.Vector3i, grid["cell"], j, test) == cell)
                    & (dr.squared_norm(q - p) <= dr.gather(mi.Float, grid["r2"], j, test)))
             if write:
-                pixel = dr.gather(mi.UInt32, grid["pixel"], j, hit)
-                dr.scatter(grid["pair_vp"], pixel, base + count, hit)
-                dr.scatter(grid["pair_ph"], lane, base + count, hit)
+                # A photon writes at most the pairs it counted: its slots end where the next begin.
+                keep = hit & (count < grid["limit"])
+                pixel = dr.gather(mi.UInt32, grid["pixel"], j, keep)
+                dr.scatter(grid["pair_vp"], pixel, base + count, keep)
+                dr.scatter(grid["pair_ph"], lane, base + count, keep)
             count = dr.select(hit, count + 1, count)
             j = dr.select(test, j + 1, j)
         return count
