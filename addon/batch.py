@@ -24,6 +24,7 @@ asking to report it).
 """
 
 import argparse
+import contextlib
 import importlib
 import math
 import os
@@ -134,17 +135,28 @@ def _open_scene(bpy, args):
     return scene
 
 
-def _start_service(pkg, args, paths):
-    """Launch the service with its work directory at the common folder of ``paths``."""
+@contextlib.contextmanager
+def _service(pkg, args, paths):
+    """The service, with its work directory at the common folder of ``paths``: a running one of
+    that folder, else one started here and stopped at the end.  A request that cannot reach a
+    service started here says how its process ended (a crash, its exit code, its log)."""
     defaults = pkg.preferences
     workdir = pathlib.Path(os.path.commonpath([str(pathlib.Path(p).resolve()) for p in paths]))
     process = pkg.service_client.launch(args.interpreter or defaults.default_interpreter(),
                                         args.project_root or defaults.default_project_root(), workdir)
     verb = "using the running service" if process.shared else "starting the service"
     print(f"{verb} (work directory {workdir})", flush=True)
-    for _ in process.ready_steps():
-        time.sleep(0.1)
-    return process
+    try:
+        for _ in process.ready_steps():
+            time.sleep(0.1)
+        yield process.client
+    except pkg.service_client.ServiceError as err:
+        ended = process.ended()
+        if ended is None or "its log" in str(err):  # running, or the error already says it
+            raise
+        raise pkg.service_client.ServiceError(f"{err}\n{ended}") from err
+    finally:
+        process.stop()
 
 
 def run(pkg, args):
@@ -156,33 +168,24 @@ def run(pkg, args):
     props.pair_settings(algorithms)  # an unknown pair fails before any work
     out = pathlib.Path(args.out).resolve() if args.out else None
     if args.mode == "train":
-        process = _start_service(pkg, args, [args.dataset, out.parent])
-        try:
-            pipeline.train_model(args.dataset, out, process.client, progress)
-        finally:
-            process.stop()
+        with _service(pkg, args, [args.dataset, out.parent]) as client:
+            pipeline.train_model(args.dataset, out, client, progress)
         print(f"model written: {out}")
         return
     scene = _open_scene(bpy, args)
     if args.mode == "add-to-training":
         dataset = pathlib.Path(args.dataset).resolve()
         out = out or dataset.parent / "captures" / pipeline.scene_key(scene)
-        process = _start_service(pkg, args, [dataset, out])
-        try:
-            pipeline.add_to_training_set(scene, out, dataset, args.time, process.client, progress,
+        with _service(pkg, args, [dataset, out]) as client:
+            pipeline.add_to_training_set(scene, out, dataset, args.time, client, progress,
                                          algorithms=algorithms, seed=args.seed,
                                          reference_time_s=args.reference_time)
-        finally:
-            process.stop()
         print(f"scene {scene.name!r} added to {dataset}")
         return
     model = args.model or pkg.preferences.BUNDLED_MODEL
-    process = _start_service(pkg, args, [out])
-    try:
-        files = pipeline.render_and_blend(scene, out, args.time, model, process.client, progress,
+    with _service(pkg, args, [out]) as client:
+        files = pipeline.render_and_blend(scene, out, args.time, model, client, progress,
                                           algorithms=algorithms, seed=args.seed, samples=args.samples)
-    finally:
-        process.stop()
     saved = out / f"{pathlib.Path(bpy.data.filepath).stem or 'scene'}_blended.blend"
     bpy.ops.wm.save_as_mainfile(filepath=str(saved), copy=True)
     print(f"blended: {files['blended']}\npreview: {files['preview']}\nsummary: {files['summary']}\n"

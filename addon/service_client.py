@@ -19,6 +19,7 @@ import json
 import os
 import pathlib
 import queue
+import signal
 import shutil
 import subprocess
 import threading
@@ -131,6 +132,9 @@ class SharedService:
     def poll_ready(self):
         return self.client
 
+    def ended(self):
+        return None  # another process's service: its end is not this job's to explain
+
     def ready_steps(self, timeout_s=60.0):
         yield from ()
         return self.client
@@ -198,6 +202,18 @@ class ServiceProcess:
                                    f"its log {self.log_path} ends with:\n{self.log_tail()}")
             yield
         return self.client
+
+    def ended(self):
+        """Why the process is gone ("ended with signal SIGSEGV (exit -11); its log ... ends with:
+        ..."), or None while it runs: what a request that could not reach it should say."""
+        code = self.popen.poll()
+        if code is None:
+            return None
+        try:
+            how = f"signal {signal.Signals(-code).name} (exit {code})" if code < 0 else f"exit code {code}"
+        except ValueError:  # a signal number Python has no name for
+            how = f"exit {code}"
+        return f"the service process ended with {how}; its log {self.log_path} ends with:\n{self.log_tail()}"
 
     def log_tail(self):
         try:

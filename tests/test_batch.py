@@ -196,3 +196,29 @@ def test_disagreement_warns_on_stderr(tiny_blend, tmp_path, monkeypatch, check):
     marked = read_exr(out / "disagreement.exr").channel("B")
     assert marked.sum() == round(check["fraction"] * 256)
     assert {(r["x"], r["y"], r["w"], r["h"]) for r in check["regions"]} <= {(x, y, 8, 8) for x in (0, 8) for y in (0, 8)}
+
+
+# The service, crashing (SIGSEGV) as soon as a render job starts: what a native crash in a renderer does.
+_CRASHING_SERVICE = """
+import os, runpy, signal, sys
+sys.path.insert(0, os.getcwd())
+import trainer.service.job_types as job_types
+job_types.render_package = lambda *args, **kwargs: os.kill(os.getpid(), signal.SIGSEGV)
+sys.argv = ["trainer", *sys.argv[3:]]
+runpy.run_module("trainer", run_name="__main__", alter_sys=True)
+"""
+
+
+def test_a_crashed_service_is_named_with_its_signal_and_log(tiny_blend, tmp_path):
+    """The job fails with exit 3 and says the service process died, how, and where its log is,
+    rather than only that the service cannot be reached."""
+    (tmp_path / "crashing_service.py").write_text(_CRASHING_SERVICE)
+    interpreter = tmp_path / "python-crashing"
+    interpreter.write_text(f'#!/bin/sh\nexec {sys.executable} {tmp_path / "crashing_service.py"} "$@"\n')
+    interpreter.chmod(0o755)
+    out = tmp_path / "out"
+    answer = _batch(tiny_blend, "--samples", 4, "--model", _one_split_model(tmp_path / "m.npz", "group.DiffDir"),
+                    "--out", out, "--interpreter", interpreter)
+    assert answer.returncode == 3, answer.stderr[-3000:]
+    assert "the service process ended with signal SIGSEGV (exit -11); its log " in answer.stderr, answer.stderr[-3000:]
+    assert str(out / "service.log") in answer.stderr
