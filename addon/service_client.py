@@ -157,6 +157,10 @@ def attach(workdir):
     return SharedService(ServiceClient(probe.url, probe.token, probe.workdir))
 
 
+# How long a request that could not reach the service waits for its process to end (a crash).
+ENDED_WAIT_S = 2.0
+
+
 class ServiceProcess:
     """A service process started by this add-on: its ready line, its log, and how to stop it."""
 
@@ -205,9 +209,11 @@ class ServiceProcess:
 
     def ended(self):
         """Why the process is gone ("ended with signal SIGSEGV (exit -11); its log ... ends with:
-        ..."), or None while it runs: what a request that could not reach it should say."""
-        code = self.popen.poll()
-        if code is None:
+        ..."), or None while it runs: what a request that could not reach it should say.  A process
+        that is dying (a crash cuts its connections first) gets ``ENDED_WAIT_S`` to finish."""
+        try:
+            code = self.popen.wait(timeout=ENDED_WAIT_S)
+        except subprocess.TimeoutExpired:
             return None
         try:
             how = f"signal {signal.Signals(-code).name} (exit {code})" if code < 0 else f"exit code {code}"
