@@ -150,9 +150,9 @@ def _service(pkg, args, paths):
         for _ in process.ready_steps():
             time.sleep(0.1)
         yield process.client
-    except pkg.service_client.ServiceError as err:
+    except pkg.service_client.ServiceUnreachable as err:
         ended = process.ended()
-        if ended is None or "its log" in str(err):  # running, or the error already says it
+        if ended is None:
             raise
         raise pkg.service_client.ServiceError(f"{err}\n{ended}") from err
     finally:

@@ -36,6 +36,10 @@ class ServiceError(RuntimeError):
     """The service is missing, failed to start, refused a request, or reported a failed job."""
 
 
+class ServiceUnreachable(ServiceError):
+    """A request got no answer: the connection was refused or cut (the process may have died)."""
+
+
 class ServiceClient:
     """HTTP client of one running service; every method is one request."""
 
@@ -60,7 +64,7 @@ class ServiceClient:
                                f"{_error_text(err)}") from err
         except (urllib.error.URLError, OSError) as err:
             reason = getattr(err, "reason", err)
-            raise ServiceError(f"cannot reach the Auto-blend service at {self.url}: {reason}") from err
+            raise ServiceUnreachable(f"cannot reach the Auto-blend service at {self.url}: {reason}") from err
         return json.loads(text) if text.strip() else {}
 
     def health(self):

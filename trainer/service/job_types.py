@@ -38,7 +38,8 @@ def _run_dataset(ctx, package, dataset, scene, a, b, a_files, budgets, runs, ref
     Cycles renders), copied from those files.  A render whose file is already there with the
     algorithm, budget and seed this job would use is kept (renders are written atomically, so it is
     complete): resubmitting an interrupted job resumes it (``trainer.data.assemble``).  The scene's
-    index entry is written last and replaces any earlier entry of that scene, so the dataset lists the scene only once all its files exist.
+    index entry is written last and replaces any earlier entry of that scene, so the dataset lists
+    the scene only once all its files exist.
     """
     from trainer.data import dataset as ds
     scene = scene or re.sub(r"[^A-Za-z0-9_.-]", "_", package.name)
