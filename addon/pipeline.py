@@ -161,7 +161,9 @@ def render_and_blend_steps(scene, workdir, time_s, model_path, service, algorith
     mitsuba = yield from follow_job(service, "render", {
         "package": service_path(service, package), "algorithm": integrator,
         **({"time_s": float(time_s)} if samples is None else {"samples": int(samples)}),
-        "seed": int(seed), "out": service_path(service, paths["mitsuba"])}, 0.45, 0.85)
+        "seed": int(seed), "out": service_path(service, paths["mitsuba"]),
+        # Only what the model reads: a 720p frame has hundreds of classes (trainer/render/columns.py).
+        "columns": list(model.feature_names)}, 0.45, 0.85)
     cpu.append(budget.read_cpu())
     yield from follow_job(service, "features", {
         "a": service_path(service, paths["cycles"]), "b": service_path(service, paths["mitsuba"]),

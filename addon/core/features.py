@@ -33,6 +33,13 @@ Rules, each tested:
   valid: validity stays defined by the path families.
 - Only columns carrying energy somewhere become features ("leave out what a scene does not need");
   the model's ``feature_names`` fix the column order, and an absent name is a column of zeros.
+- *Reduced renders* (a production frame's, ``render_columns``): a renderer told which columns a
+  model reads keeps one luminance channel (``<column>.Y``) per class the model reads, folds every
+  other class into ``class.rest.Y`` and accumulates the model's ``agg.*.Y`` over all classes
+  itself, so its memory follows the model, not the hundreds of classes of a 720p frame.  The
+  family total (kept classes + rest) and every share are those of the full render; an aggregate
+  is its own sum over classes instead of a sum of float32 shares (a rounding apart).  Renders that
+  give class columns must be all full or all reduced alike.
 - Memory: features are computed block by block of image rows (``CHUNK_PIXELS``), and only the
   columns asked for (``model_features``, ``feature_blocks``): every contribution still adds to its
   family's total, but only the shares a model reads are kept.  The 3x3 box reads one halo row on
@@ -50,6 +57,8 @@ from .paths import CLASS_PREFIX, GROUP_PREFIX, GROUPS, class_id
 REC709 = np.array([0.2126, 0.7152, 0.0722])
 FAMILIES = (CLASS_PREFIX, GROUP_PREFIX)
 AGGREGATE_PREFIX = "agg."
+REST_COLUMN = f"{CLASS_PREFIX}rest"
+LUMINANCE = "Y"
 PAIR_PREFIX = "pair."
 PAIR_COLUMNS = [f"{PAIR_PREFIX}{name}" for name in ("contrast", "contrast3x3", "noise.a", "noise.b")]
 # Pixels per block of rows: a block's float64 luminances stay in the CPU cache, and memory is set by
@@ -69,6 +78,8 @@ def luminance(rgb):
 
 def _check_column(column):
     family, _, name = column.partition(".")
+    if column == REST_COLUMN:
+        return
     if family + "." == CLASS_PREFIX:
         class_id(name)
     elif name not in GROUPS:
@@ -91,30 +102,54 @@ class _Plan:
     """
 
     def __init__(self, renders):
-        providers = {}
+        providers, given = {}, {}
         for channels in renders:
-            for column in sorted({n.rsplit(".", 1)[0] for n in channels if n.startswith(FAMILIES)}):
-                _check_column(column)
-                missing = [c for c in _COMPONENTS if f"{column}.{c}" not in channels]
-                if missing:
-                    raise ValueError(f"contribution {column!r} lacks channel(s) {', '.join(missing)}")
-                providers.setdefault(column, []).append(channels)
+            columns = {n.rsplit(".", 1)[0] for n in channels if n.startswith(FAMILIES + (AGGREGATE_PREFIX,))}
+            for column in sorted(columns):
+                if column.startswith(AGGREGATE_PREFIX):
+                    aggregate_keys_check(column)
+                else:
+                    _check_column(column)
+                if f"{column}.{LUMINANCE}" not in channels:
+                    missing = [c for c in _COMPONENTS if f"{column}.{c}" not in channels]
+                    if missing:
+                        raise ValueError(f"contribution {column!r} lacks channel(s) {', '.join(missing)} "
+                                         f"(or one {column}.{LUMINANCE})")
+                (given if column.startswith(AGGREGATE_PREFIX) else providers).setdefault(column, []).append(channels)
         if not providers:
             raise ValueError("no class.* or group.* contribution channels in any render")
         self.providers = providers
         self.families = {family: [c for c in providers if c.startswith(family)] for family in FAMILIES}
-        self.aggregates = {}
-        for column in self.families[CLASS_PREFIX]:
-            for key in aggregate_keys(column[len(CLASS_PREFIX):]):
-                self.aggregates.setdefault(key, []).append(column)
+        self.given = given
+        self.aggregates = {} if self._reduced(renders) else self._member_aggregates()
         self.pair = None
         if len(renders) == 2 and all(c in r for r in renders for c in _COMPONENTS):
             self.pair = tuple(tuple(r[c] for c in _COMPONENTS) for r in renders)
         self.shape = self._common_shape(renders)
 
+    def _reduced(self, renders):
+        """True for reduced renders (their ``agg.*`` come with them); mixed ones are an error."""
+        layouts = {tuple(sorted(n for n in channels if n.startswith((CLASS_PREFIX, AGGREGATE_PREFIX))))
+                   for channels in renders if any(n.startswith(CLASS_PREFIX) for n in channels)}
+        reduced = [any(n.startswith(REST_COLUMN + ".") for n in layout) for layout in layouts]
+        if any(reduced) and len(layouts) > 1:
+            raise ValueError("renders with class channels must be all full or all reduced with the same "
+                             f"columns ({REST_COLUMN}); got {len(layouts)} different layouts")
+        if self.given and not any(reduced):
+            raise ValueError(f"agg.* channels ({', '.join(sorted(self.given))}) come only with a reduced "
+                             f"render, which has {REST_COLUMN}")
+        return any(reduced)
+
+    def _member_aggregates(self):
+        aggregates = {}
+        for column in self.families[CLASS_PREFIX]:
+            for key in aggregate_keys(column[len(CLASS_PREFIX):]):
+                aggregates.setdefault(key, []).append(column)
+        return aggregates
+
     def _common_shape(self, renders):
-        arrays = [(f"{column}.{c}", channels[f"{column}.{c}"])
-                  for column, sources in self.providers.items() for channels in sources for c in _COMPONENTS]
+        arrays = [(name, channels[name]) for column, sources in (*self.providers.items(), *self.given.items())
+                  for channels in sources for name in _column_channels(channels, column)]
         if self.pair:
             arrays += [(c, channels[c]) for channels in renders for c in _COMPONENTS]
         shape = np.shape(arrays[0][1])
@@ -126,8 +161,8 @@ class _Plan:
 
     def names(self):
         """Every column these renders give, in ``path_features``' order."""
-        names = [column for family in FAMILIES for column in self.families[family]]
-        names += list(self.aggregates)
+        names = [column for family in FAMILIES for column in self.families[family] if column != REST_COLUMN]
+        names += list(self.aggregates) + list(self.given)
         if self.pair:
             names += PAIR_COLUMNS
         return names
@@ -142,12 +177,12 @@ class _Plan:
                 continue
             total, kept = 0, {}
             for column in self.families[family]:
-                summed = 0.0
-                for channels in self.providers[column]:
-                    summed = summed + _clean(_rows_luminance([channels[f"{column}.{c}"] for c in _COMPONENTS], rows))
+                summed = self._luminance(self.providers[column], column, rows)
                 total = total + summed
                 if column in needed:
                     kept[column] = summed
+            if family == CLASS_PREFIX:
+                kept.update((key, self._luminance(self.given[key], key, rows)) for key in wanted & set(self.given))
             has_energy = total > 0
             valid |= has_energy
             safe_total = np.where(has_energy, total, 1.0)
@@ -164,11 +199,28 @@ class _Plan:
                 X[:, j] = shares[name].reshape(-1)
         return X, valid.reshape(-1)
 
+    @staticmethod
+    def _luminance(sources, column, rows):
+        """Float64 luminance of ``column`` in image ``rows``, summed over the renders giving it."""
+        summed = 0.0
+        for channels in sources:
+            if f"{column}.{LUMINANCE}" in channels:
+                values = np.asarray(channels[f"{column}.{LUMINANCE}"])[rows].astype(np.float64)
+            else:
+                values = _rows_luminance([channels[f"{column}.{c}"] for c in _COMPONENTS], rows)
+            summed = summed + _clean(values)
+        return summed
+
     def row_blocks(self, chunk_pixels):
         """Slices of image rows holding about ``chunk_pixels`` pixels each (at least one row)."""
         height, width = self.shape
         step = max(1, int(chunk_pixels) // max(width, 1))
         return [slice(start, min(height, start + step)) for start in range(0, height, step)]
+
+
+def _column_channels(channels, column):
+    luminance_channel = f"{column}.{LUMINANCE}"
+    return [luminance_channel] if luminance_channel in channels else [f"{column}.{c}" for c in _COMPONENTS]
 
 
 def _rows_luminance(rgb, rows, halo=0):
@@ -242,6 +294,32 @@ def aggregate_keys(name):
     if vertices and "S" not in vertices:
         keys.append(f"{AGGREGATE_PREFIX}diffuse_only")
     return keys
+
+
+def aggregate_keys_check(key):
+    """Raise unless ``key`` is an ``agg.*`` column some class counts in."""
+    fixed = {f"{AGGREGATE_PREFIX}{k}" for k in ("caustic", "specular_seen", "diffuse_only")}
+    if key in fixed or re.fullmatch(rf"{re.escape(AGGREGATE_PREFIX)}(length\.[1-9]\d*|specular\.\d+)", key):
+        return
+    raise ValueError(f"unknown aggregate column {key!r}")
+
+
+def render_columns(names):
+    """What a reduced render must give for the features ``names``: (class columns kept, ``agg.*``
+    columns), both sorted; every other class goes to ``REST_COLUMN``."""
+    classes = sorted({n for n in names if n.startswith(CLASS_PREFIX) and n != REST_COLUMN})
+    aggregates = sorted({n for n in names if n.startswith(AGGREGATE_PREFIX)})
+    for column in classes:
+        _check_column(column)
+    for key in aggregates:
+        aggregate_keys_check(key)
+    return classes, aggregates
+
+
+def column_targets(name, classes, aggregates):
+    """The reduced columns a contribution of class ``name`` (``"LDSE"``) adds its luminance to."""
+    own = CLASS_PREFIX + name
+    return [own if own in classes else REST_COLUMN] + [k for k in aggregate_keys(name) if k in aggregates]
 
 
 def pair_columns(rgb_a, rgb_b):

@@ -63,8 +63,10 @@ def render(package_dir, algorithm, time_s, seed, out_exr, progress=None, passes=
         "resolution": f"{width}x{height}",
         "scene": str(package_dir.resolve()),
         "mitsuba_version": mi.__version__,
-        "options": ", ".join(f"{k}={v}" for k, v in sorted(opts.items())),
+        "options": ", ".join(f"{k}={v}" for k, v in sorted(opts.items()) if k != "columns"),
     }
+    if opts.get("columns") is not None:
+        header["reduced_columns"] = len(opts["columns"])
     write_exr(out_exr, algo.result(), header)
     return header
 
@@ -82,13 +84,15 @@ def render_cli(args):
 PATH_SPP_PER_PASS = 4
 
 
-def render_package(package, algorithm, time_s, seed, out, progress=None, spp_per_pass=None, samples=None):
+def render_package(package, algorithm, time_s, seed, out, progress=None, spp_per_pass=None, samples=None,
+                   columns=None):
     """``render`` with the work given as the service and the training sets give it: its header.
 
     ``time_s`` is an equal-time budget; ``samples`` instead is a fixed amount of work, the same image
     on every machine: that many samples per pixel for the path tracer (passes of ``spp_per_pass``,
     by default the largest divisor of ``samples`` up to ``PATH_SPP_PER_PASS``), that many iterations
-    for SPPM (one camera sample per pixel each).
+    for SPPM (one camera sample per pixel each).  ``columns`` (a model's feature names) makes it a
+    reduced render (trainer/render/columns.py).
     """
     passes = None
     if samples is not None and algorithm == "path":
@@ -97,4 +101,6 @@ def render_package(package, algorithm, time_s, seed, out, progress=None, spp_per
     elif samples is not None:
         passes = samples
     options = {} if spp_per_pass is None else {"spp_per_pass": spp_per_pass}
+    if columns is not None:
+        options["columns"] = list(columns)
     return render(package, algorithm, time_s, seed, out, progress=progress, passes=passes, **options)

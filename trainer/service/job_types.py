@@ -23,9 +23,10 @@ from trainer.service.runner import error_text
 ALGORITHM_NAMES = names("mitsuba")
 
 
-def _run_render(ctx, package, algorithm, time_s, out, seed, spp_per_pass, samples):
+def _run_render(ctx, package, algorithm, time_s, out, seed, spp_per_pass, samples, columns):
     progress = ctx.render_callback() if samples is None else ctx.work_callback(samples)
-    return {"header": render_package(package, algorithm, time_s, seed, out, progress, spp_per_pass, samples)}
+    return {"header": render_package(package, algorithm, time_s, seed, out, progress, spp_per_pass, samples,
+                                     columns)}
 
 
 # ---- dataset --------------------------------------------------------------------------------------
@@ -208,6 +209,12 @@ def _check_dataset_params(params, workdir):
 
 
 def _check_render_params(params, workdir):
+    if params["columns"] is not None:
+        from addon.core.features import render_columns
+        try:
+            render_columns(params["columns"])
+        except ValueError as err:
+            raise ParamError("columns", str(err)) from None
     if (params["time_s"] is None) == (params["samples"] is None):
         raise ParamError("time_s", "give either a time budget (time_s) or a fixed amount of work (samples)"
                          if params["time_s"] is None else "and samples are both given: give one of them")
@@ -244,6 +251,10 @@ JOB_TYPES = {job_type.name: job_type for job_type in (
         seed_param("seed of the render"),
         Param("spp_per_pass", "int", "samples per pixel of one progressive pass (default: renderer's)",
               None, minimum=1),
+        Param("columns", "strs", "feature names the render is for (a model's feature_names): a reduced "
+                                 "render, luminance of those classes and agg.* only, every other class "
+                                 "in class.rest (default: every class, R/G/B)", None,
+              max_items=MAX_FEATURE_NAMES),
     ), _run_render, _check_render_params),
     JobType("dataset", "add a scene to a training set: reference + A, B x budgets x runs", (
         Param("package", "package", "scene package directory"),

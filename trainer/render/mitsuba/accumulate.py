@@ -8,7 +8,8 @@ appended to a per-pass overflow list (``dr.scatter_inc``); ``Accumulator.commit`
 classes slots and adds the list.  Only if the list overflows (typically in the first pass) are
 the slots grown and the pass traced again with the same seed, adding only the new slots'
 contributions: nothing is lost or counted twice, and the cost of a scatter never depends on the
-number of classes.  Per-pixel sums of the samples and of their squares (for the variance) come
+number of classes.  A reduced render (``columns``, trainer/render/columns.py) has a fixed table
+instead, up to a few slots per class of one luminance value each, and never overflows.  Per-pixel sums of the samples and of their squares (for the variance) come
 from per-pass buffers folded into float64 numpy totals; the class buffer is folded into float64
 every ``FLUSH_PASSES`` passes, so float32 round-off cannot build up over long renders.
 """
@@ -18,9 +19,10 @@ import mitsuba as mi
 import numpy as np
 
 from addon.core import paths
+from addon.core.features import REC709
 from trainer.render import mitsuba as _variant  # noqa: F401  (selects llvm_ad_rgb)
+from trainer.render.columns import UNMAPPED, ReducedColumns
 
-UNMAPPED = 0xFFFFFFFF
 COMPONENTS = ("R", "G", "B")
 FLUSH_PASSES = 64
 F32_MAX = float(np.finfo(np.float32).max)
@@ -68,9 +70,10 @@ class PassBuffers:
     """
 
     def __init__(self, accumulator, capacity, sites, first_slot=0, count_samples=True):
-        n_pixels, slots = accumulator.n_pixels, accumulator.slots
+        n_pixels = accumulator.n_pixels
         self.n_pixels = n_pixels
-        self.table = slots.table()
+        self.table = accumulator.table()
+        self.targets, self.n_ids = accumulator.targets, accumulator.slots.n_classes
         self.classes = accumulator.class_buffer
         self.first_slot = dr.opaque(mi.UInt32, first_slot)
         self.count_samples = count_samples
@@ -87,7 +90,7 @@ class PassBuffers:
     # (``dr.freeze``) trace function takes as input and gives back.
     ARRAYS = ("table", "classes", "first_slot", "total", "total_sq", "counts", "over_pixel",
               "over_class", "over_value")
-    STATIC = ("n_pixels", "capacity", "count_samples")
+    STATIC = ("n_pixels", "capacity", "count_samples", "targets", "n_ids")
 
     def state(self):
         return ({k: getattr(self, k) for k in self.ARRAYS},
@@ -109,6 +112,9 @@ class PassBuffers:
     def add(self, pixel, class_id, value, active, site=0):
         """Scatter one class-tagged contribution (usable inside a symbolic loop)."""
         active = mi.Bool(active) & (dr.max(value) > 0.0)
+        if self.targets:
+            self._add_reduced(pixel, class_id, value, active)
+            return
         slot = dr.gather(mi.UInt32, self.table, class_id, active)
         mapped = active & (slot != UNMAPPED)
         dr.scatter_reduce(dr.ReduceOp.Add, self.classes, value,
@@ -121,6 +127,13 @@ class PassBuffers:
         dr.scatter(self.over_pixel, pixel, at, unmapped)
         dr.scatter(self.over_class, class_id, at, unmapped)
         dr.scatter(self.over_value, value, at, unmapped)
+
+    def _add_reduced(self, pixel, class_id, value, active):
+        luminance = sum(float(w) * value[c] for c, w in enumerate(REC709))
+        for k in range(self.targets):
+            slot = dr.gather(mi.UInt32, self.table, k * self.n_ids + class_id, active)
+            dr.scatter_reduce(dr.ReduceOp.Add, self.classes, luminance, slot * self.n_pixels + pixel,
+                              active & (slot != UNMAPPED), mode=REDUCE_MODE)
 
     def add_sample(self, pixel, value):
         """Scatter a whole sample's value (the image and its second moment)."""
@@ -152,16 +165,28 @@ class PassBuffers:
 class Accumulator:
     """Running totals over passes, and the EXR channels they give."""
 
-    def __init__(self, n_pixels, max_length):
+    def __init__(self, n_pixels, max_length, columns=None):
         self.n_pixels = n_pixels
         self.slots = ClassSlots(max_length)
-        # Room for one slot from the start: Dr.Jit refuses to scatter into an empty array.
-        self.class_buffer = dr.zeros(mi.Float, n_pixels * 3)
-        self.classes = np.zeros((0, n_pixels, 3))      # float64 part of the class sums
+        self.reduced = None if columns is None else ReducedColumns(columns, max_length)
+        if self.reduced is None:
+            self.targets = 0
+            # Room for one slot from the start: Dr.Jit refuses to scatter into an empty array.
+            self.class_buffer = dr.zeros(mi.Float, n_pixels * 3)
+            self.classes = np.zeros((0, n_pixels, 3))      # float64 part of the class sums
+        else:
+            table = self.reduced.table()
+            self.targets, self._reduced_table = table.shape[0], mi.UInt32(table.ravel())
+            self.class_buffer = dr.zeros(mi.Float, len(self.reduced.columns) * n_pixels)
+            self.classes = np.zeros((len(self.reduced.columns), n_pixels))
         self.total = np.zeros((n_pixels, 3))
         self.total_sq = np.zeros((n_pixels, 3))
         self.samples = 0
         self.passes = 0
+
+    def table(self):
+        """The Dr.Jit slot table a pass gathers from (a reduced one is fixed)."""
+        return self.slots.table() if self.reduced is None else self._reduced_table
 
     def run_pass(self, trace, capacity, sites, samples_per_pixel):
         """Run ``trace(buffers)`` until its pass is fully accounted for; return the re-traces.
@@ -209,6 +234,8 @@ class Accumulator:
         return None
 
     def _grow(self):
+        if self.reduced is not None:
+            return
         n_slots = self.slots.n_slots
         missing = max(n_slots, 1) * self.n_pixels * 3 - dr.width(self.class_buffer)
         if missing > 0:
@@ -220,7 +247,7 @@ class Accumulator:
             self.classes = grown
 
     def _flush(self):
-        if self.slots.n_slots:
+        if self.slots.n_slots or self.reduced is not None:
             self.classes += self.class_buffer.numpy().reshape(self.classes.shape)
             self.class_buffer = dr.zeros(mi.Float, dr.width(self.class_buffer))
 
@@ -242,6 +269,8 @@ class Accumulator:
         for c, comp in enumerate(COMPONENTS):
             out[comp] = image(mean[:, c])
             out[paths.VARIANCE_PREFIX + comp] = image(var[:, c])
+        if self.reduced is not None:
+            out.update(self.reduced.channels(self.classes, self.samples, (height, width)))
         for slot, cid in enumerate(self.slots.ids):
             name = paths.class_name(cid)
             for c, comp in enumerate(COMPONENTS):

@@ -57,6 +57,7 @@ import numpy as np
 
 from addon.core import paths
 from trainer.render import mitsuba as _variant  # noqa: F401  (selects llvm_ad_rgb)
+from trainer.render.columns import class_sums
 from trainer.render.mitsuba.hash_grid import HashGrid
 from trainer.render.mitsuba.photons import MAX_NULL_CROSSINGS, PhotonTracer, gather3, scatter_add3, to_numpy3
 from trainer.render.mitsuba.scene import CAMERA_PATH_MODE, hidden_from_camera
@@ -121,6 +122,8 @@ class SPPM:
     initial_radius                float     starting radius in Mitsuba units, i.e. package units x
                                             ``loaded.scale`` (``RADIUS_FRACTION`` x ``extent``)
     sensor                        Sensor    camera to render (the scene's first)
+    columns                       [str]     feature names to render for (a model's): a reduced
+                                            render, ``trainer/render/columns.py`` (None: every class)
     ============================= ========= ==========================================================
 
     Limitations: one eye path per pixel per iteration, so specular surfaces seen by the camera
@@ -133,7 +136,7 @@ class SPPM:
     name = "sppm"
 
     def __init__(self, loaded, seed: int, photons_per_iter: int | None = None, alpha: float = 2 / 3,
-                 initial_radius: float | None = None, *, sensor=None):
+                 initial_radius: float | None = None, *, sensor=None, columns=None):
         self._scene = loaded.mi_scene
         self._sensor = sensor if sensor is not None else self._first_sensor()
         self._width, self._height = (int(v) for v in loaded.resolution)
@@ -149,9 +152,9 @@ class SPPM:
         npix = self._width * self._height
         self._radius = np.full(npix, r0)
         self._count = np.zeros(npix)
-        # class id -> (npix, 3) sum over iterations, float32 like the EXR it goes to (the image sums
-        # stay float64); a scene at 720p can hold hundreds of classes.
-        self._classes = {}
+        # Per-class sums over iterations, float32 like the EXR they go to (the image sums stay
+        # float64): every class, or only what ``columns`` need (trainer/render/columns.py).
+        self._classes = class_sums(npix, self._max_depth, columns)
         self._sum = np.zeros((npix, 3))
         self._sum_sq = np.zeros((npix, 3))
         self.samples = 0
@@ -318,7 +321,7 @@ class SPPM:
         # Added in place, pair by pair: the cost and the memory follow the pairs, not classes x pixels.
         for cid, rows in zip(ids, np.split(order, starts[1:])):
             if rgb[rows].any():
-                np.add.at(self._class_sums(int(cid)), pix[rows], rgb[rows])
+                self._classes.add_pairs(int(cid), pix[rows], rgb[rows])
         return np.stack([np.bincount(pix, weights=rgb[:, c], minlength=npix) for c in range(3)], axis=1)
 
     def _finite(self, values):
@@ -330,13 +333,7 @@ class SPPM:
 
     def _add_class(self, cid, image):
         if image.any():
-            self._class_sums(cid)[:] += image
-
-    def _class_sums(self, cid):
-        """The (npix, 3) sum over iterations of class ``cid``, made when the class first appears."""
-        if cid not in self._classes:
-            self._classes[cid] = np.zeros((self._width * self._height, 3), np.float32)
-        return self._classes[cid]
+            self._classes.add_image(cid, image)
 
     # ------------------------------------------------------------------ output
     def result(self) -> dict[str, np.ndarray]:
@@ -357,11 +354,7 @@ class SPPM:
         for i, comp in enumerate("RGB"):
             out[comp] = mean[:, i].reshape(shape).astype(np.float32)
             out[paths.VARIANCE_PREFIX + comp] = variance[:, i].reshape(shape).astype(np.float32)
-        for cid in sorted(self._classes):
-            name = paths.class_name(cid)
-            for i, comp in enumerate("RGB"):
-                image = self._classes[cid][:, i] / np.float32(n)
-                out[paths.class_channel(name, comp)] = image.reshape(shape)
+        out.update(self._classes.channels(n, shape))
         return out
 
 

@@ -193,7 +193,7 @@ class TaggedPath:
 
     name = "path"
 
-    def __init__(self, loaded, seed, spp_per_pass=4, rr_depth=5):
+    def __init__(self, loaded, seed, spp_per_pass=4, rr_depth=5, columns=None):
         if int(spp_per_pass) < 1:
             raise ValueError(f"spp_per_pass must be >= 1, got {spp_per_pass}")
         self.loaded = loaded
@@ -202,9 +202,11 @@ class TaggedPath:
         self.integrator = mi.load_dict({"type": "autoblend_path", "max_depth": loaded.max_depth,
                                         "rr_depth": int(rr_depth)})
         width, height = loaded.resolution
-        self.accumulator = Accumulator(width * height, loaded.max_depth)
-        # Room for one unmapped contribution per camera path; only a first pass overflows it.
-        self.overflow_capacity = width * height * self.spp_per_pass
+        # ``columns``: a reduced render for those feature names (trainer/render/columns.py).
+        self.accumulator = Accumulator(width * height, loaded.max_depth, columns)
+        # Room for one unmapped contribution per camera path; only a first pass overflows it.  A
+        # reduced render maps every class, so it never overflows.
+        self.overflow_capacity = 1 if columns is not None else width * height * self.spp_per_pass
         self.reruns = 0
 
     @property
