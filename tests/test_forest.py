@@ -2,9 +2,15 @@
 import numpy as np
 import pytest
 from numpy.testing import assert_allclose, assert_array_equal
+from sklearn.tree import DecisionTreeRegressor
 
+from addon.core import infer
+from addon.core.blend import optimal_ratio
+from addon.core.model import load_model, save_model
 from bench.forest import synthetic_features
-from trainer.learn.forest import BlendForest, cap_weights, refine_leaves, theta_of, tree_rows
+from trainer.data.dataset import sample_weights
+from trainer.learn import fastinfer
+from trainer.learn.forest import BlendForest, cap_weights, refine_leaves, theta_of, tree_rows, weight_summary
 
 
 def small_data(seed, n=3000):
@@ -57,54 +63,68 @@ def test_theta_sends_exactly_the_values_above_the_threshold_right(rng):
         assert_array_equal(x >= theta, x.astype(np.float64) > t)
 
 
-def test_leaf_values_are_means_of_the_disjoint_refinement_half(seed):
-    """With unit weights each leaf is the mean of its refinement samples and one prior sample at
-    0.5 (prior_weight 1 x the mean weight 1)."""
+def node_rows(tree, X, node=0, rows=None):
+    """{node: boolean mask of the rows of ``X`` passing through it}, by walking the split rule
+    ``x <= threshold`` (float32 ``x``) down from the root: independent of sklearn's own ``apply``."""
+    rows = np.ones(len(X), bool) if rows is None else rows
+    found = {node: rows}
+    if tree.children_left[node] >= 0:
+        left = X[:, tree.feature[node]] <= tree.threshold[node]
+        found |= node_rows(tree, X, tree.children_left[node], rows & left)
+        found |= node_rows(tree, X, tree.children_right[node], rows & ~left)
+    return found
+
+
+def shrunk_values(tree, X, y, weight, prior, node=0, parent=0.5):
+    """{node: unclamped estimate}: each node's weighted mean of ``y`` with ``prior`` more weight at
+    its parent's estimate (0.5 above the root), the parent's estimate where there is no weight at all."""
+    reached = node_rows(tree, X)
+    values = {}
+
+    def visit(node, parent):
+        mask = reached[node]
+        mass = np.sum(weight[mask]) + prior
+        values[node] = (np.sum(weight[mask] * y[mask]) + prior * parent) / mass if mass > 0 else parent
+        for child in (tree.children_left[node], tree.children_right[node]):
+            if child >= 0:
+                visit(child, values[node])
+
+    visit(0, 0.5)
+    return values
+
+
+@pytest.mark.parametrize("weighted", [False, True], ids=["unit", "weighted"])
+def test_leaf_values_are_shrunk_means_of_the_disjoint_refinement_half(seed, weighted):
+    """Every leaf is the weighted mean of its refinement samples shrunk towards its parent (the root
+    towards 0.5) by one average sample; a leaf no refinement sample reaches gets its parent's value."""
     X, y = small_data(seed, n=1500)
-    forest = BlendForest(n_trees=3, random_state=seed, min_samples_leaf=1).fit(X, y)
+    raw = np.ones(len(y))
+    if weighted:
+        raw = np.random.default_rng(seed).exponential(size=len(y))
+        raw[::7] = 0.0  # rows of weight 0 must not move a leaf
+    forest = BlendForest(n_trees=3, random_state=seed, min_samples_leaf=1).fit(X, y, sample_weight=raw)
+    weight = cap_weights(raw, forest.weight_cap)
+    if weighted:
+        assert 0 < np.sum(weight < raw) <= 0.01 * np.count_nonzero(raw) + 1   # the top 1% is cut
+    prior = forest.prior_weight * weight.mean()
     empty_leaves = 0
     for seed_t, estimator, tree in zip(forest.tree_seeds_, forest.estimators_, forest.trees_):
         structure, refinement = tree_rows(seed_t, len(X), refine=True, bootstrap=False)
         assert len(np.intersect1d(structure, refinement)) == 0
         assert_array_equal(np.sort(np.concatenate([structure, refinement])), np.arange(len(X)))
         assert abs(len(structure) - len(refinement)) <= 1
+        sk = estimator.tree_
+        expected = shrunk_values(sk, X[refinement], y[refinement], weight[refinement], prior)
+        reached = node_rows(sk, X[refinement])
         leaves = np.flatnonzero(tree.feature < 0)
-        refine_leaf = estimator.apply(X[refinement])
-        structure_leaf = estimator.apply(X[structure])
+        assert_allclose(tree.value[leaves], np.clip([expected[leaf] for leaf in leaves], 0, 1).astype(np.float32),
+                        rtol=1e-6)
+        parent = {int(c): n for n in range(sk.node_count) for c in (sk.children_left[n], sk.children_right[n])}
         for leaf in leaves:
-            reached = y[refinement][refine_leaf == leaf]
-            if len(reached):
-                expected = (reached.sum() + 0.5) / (len(reached) + 1)
-            else:  # the empty-leaf rule: the structure half's samples instead
+            if not np.any(weight[refinement][reached[leaf]] > 0):
                 empty_leaves += 1
-                own = y[structure][structure_leaf == leaf]
-                expected = (own.sum() + 0.5) / (len(own) + 1)
-            assert tree.value[leaf] == np.float32(expected)
-    assert empty_leaves > 0, "min_samples_leaf=1 should leave some leaves without refinement samples"
-
-
-def test_weighted_leaf_values_are_weighted_means_of_the_refinement_half(seed):
-    X, y = small_data(seed, n=1500)
-    raw = np.random.default_rng(seed).exponential(size=len(y))
-    raw[::7] = 0.0  # rows of weight 0 must not move a leaf
-    forest = BlendForest(n_trees=2, random_state=seed, min_samples_leaf=1).fit(X, y, sample_weight=raw)
-    weight = cap_weights(raw, forest.weight_cap)
-    assert 0 < np.sum(weight < raw) <= 0.01 * np.count_nonzero(raw) + 1   # the top 1% is cut
-    prior = forest.prior_weight * weight.mean()
-    kept_structure_mean = 0
-    for seed_t, estimator, tree in zip(forest.tree_seeds_, forest.estimators_, forest.trees_):
-        structure, refinement = tree_rows(seed_t, len(X), refine=True, bootstrap=False)
-        refine_leaf, structure_leaf = estimator.apply(X[refinement]), estimator.apply(X[structure])
-        for leaf in np.flatnonzero(tree.feature < 0):
-            w, t = weight[refinement][refine_leaf == leaf], y[refinement][refine_leaf == leaf]
-            if w.sum() > 0:
-                expected = (np.sum(w * t) + 0.5 * prior) / (np.sum(w) + prior)
-            else:  # no refinement mass: the structure half's samples instead
-                kept_structure_mean += 1
-                ws, ts = weight[structure][structure_leaf == leaf], y[structure][structure_leaf == leaf]
-                expected = (np.sum(ws * ts) + 0.5 * prior) / (np.sum(ws) + prior)
-            assert tree.value[leaf] == np.float32(expected)
-    assert kept_structure_mean > 0
+                assert_allclose(tree.value[leaf], np.clip(expected[parent[leaf]], 0, 1), rtol=1e-6)
+    assert empty_leaves > 0, "min_samples_leaf=1 should leave some leaves without refinement weight"
 
 
 def test_unit_weights_give_the_unweighted_forest(seed):
@@ -144,19 +164,21 @@ def test_fit_rejects_bad_sample_weights(weight, message):
         BlendForest().fit(X, y, sample_weight=weight(len(y)))
 
 
-def test_refine_leaves_counts_and_empty_rule():
+def test_refine_leaves_empty_rule_and_prior():
+    """No rows: every leaf is 0.5 (the root's prior, passed down).  Rows that reach only the left
+    subtree, no prior: the right subtree's leaves take the root's value, the mean of those rows."""
     X, y = small_data(7, n=400)
-    from sklearn.tree import DecisionTreeRegressor
     estimator = DecisionTreeRegressor(max_depth=4, random_state=0).fit(X, y)
-    structure_mean = estimator.tree_.value[:, 0, 0].copy()
-    values, count = refine_leaves(estimator, X[:0], y[:0])
-    leaf = estimator.tree_.children_left < 0
-    assert count.sum() == 0
-    assert_array_equal(values[leaf], structure_mean[leaf].astype(np.float32))
-    assert np.all(values[~leaf] == 0)
-    values, count = refine_leaves(estimator, X, np.ones(len(X)))
-    assert count[leaf].sum() == len(X)
-    assert np.all(values[leaf & (count > 0)] == 1)
+    tree = estimator.tree_
+    leaf = tree.children_left < 0
+    values = refine_leaves(estimator, X[:0], y[:0], prior=1.0)
+    assert np.all(values[leaf] == 0.5) and np.all(values[~leaf] == 0)
+    reached = node_rows(tree, X)
+    left_rows, right = reached[tree.children_left[0]], tree.children_right[0]
+    values = refine_leaves(estimator, X[left_rows], y[left_rows], prior=0.0)
+    right_leaves = [n for n, mask in node_rows(tree, X[left_rows], right, np.zeros(left_rows.sum(), bool)).items()
+                    if tree.children_left[n] < 0]
+    assert right_leaves and np.all(values[right_leaves] == np.float32(np.mean(y[left_rows])))
 
 
 def test_trees_differ_with_default_parameters(seed):
@@ -186,6 +208,12 @@ def test_without_refinement_leaves_keep_sklearn_means():
     assert_allclose(forest.predict(X), sklearn_mean(forest, X), rtol=1e-6, atol=1e-7)
     rows, refinement = tree_rows(forest.tree_seeds_[0], len(X), refine=False, bootstrap=True)
     assert len(refinement) == 0 and len(np.unique(rows)) < len(X)
+    # Without a prior the leaves are the means of the rows that grew the tree: sklearn's own values.
+    plain = BlendForest(n_trees=1, refine=False, prior_weight=0, random_state=0).fit(X, y)
+    own = DecisionTreeRegressor(min_samples_leaf=plain.min_samples_leaf, max_depth=plain.max_depth,
+                                random_state=plain.tree_seeds_[0]).fit(X, y).tree_
+    leaf = own.children_left < 0
+    assert_allclose(plain.trees_[0].value[leaf], own.value[leaf, 0, 0], rtol=1e-6)
 
 
 def test_constant_target_predicts_the_constant():
@@ -195,40 +223,118 @@ def test_constant_target_predicts_the_constant():
     assert all(np.all(tree.value[tree.feature < 0] == np.float32(0.3)) for tree in forest.trees_)
     assert_allclose(forest.predict(small_data(6, n=50)[0]), 0.3, rtol=1e-6)
     shrunk = BlendForest(random_state=0).fit(X, np.full(len(X), 0.3)).predict(X)
-    # The prior moves a leaf of k samples by 0.2 / (k + 1): at most 0.1 (one sample).
-    assert np.all((shrunk > 0.3) & (shrunk <= 0.4))
+    # Only the root is shrunk towards 0.5, by one sample of its 250: every leaf then follows its
+    # parent.  A prior at 0.5 in every leaf would move a leaf of one sample by 0.1.
+    assert np.all((shrunk >= np.float32(0.3)) & (shrunk <= 0.3 + 0.2 / 251 + 1e-7)) and shrunk.max() > np.float32(0.3)
 
 
 @pytest.mark.parametrize("prior_weight, expected", [(0.0, 0.75), (1.0, 0.625), (3.0, 0.5625)])
-def test_single_sample_fit_is_shrunk_by_the_prior(prior_weight, expected):
-    X, _ = small_data(8, n=1)
-    forest = BlendForest(prior_weight=prior_weight, random_state=0).fit(X, [0.75])
+def test_single_refinement_sample_is_shrunk_by_the_prior(prior_weight, expected):
+    X, _ = small_data(8, n=2)   # one structure sample (a tree of one leaf), one refinement sample
+    forest = BlendForest(prior_weight=prior_weight, random_state=0).fit(X, [0.75, 0.75])
     assert_array_equal(forest.predict(np.zeros((3, X.shape[1]), np.float32)), np.float32(expected))
 
 
-@pytest.mark.parametrize("sigma_b", [2.0, 4.0])
-def test_exact_target_minimises_the_blend_error(sigma_b):
-    """One pixel population, A = I + N(0, 1), B = I + N(0, sigma_b): the best constant weight is
-    sigma_b^2 / (1 + sigma_b^2).  Trained on the unclamped ratios with weights (A - B)^2 the leaf finds
-    it; trained on the clamped w_opt (the paper's target) it is pulled towards 0.5 (the issue's
-    simulation: MSE 0.800 against 0.811, and 0.941 against 0.981).  n = 40,000 samples: the exact
-    leaf's standard error is ~0.005, so 0.02 is 4 standard errors (false failure < 1e-4)."""
-    rng = np.random.default_rng(0)
-    n = 40_000
+def gray(values):
+    """(n, 3) RGB pixels of luminance ``values``."""
+    return np.repeat(np.asarray(values, np.float64)[:, None], 3, axis=1)
+
+
+def blend_population(rng, n, sigma_b):
+    """One pixel population: reference I, A = I + N(0, 1), B = I + N(0, sigma_b), as gray pixels."""
     I = rng.uniform(1, 2, n)
-    a, b = I + rng.normal(0, 1, n), I + rng.normal(0, sigma_b, n)
-    ratio, weight = (I - b) / (a - b), (a - b) ** 2
-    X = np.zeros((n, 1), np.float32)   # no feature: one leaf
-    best = sigma_b ** 2 / (1 + sigma_b ** 2)
-    mse = lambda w: np.mean((w * a + (1 - w) * b - I) ** 2)
-    settings = dict(n_trees=1, max_depth=1, weight_cap=1.0, random_state=0)
-    exact = BlendForest(**settings).fit(X, ratio, weight).predict(X[:1])[0]
-    clamped = BlendForest(**settings).fit(X, np.clip(ratio, 0, 1), weight).predict(X[:1])[0]
-    assert abs(exact - best) < 0.02 and abs(clamped - best) > abs(exact - best) + 0.02
-    assert mse(exact) < mse(clamped)
+    return gray(I), gray(I + rng.normal(0, 1, n)), gray(I + rng.normal(0, sigma_b, n))
 
 
-def test_weight_cap_and_effective_sample_fraction(rng):
+def test_exact_target_gives_a_lower_blend_error_than_the_clamped_one():
+    """Two pixel populations told apart by one feature, sigma_a = 1 and sigma_b = 2 or 4: the
+    expected blend MSE is w^2 + (1 - w)^2 sigma_b^2, lowest at w* = sigma_b^2 / (1 + sigma_b^2).  The
+    default forest, trained as ``train_forest`` trains it (unclamped ratios and the dataset's
+    relMSE-normalised, capped sample weights), lands on w* and has a lower blend error than the same
+    forest trained on the clamped w_opt (the paper's target), which is pulled towards 0.5 (the
+    issue's table: 0.800 against 0.811 and 0.941 against 0.981).  20,000 samples per population:
+    the exact leaf's standard error is below 0.005 and the clamped target misses w* by > 0.03, so
+    the 0.015 margins are > 3 standard errors (false failure < 1e-3, seed fixed)."""
+    rng = np.random.default_rng(0)
+    sigmas = (2.0, 4.0)
+    populations = [blend_population(rng, 20_000, sigma_b) for sigma_b in sigmas]
+    I, a, b = (np.concatenate(images) for images in zip(*populations))
+    X = np.repeat(np.arange(len(sigmas), dtype=np.float32), 20_000)[:, None]
+    ratio, weight = optimal_ratio(I, a, b), sample_weights(I, a, b)
+    exact = BlendForest(random_state=0).fit(X, ratio, weight)
+    clamped = BlendForest(random_state=0).fit(X, np.clip(ratio, 0, 1), weight)
+    for column, sigma_b in enumerate(sigmas):
+        best = sigma_b ** 2 / (1 + sigma_b ** 2)
+        mse = lambda forest: (lambda w: w ** 2 + (1 - w) ** 2 * sigma_b ** 2)(
+            float(forest.predict(np.float32([[column]]))[0]))
+        w_exact, w_clamped = (float(f.predict(np.float32([[column]]))[0]) for f in (exact, clamped))
+        assert abs(w_exact - best) < 0.015 and w_clamped < best - abs(w_exact - best) - 0.015
+        assert mse(exact) < mse(clamped)
+
+
+def test_a_leaf_where_a_equals_b_takes_its_parents_value():
+    """Pixels with Ia == Ib carry sample weight 0 (any weight blends them alike): the leaves they
+    alone reach get the value of the region above them, finite and not 0.5; with no prior they
+    still do (no 0 / 0)."""
+    rng = np.random.default_rng(3)
+    n = 4000
+    x = rng.random(n)
+    I, a, b = blend_population(rng, n, 4.0)
+    degenerate = x >= 0.5
+    a[degenerate] = b[degenerate]
+    weight = sample_weights(I, a, b)
+    assert np.all(weight[degenerate] == 0)
+    target = np.where(degenerate, 0.5, optimal_ratio(I, a, b))   # the dataset drops them: any finite value
+    X = x[:, None].astype(np.float32)
+    capped = cap_weights(weight, BlendForest().weight_cap)
+    for prior_weight in (1.0, 0.0):
+        forest = BlendForest(n_trees=3, min_samples_leaf=5, prior_weight=prior_weight, random_state=0)
+        forest.fit(X, target, weight)
+        w = forest.predict(X)
+        assert np.all(np.isfinite(w))
+        for seed_t, estimator, tree in zip(forest.tree_seeds_, forest.estimators_, forest.trees_):
+            refinement = tree_rows(seed_t, n, refine=True, bootstrap=False)[1]
+            sk = estimator.tree_
+            expected = shrunk_values(sk, X[refinement], target[refinement], capped[refinement],
+                                     prior_weight * capped.mean())
+            reached = node_rows(sk, X[refinement])
+            parent = {int(c): n for n in range(sk.node_count) for c in (sk.children_left[n], sk.children_right[n])}
+            weightless = [leaf for leaf in np.flatnonzero(tree.feature < 0)
+                          if not np.any(weight[refinement][reached[leaf]] > 0)]
+            assert weightless   # the degenerate half forms leaves of its own
+            for leaf in weightless:
+                assert tree.value[leaf] == np.float32(np.clip(expected[parent[leaf]], 0, 1))
+                assert abs(tree.value[leaf] - 0.5) > 0.2   # the region's w* is 16/17, not 0.5
+
+
+def test_weights_of_all_zero_in_the_refinement_half_give_half():
+    """Every refinement sample weightless: the root has nothing but its prior at 0.5, and without a
+    prior the 0.5 above the root; no NaN either way."""
+    X, y = small_data(4, n=200)
+    structure, refinement = tree_rows(np.random.SeedSequence(0).generate_state(1)[0], len(y), True, False)
+    weight = np.ones(len(y))
+    weight[refinement] = 0.0
+    for prior_weight in (1.0, 0.0):
+        forest = BlendForest(n_trees=1, prior_weight=prior_weight, random_state=0).fit(X, y, weight)
+        assert_array_equal(forest.predict(X), np.float32(0.5))
+
+
+def test_huge_targets_with_their_tiny_weights_are_fine_and_overflowing_ones_are_named():
+    """An unclamped ratio of 1e30 comes with a sample weight ~1e-60 (Ia - Ib tiny): it moves nothing.
+    A ratio of 1e200 with weight 1 would overflow the weighted sums: a clear error naming its row."""
+    X, y = small_data(5, n=600)
+    weight = np.ones(len(y))
+    reference = BlendForest(n_trees=2, random_state=0).fit(X, y, weight).predict(X)
+    y_huge, weight_tiny = y.copy(), weight.copy()
+    y_huge[7], weight_tiny[7] = 1e30, 1e-60
+    moved = BlendForest(n_trees=2, random_state=0).fit(X, y_huge, weight_tiny).predict(X)
+    assert np.all(np.isfinite(moved)) and np.max(np.abs(moved - reference)) < 0.05
+    y_huge[7] = 1e200
+    with pytest.raises(ValueError, match=r"overflows .* in 1 of 600 rows \(first: row 7, training weight 1e\+200"):
+        BlendForest(n_trees=2, random_state=0).fit(X, y_huge, weight)
+
+
+def test_weight_cap_cuts_the_top_share_and_raises_the_effective_sample_size(rng):
     weight = rng.pareto(1.0, 5000)   # heavy-tailed, like the contrast weights of real captures
     capped = cap_weights(weight, 0.99)
     assert capped.max() == pytest.approx(np.quantile(weight[weight > 0], 0.99))
@@ -237,10 +343,46 @@ def test_weight_cap_and_effective_sample_fraction(rng):
     X, y = small_data(1, n=len(weight))
     forest = BlendForest(n_trees=1, random_state=0).fit(X, y, weight)
     ess = lambda w: w.sum() ** 2 / (len(w) * np.sum(w ** 2))
-    assert forest.effective_sample_fraction_ == pytest.approx(ess(capped))
-    assert ess(weight) < forest.effective_sample_fraction_ <= 1
+    top = lambda w: np.sort(w)[-len(w) // 100:].sum() / w.sum()
+    before, after = forest.weight_summary_["before"], forest.weight_summary_["after"]
+    assert before["effective_sample_fraction"] == pytest.approx(ess(weight))
+    assert after["effective_sample_fraction"] == pytest.approx(ess(capped))
+    assert before["top_percent_share"] == pytest.approx(top(weight))
+    assert after["top_percent_share"] == pytest.approx(top(capped))
+    assert before["effective_sample_fraction"] < after["effective_sample_fraction"] <= 1
+    assert before["top_percent_share"] > after["top_percent_share"] >= 0.01
+    uncapped = BlendForest(n_trees=1, weight_cap=1.0, random_state=0).fit(X, y, weight).weight_summary_
+    assert uncapped["before"] == uncapped["after"] == before   # the negative control: no cap, no change
     model = forest.to_model([f"c{i}" for i in range(X.shape[1])], {})
-    assert model.metadata["forest"]["effective_sample_fraction"] == forest.effective_sample_fraction_
+    assert model.metadata["forest"]["sample_weights"] == forest.weight_summary_
+    # Weights near the float limit give the same figures (the sums are taken after scaling).
+    assert weight_summary(weight * 1e300) == pytest.approx(weight_summary(weight))
+
+
+def test_saved_forest_of_capped_exact_targets_is_what_both_inferences_compute(tmp_path):
+    """A forest trained like ``train_forest`` (unclamped ratios, capped weights), saved and loaded:
+    the add-on's numpy traversal and the service's numba kernel give its scikit-learn predictions
+    (one tree: bit for bit)."""
+    rng = np.random.default_rng(6)
+    X, _ = small_data(6, n=6000)
+    I, a, b = blend_population(rng, len(X), 3.0)
+    b += gray(4.0 * X[:, 0])   # B biased where column 0 is large: the weight depends on the features
+    ratio, weight = optimal_ratio(I, a, b), sample_weights(I, a, b)
+    names = [f"class.C{i}" for i in range(X.shape[1])]
+    X_test = small_data(60, n=3000)[0]
+    for n_trees in (1, 5):
+        forest = BlendForest(n_trees=n_trees, random_state=0).fit(X, ratio, weight)
+        path = tmp_path / f"forest{n_trees}.npz"
+        save_model(path, forest.to_model(names, {}))
+        model = load_model(path)
+        X_all = np.concatenate([X_test, threshold_rows(forest, X_test)])
+        numpy_w = infer.predict(model, X_all)
+        if fastinfer.numba is not None:
+            assert_array_equal(fastinfer.predict(model, X_all), numpy_w)
+        if n_trees == 1:
+            assert_array_equal(numpy_w, forest.estimators_[0].predict(X_all).astype(np.float32))
+        assert_allclose(numpy_w, sklearn_mean(forest, X_all), rtol=1e-6, atol=1e-7)
+        assert model.metadata["forest"]["sample_weights"] == forest.weight_summary_
 
 
 def test_fraction_min_samples_leaf_bounds_the_leaf_count():

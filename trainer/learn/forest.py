@@ -3,9 +3,8 @@
 Each tree is grown by scikit-learn's ``DecisionTreeRegressor`` (squared error, i.e. variance
 reduction) on one random half of the samples, its *structure* half; then every leaf value is
 replaced by the weight that fits the other, disjoint *refinement* half's samples that reach it best
-(section 4.3, ``refine_leaves``).  A leaf that no refinement sample reaches is fitted to its
-structure-half samples instead.  Every tree
-draws its own halves, which is where the trees' diversity comes from: with ``bootstrap=False`` and
+(section 4.3, ``refine_leaves``; a leaf that no refinement sample reaches takes its parent's
+value, see the regularisation below).  Every tree draws its own halves, which is where the trees' diversity comes from: with ``bootstrap=False`` and
 every feature tried at every split, trees grown on the same samples are nearly identical.
 
 Weighted regression (a deviation from the paper, which weighs every sample alike): ``fit`` takes
@@ -17,16 +16,26 @@ structure half is grown with scikit-learn's ``sample_weight`` (weighted variance
 the refinement half's leaf values are weighted means.
 
 The exact leaf target (a deviation from the paper, which averages the clamped w_opt).  With targets
-``u = (I - Ib) / (Ia - Ib)`` left unclamped and weights ``(Ia - Ib)^2`` (over ``Y^2 + eps``), the
-weighted mean of a leaf is ``sum((I - Ib)(Ia - Ib)) / sum((Ia - Ib)^2)``, the weight minimising the
-blend's squared error over the leaf's samples, and clamping it afterwards keeps it the minimiser
-within [0, 1].  The mean of per-sample clamped targets is pulled towards 0.5 instead (where B is the
-noisier estimate, clamping cuts off the samples that say "more than 1").  The leaf mean is shrunk
-towards 0.5 by a prior of ``prior_weight`` average samples, so that a leaf of a few light samples
-(tiny or degenerate) stays near the neutral blend, and the sample weights are capped at a quantile:
-uncapped, a few pixels with a huge contrast carry most of the weight (measured on the bundled set:
-the effective sample size was 2.5% of n).  ``effective_sample_fraction_`` reports
-``(sum w)^2 / (n sum w^2)`` after the cap.
+``u = (I - Ib) / (Ia - Ib)`` left unclamped and weights ``s (Ia - Ib)^2`` (``s = 1 / (Y^2 + eps)``,
+the relMSE normalisation), the weighted mean of a leaf is ``sum(s (I - Ib)(Ia - Ib)) / sum(s (Ia - Ib)^2)``,
+the weight minimising the blend's squared error over the leaf's samples, and clamping it afterwards
+keeps it the minimiser within [0, 1].  The mean of per-sample clamped targets is pulled towards 0.5
+instead (where B is the noisier estimate, clamping cuts off the samples that say "more than 1").
+The splits are scikit-learn's weighted variance reduction on the same ``u`` and weights, which *is*
+the exact objective: ``sum s d^2 (u - m)^2 = sum s ((I - Ib) - m d)^2``, the blend's squared error
+with leaf weight ``m`` (unclamped), so no criterion of our own is needed.
+
+Regularisation (hierarchical shrinkage): every node's estimate is shrunk towards its parent's by a
+prior of ``prior_weight`` average samples, the root's towards 0.5, and only leaves are clamped.  A
+leaf of a few light samples (Ia ~ Ib everywhere in it: all weights ~ 0) or of none thus keeps
+the estimate of the larger region around it, measured on the same independent refinement samples,
+rather than 0.5, the worst weight where one algorithm is clearly better (water, SPPM's caustics),
+or its structure-half mean, which is biased by the split search that chose it.
+
+The sample weights are capped at a quantile: uncapped, a few pixels with a huge contrast (fireflies)
+carry most of the weight (measured on the bundled set: the top 1% carried 41% of it and the
+effective sample size ``(sum w)^2 / sum w^2`` was 2.5% of n).  ``weight_summary`` gives the
+effective sample fraction and the top 1%'s share before and after the cap.
 
 Predictions go through ``addon.core.infer`` -- the numbers the add-on computes from the model file.
 """
@@ -58,8 +67,9 @@ class BlendForest:
                                  structure samples
     max_features      like       features tried per split, as in scikit-learn                None
                       sklearn    (None = all)
-    prior_weight      float      weight, in average samples, of a prior at w = 0.5 that      1.0
-                                 every leaf mean is shrunk towards (0: none)
+    prior_weight      float      weight, in average (capped) samples, of the prior that      1.0
+                                 shrinks every node towards its parent (the root towards
+                                 0.5); 0: none, an empty node takes its parent's value
     weight_cap        float      sample weights above this quantile of the positive ones     0.99
                                  are cut to it (1.0: no cap)
     random_state      int/None   seed of the halves, resamples and sklearn's feature order   None
@@ -68,7 +78,8 @@ class BlendForest:
     Learned state: ``trees_`` (``addon.core.model.Tree``), ``estimators_`` (the fitted
     scikit-learn trees, their leaf values overwritten with the refined float32 values so their
     ``predict`` is a reference), ``tree_seeds_`` (seed of each tree's row draw, see ``tree_rows``),
-    ``n_features_in_``, ``n_samples_``, ``effective_sample_fraction_`` (of the capped weights).
+    ``n_features_in_``, ``n_samples_``, ``weight_summary_`` (``weight_summary`` of the weights
+    before and after the cap).
     """
 
     def __init__(self, n_trees=5, max_depth=15, min_samples_leaf=0.001, refine=True, bootstrap=False,
@@ -96,8 +107,11 @@ class BlendForest:
         (unclamped ``(I - Ib) / (Ia - Ib)`` for the exact target, or w_opt in [0, 1]) and optional
         non-negative ``sample_weight`` (n,) (default: all 1)."""
         X, y = _check_training_data(X, y)
-        sample_weight = cap_weights(_check_sample_weight(sample_weight, len(y)), self.weight_cap)
-        self.effective_sample_fraction_ = float(sample_weight.sum() ** 2 / (len(y) * np.sum(sample_weight ** 2)))
+        raw = _check_sample_weight(sample_weight, len(y))
+        sample_weight = cap_weights(raw, self.weight_cap)
+        _check_weighted_targets(y, sample_weight)
+        self.weight_summary_ = {"cap": float(sample_weight.max()), "before": weight_summary(raw),
+                                "after": weight_summary(sample_weight)}
         prior = self.prior_weight * float(sample_weight.mean())
         seeds = np.random.SeedSequence(self.random_state).generate_state(self.n_trees)
         self.tree_seeds_ = [int(s) for s in seeds]
@@ -107,7 +121,9 @@ class BlendForest:
             estimator = DecisionTreeRegressor(max_depth=self.max_depth, min_samples_leaf=self.min_samples_leaf,
                                               max_features=self.max_features, random_state=seed)
             estimator.fit(X[structure], y[structure], sample_weight=sample_weight[structure])
-            values, _ = refine_leaves(estimator, X[refinement], y[refinement], sample_weight[refinement], prior)
+            # Without refinement the leaves are fitted on the rows that grew the tree.
+            rows = refinement if self.refine else structure
+            values = refine_leaves(estimator, X[rows], y[rows], sample_weight[rows], prior)
             estimator.tree_.value[:, 0, 0] = values  # sklearn's own predict now gives the refined tree
             self.estimators_.append(estimator)
             self.trees_.append(tree_from_sklearn(estimator, values))
@@ -133,7 +149,7 @@ class BlendForest:
                   "bootstrap": self.bootstrap, "max_features": self.max_features,
                   "prior_weight": self.prior_weight, "weight_cap": self.weight_cap,
                   "random_state": self.random_state, "n_samples": self.n_samples_,
-                  "effective_sample_fraction": self.effective_sample_fraction_}
+                  "sample_weights": self.weight_summary_}
         return Model(list(feature_names), self.trees_, {**metadata, "forest": forest})
 
     def _check_fitted(self):
@@ -155,23 +171,28 @@ def tree_rows(seed, n, refine, bootstrap):
 
 
 def refine_leaves(estimator, X, y, sample_weight=None, prior=0.0):
-    """(value, count) per node of a fitted sklearn tree.  At a leaf: the ``sample_weight``-weighted
-    mean (default weights all 1) of the ``y`` of the rows of ``X`` reaching it, or where no row of
-    positive weight does, of the tree's own (structure) samples; with ``prior`` more weight at 0.5,
-    clamped to [0, 1] and rounded to float32.  Internal nodes get 0.  ``count`` is the number of
-    those rows per node."""
+    """Node values of a fitted sklearn tree from the rows ``X`` (targets ``y``, weights
+    ``sample_weight``, default all 1): each node's ``sample_weight``-weighted mean of the ``y``
+    reaching it, shrunk towards its parent's value by ``prior`` more weight (the root's towards 0.5);
+    a node of no weight, with ``prior`` 0, takes its parent's value.  Leaves are clamped to [0, 1]
+    and rounded to float32; internal nodes get 0 (the model file stores only leaf values)."""
     tree = estimator.tree_
-    reached = estimator.apply(X) if len(X) else np.zeros(0, np.intp)
-    weight = np.ones(len(reached)) if sample_weight is None else np.asarray(sample_weight, np.float64)
-    count = np.bincount(reached, minlength=tree.node_count)
-    mass = np.bincount(reached, weights=weight, minlength=tree.node_count)
-    total = np.bincount(reached, weights=weight * y, minlength=tree.node_count)
-    empty = ~(mass > 0)
-    mass = np.where(empty, tree.weighted_n_node_samples, mass)
-    total = np.where(empty, tree.value[:, 0, 0] * tree.weighted_n_node_samples, total)
-    mean = (total + 0.5 * prior) / (mass + prior)
+    weight = np.ones(len(X)) if sample_weight is None else np.asarray(sample_weight, np.float64)
+    # decision_path: a (rows, nodes) indicator of every node a row passes through.
+    path = estimator.decision_path(X) if len(X) else None
+    mass = np.zeros(tree.node_count) if path is None else path.T @ weight
+    total = np.zeros(tree.node_count) if path is None else path.T @ (weight * y)
+    value = np.empty(tree.node_count)
+    parent_value = np.full(tree.node_count, 0.5)
+    for node in range(tree.node_count):   # sklearn numbers a parent before its children
+        denominator = mass[node] + prior
+        value[node] = ((total[node] + prior * parent_value[node]) / denominator if denominator > 0
+                       else parent_value[node])
+        for child in (tree.children_left[node], tree.children_right[node]):
+            if child >= 0:
+                parent_value[child] = value[node]
     leaf = tree.children_left < 0
-    return np.where(leaf, np.clip(mean, 0.0, 1.0), 0.0).astype(np.float32), count
+    return np.where(leaf, np.clip(value, 0.0, 1.0), 0.0).astype(np.float32)
 
 
 def cap_weights(weight, quantile):
@@ -180,6 +201,17 @@ def cap_weights(weight, quantile):
     if quantile >= 1.0 or positive.size == 0:
         return weight
     return np.minimum(weight, np.quantile(positive, quantile))
+
+
+def weight_summary(weight):
+    """``effective_sample_fraction`` ``(sum w)^2 / (n sum w^2)`` (1: all alike) and ``top_percent_share``,
+    the share of the total carried by the heaviest 1% of the samples (at least one), of finite
+    weights >= 0 not all 0.  Scaled by the largest weight first, so weights near the float limit
+    give the same figures as small ones."""
+    scaled = weight / weight.max()
+    heaviest = np.sort(scaled)[::-1][:max(1, len(scaled) // 100)]
+    return {"effective_sample_fraction": float(scaled.sum() ** 2 / (len(scaled) * np.sum(scaled ** 2))),
+            "top_percent_share": float(heaviest.sum() / scaled.sum())}
 
 
 def tree_from_sklearn(estimator, values):
@@ -216,6 +248,19 @@ def _check_sample_weight(sample_weight, n):
     if not weight.sum() > 0:
         raise ValueError(f"sample weights are all 0 ({n} rows): nothing to fit")
     return weight
+
+
+def _check_weighted_targets(y, weight):
+    """The weighted sums the trees are grown from (``w y``, ``w y^2``) must be finite: an exact target
+    ``u`` of 1e200 comes with a weight ``~1 / u^2``; with a weight of 1 it overflows."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        bad = ~(np.isfinite(weight * y) & np.isfinite(weight * y * y))
+    if bad.any():
+        row = int(np.argmax(bad))
+        raise ValueError(f"training weight x sample weight overflows (or its square does) in {int(bad.sum())} "
+                         f"of {len(y)} rows (first: row {row}, training weight {y[row]}, sample weight "
+                         f"{weight[row]}): an unclamped u = (I - Ib) / (Ia - Ib) needs a sample weight "
+                         f"~ (Ia - Ib)^2")
 
 
 def _check_training_data(X, y):
