@@ -4,8 +4,9 @@ Each tree is grown by scikit-learn's ``DecisionTreeRegressor`` (squared error, i
 reduction) on one random half of the samples, its *structure* half; then every leaf value is
 replaced by the weight that fits the other, disjoint *refinement* half's samples that reach it best
 (section 4.3, ``refine_leaves``; a leaf that no refinement sample reaches takes its parent's
-value, see the regularisation below).  Every tree draws its own halves, which is where the trees' diversity comes from: with ``bootstrap=False`` and
-every feature tried at every split, trees grown on the same samples are nearly identical.
+value, see the regularisation below).  Every tree draws its own halves, which is where the trees'
+diversity comes from: with ``bootstrap=False`` and every feature tried at every split, trees grown
+on the same samples are nearly identical.
 
 Weighted regression (a deviation from the paper, which weighs every sample alike): ``fit`` takes
 per-sample weights, and the trainer passes ``(Ya - Yb)^2 / (Y^2 + 1e-2)`` (``trainer.data.dataset``).  The
@@ -13,7 +14,7 @@ blend's squared error at a pixel is ``(Ia - Ib)^2 (w - w_unclamped)^2``, so a le
 the weighted squared error of ``w``: where A and B nearly agree the target is noise in [0, 1] and
 the choice costs nothing, and unweighted those pixels drown the ones where it matters.  The
 structure half is grown with scikit-learn's ``sample_weight`` (weighted variance reduction) and
-the refinement half's leaf values are weighted means.
+the refinement half's leaf values are (shrunk) weighted means.
 
 The exact leaf target (a deviation from the paper, which averages the clamped w_opt).  With targets
 ``u = (I - Ib) / (Ia - Ib)`` left unclamped and weights ``s (Ia - Ib)^2`` (``s = 1 / (Y^2 + eps)``,
@@ -29,8 +30,8 @@ Regularisation (hierarchical shrinkage): every node's estimate is shrunk towards
 prior of ``prior_weight`` average samples, the root's towards 0.5, and only leaves are clamped.  A
 leaf of a few light samples (Ia ~ Ib everywhere in it: all weights ~ 0) or of none thus keeps
 the estimate of the larger region around it, measured on the same independent refinement samples,
-rather than 0.5, the worst weight where one algorithm is clearly better (water, SPPM's caustics),
-or its structure-half mean, which is biased by the split search that chose it.
+rather than 0.5, the worst weight where one algorithm is clearly better, or its structure-half
+mean, which is biased by the split search that chose it (measurements: docs/leaf_target.md).
 
 The sample weights are capped at a quantile: uncapped, a few pixels with a huge contrast (fireflies)
 carry most of the weight (measured on the bundled set: the top 1% carried 41% of it and the

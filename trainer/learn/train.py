@@ -8,9 +8,8 @@ from addon.core.blend import masked_weights
 from addon.core.features import feature_matrix
 from trainer.data.dataset import training_set
 
-# Sample weights above this quantile are cut to it (``BlendForest.weight_cap``).  The bundled set's
-# heaviest 1% carried 41% of the weight uncapped; at the 99th percentile no sample counts more than
-# the hundredth heaviest.
+# Sample weights above this quantile are cut to it (``BlendForest.weight_cap``): uncapped, the
+# bundled set's heaviest 1% carried 41% of the weight (docs/leaf_target.md).
 WEIGHT_CAP = 0.99
 
 
