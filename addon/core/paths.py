@@ -18,6 +18,9 @@ Channel names (single-part EXR, or any part of a multi-part one):
 - ``class.<CLASS>.R/G/B``: the contribution of one Heckbert class, e.g. ``class.LDSE.G``;
 - ``group.<NAME>.R/G/B``: the contribution of a coarse group of classes (a Cycles light-path pass
   such as ``group.DiffDir``), see ``GROUPS``.
+- in a *reduced* render (one made for a model, ``trainer/render/columns.py``): ``class.<CLASS>.Y``,
+  the luminance of a class the model reads, ``class.rest.Y`` of all the others, and
+  ``agg.<KEY>.Y`` of an aggregate over every class (``addon/core/features.py``).
 """
 
 import re
