@@ -183,6 +183,7 @@ def run(pkg, args):
         print(f"scene {scene.name!r} added to {dataset}")
         return
     model = args.model or pkg.preferences.BUNDLED_MODEL
+    pipeline.load_model_for(model, algorithms)  # a model of another pair fails before the service starts
     with _service(pkg, args, [out]) as client:
         files = pipeline.render_and_blend(scene, out, args.time, model, client, progress,
                                           algorithms=algorithms, seed=args.seed, samples=args.samples)

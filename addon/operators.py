@@ -185,7 +185,9 @@ class AUTOBLEND_OT_render_and_blend(_JobOperator, bpy.types.Operator):
     def make_steps(self, context, prefs):
         scene, props = context.scene, context.scene.autoblend
         model, out = model_path(prefs, props), _scene_folder(prefs, scene, "results")
-        pipeline.check_camera(scene)  # before any work, not when the first step runs
+        # Before any work, not when the first step runs: a scene without a camera, a model of another pair.
+        pipeline.check_camera(scene)
+        pipeline.load_model_for(model, props.algorithms)
         return lambda client: pipeline.render_and_blend_steps(
             scene, out, props.time_budget, model, client, props.algorithms,
             check_agreement=props.check_agreement)

@@ -30,7 +30,7 @@ import numpy as np
 from . import compositor, images
 from .core import budget
 from .core.atomic import write_text
-from .properties import DEFAULT_PAIR, pair_settings
+from .properties import ALGORITHM_PAIRS, DEFAULT_PAIR, pair_label, pair_settings, recorded_algorithms, trainer_pair
 
 Step = collections.namedtuple("Step", "fraction message waiting")
 FILES = {
@@ -140,20 +140,18 @@ def render_and_blend_steps(scene, workdir, time_s, model_path, service, algorith
     pixel for Cycles and the Mitsuba path tracer, that many SPPM iterations.  It is not an equal-time
     comparison, and the model was trained at equal time: use it to reproduce a result or to test.
     """
-    from .core.model import load_model
-
     guiding, integrator = pair_settings(algorithms)
     work = _check_work(time_s, samples)
     check_camera(scene)
     check = agreement_enabled(scene) if check_agreement is None else bool(check_agreement)
-    model = _load_model(load_model, model_path)
+    model, model_warnings = load_model_for(model_path, algorithms)
     out = pathlib.Path(workdir)
     out.mkdir(parents=True, exist_ok=True)
     paths = {key: out / name for key, name in FILES.items() if check or key not in CHECK_FILES}
 
     yield Step(0.02, f"exporting scene {scene.name!r}", False)
-    scene_warnings = []
-    package = _export(scene, paths["package"], scene_warnings)
+    job_warnings = list(model_warnings)
+    package = _export(scene, paths["package"], job_warnings)
     yield Step(0.05, f"Cycles render, {work}", False)
     cpu = [budget.read_cpu()]
     cycles = _render_cycles(scene, paths["cycles"], time_s, seed, guiding, variance=check, samples=samples)
@@ -179,7 +177,7 @@ def render_and_blend_steps(scene, workdir, time_s, model_path, service, algorith
     summary = _summary(scene, time_s, samples, algorithms, model_path, cycles, mitsuba, a, b, weights, valid,
                        blended, paths)
     summary.update(agreement=agreement, budgets=budgets,
-                   warnings=scene_warnings + [w for w in [agreement.get("message")] if w] + budget.budget_warnings(budgets))
+                   warnings=job_warnings + [w for w in [agreement.get("message")] if w] + budget.budget_warnings(budgets))
     _write_json(paths["summary"], summary)
     yield Step(1.0, "done", False)
     return {key: str(path) for key, path in paths.items()}
@@ -220,14 +218,57 @@ def check_camera(scene):
         raise PipelineError(f"scene {scene.name!r} has no active camera")
 
 
-def _load_model(load_model, model_path):
+def load_model_for(model_path, algorithms):
+    """The model at ``model_path`` and the warnings of using it for the pair ``algorithms``.
+
+    A model records the pair it was trained for (``metadata["algorithms"]``); one trained for another
+    pair is refused with a ``PipelineError`` naming both pairs and the file.  A pair it does not
+    fully record is used with a warning instead: models that predate the record or were built by
+    hand have none, and a training set the panel fills names its A "external" (the Cycles renders it
+    imports carry no algorithm name), so refusing those would refuse the panel's own models.
+    """
+    from .core.model import load_model
+
     path = pathlib.Path(model_path)
     if not path.is_file():
         raise PipelineError(f"model file not found: {path}")
     try:
-        return load_model(path)
+        model = load_model(path)
+        recorded = model.algorithms()
     except (ValueError, KeyError, OSError) as err:
         raise PipelineError(f"cannot load model {path}: {err}") from err
+    return model, _pair_warnings(path, recorded, algorithms)
+
+
+# The name of A in a training set whose A renders were imported (trainer/service/job_types.py).
+_EXTERNAL = "external"
+
+
+def _pair_warnings(path, recorded, algorithms):
+    expected = recorded_algorithms(algorithms)
+    job = f"{pair_label(algorithms)} ({algorithms})"
+    if recorded is None:
+        return [f"model {path} does not record the algorithm pair it was trained for (metadata 'algorithms'): "
+                f"used for {job} unchecked"]
+    unknown_a = recorded["a"] == _EXTERNAL
+    if recorded["b"] != expected["b"] or not (unknown_a or recorded["a"] == expected["a"]):
+        raise PipelineError(
+            f"model {path} was trained for {_recorded_label(recorded)}; this job renders {job}: choose that "
+            f"pair, or train a model for this one (panel: Add this scene to training set, then Train model; "
+            f"or python -m trainer trainset --pair {trainer_pair(algorithms)} --out DATASET --model MODEL.npz)")
+    if unknown_a:
+        return [f"model {path} names its algorithm A {_EXTERNAL!r} (Cycles renders the add-on imported, "
+                f"with or without path guiding): used for {job} with A unchecked"]
+    return []
+
+
+def _recorded_label(recorded):
+    """A recorded pair as the panel names it when it is one of the panel's, else by its two names."""
+    names = f"{recorded['a']} + {recorded['b']}"
+    for key in ALGORITHM_PAIRS:
+        if recorded_algorithms(key) == {"a": recorded["a"], "b": recorded["b"]}:
+            return f"{pair_label(key)} ({names})"
+    return names
 
 
 def _export(scene, package_dir, warnings=None):

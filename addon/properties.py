@@ -8,28 +8,52 @@ import os
 
 import bpy
 
-# key -> (label, description, index, Cycles path guiding, integrator of the service render)
+# key -> (label, description, index, Cycles path guiding, integrator of the service render, the pair's
+# name in trainer/algorithms.py)
 ALGORITHM_PAIRS = {
     "PATH_SPPM": ("Cycles path + Mitsuba SPPM", "Cycles path tracing blended with Mitsuba SPPM", 0,
-                  False, "sppm"),
+                  False, "sppm", "cycles_path+sppm"),
     "PATH_PATH": ("Cycles path + Mitsuba path", "Cycles path tracing blended with Mitsuba path tracing",
-                  1, False, "path"),
+                  1, False, "path", "cycles_path+path"),
     "GUIDING_SPPM": ("Cycles guiding + SPPM", "Cycles with path guiding blended with Mitsuba SPPM", 2,
-                     True, "sppm"),
+                     True, "sppm", "cycles_guiding+sppm"),
 }
 DEFAULT_PAIR = "PATH_SPPM"
 MODEL_SOURCES = (
     ("DEFAULT", "Default model", "The model set in the add-on preferences (bundled by default)", 0),
     ("FILE", "Model file", "A model file trained with Train model", 1),
 )
+# The name a training set, and so a model's metadata["algorithms"], gives an algorithm when it is not
+# the algorithm's own (trainer/data/trainset.py FILE_NAMES; tests/test_model_pair.py keeps them equal).
+_RECORDED_NAMES = {"cycles_path": "cycles"}
 
 
 def pair_settings(key):
     """(Cycles guiding, service integrator) of an algorithm pair key."""
+    _check_pair(key)
+    return ALGORITHM_PAIRS[key][3:5]
+
+
+def trainer_pair(key):
+    """The pair's name in trainer/algorithms.py (``python -m trainer trainset --pair``)."""
+    _check_pair(key)
+    return ALGORITHM_PAIRS[key][5]
+
+
+def pair_label(key):
+    _check_pair(key)
+    return ALGORITHM_PAIRS[key][0]
+
+
+def recorded_algorithms(key):
+    """``{"a": name, "b": name}`` as a model trained for the pair records it in ``metadata["algorithms"]``."""
+    a, b = trainer_pair(key).split("+")
+    return {"a": _RECORDED_NAMES.get(a, a), "b": _RECORDED_NAMES.get(b, b)}
+
+
+def _check_pair(key):
     if key not in ALGORITHM_PAIRS:
         raise ValueError(f"unknown algorithm pair {key!r}; known: {', '.join(ALGORITHM_PAIRS)}")
-    _, _, _, guiding, integrator = ALGORITHM_PAIRS[key]
-    return guiding, integrator
 
 
 class AutoblendSceneProperties(bpy.types.PropertyGroup):
@@ -38,7 +62,7 @@ class AutoblendSceneProperties(bpy.types.PropertyGroup):
         default=10.0, min=0.1, soft_max=600.0, unit="TIME_ABSOLUTE")
     algorithms: bpy.props.EnumProperty(
         name="Algorithms", description="Algorithm A (Cycles) and algorithm B (Mitsuba) to blend",
-        items=[(key, label, desc, index) for key, (label, desc, index, _, _) in ALGORITHM_PAIRS.items()],
+        items=[(key, label, desc, index) for key, (label, desc, index, *_) in ALGORITHM_PAIRS.items()],
         default=DEFAULT_PAIR)
     model_source: bpy.props.EnumProperty(name="Model", items=MODEL_SOURCES, default="DEFAULT")
     model_path: bpy.props.StringProperty(name="Model file", subtype="FILE_PATH")

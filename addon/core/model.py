@@ -1,7 +1,8 @@
 """The blend-weight forest as plain data, and its file format (numpy + stdlib, no pickle).
 
 A ``Model`` is what the trainer hands to the add-on: the feature column names it reads, a list of
-regression trees, and JSON metadata saying how it was trained.  A pixel's weight is the mean of the
+regression trees, and JSON metadata saying how it was trained, among it ``"algorithms"``, the pair
+(``{"a": "cycles", "b": "sppm"}``) that the add-on checks against the pair of a job (``Model.algorithms``).  A pixel's weight is the mean of the
 trees' leaf values (``addon.core.infer.predict``).
 
 Tree nodes follow the paper's split rule: at an internal node a pixel goes to ``right`` when
@@ -99,6 +100,17 @@ class Model:
         if not isinstance(self.metadata, dict):
             raise ValueError(f"metadata must be a dict, got {type(self.metadata).__name__}")
         json.dumps(self.metadata, allow_nan=False)  # raises on anything a JSON reader cannot load
+
+    def algorithms(self):
+        """``{"a": name, "b": name}``, the algorithm pair the model was trained for, as the training set
+        names it (``metadata["algorithms"]``; trainer/algorithms.py); None when the model does not
+        record it.  A record of another shape raises ``ModelFileError``."""
+        recorded = self.metadata.get("algorithms")
+        if recorded is None:
+            return None
+        if not (isinstance(recorded, dict) and all(isinstance(recorded.get(key), str) for key in "ab")):
+            raise ModelFileError(f"metadata 'algorithms' is {recorded!r}, expected {{'a': name, 'b': name}}")
+        return {"a": recorded["a"], "b": recorded["b"]}
 
     def used_features(self):
         """Sorted indices of the columns some split reads."""
