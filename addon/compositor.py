@@ -6,7 +6,8 @@ weight map w as Image nodes and mixes them with a ``ShaderNodeMix`` (RGBA).  Tha
 ``(1 - Factor) * A_Color + Factor * B_Color``, so w weighs A when A goes into ``B_Color`` and B into
 ``A_Color``.  The renders are loaded as linear Rec.709 (the working space they were rendered in)
 and the weights as Non-Color, so no colour transform touches the numbers.  The user can re-wire or
-tweak the group afterwards: it is ordinary Blender data, saved with the .blend.
+tweak the group afterwards: it is ordinary Blender data, saved with the .blend.  The Image nodes
+refer to the files relative to the .blend when it is saved (``blend_relative``).
 
 The numpy blend (``addon/core/blend.py``) replaces a non-finite estimate by the other one; a Mix
 node would spread the NaN.  ``finite_inputs`` gives the A and B images to load so that the group
@@ -73,9 +74,22 @@ def _load(path, colorspace):
     if not path.is_file():
         raise FileNotFoundError(f"compositor input image not found: {path}")
     image = bpy.data.images.load(str(path), check_existing=True)
+    image.filepath = blend_relative(path)
     image.reload()  # the file may have been rewritten by a new run since it was first loaded
     image.colorspace_settings.name = colorspace
     return image
+
+
+def blend_relative(path):
+    """``path`` relative to the open .blend (``//...``), so that the .blend and its outputs can move
+    together (saving it elsewhere keeps the reference: Blender remaps relative paths); absolute when
+    there is no saved .blend to be relative to, or it is on another drive."""
+    if not bpy.data.filepath:
+        return str(path)
+    try:
+        return bpy.path.relpath(str(pathlib.Path(path).absolute()))
+    except ValueError:  # another drive (Windows)
+        return str(path)
 
 
 def _socket(sockets, identifier):
