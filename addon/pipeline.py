@@ -9,7 +9,8 @@ runs in the service.
 
 Files of a render-and-blend run in its output folder (``FILES``): the scene package, the two full
 renders with their path passes, the features, the four RGB EXRs A / B / weights / blended, a PNG
-preview and ``summary.json``, all written atomically; the scene gets the "Auto-blend" compositor group.
+beside each (the renders through the scene's view transform, the weights as grey values) and
+``summary.json``, all written atomically; the scene gets the "Auto-blend" compositor group.
 Unless the scene's ``check_agreement`` is off, Cycles renders as two half-budget halves so that A has a
 per-pixel variance like B's, and the job checks that A and B agree within their noise
 (``addon/core/agreement.py``) and writes the disagreement map; a disagreement, a missed budget or a
@@ -36,7 +37,8 @@ Step = collections.namedtuple("Step", "fraction message waiting")
 FILES = {
     "package": "package", "cycles": "cycles.exr", "mitsuba": "mitsuba.exr", "features": "features.npz",
     "a": "A.exr", "b": "B.exr", "weights": "weights.exr", "blended": "blended.exr",
-    "preview": "blended.png", "summary": "summary.json",
+    "a_preview": "A.png", "b_preview": "B.png", "weights_preview": "weights.png", "preview": "blended.png",
+    "summary": "summary.json",
     "disagreement": "disagreement.exr", "disagreement_preview": "disagreement.png",
 }
 # Files only a job with the agreement check on writes.
@@ -168,7 +170,7 @@ def render_and_blend_steps(scene, workdir, time_s, model_path, service, algorith
     yield Step(0.9, "predicting weights", False)
     a, b, weights, valid, variances = _predict(model, paths["features"])
     yield Step(0.95, "writing results", False)
-    blended = _write_images(paths, a, b, weights)
+    blended = _write_images(scene, paths, a, b, weights)
     agreement = _check_agreement(paths, a, b, variances, mitsuba["header"], blended) if check else \
         {"checked": False, "reason": "turned off (scene.autoblend.check_agreement)"}
     budgets = {"Cycles": budget.budget_record(time_s, cycles["render_s"], cycles["samples"], "samples", *cpu[:2]),
@@ -333,14 +335,18 @@ def _mitsuba_budget(header, before, after):
     return budget.budget_record(header.get("budget_s"), header["time_s"], header["samples"], unit, before, after)
 
 
-def _write_images(paths, a, b, weights):
+def _write_images(scene, paths, a, b, weights):
+    """The EXRs and, beside each, its PNG: the renders through the scene's view transform, the
+    weights as grey values w (0.5 where a pixel has no features, as the blend takes it)."""
     from .core.blend import blend
 
     blended = blend(weights, a, b)
     a, b = compositor.finite_inputs(a, b)  # the raw renders stay in cycles.exr / mitsuba.exr
     for key, image in (("a", a), ("b", b), ("weights", weights), ("blended", blended)):
         images.write_exr(paths[key], image)
-    images.write_png_preview(paths["preview"], blended)
+    for key, image in (("a_preview", a), ("b_preview", b), ("preview", blended)):
+        images.write_png_view(paths[key], image, scene)
+    images.write_png_data(paths["weights_preview"], weights)
     return blended
 
 
