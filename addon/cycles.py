@@ -23,6 +23,7 @@ import contextlib
 import os
 import re
 import tempfile
+import threading
 import time
 
 import bpy
@@ -84,9 +85,10 @@ def render_cycles(scene, out_exr, time_s=None, samples=None, seed=0, max_path_le
     """Render ``scene`` with Cycles into ``out_exr`` (see the module docstring for the channels).
 
     Give a time budget ``time_s`` (seconds of rendering, Cycles' ``time_limit``), a sample count, or
-    both (whichever ends first).  ``progress(samples_done, samples_asked)`` is called from Cycles'
-    status updates.  Returns ``{"render_s", "samples", "seed", "max_path_length", "guiding", "path"}``
-    with the wall time the render took and the samples Cycles reported reaching.
+    both (whichever ends first).  ``progress(share)`` is called from Cycles' status updates, in
+    Cycles' own threads, with the share of the call done so far (``_Progress``).  Returns
+    ``{"render_s", "samples", "seed", "max_path_length", "guiding", "path"}`` with the wall time the
+    render took and the samples Cycles reported reaching.
 
     ``variance=True`` renders two halves (half the time, half the samples each, seeds ``2 seed`` and
     ``2 seed + 1``), writes their sample-weighted mean and adds ``variance.R/G/B`` (see
@@ -105,7 +107,7 @@ def render_cycles(scene, out_exr, time_s=None, samples=None, seed=0, max_path_le
         with _saved_settings(scene, layer):
             _apply(scene.render, _RENDER_SETTINGS)
             _enable_passes(scene, layer)
-            render = _Renderer(scene, layer, tmp, progress)
+            render = _Renderer(scene, layer, tmp, _Progress(progress, time_s, samples))
             if variance:
                 halves = [render.pass_(f"half{i}", cycles_settings(
                     max_path_length, None if samples is None else (int(samples) + 1 - i) // 2,
@@ -127,6 +129,7 @@ class _Renderer:
 
     def __init__(self, scene, layer, directory, progress):
         self.scene, self.layer, self.directory, self.progress = scene, layer, directory, progress
+        self.samples_before = 0  # samples of the passes rendered before, for the progress
 
     def pass_(self, name, cycles, sockets):
         """Render with the ``scene.cycles`` values ``cycles``; ``sockets(tree, passes)`` gives the
@@ -143,9 +146,10 @@ class _Renderer:
             _file_output(tree, self.directory, name, sockets(tree, passes))
             self.scene.compositing_node_group = tree
             start = time.perf_counter()
-            with _status_handler(reached, self.progress):
+            with _status_handler(reached, lambda done: self.progress.status(self.samples_before, done)):
                 bpy.ops.render.render(write_still=False, scene=self.scene.name, layer=self.layer.name)
             render_s = time.perf_counter() - start
+            self.samples_before += max(reached, default=0)
         finally:
             self.scene.compositing_node_group = None
             bpy.data.node_groups.remove(tree)
@@ -197,16 +201,42 @@ def _saved_settings(scene, layer):
         scene.compositing_node_group = compositor
 
 
+class _Progress:
+    """The share of a ``render_cycles`` call done, for ``report(share)``: the larger of the share of
+    its time budget spent and the share of its samples rendered, only ever increasing (Cycles' status
+    line returns to "Sample 0" as each render ends).  Status updates come from several of Cycles'
+    threads at once: the lock keeps the reports in increasing order."""
+
+    def __init__(self, report, time_s, samples):
+        self.report, self.time_s, self.samples = report, time_s, samples
+        self.start, self.share, self.lock = time.perf_counter(), 0.0, threading.Lock()
+
+    def status(self, samples_before, done=None):
+        """One status update; ``done``: the samples the running pass has reached, when it says."""
+        if self.report is None:
+            return
+        shares = [0.0]
+        if self.time_s:
+            shares.append((time.perf_counter() - self.start) / self.time_s)
+        if self.samples and done is not None:
+            shares.append((samples_before + done) / int(self.samples))
+        with self.lock:
+            share = min(max(shares), 1.0)
+            if share > self.share:
+                self.share = share
+                self.report(share)
+
+
 @contextlib.contextmanager
 def _status_handler(reached, progress):
-    """Collect the sample numbers from Cycles' status line ("Sample 12/4096")."""
+    """Collect the sample numbers from Cycles' status line ("Sample 12/4096"); ``progress(done)``
+    on every status update, ``done`` None when the line names no sample."""
     def on_stats(status):
         match = _SAMPLE_RE.search(str(status))
-        if match:
-            done, asked = int(match.group(1)), int(match.group(2))
+        done = int(match.group(1)) if match else None
+        if done is not None:
             reached.append(done)
-            if progress is not None:
-                progress(done, asked)
+        progress(done)
 
     bpy.app.handlers.render_stats.append(on_stats)
     try:

@@ -23,6 +23,7 @@ is the other's) so that the group renders blended.exr; ``summary.json`` counts t
 import collections
 import json
 import pathlib
+import threading
 import time
 
 import bpy
@@ -54,15 +55,31 @@ class Cancelled(Exception):
     """The user cancelled; the message names the stage that was running."""
 
 
+class Progress:
+    """A job's ``progress(fraction, message)`` that never goes back: a fraction below one already
+    reported is reported as that one.  Safe to call from other threads (Cycles reports from its own)."""
+
+    def __init__(self, progress):
+        self.progress, self.fraction, self.lock = progress, 0.0, threading.Lock()
+
+    def __call__(self, fraction, message):
+        if self.progress is None:
+            return
+        with self.lock:
+            self.fraction = max(self.fraction, fraction)
+            self.progress(self.fraction, message)
+
+
 class StepRunner:
     """Drive a step generator: ``tick`` advances one step, ``run`` to the end.
 
-    ``progress(fraction, message)`` is called on each step; ``cancelled()`` is asked after each one.
+    ``progress(fraction, message)`` is called on each step, never with a smaller fraction than
+    before (``Progress``); ``cancelled()`` is asked after each one.
     """
 
     def __init__(self, steps, progress=None, cancelled=None):
         self.steps = steps
-        self.progress = progress
+        self.progress = progress if isinstance(progress, Progress) else Progress(progress)
         self.cancelled = cancelled
         self.step = Step(0.0, "starting", False)
         self.result = None
@@ -75,8 +92,7 @@ class StepRunner:
         except StopIteration as stop:
             self.result, self.done = stop.value, True
             return True
-        if self.progress is not None:
-            self.progress(self.step.fraction, self.step.message)
+        self.progress(self.step.fraction, self.step.message)
         if self.cancelled is not None and self.cancelled():
             self.cancel()
         return False
@@ -128,14 +144,19 @@ def service_path(service, path):
 def render_and_blend(scene, workdir, time_s, model_path, service, progress=None, cancelled=None,
                      algorithms=DEFAULT_PAIR, seed=0, check_agreement=None, samples=None):
     """Blocking "Render and blend": return the dict of result paths (``FILES`` keys)."""
+    progress = Progress(progress)
     steps = render_and_blend_steps(scene, workdir, time_s, model_path, service, algorithms, seed, check_agreement,
-                                   samples)
+                                   samples, report=progress)
     return StepRunner(steps, progress, cancelled).run()
 
 
 def render_and_blend_steps(scene, workdir, time_s, model_path, service, algorithms=DEFAULT_PAIR, seed=0,
-                           check_agreement=None, samples=None):
+                           check_agreement=None, samples=None, report=None):
     """The job's steps; ``check_agreement`` None follows the scene's setting (``agreement_enabled``).
+
+    ``report(fraction, message)``, when given, gets the progress inside the Cycles render, which
+    blocks this thread: from a handler of Blender's render status, in Cycles' threads, so it must not
+    touch Blender data (the batch job prints it; the panel passes none).
 
     ``time_s`` is each algorithm's equal-time budget.  ``samples`` (with ``time_s`` None) is a fixed
     amount of work instead, the same images on every machine however busy: that many samples per
@@ -156,7 +177,8 @@ def render_and_blend_steps(scene, workdir, time_s, model_path, service, algorith
     package = _export(scene, paths["package"], job_warnings)
     yield Step(0.05, f"Cycles render, {work}", False)
     cpu = [budget.read_cpu()]
-    cycles = _render_cycles(scene, paths["cycles"], time_s, seed, guiding, variance=check, samples=samples)
+    cycles = _render_cycles(scene, paths["cycles"], time_s, seed, guiding, variance=check, samples=samples,
+                            progress=_cycles_progress(report, (0.05, 0.45), f"Cycles render, {work}"))
     cpu.append(budget.read_cpu())
     mitsuba = yield from follow_job(service, "render", {
         "package": service_path(service, package), "algorithm": integrator,
@@ -283,11 +305,19 @@ def _export(scene, package_dir, warnings=None):
     return pathlib.Path(export_scene(scene, depsgraph, package_dir, warnings=warnings))
 
 
-def _render_cycles(scene, out_exr, time_s, seed, guiding, variance=False, samples=None):
+def _render_cycles(scene, out_exr, time_s, seed, guiding, variance=False, samples=None, progress=None):
     from .cycles import render_cycles
 
     return render_cycles(scene, out_exr, time_s=time_s, samples=samples, seed=seed, guiding=guiding,
-                         variance=variance)
+                         variance=variance, progress=progress)
+
+
+def _cycles_progress(report, span, message):
+    """``render_cycles``' ``progress(share)`` as the job's ``report`` over ``span`` (None without one)."""
+    if report is None:
+        return None
+    start, end = span
+    return lambda share: report(start + (end - start) * share, f"{message}: {share:.0%}")
 
 
 def _predict(model, features_path):
@@ -400,14 +430,16 @@ REFERENCE_FACTOR = 16
 
 def add_to_training_set(scene, workdir, dataset_dir, time_s, service, progress=None, cancelled=None,
                         algorithms=DEFAULT_PAIR, seed=0, reference_time_s=None):
+    progress = Progress(progress)
     steps = add_to_training_set_steps(scene, workdir, dataset_dir, time_s, service, algorithms, seed,
-                                      reference_time_s)
+                                      reference_time_s, report=progress)
     return StepRunner(steps, progress, cancelled).run()
 
 
 def add_to_training_set_steps(scene, workdir, dataset_dir, time_s, service, algorithms=DEFAULT_PAIR, seed=0,
-                              reference_time_s=None):
-    """Cycles renders A here; the service renders B and the reference and files all three."""
+                              reference_time_s=None, report=None):
+    """Cycles renders A here; the service renders B and the reference and files all three.
+    ``report``: the progress inside the Cycles render, as in ``render_and_blend_steps``."""
     guiding, integrator = pair_settings(algorithms)
     _check_budget(time_s)
     reference_time_s = REFERENCE_FACTOR * time_s if reference_time_s is None else reference_time_s
@@ -418,7 +450,8 @@ def add_to_training_set_steps(scene, workdir, dataset_dir, time_s, service, algo
     yield Step(0.02, f"exporting scene {scene.name!r}", False)
     package = _export(scene, out / FILES["package"])
     yield Step(0.05, f"Cycles render, {time_s:g} s", False)
-    _render_cycles(scene, out / FILES["cycles"], time_s, seed, guiding)
+    _render_cycles(scene, out / FILES["cycles"], time_s, seed, guiding,
+                   progress=_cycles_progress(report, (0.05, 0.3), f"Cycles render, {time_s:g} s"))
     result = yield from follow_job(service, "dataset", {
         "package": service_path(service, package), "dataset": service_path(service, dataset_dir),
         "scene": scene_key(scene), "a_files": [service_path(service, out / FILES["cycles"])],

@@ -178,7 +178,7 @@ def test_disagreement_warns_on_stderr(tiny_blend, tmp_path, monkeypatch, check):
     summary = json.loads((out / "summary.json").read_text())
     if not check:
         assert summary["agreement"] == {"checked": False, "reason": "turned off (scene.autoblend.check_agreement)"}
-        assert "disagree" not in answer.stderr and not (out / "disagreement.exr").exists()
+        assert "Cycles and Mitsuba disagree" not in answer.stderr and not (out / "disagreement.exr").exists()
         assert not any(name.startswith("variance.") for name in read_exr(out / "cycles.exr").channels)
         return
     check = summary["agreement"]
