@@ -4,7 +4,8 @@ about a minute per scene, so not part of ``make test``).
     BLENDER_USER_RESOURCES=.blender-user .venv/bin/python tests/measure_agreement.py [--time 4] [--algorithms PAIR] [--out DIR] [SCENE ...]
 
 Each ``blend_files/*.blend`` is set to RESOLUTION x RESOLUTION pixels and blended by the real batch job
-(``addon/batch.py``, Cycles + Mitsuba SPPM unless ``--algorithms`` says otherwise, the bundled model); the scenes' renderers agree (their
+(``addon/batch.py``, Cycles + Mitsuba SPPM unless ``--algorithms`` says otherwise, the bundled model,
+or for another pair a constant model recording that pair: the blend is not what is measured); the scenes' renderers agree (their
 conventions are verified, ``blend_files/README.md``), so every disagreement the check reports is a
 false alarm.  Prints one line per scene and ``false alarms: K of 10``.
 """
@@ -31,14 +32,30 @@ def _at_resolution(blend, folder):
     return copy
 
 
+def _model_args(algorithms, out):
+    """``--model`` for the pair: none (the bundled model) for the pair it was trained for, else a
+    constant w = 0.5 model that records the pair, since the batch job refuses a model of another pair."""
+    sys.path.insert(0, str(ROOT))
+    from addon import properties
+    from addon.core.model import Model, Tree, save_model
+
+    if algorithms == properties.DEFAULT_PAIR:
+        return []
+    path = out / f"constant-{algorithms}.npz"
+    save_model(path, Model(["group.DiffDir"], [Tree([-1], [0], [-1], [-1], [0.5])],
+                           {"algorithms": properties.recorded_algorithms(algorithms)}))
+    return ["--model", str(path)]
+
+
 def measure(time_s, algorithms, out, names=()):
     scenes = sorted(ROOT / "blend_files" / f"{n}.blend" for n in names) or sorted((ROOT / "blend_files").glob("*.blend"))
     alarms = 0
+    model = _model_args(algorithms, out)
     for blend in scenes:
         folder = out / blend.stem
         folder.mkdir(parents=True, exist_ok=True)
         answer = subprocess.run([sys.executable, str(ROOT / "addon" / "batch.py"), str(_at_resolution(blend, folder)),
-                                 "--time", str(time_s), "--algorithms", algorithms, "--out", str(folder / "out")],
+                                 "--time", str(time_s), "--algorithms", algorithms, *model, "--out", str(folder / "out")],
                                 capture_output=True, text=True, cwd=ROOT)
         if answer.returncode != 0:
             raise SystemExit(f"{blend.name}: batch job failed ({answer.returncode}):\n{answer.stderr[-2000:]}")
