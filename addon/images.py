@@ -25,15 +25,16 @@ def write_exr(path, image):
 
 
 def write_png_preview(path, image):
-    """Save an (H, W, 3) linear image as an 8-bit sRGB PNG (clipped to [0, 1]; NaN shows black)."""
+    """Save an (H, W, 3) linear image as an sRGB-encoded PNG (clipped to [0, 1]; NaN shows black)."""
     linear = np.clip(np.nan_to_num(np.asarray(image, dtype=np.float64), nan=0.0), 0.0, 1.0)
     srgb = np.where(linear <= 0.0031308, 12.92 * linear, 1.055 * linear ** (1 / 2.4) - 0.055)
     write_png_data(path, srgb)
 
 
 def write_png_data(path, image):
-    """Save an (H, W) or (H, W, 3) array of values in [0, 1] as an 8-bit PNG of those values: no
-    colour transform, no tone mapping (a weight of 0.5 is grey 128).  NaN is written as 0."""
+    """Save an (H, W) or (H, W, 3) array of values in [0, 1] as a PNG of those values: no colour
+    transform, no tone mapping (a weight of 0.5 is mid grey).  NaN is written as 0.  Blender writes a
+    float image's PNG at 16 bits per channel."""
     data = np.clip(np.nan_to_num(np.asarray(image, dtype=np.float32), nan=0.0), 0.0, 1.0)
     _save(path, _rgba(data), lambda img, tmp: _save_raw(img, tmp, "PNG"))
 
@@ -46,7 +47,7 @@ def write_png_view(path, image, scene):
     _save(path, _rgba(finite), lambda img, tmp: _save_viewed(img, tmp, scene), _LINEAR)
 
 
-# The working space the renders are in (Blender 5.0's default; docs/conventions.md).
+# The working space the renders are in (Blender 5.0's default), as compositor.py loads them.
 _LINEAR = "Linear Rec.709"
 # The output settings ``write_png_view`` sets for its save and restores after it; the format first,
 # since setting it adjusts the depth and channels to what the format supports.
