@@ -9,7 +9,8 @@ runs in the service.
 
 Files of a render-and-blend run in its output folder (``FILES``): the scene package, the two full
 renders with their path passes, the features, the four RGB EXRs A / B / weights / blended, a PNG
-preview and ``summary.json``, all written atomically; the scene gets the "Auto-blend" compositor group.
+beside each (the renders through the scene's view transform, the weights as grey values) and
+``summary.json``, all written atomically; the scene gets the "Auto-blend" compositor group.
 Unless the scene's ``check_agreement`` is off, Cycles renders as two half-budget halves so that A has a
 per-pixel variance like B's, and the job checks that A and B agree within their noise
 (``addon/core/agreement.py``) and writes the disagreement map; a disagreement, a missed budget or a
@@ -22,6 +23,7 @@ is the other's) so that the group renders blended.exr; ``summary.json`` counts t
 import collections
 import json
 import pathlib
+import threading
 import time
 
 import bpy
@@ -30,13 +32,14 @@ import numpy as np
 from . import compositor, images
 from .core import budget
 from .core.atomic import write_text
-from .properties import DEFAULT_PAIR, pair_settings
+from .properties import ALGORITHM_PAIRS, DEFAULT_PAIR, pair_label, pair_settings, recorded_algorithms, trainer_pair
 
 Step = collections.namedtuple("Step", "fraction message waiting")
 FILES = {
     "package": "package", "cycles": "cycles.exr", "mitsuba": "mitsuba.exr", "features": "features.npz",
     "a": "A.exr", "b": "B.exr", "weights": "weights.exr", "blended": "blended.exr",
-    "preview": "blended.png", "summary": "summary.json",
+    "a_preview": "A.png", "b_preview": "B.png", "weights_preview": "weights.png", "preview": "blended.png",
+    "summary": "summary.json",
     "disagreement": "disagreement.exr", "disagreement_preview": "disagreement.png",
 }
 # Files only a job with the agreement check on writes.
@@ -52,15 +55,31 @@ class Cancelled(Exception):
     """The user cancelled; the message names the stage that was running."""
 
 
+class Progress:
+    """A job's ``progress(fraction, message)`` that never goes back: a fraction below one already
+    reported is reported as that one.  Safe to call from other threads (Cycles reports from its own)."""
+
+    def __init__(self, progress):
+        self.progress, self.fraction, self.lock = progress, 0.0, threading.Lock()
+
+    def __call__(self, fraction, message):
+        if self.progress is None:
+            return
+        with self.lock:
+            self.fraction = max(self.fraction, fraction)
+            self.progress(self.fraction, message)
+
+
 class StepRunner:
     """Drive a step generator: ``tick`` advances one step, ``run`` to the end.
 
-    ``progress(fraction, message)`` is called on each step; ``cancelled()`` is asked after each one.
+    ``progress(fraction, message)`` is called on each step, never with a smaller fraction than
+    before (``Progress``); ``cancelled()`` is asked after each one.
     """
 
     def __init__(self, steps, progress=None, cancelled=None):
         self.steps = steps
-        self.progress = progress
+        self.progress = progress if isinstance(progress, Progress) else Progress(progress)
         self.cancelled = cancelled
         self.step = Step(0.0, "starting", False)
         self.result = None
@@ -73,8 +92,7 @@ class StepRunner:
         except StopIteration as stop:
             self.result, self.done = stop.value, True
             return True
-        if self.progress is not None:
-            self.progress(self.step.fraction, self.step.message)
+        self.progress(self.step.fraction, self.step.message)
         if self.cancelled is not None and self.cancelled():
             self.cancel()
         return False
@@ -126,37 +144,41 @@ def service_path(service, path):
 def render_and_blend(scene, workdir, time_s, model_path, service, progress=None, cancelled=None,
                      algorithms=DEFAULT_PAIR, seed=0, check_agreement=None, samples=None):
     """Blocking "Render and blend": return the dict of result paths (``FILES`` keys)."""
+    progress = Progress(progress)
     steps = render_and_blend_steps(scene, workdir, time_s, model_path, service, algorithms, seed, check_agreement,
-                                   samples)
+                                   samples, report=progress)
     return StepRunner(steps, progress, cancelled).run()
 
 
 def render_and_blend_steps(scene, workdir, time_s, model_path, service, algorithms=DEFAULT_PAIR, seed=0,
-                           check_agreement=None, samples=None):
+                           check_agreement=None, samples=None, report=None):
     """The job's steps; ``check_agreement`` None follows the scene's setting (``agreement_enabled``).
+
+    ``report(fraction, message)``, when given, gets the progress inside the Cycles render, which
+    blocks this thread: from a handler of Blender's render status, in Cycles' threads, so it must not
+    touch Blender data (the batch job prints it; the panel passes none).
 
     ``time_s`` is each algorithm's equal-time budget.  ``samples`` (with ``time_s`` None) is a fixed
     amount of work instead, the same images on every machine however busy: that many samples per
     pixel for Cycles and the Mitsuba path tracer, that many SPPM iterations.  It is not an equal-time
     comparison, and the model was trained at equal time: use it to reproduce a result or to test.
     """
-    from .core.model import load_model
-
     guiding, integrator = pair_settings(algorithms)
     work = _check_work(time_s, samples)
     check_camera(scene)
     check = agreement_enabled(scene) if check_agreement is None else bool(check_agreement)
-    model = _load_model(load_model, model_path)
+    model, model_warnings = load_model_for(model_path, algorithms)
     out = pathlib.Path(workdir)
     out.mkdir(parents=True, exist_ok=True)
     paths = {key: out / name for key, name in FILES.items() if check or key not in CHECK_FILES}
 
     yield Step(0.02, f"exporting scene {scene.name!r}", False)
-    scene_warnings = []
-    package = _export(scene, paths["package"], scene_warnings)
+    job_warnings = list(model_warnings)
+    package = _export(scene, paths["package"], job_warnings)
     yield Step(0.05, f"Cycles render, {work}", False)
     cpu = [budget.read_cpu()]
-    cycles = _render_cycles(scene, paths["cycles"], time_s, seed, guiding, variance=check, samples=samples)
+    cycles = _render_cycles(scene, paths["cycles"], time_s, seed, guiding, variance=check, samples=samples,
+                            progress=_cycles_progress(report, (0.05, 0.45), f"Cycles render, {work}"))
     cpu.append(budget.read_cpu())
     mitsuba = yield from follow_job(service, "render", {
         "package": service_path(service, package), "algorithm": integrator,
@@ -172,7 +194,7 @@ def render_and_blend_steps(scene, workdir, time_s, model_path, service, algorith
     yield Step(0.9, "predicting weights", False)
     a, b, weights, valid, variances = _predict(model, paths["features"])
     yield Step(0.95, "writing results", False)
-    blended = _write_images(paths, a, b, weights)
+    blended = _write_images(scene, paths, a, b, weights)
     agreement = _check_agreement(paths, a, b, variances, mitsuba["header"], blended) if check else \
         {"checked": False, "reason": "turned off (scene.autoblend.check_agreement)"}
     budgets = {"Cycles": budget.budget_record(time_s, cycles["render_s"], cycles["samples"], "samples", *cpu[:2]),
@@ -181,7 +203,7 @@ def render_and_blend_steps(scene, workdir, time_s, model_path, service, algorith
     summary = _summary(scene, time_s, samples, algorithms, model_path, cycles, mitsuba, a, b, weights, valid,
                        blended, paths)
     summary.update(agreement=agreement, budgets=budgets,
-                   warnings=scene_warnings + [w for w in [agreement.get("message")] if w] + budget.budget_warnings(budgets))
+                   warnings=job_warnings + [w for w in [agreement.get("message")] if w] + budget.budget_warnings(budgets))
     _write_json(paths["summary"], summary)
     yield Step(1.0, "done", False)
     return {key: str(path) for key, path in paths.items()}
@@ -222,14 +244,57 @@ def check_camera(scene):
         raise PipelineError(f"scene {scene.name!r} has no active camera")
 
 
-def _load_model(load_model, model_path):
+def load_model_for(model_path, algorithms):
+    """The model at ``model_path`` and the warnings of using it for the pair ``algorithms``.
+
+    A model records the pair it was trained for (``metadata["algorithms"]``); one trained for another
+    pair is refused with a ``PipelineError`` naming both pairs and the file.  A pair it does not
+    fully record is used with a warning instead: models that predate the record or were built by
+    hand have none, and a training set the panel fills names its A "external" (the Cycles renders it
+    imports carry no algorithm name), so refusing those would refuse the panel's own models.
+    """
+    from .core.model import load_model
+
     path = pathlib.Path(model_path)
     if not path.is_file():
         raise PipelineError(f"model file not found: {path}")
     try:
-        return load_model(path)
+        model = load_model(path)
+        recorded = model.algorithms()
     except (ValueError, KeyError, OSError) as err:
         raise PipelineError(f"cannot load model {path}: {err}") from err
+    return model, _pair_warnings(path, recorded, algorithms)
+
+
+# The name of A in a training set whose A renders were imported (trainer/service/job_types.py).
+_EXTERNAL = "external"
+
+
+def _pair_warnings(path, recorded, algorithms):
+    expected = recorded_algorithms(algorithms)
+    job = f"{pair_label(algorithms)} ({algorithms})"
+    if recorded is None:
+        return [f"model {path} does not record the algorithm pair it was trained for (metadata 'algorithms'): "
+                f"used for {job} unchecked"]
+    unknown_a = recorded["a"] == _EXTERNAL
+    if recorded["b"] != expected["b"] or not (unknown_a or recorded["a"] == expected["a"]):
+        raise PipelineError(
+            f"model {path} was trained for {_recorded_label(recorded)}; this job renders {job}: choose that "
+            f"pair, or train a model for this one (panel: Add this scene to training set, then Train model; "
+            f"or python -m trainer trainset --pair {trainer_pair(algorithms)} --out DATASET --model MODEL.npz)")
+    if unknown_a:
+        return [f"model {path} names its algorithm A {_EXTERNAL!r} (Cycles renders the add-on imported, "
+                f"with or without path guiding): used for {job} with A unchecked"]
+    return []
+
+
+def _recorded_label(recorded):
+    """A recorded pair as the panel names it when it is one of the panel's, else by its two names."""
+    names = f"{recorded['a']} + {recorded['b']}"
+    for key in ALGORITHM_PAIRS:
+        if recorded_algorithms(key) == {"a": recorded["a"], "b": recorded["b"]}:
+            return f"{pair_label(key)} ({names})"
+    return names
 
 
 def _export(scene, package_dir, warnings=None):
@@ -242,11 +307,19 @@ def _export(scene, package_dir, warnings=None):
     return pathlib.Path(export_scene(scene, depsgraph, package_dir, warnings=warnings))
 
 
-def _render_cycles(scene, out_exr, time_s, seed, guiding, variance=False, samples=None):
+def _render_cycles(scene, out_exr, time_s, seed, guiding, variance=False, samples=None, progress=None):
     from .cycles import render_cycles
 
     return render_cycles(scene, out_exr, time_s=time_s, samples=samples, seed=seed, guiding=guiding,
-                         variance=variance)
+                         variance=variance, progress=progress)
+
+
+def _cycles_progress(report, span, message):
+    """``render_cycles``' ``progress(share)`` as the job's ``report`` over ``span`` (None without one)."""
+    if report is None:
+        return None
+    start, end = span
+    return lambda share: report(start + (end - start) * share, f"{message}: {share:.0%}")
 
 
 def _predict(model, features_path):
@@ -294,14 +367,18 @@ def _mitsuba_budget(header, before, after):
     return budget.budget_record(header.get("budget_s"), header["time_s"], header["samples"], unit, before, after)
 
 
-def _write_images(paths, a, b, weights):
+def _write_images(scene, paths, a, b, weights):
+    """The EXRs and, beside each, its PNG: the renders through the scene's view transform, the
+    weights as grey values w (0.5 where a pixel has no features, as the blend takes it)."""
     from .core.blend import blend
 
     blended = blend(weights, a, b)
     a, b = compositor.finite_inputs(a, b)  # the raw renders stay in cycles.exr / mitsuba.exr
     for key, image in (("a", a), ("b", b), ("weights", weights), ("blended", blended)):
         images.write_exr(paths[key], image)
-    images.write_png_preview(paths["preview"], blended)
+    for key, image in (("a_preview", a), ("b_preview", b), ("preview", blended)):
+        images.write_png_view(paths[key], image, scene)
+    images.write_png_data(paths["weights_preview"], weights)
     return blended
 
 
@@ -355,14 +432,16 @@ REFERENCE_FACTOR = 16
 
 def add_to_training_set(scene, workdir, dataset_dir, time_s, service, progress=None, cancelled=None,
                         algorithms=DEFAULT_PAIR, seed=0, reference_time_s=None):
+    progress = Progress(progress)
     steps = add_to_training_set_steps(scene, workdir, dataset_dir, time_s, service, algorithms, seed,
-                                      reference_time_s)
+                                      reference_time_s, report=progress)
     return StepRunner(steps, progress, cancelled).run()
 
 
 def add_to_training_set_steps(scene, workdir, dataset_dir, time_s, service, algorithms=DEFAULT_PAIR, seed=0,
-                              reference_time_s=None):
-    """Cycles renders A here; the service renders B and the reference and files all three."""
+                              reference_time_s=None, report=None):
+    """Cycles renders A here; the service renders B and the reference and files all three.
+    ``report``: the progress inside the Cycles render, as in ``render_and_blend_steps``."""
     guiding, integrator = pair_settings(algorithms)
     _check_budget(time_s)
     reference_time_s = REFERENCE_FACTOR * time_s if reference_time_s is None else reference_time_s
@@ -373,7 +452,8 @@ def add_to_training_set_steps(scene, workdir, dataset_dir, time_s, service, algo
     yield Step(0.02, f"exporting scene {scene.name!r}", False)
     package = _export(scene, out / FILES["package"])
     yield Step(0.05, f"Cycles render, {time_s:g} s", False)
-    _render_cycles(scene, out / FILES["cycles"], time_s, seed, guiding)
+    _render_cycles(scene, out / FILES["cycles"], time_s, seed, guiding,
+                   progress=_cycles_progress(report, (0.05, 0.3), f"Cycles render, {time_s:g} s"))
     result = yield from follow_job(service, "dataset", {
         "package": service_path(service, package), "dataset": service_path(service, dataset_dir),
         "scene": scene_key(scene), "a_files": [service_path(service, out / FILES["cycles"])],
