@@ -18,7 +18,7 @@ import mitsuba as mi
 from testing import packages as scenes
 from addon.core import paths
 from trainer.render.mitsuba.scene import load_scene
-from trainer.render.mitsuba.sppm import SPPM, combined_class_id
+from trainer.render.mitsuba.sppm import RADIUS_FRACTION, SPPM, combined_class_id
 from trainer.render.mitsuba.tagged_path import TaggedPath
 
 RES = 16
@@ -299,6 +299,26 @@ def test_radius_shrinks_where_photons_arrive(loaded_scenes):
     sppm.step()
     assert sppm.radius.shape == (RES, RES)
     assert np.all(sppm.radius <= first) and np.any(sppm.radius < first)
+
+
+def _first_radius(tmp_path, res, **options):
+    """Initial radius after one iteration (few photons, so most pixels keep it) and the fraction one."""
+    loaded = load_scene(scenes.write(tmp_path / f"r{res}", scenes.ALL["cornell"], res=res))
+    sppm = SPPM(loaded, 0, photons_per_iter=500, **options)
+    sppm.step()
+    return float(sppm.radius.max()), RADIUS_FRACTION * float(loaded.extent)
+
+
+def test_initial_radius_is_capped_by_the_pixel_footprint_at_large_frames(tmp_path):
+    small, fraction = _first_radius(tmp_path, RES)
+    assert small == fraction                       # a pixel is wider than the fraction: no cap
+    r320, _ = _first_radius(tmp_path, 320)
+    r640, _ = _first_radius(tmp_path, 640)
+    assert r320 < fraction
+    # Both capped at RADIUS_MAX_PIXELS footprints; a pixel at the same distance is half as wide.
+    assert r640 / r320 == pytest.approx(0.5, rel=0.05)
+    explicit, _ = _first_radius(tmp_path, 320, initial_radius=fraction)
+    assert explicit == fraction                    # an explicit radius is the user's
 
 
 @pytest.mark.parametrize("options, message", [

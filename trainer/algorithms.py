@@ -52,7 +52,8 @@ ALGORITHMS = {algorithm.name: algorithm for algorithm in (
               "trainer.render.mitsuba.tagged_path:TaggedPath"),
     # sppm 2: envmap photon origins on the disk perpendicular to the world direction;
     #      3: Cycles' dielectric convention (eye paths and photons)
-    Algorithm("sppm", "mitsuba", "classes", "stochastic progressive photon mapping on Mitsuba 3", 3,
+    #      4: initial radius at most 1.5 pixel footprints (binds above ~250x250 pixels)
+    Algorithm("sppm", "mitsuba", "classes", "stochastic progressive photon mapping on Mitsuba 3", 4,
               "trainer.render.mitsuba.sppm:SPPM"),
     Algorithm("lux_bdpt", "luxcore", "none", "LuxCore BIDIRCPU (BDPT)", 1,
               settings={"renderengine.type": "BIDIRCPU", **_SOBOL}),

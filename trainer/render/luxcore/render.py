@@ -14,10 +14,11 @@ images; the parent writes the EXR atomically.
 The budget is split into ``chunks`` independent sessions (seeds derived from ``seed``), each
 halted at its share of what is left of the budget less the overruns so far (``halt_time``): their
 spread gives ``variance.R/G/B`` (the variance of the chunk-weighted mean,
-``chunks - 1`` degrees of freedom, +inf with one chunk).  ``time_s`` is the measured rendering
-time (session start to the render threads joined, summed; an engine stops at the end of its
-current pass: see the engine settings in ``trainer/algorithms.py``); ``compile_s`` the session
-set-up (scene preprocessing), not charged to the budget.  Unbiased settings for every engine: Russian roulette starts beyond the longest
+``chunks - 1`` degrees of freedom, +inf with one chunk).  ``time_s`` is the measured wall time
+of the sessions, set-up included (summed; an engine stops at the end of its current pass: see the
+engine settings in ``trainer/algorithms.py``), and ``compile_s`` the part of it spent setting
+sessions up (scene preprocessing).  LuxCore's halt clock counts part of that set-up: leaving it out
+of ``time_s`` let a busy machine stop at 0.86 of a 1 s budget.  Unbiased settings for every engine: Russian roulette starts beyond the longest
 path (LuxCore's BIDIR engines weight roulette inconsistently, NOTES.md), no clamping, the linear
 ``RGB`` output (no image pipeline), path depth = ``max_path_length - 1`` bounces.  Vertex
 merging renders the scene ``SCENE_SCALE`` times larger (``at_scale``): that makes a LuxCore MIS
@@ -316,7 +317,7 @@ def _render_chunk(pyluxcore, scene, config):
         film.GetOutputFloat(getattr(pyluxcore.FilmOutputType, name), buffer)
         images[name] = buffer[::-1].copy()      # LuxCore's film rows run bottom-up
     total = session.GetStats().Get("stats.renderengine.total.samplecount").GetFloat()
-    return images, {"time_s": rendered - setup, "setup_s": setup - start,
+    return images, {"time_s": rendered - start, "setup_s": setup - start,
                     "spp": total / (width * height)}
 
 

@@ -65,6 +65,10 @@ from trainer.render.mitsuba.scene import CAMERA_PATH_MODE, hidden_from_camera
 # Initial radius as a fraction of the scene's bounding-box diagonal: scale-free, so mm and km
 # scenes get the same number of photons per visible point.
 RADIUS_FRACTION = 0.005
+# ... but at most this many pixel footprints at the median visible point.  The fraction is ~0.3 px
+# at 64x64 (the cap does not bind) and ~6 px at 720p, where a photon met ~100 visible points, the
+# gather took 90% of an iteration and the estimate blurred over 12 pixels (docs/sppm.md).
+RADIUS_MAX_PIXELS = 1.5
 # Photons per iteration: what a 64x64 frame gets (25 per pixel), and never more than PHOTONS_MAX.
 # Tiny test frames then trace photons for their pixels only (16x16: 6,400, not 100,000); 64x64
 # frames (the training set) and larger are unchanged.
@@ -88,7 +92,7 @@ class _VisiblePoints:
     beta: object  # mi.Spectrum: eye throughput up to the visible point
     prefix: np.ndarray  # S vertices before the visible point, per pixel
     found: np.ndarray  # bool per pixel: the eye path reached a non-delta vertex
-    emission: np.ndarray  # (npix, max_depth, 3): emission seen after n S vertices
+    emission: dict  # n -> (npix, 3) float64 emission seen after n S vertices, for the n that have any
 
 
 def default_photons(resolution):
@@ -120,7 +124,9 @@ class SPPM:
                                             25 per pixel, at most 100000)
     alpha                         float     radius reduction in (0, 1) (2/3)
     initial_radius                float     starting radius in Mitsuba units, i.e. package units x
-                                            ``loaded.scale`` (``RADIUS_FRACTION`` x ``extent``)
+                                            ``loaded.scale`` (``RADIUS_FRACTION`` x ``extent``, at
+                                            most ``RADIUS_MAX_PIXELS`` pixel footprints at the
+                                            first iteration's median visible point)
     sensor                        Sensor    camera to render (the scene's first)
     columns                       [str]     feature names to render for (a model's): a reduced
                                             render, ``trainer/render/columns.py`` (None: every class)
@@ -151,6 +157,7 @@ class SPPM:
                              f"(scene extent {loaded.extent})")
         npix = self._width * self._height
         self._radius = np.full(npix, r0)
+        self._cap_radius = initial_radius is None   # by the pixel footprint, at the first iteration
         self._count = np.zeros(npix)
         # Per-class sums over iterations, float32 like the EXR they go to (the image sums stay
         # float64): every class, or only what ``columns`` need (trainer/render/columns.py).
@@ -196,6 +203,9 @@ class SPPM:
         """One SPPM iteration: eye pass, photon pass, gather, progressive radius update."""
         eye_seed, photon_seed = np.random.SeedSequence([self._seed, self.samples]).generate_state(2)
         vps = self._eye_pass(int(eye_seed))
+        if self._cap_radius:
+            self._radius = np.minimum(self._radius, RADIUS_MAX_PIXELS * self._pixel_footprint(vps))
+            self._cap_radius = False
         estimate = self._add_emission(vps.emission)
         if vps.found.any() and self._max_depth >= 2:
             photons = self._tracer.trace(self._sampler(int(photon_seed), self._photons))
@@ -204,6 +214,21 @@ class SPPM:
         self._sum += estimate
         self._sum_sq += estimate ** 2
         self.samples += 1
+
+    def _pixel_footprint(self, vps):
+        """Width of one pixel at the median distance of the visible points from the camera (inf
+        when there are none): the distance between the rays through the central pixel and its
+        right neighbour there, so perspective and orthographic cameras are both covered."""
+        if not vps.found.any():
+            return np.inf
+        position = np.stack([np.asarray(vps.si.p[c]) for c in range(3)], axis=1)[vps.found]
+        film = mi.Point2f(mi.Float([0.5, 0.5 + 1.0 / self._width]), mi.Float([0.5, 0.5]))
+        ray, _ = self._sensor.sample_ray(0.0, 0.5, film, mi.Point2f(0.5, 0.5))
+        origin = np.stack([np.asarray(ray.o[c]) for c in range(3)], axis=1)
+        direction = np.stack([np.asarray(ray.d[c]) for c in range(3)], axis=1)
+        distance = float(np.median(np.linalg.norm(position - origin[0], axis=1)))
+        ends = origin + direction * distance
+        return float(np.linalg.norm(ends[1] - ends[0]))
 
     def _sampler(self, seed, lanes):
         sampler = mi.load_dict({"type": "independent"})
@@ -264,7 +289,7 @@ class SPPM:
         return _VisiblePoints(
             si=si, beta=beta, prefix=np.asarray(prefix).astype(np.int64),
             found=np.asarray(found & si.is_valid()),
-            emission=np.asarray(emission, np.float64).reshape(npix, self._max_depth, 3))
+            emission=_by_depth(np.asarray(emission).reshape(npix, self._max_depth, 3)))
 
     # ------------------------------------------------------------------ gather and update
     def _gather(self, vps, photons):
@@ -307,10 +332,12 @@ class SPPM:
 
     def _add_emission(self, emission):
         """Add emission seen after n S vertices as class L S^n E; per-pixel estimate."""
-        emission = self._finite(emission)
-        for n in range(self._max_depth):
-            self._add_class(2 ** (n + 1) - 2, emission[:, n])
-        return emission.sum(axis=1)
+        estimate = np.zeros((self._width * self._height, 3))
+        for n, image in emission.items():
+            image = self._finite(image)
+            self._add_class(2 ** (n + 1) - 2, image)
+            estimate += image
+        return estimate
 
     def _accumulate(self, pix, classes, rgb):
         """Sparse (pixel, class) sums of this iteration's contributions; per-pixel estimate."""
@@ -356,6 +383,13 @@ class SPPM:
             out[paths.VARIANCE_PREFIX + comp] = variance[:, i].reshape(shape).astype(np.float32)
         out.update(self._classes.channels(n, shape))
         return out
+
+
+def _by_depth(emission):
+    """{n: float64 (npix, 3)} of the S-prefix lengths n that carry any emission (most carry none:
+    one float64 copy of all of them is 0.6 GB at 1080p)."""
+    lit = np.flatnonzero((emission != 0).any(axis=(0, 2)))
+    return {int(n): emission[:, n].astype(np.float64) for n in lit}
 
 
 def _warn_mixed_bsdfs(scene):
