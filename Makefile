@@ -34,8 +34,11 @@ stress:
 DEMO_SCENE ?= blend_files/caustic_sphere.blend
 DEMO_TIME  ?= 4
 DEMO_OUT   ?= out/demo
+# DEMO_RES=1280x720 renders a production frame instead of the scene's own 64x64.
+DEMO_RES   ?=
 demo: $(STAMP)
-	$(PY) addon/batch.py $(DEMO_SCENE) --time $(DEMO_TIME) --model addon/models/default.npz --out $(DEMO_OUT)
+	$(PY) addon/batch.py $(DEMO_SCENE) --time $(DEMO_TIME) --model addon/models/default.npz --out $(DEMO_OUT) \
+		$(if $(DEMO_RES),--resolution $(DEMO_RES))
 
 # Property-based fuzzing of the service and the command line: 10,000 examples per input kind
 # (make test runs the same properties with a fixed seed and a few examples each).

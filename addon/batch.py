@@ -77,6 +77,8 @@ def parse_args(args):
     parser.add_argument("--algorithms", default=None, help="algorithm pair, e.g. PATH_SPPM (default), "
                         "PATH_PATH, GUIDING_SPPM")
     parser.add_argument("--scene", help="scene name (default: the active scene)")
+    parser.add_argument("--resolution", type=_resolution, help="render at WIDTHxHEIGHT pixels (100%%) "
+                                                                "instead of the scene's output size")
     parser.add_argument("--reference-time", type=float, help="seconds of the reference render "
                         "(add-to-training; default: 16 x --time)")
     parser.add_argument("--seed", type=int, default=0)
@@ -87,6 +89,16 @@ def parse_args(args):
     if problem:
         parser.error(problem)
     return args
+
+
+def _resolution(text):
+    try:
+        width, height = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT such as 1280x720, got {text!r}") from None
+    if not (4 <= width <= 16384 and 4 <= height <= 16384):
+        raise argparse.ArgumentTypeError(f"each side must be 4 to 16384 pixels, got {text!r}")
+    return width, height
 
 
 def _missing(args):
@@ -132,6 +144,9 @@ def _open_scene(bpy, args):
         raise LookupError(f"no scene {args.scene!r} in {bpy.data.filepath or 'the open file'}; "
                           f"scenes: {', '.join(s.name for s in bpy.data.scenes)}")
     bpy.context.window.scene = scene  # export evaluates the window's scene
+    if args.resolution:
+        scene.render.resolution_x, scene.render.resolution_y = args.resolution
+        scene.render.resolution_percentage = 100
     return scene
 
 

@@ -39,6 +39,8 @@ def _batch(*args, timeout=240):
     (["--mode", "add-to-training", "--time", "1"], 2, "mode add-to-training needs --dataset"),
     (["/nonexistent/scene.blend", "--time", "1", "--out", "x"], 2, "blend file not found: /nonexistent/scene.blend"),
     (["--time", "1", "--out", "x", "--algorithms", "BDPT"], 2, "unknown algorithm pair 'BDPT'"),
+    (["--time", "1", "--out", "x", "--resolution", "1280"], 2, "expected WIDTHxHEIGHT such as 1280x720"),
+    (["--time", "1", "--out", "x", "--resolution", "2x2"], 2, "each side must be 4 to 16384 pixels"),
 ])
 def test_bad_arguments_exit_2_with_a_message(args, code, message):
     answer = _batch(*args)
@@ -84,27 +86,28 @@ def tiny_blend(tmp_path):
 def test_blend_mode_writes_every_result(tiny_blend, tmp_path):
     model = _one_split_model(tmp_path / "model.npz", "group.DiffDir")
     out = tmp_path / "out"
-    answer = _batch(tiny_blend, "--time", TIME, "--model", model, "--out", out)
+    # --resolution overrides the 16x16 of the .blend: 24x16 shows width and height are not swapped.
+    answer = _batch(tiny_blend, "--time", TIME, "--model", model, "--out", out, "--resolution", "24x16")
     assert answer.returncode == 0, answer.stdout[-3000:] + answer.stderr[-3000:]
     assert "[100.0%] done" in answer.stdout
     summary = json.loads((out / "summary.json").read_text())
     a, b = rgb(read_exr(out / "A.exr")), rgb(read_exr(out / "B.exr"))
     w = read_exr(out / "weights.exr").channel("R")
     blended = rgb(read_exr(out / "blended.exr"))
-    assert a.shape == b.shape == blended.shape == (16, 16, 3)
+    assert a.shape == b.shape == blended.shape == (16, 24, 3)
     with np.load(out / "features.npz", allow_pickle=False) as features:
-        valid, column = features["valid"], features["X"][:, 0].reshape(16, 16)
+        valid, column = features["valid"], features["X"][:, 0].reshape(16, 24)
     expected_w = np.where(valid, np.where(column >= 0.5, 0.9, 0.2), 0.5).astype(np.float32)
     np.testing.assert_array_equal(w, expected_w)
     np.testing.assert_allclose(blended, w[..., None] * a + (1 - w[..., None]) * b, rtol=1e-6, atol=1e-7)
     assert summary["pixels"]["with_features"] == int(valid.sum()) > 0
-    assert summary["pixels"]["total"] == 256 and summary["algorithms"] == "PATH_SPPM"
+    assert summary["pixels"]["total"] == 16 * 24 and summary["algorithms"] == "PATH_SPPM"
     # The agreement check ran on the job's own renders (its outcome is a 1e-3 event plus SPPM's
     # bias: not asserted here; see test_disagreement_warns_on_stderr and tests/test_job_agreement.py).
     check = summary["agreement"]
     assert check["checked"] and check["a_dof"] == 1 and check["b_dof"] == summary["mitsuba"]["header"]["samples"] - 1
-    assert check["tests"] == 4 * 3 and check["block"] == 8
-    assert read_exr(out / "disagreement.exr").size == (16, 16) and (out / "disagreement.png").stat().st_size > 0
+    assert check["tests"] == 3 * 2 * 3 and check["block"] == 8
+    assert read_exr(out / "disagreement.exr").size == (24, 16) and (out / "disagreement.png").stat().st_size > 0
     budgets = summary["budgets"]
     assert budgets["Cycles"]["samples"] == summary["cycles"]["samples"] > 0
     assert budgets["Mitsuba"]["samples"] == summary["mitsuba"]["header"]["samples"] > 0
