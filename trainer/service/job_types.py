@@ -5,8 +5,12 @@ functions (render dispatch, dataset assembly, train-and-save, features, blend); 
 what ``GET /jobs/<id>`` shows.  docs/service.md documents every type and parameter.
 """
 
+import contextlib
+import ctypes
+import gc
 import pathlib
 import re
+import sys
 
 import numpy as np
 
@@ -23,10 +27,25 @@ from trainer.service.runner import error_text
 ALGORITHM_NAMES = names("mitsuba")
 
 
+@contextlib.contextmanager
+def _memory_returned():
+    """Give the job's memory back to the system when it ends: the service lives on between jobs,
+    and at 1920x1080 it still held 1.8 GB after the features job, while Blender loaded them."""
+    try:
+        yield
+    finally:
+        gc.collect()
+        if "drjit" in sys.modules:
+            sys.modules["drjit"].flush_malloc_cache()
+        with contextlib.suppress(OSError, AttributeError):
+            ctypes.CDLL("libc.so.6").malloc_trim(0)
+
+
 def _run_render(ctx, package, algorithm, time_s, out, seed, spp_per_pass, samples, columns):
     progress = ctx.render_callback() if samples is None else ctx.work_callback(samples)
-    return {"header": render_package(package, algorithm, time_s, seed, out, progress, spp_per_pass, samples,
-                                     columns)}
+    with _memory_returned():
+        return {"header": render_package(package, algorithm, time_s, seed, out, progress, spp_per_pass,
+                                         samples, columns)}
 
 
 # ---- dataset --------------------------------------------------------------------------------------
@@ -167,6 +186,11 @@ def _features_of(image_a, image_b, names=None):
 
 def _run_features(ctx, a, b, out, feature_names):
     """The add-on's inference input: it runs the forest itself with numpy (addon/core/infer.py)."""
+    with _memory_returned():
+        return _features_file(ctx, a, b, out, feature_names)
+
+
+def _features_file(ctx, a, b, out, feature_names):
     from addon.core.paths import VARIANCE_PREFIX
     from trainer.learn.apply import read_pair
     from trainer.data.exr import rgb

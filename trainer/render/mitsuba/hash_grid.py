@@ -18,8 +18,9 @@ def cell_hash(cell):
 
 
 # Pairs per gather chunk: the Dr.Jit gathers of a pair (interaction, BSDF, throughput, photon)
-# take a few hundred bytes, so a chunk stays near a gigabyte at most.
-MAX_PAIRS = 2_000_000
+# take a few hundred bytes, so a chunk stays near a quarter of a gigabyte at most (2M pairs made
+# the gather the peak of a 1080p job's service).
+MAX_PAIRS = 500_000
 
 
 class HashGrid:
