@@ -1,0 +1,291 @@
+"""Blender's Principled BSDF as Cycles evaluates it, as a Mitsuba 3 BSDF plugin (``autoblend_principled``).
+
+Cycles builds the node into closures top down (``src/kernel/svm/closure.h``) and sums them; this
+plugin sums the same three (sheen, coat, transmission, subsurface, emission and alpha are refused
+by the exporter, so they are absent):
+
+1. *Metal*, weight ``metallic``: GGX (alpha = roughness^2) with the F82-tint Fresnel
+   ``saturate(mix(F0, 1, (1 - c)^5) - B c (1 - c)^6)``, F0 = the base colour clamped to [0, 1],
+   ``B`` from the Specular Tint (0 when it is white).  The layers below keep ``1 - metallic``.
+2. *Dielectric specular*, weight ``w = 1 - metallic``: GGX with the real dielectric Fresnel at
+   ``eta`` remapped from [F0(eta), 1] to [F0 x Specular Tint, 1]; Specular IOR Level ``l`` scales
+   F0(IOR) by ``2 l`` and ``eta`` is the IOR of that F0 (l = 0.5 keeps the IOR; F0 = 0 removes the layer).
+3. *Diffuse* (Lambert), weight ``base colour x w x saturate(1 - max_c(A_c / w))``, where ``A`` is
+   the specular layer's estimated albedo for the view direction (``bsdf_albedo``): its energy
+   factor below times ``mix(F0 x tint, 1, S(roughness, mu, eta))``, ``S`` a table.
+
+With Blender's default Multiscatter GGX, each GGX closure is scaled by
+``1 + Fms (1 - E) / E`` (Kulla and Conty's compensation as Cycles applies it,
+``microfacet_ggx_preserve_energy``), ``E(roughness, mu)`` the single-scattering albedo,
+``Fms = Fss E_avg / (1 - Fss (1 - E_avg))``, ``Fss`` the closure's mean Fresnel; the specular
+albedo ``A`` then carries ``E + Fms (1 - E)``.  Plain GGX leaves both factors at 1.  The tables
+(``principled_tables.py``) are looked up multilinearly on Cycles' grids.
+
+View direction: every factor that depends on ``mu`` is evaluated for the direction towards the
+camera, as Cycles does (the BSDF is not reciprocal).  That is ``si.wi`` for paths traced in
+``CAMERA_PATH_MODE`` (Importance, see ``scene.py``) and the outgoing ``wo`` for photons (the other
+mode), whose ``eval`` is the adjoint ``f(wo, wi) |cos wo|``.  Two-sided like every opaque Cycles
+BSDF (the frame flips to the view's side).  All lobes are non-delta (``Smooth``): the scene
+package refuses roughness whose alpha is below ``SMOOTH_ALPHA``, so every vertex on it is a ``D``.
+
+Sampling: the glossy lobe (GGX visible normals) or a cosine-weighted diffuse direction, chosen by
+their estimated albedos at ``si.wi``; ``pdf`` is that one-sample mixture.
+
+Parameters: ``base_color`` (texture, RGB), ``metallic`` (float), ``roughness`` (float),
+``ior`` (float > 1), ``specular_ior_level`` (float), ``specular_tint`` (RGB list),
+``multiscatter`` (bool).
+"""
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+from trainer.render import mitsuba as _variant  # noqa: F401  (selects llvm_ad_rgb)
+from trainer.render.mitsuba.principled_tables import (TABLE_FILE, f0_from_ior, ior_from_f0)
+
+CAMERA_MODE = mi.TransportMode.Importance  # == scene.CAMERA_PATH_MODE (tested)
+_TABLES = None
+
+
+def tables():
+    """The albedo tables (``principled_tables.npz``), loaded once."""
+    global _TABLES
+    if _TABLES is None:
+        with np.load(TABLE_FILE) as data:
+            _TABLES = {name: data[name].astype(np.float64) for name in data.files}
+    return _TABLES
+
+
+def _axis(x, n):
+    """Cycles' lookup position on an axis of ``n`` points: (index, next index, fraction)."""
+    x = min(max(float(x), 0.0), 1.0) * (n - 1)
+    i = min(int(x), n - 1)
+    return i, min(i + 1, n - 1), x - i
+
+
+def along_mu(table, rough, z=None):
+    """The 1-D curve over mu of a ``[mu, rough]`` (or ``[z, mu, rough]`` at ``z``) table at ``rough``.
+
+    Rough and z are constants of a material: interpolating them here, on the CPU, and mu in the
+    kernel gives Cycles' multilinear lookup exactly (each step is linear in its own axis).
+    """
+    if z is not None:
+        k0, k1, t = _axis(z, table.shape[0])
+        table = (1.0 - t) * table[k0] + t * table[k1]
+    i0, i1, t = _axis(rough, table.shape[1])
+    return (1.0 - t) * table[:, i0] + t * table[:, i1]
+
+
+def _lookup(curve, mu):
+    n = dr.width(curve)
+    x = dr.clip(mu, 0.0, 1.0) * (n - 1)
+    i = dr.minimum(mi.UInt32(x), n - 1)
+    j = dr.minimum(i + 1, n - 1)
+    t = x - mi.Float(i)
+    return dr.gather(mi.Float, curve, i) * (1.0 - t) + dr.gather(mi.Float, curve, j) * t
+
+
+def fresnel_dielectric_fss(eta):
+    """Cycles' fit of the cosine-weighted mean dielectric Fresnel (Kulla and Conty), eta > 1."""
+    return (eta - 1.0) / (4.08567 + 1.00071 * eta)
+
+
+def f82_tint_b(f0, tint):
+    """The B of F82-tint: Schlick's value at cos = 1/7 times ``tint`` (``fresnel_f82tint_B``)."""
+    f = 6.0 / 7.0
+    schlick = f0 + (1.0 - f0) * f ** 5
+    return schlick * (7.0 / f ** 6) * (1.0 - tint)
+
+
+def fresnel_dielectric(cos_i, eta):
+    g2 = eta * eta - 1.0 + cos_i * cos_i
+    g = dr.safe_sqrt(g2)
+    a = (g - cos_i) / (g + cos_i)
+    b = (cos_i * (g + cos_i) - 1.0) / (cos_i * (g - cos_i) + 1.0)
+    return dr.select(g2 > 0.0, 0.5 * a * a * (1.0 + b * b), 1.0)
+
+
+def _energy(e, e_avg, fss):
+    """Multiscatter factor of a closure's eval and of its albedo estimate: (1 + Fms (1-E)/E, E + Fms (1-E))."""
+    fms = fss * e_avg / (1.0 - fss * (1.0 - e_avg))
+    return 1.0 + fms * (1.0 - e) / e, e + fms * (1.0 - e)
+
+
+class PrincipledBSDF(mi.BSDF):
+    """Plugin ``autoblend_principled``: Cycles' Principled BSDF (metal, dielectric specular, Lambert).
+
+    | parameter | type | meaning | default |
+    |---|---|---|---|
+    | ``base_color`` | texture | Base Color | 0.8 grey |
+    | ``metallic`` | float in [0, 1] | Metallic | 0 |
+    | ``roughness`` | float in [0, 1] | Roughness (alpha = roughness^2, at least ``SMOOTH_ALPHA``) | 0.5 |
+    | ``ior`` | float > 1 | IOR | 1.5 |
+    | ``specular_ior_level`` | float >= 0 | Specular IOR Level | 0.5 |
+    | ``specular_tint`` | RGB list in [0, 1] | Specular Tint | white |
+    | ``multiscatter`` | bool | Multiscatter GGX (Blender's default) or GGX | true |
+
+    Limitations: isotropic; no normal map; the flat shading normal of the mesh (Cycles' bump
+    and shadow-terminator corrections do not apply to it).
+    """
+
+    def __init__(self, props):
+        mi.BSDF.__init__(self, props)
+        self.base_color = props.get_texture("base_color", 0.8)
+        self.metallic = min(max(float(props.get("metallic", 0.0)), 0.0), 1.0)
+        self.roughness = min(max(float(props.get("roughness", 0.5)), 0.0), 1.0)
+        self.ior = float(props.get("ior", 1.5))
+        self.specular_ior_level = max(float(props.get("specular_ior_level", 0.5)), 0.0)
+        self.specular_tint = np.clip(np.asarray(props.get("specular_tint", [1.0, 1.0, 1.0]), np.float64), 0.0, None)
+        self.multiscatter = bool(props.get("multiscatter", True))
+        if self.ior <= 1.0:
+            raise ValueError(f"autoblend_principled {self.id()!r}: ior {self.ior} must be > 1")
+        self.alpha = self.roughness ** 2
+        self._setup_specular()
+        self._setup_energy()
+        glossy = mi.BSDFFlags.GlossyReflection | mi.BSDFFlags.FrontSide | mi.BSDFFlags.BackSide
+        diffuse = mi.BSDFFlags.DiffuseReflection | mi.BSDFFlags.FrontSide | mi.BSDFFlags.BackSide
+        self.m_components = [diffuse, glossy]
+        self.m_flags = diffuse | glossy | mi.BSDFFlags.NonSymmetric
+
+    # ---- constants of the material (Cycles' closure setup) -------------------------------------
+    def _setup_specular(self):
+        f0 = f0_from_ior(self.ior)
+        self.eta = self.ior
+        if self.specular_ior_level != 0.5:
+            f0 *= 2.0 * self.specular_ior_level
+            self.eta = float(ior_from_f0(f0))
+        self.has_specular = self.eta != 1.0
+        self.f0_real = float(f0_from_ior(self.eta))
+        self.spec_f0 = _color(np.clip(f0 * self.specular_tint, 0.0, 1.0))
+        self.metal_tint = _color(np.minimum(self.specular_tint, 1.0))
+        self.metal_tinted = not np.all(self.specular_tint >= 1.0)
+
+    def _setup_energy(self):
+        t = tables()
+        z = np.sqrt(abs((self.eta - 1.0) / (self.eta + 1.0)))
+        self.s_spec = mi.Float(along_mu(t["ggx_gen_schlick_ior_s"], self.roughness, z))
+        self.e_mu = mi.Float(along_mu(t["ggx_E"], self.roughness) if self.multiscatter else np.ones(32))
+        i0, i1, frac = _axis(self.roughness, 32)
+        self.e_avg = float((1.0 - frac) * t["ggx_Eavg"][i0] + frac * t["ggx_Eavg"][i1])
+        s = min(max((fresnel_dielectric_fss(self.eta) - self.f0_real) / (1.0 - self.f0_real), 0.0), 1.0)
+        self.spec_fss = self.spec_f0 + (1.0 - self.spec_f0) * s
+
+    # ---- the closures at a view direction ------------------------------------------------------
+    def _layers(self, si, mu, active):
+        """Weights (eval factors included) of metal, specular and diffuse, and the metal's F0 and B."""
+        base = mi.Color3f(dr.maximum(self.base_color.eval(si, active), 0.0))
+        metal_f0 = dr.minimum(base, 1.0)
+        metal_b = f82_tint_b(metal_f0, self.metal_tint) if self.metal_tinted else mi.Color3f(0.0)
+        e = _lookup(self.e_mu, mu)
+        w_metal = mi.Color3f(0.0)
+        if self.metallic > 0.0:
+            fss = metal_f0 + (1.0 - metal_f0) / 21.0 - metal_b / 126.0
+            w_metal = self.metallic * _energy(e, self.e_avg, fss)[0]
+        weight = 1.0 - self.metallic
+        w_spec, w_diffuse = mi.Color3f(0.0), base * weight
+        if self.has_specular:
+            scale, darkening = _energy(e, self.e_avg, self.spec_fss)
+            f0 = self.spec_f0
+            albedo = darkening * (f0 + (1.0 - f0) * _lookup(self.s_spec, mu))
+            w_spec = weight * scale
+            w_diffuse = w_diffuse * dr.clip(1.0 - dr.max(albedo), 0.0, 1.0)
+        return w_metal, w_spec, w_diffuse, metal_f0, metal_b
+
+    def _f(self, si, view, light, active):
+        """Cycles' BSDF value (no cosine) for directions in the view's hemisphere (z > 0)."""
+        w_metal, w_spec, w_diffuse, metal_f0, metal_b = self._layers(si, view.z, active)
+        h = dr.normalize(view + light)
+        c = dr.clip(dr.dot(h, view), 0.0, 1.0)
+        a2 = self.alpha * self.alpha
+        d = a2 / (dr.pi * dr.square(h.z * h.z * (a2 - 1.0) + 1.0))
+        g2 = 1.0 / (1.0 + _smith_lambda(a2, view.z) + _smith_lambda(a2, light.z))
+        ggx = d * g2 / (4.0 * view.z * light.z)
+        m = 1.0 - c
+        m5 = dr.square(dr.square(m)) * m
+        f_metal = dr.clip(metal_f0 + (1.0 - metal_f0) * m5 - metal_b * c * m5 * m, 0.0, 1.0)
+        s = dr.clip((fresnel_dielectric(c, self.eta) - self.f0_real) / (1.0 - self.f0_real), 0.0, 1.0)
+        f0 = self.spec_f0
+        f_spec = f0 + (1.0 - f0) * s
+        value = w_diffuse * dr.inv_pi + (w_metal * f_metal + w_spec * f_spec) * ggx
+        return dr.select(active & (view.z > 0.0) & (light.z > 0.0), value, 0.0)
+
+    def _view_light(self, ctx, si, wo):
+        """(view, light, |cos wo|) in the view's hemisphere (the two-sided flip)."""
+        camera = ctx.mode == CAMERA_MODE
+        view, light = (si.wi, wo) if camera else (wo, si.wi)
+        flip = dr.select(view.z < 0.0, -1.0, 1.0)
+        return (mi.Vector3f(view.x, view.y, view.z * flip), mi.Vector3f(light.x, light.y, light.z * flip),
+                dr.abs(mi.Frame3f.cos_theta(wo)))
+
+    # ---- sampling ------------------------------------------------------------------------------
+    def _glossy_probability(self, si, mu, active):
+        w_metal, w_spec, w_diffuse, _, _ = self._layers(si, mu, active)
+        f0 = self.spec_f0
+        glossy = dr.mean(w_metal) + dr.mean(w_spec * (f0 + (1.0 - f0) * _lookup(self.s_spec, mu)))
+        total = glossy + dr.mean(w_diffuse)
+        return dr.select(total > 0.0, glossy / total, 0.5)
+
+    def _pdf_up(self, si, wi, wo, active):
+        """Mixture pdf for ``wi`` and ``wo`` flipped to the upper hemisphere."""
+        p_glossy = self._glossy_probability(si, wi.z, active)
+        distr = mi.MicrofacetDistribution(mi.MicrofacetType.GGX, self.alpha, True)
+        h = dr.normalize(wi + wo)
+        glossy = distr.pdf(wi, h) / (4.0 * dr.abs(dr.dot(wo, h)))
+        pdf = p_glossy * glossy + (1.0 - p_glossy) * mi.warp.square_to_cosine_hemisphere_pdf(wo)
+        return dr.select(active & (wi.z > 0.0) & (wo.z > 0.0), pdf, 0.0)
+
+    def _up(self, si):
+        return dr.select(si.wi.z < 0.0, -1.0, 1.0)
+
+    def sample(self, ctx, si, sample1, sample2, active=True):
+        flip = self._up(si)
+        wi = mi.Vector3f(si.wi.x, si.wi.y, si.wi.z * flip)
+        glossy = sample1 < self._glossy_probability(si, wi.z, active)
+        distr = mi.MicrofacetDistribution(mi.MicrofacetType.GGX, self.alpha, True)
+        m, _ = distr.sample(wi, sample2)
+        wo = dr.select(glossy, mi.reflect(wi, m), mi.warp.square_to_cosine_hemisphere(sample2))
+        pdf = self._pdf_up(si, wi, wo, active)
+        wo_local = mi.Vector3f(wo.x, wo.y, wo.z * flip)
+        bs = dr.zeros(mi.BSDFSample3f)
+        bs.wo = wo_local
+        bs.pdf = pdf
+        bs.eta = 1.0
+        bs.sampled_type = mi.UInt32(dr.select(glossy, mi.UInt32(+mi.BSDFFlags.GlossyReflection),
+                                              mi.UInt32(+mi.BSDFFlags.DiffuseReflection)))
+        bs.sampled_component = dr.select(glossy, mi.UInt32(1), mi.UInt32(0))
+        value = self.eval(ctx, si, wo_local, active)
+        ok = active & (pdf > 0.0)
+        return bs, dr.select(ok, value / dr.select(ok, pdf, 1.0), 0.0)
+
+    def eval(self, ctx, si, wo, active=True):
+        view, light, cos_wo = self._view_light(ctx, si, wo)
+        return self._f(si, view, light, active) * cos_wo
+
+    def pdf(self, ctx, si, wo, active=True):
+        flip = self._up(si)
+        wi = mi.Vector3f(si.wi.x, si.wi.y, si.wi.z * flip)
+        return self._pdf_up(si, wi, mi.Vector3f(wo.x, wo.y, wo.z * flip), active)
+
+    def eval_pdf(self, ctx, si, wo, active=True):
+        return self.eval(ctx, si, wo, active), self.pdf(ctx, si, wo, active)
+
+    def traverse(self, callback):
+        callback.put("base_color", self.base_color, mi.ParamFlags.NonDifferentiable)
+
+    def to_string(self):
+        return (f"PrincipledBSDF[metallic={self.metallic}, roughness={self.roughness}, ior={self.ior}, "
+                f"specular_ior_level={self.specular_ior_level}, specular_tint={self.specular_tint.tolist()}, "
+                f"multiscatter={self.multiscatter}, base_color={self.base_color}]")
+
+
+def _color(values):
+    """A constant colour of the kernel (a literal: no host-to-device copy inside frozen kernels)."""
+    return mi.ScalarColor3f(*(float(v) for v in values))
+
+
+def _smith_lambda(a2, cos_v):
+    tan2 = dr.maximum(1.0 / dr.square(cos_v) - 1.0, 0.0)
+    return 0.5 * (dr.sqrt(1.0 + a2 * tan2) - 1.0)
+
+
+mi.register_bsdf("autoblend_principled", lambda props: PrincipledBSDF(props))
