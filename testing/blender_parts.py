@@ -64,6 +64,16 @@ def glass(name, ior=1.5, rgb=(1.0, 1.0, 1.0)):
     return bsdf_material(name, "ShaderNodeBsdfGlass", Color=(*rgb, 1.0), IOR=float(ior), Roughness=0.0)
 
 
+def principled(name, **inputs):
+    """A new material with Blender's own Principled BSDF node (its defaults, Multiscatter GGX
+    included), with the given socket values."""
+    material = bpy.data.materials.new(name)
+    node = next(n for n in material.node_tree.nodes if n.bl_idname == "ShaderNodeBsdfPrincipled")
+    for socket, value in inputs.items():
+        node.inputs[socket].default_value = value
+    return material
+
+
 def world_color(scene, rgb, strength=1.0):
     world = bpy.data.worlds.new("World")
     world.node_tree.nodes["Background"].inputs["Color"].default_value = (*rgb, 1.0)

@@ -163,10 +163,3 @@ def test_one_error_lists_every_unsupported_item(tmp_path):
                    "light 'Soft'", "radius", "depth of field"):
         assert needle in message
     assert not (tmp_path / "pkg").exists()
-
-
-def test_default_principled_names_why_it_is_refused(tmp_path):
-    scene = blender_scenes.build("cornell", 16, tmp_path)
-    bpy.data.objects["Block"].data.materials[0] = bpy.data.materials.new("Default")
-    with pytest.raises(ExportError, match=r"(?s)'Default'.*Specular IOR Level = 0\.5.*F82"):
-        _export(scene, tmp_path)

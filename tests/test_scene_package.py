@@ -102,8 +102,8 @@ BAD_CASES = {
     "format": (_set("format", "other"), "format"),
     "unknown top key": (_set("extra", 1), "top level: unknown key"),
     "unknown material key": (_set("materials", "Glass", "sheen", 1), "material 'Glass'"),
-    "material type": (_set("materials", "Glass", {"type": "principled"}),
-                      "material 'Glass': unsupported material type 'principled' .*used by "
+    "material type": (_set("materials", "Glass", {"type": "sheen"}),
+                      "material 'Glass': unsupported material type 'sheen' .*used by "
                       "shape 'Ball'"),
     "ior 1": (_set("materials", "Glass", "ior", 1.0), "material 'Glass'.ior"),
     "roughness": (_set("materials", "Glass", "roughness", 2.0), "'Glass'.roughness"),

@@ -22,17 +22,18 @@ import numpy as np
 from .atomic import atomic_path
 
 FORMAT = "autoblend-scene"
-VERSION = 2
-# Versions this reader loads: 2 added the area lights' ``visible_camera`` (version 1: always true).
-READABLE_VERSIONS = (1, 2)
+VERSION = 3
+# Versions this reader loads: 2 added the area lights' ``visible_camera`` (version 1: always true),
+# 3 the ``principled`` material and ``sphere`` lights.
+READABLE_VERSIONS = (1, 2, 3)
 SCENE_FILE = "scene.json"
 MESH_DIR = "meshes"
 # A GGX lobe with alpha = roughness**2 below this is sampled as a delta lobe (an S vertex): a
 # near-delta microfacet lobe has a pdf too peaked to sample or evaluate stably in float32.
 SMOOTH_ALPHA = 1e-3
 MAX_PATH_LENGTH_RANGE = (1, 24)
-MATERIAL_TYPES = ("diffuse", "conductor", "dielectric", "emission")
-LIGHT_TYPES = ("area", "point", "spot")
+MATERIAL_TYPES = ("diffuse", "conductor", "dielectric", "emission", "principled")
+LIGHT_TYPES = ("area", "point", "spot", "sphere")
 AREA_SHAPES = ("rectangle", "disk")
 WORLD_TYPES = ("constant", "envmap")
 FOV_AXES = ("x", "y", "larger")
@@ -77,6 +78,12 @@ class Material:
     ior: float = 1.5
     radiance: tuple = (0.0, 0.0, 0.0)
     two_sided: bool = True
+    # Principled BSDF (Cycles' closures; trainer/render/mitsuba/principled.py): ``color`` is the
+    # Base Color, ``ior`` the IOR.
+    metallic: float = 0.0
+    specular_ior_level: float = 0.5
+    specular_tint: tuple = (1.0, 1.0, 1.0)
+    multiscatter: bool = True       # Multiscatter GGX (Blender's default distribution) or GGX
 
     def alpha(self):
         """GGX alpha of the lobe, 0 for a smooth (delta) one (see SMOOTH_ALPHA)."""
@@ -90,6 +97,8 @@ MATERIAL_KEYS = {
     "conductor": ("color", "roughness"),
     "dielectric": ("color", "ior", "roughness"),
     "emission": ("radiance", "two_sided"),
+    "principled": ("color", "roughness", "ior", "metallic", "specular_ior_level", "specular_tint",
+                   "multiscatter"),
 }
 
 
@@ -113,7 +122,8 @@ class Light:
     intensity: tuple = (1.0, 1.0, 1.0)
     cutoff_deg: float = 30.0
     beam_width_deg: float = 25.0
-    visible_camera: bool = True    # area lights: seen by camera rays (Blender's ray visibility)
+    radius: float = 0.0            # sphere lights
+    visible_camera: bool = True    # area and sphere lights: seen by camera rays (Blender's ray visibility)
 
     def area(self):
         """World-space area of an area light (its to_world may scale it)."""
@@ -129,6 +139,7 @@ LIGHT_KEYS = {
     "area": ("name", "to_world", "shape", "size", "radiance", "visible_camera"),
     "point": ("name", "position", "intensity"),
     "spot": ("name", "to_world", "intensity", "cutoff_deg", "beam_width_deg"),
+    "sphere": ("name", "position", "radius", "radiance", "visible_camera"),
 }
 
 
@@ -410,10 +421,24 @@ class _Reader:
         if "radiance" in d:
             m.radiance = self.rgb(d["radiance"], f"{where}.radiance")
         if "two_sided" in d:
-            if not isinstance(d["two_sided"], bool):
-                self.fail(f"{where}.two_sided", "must be true or false")
-            m.two_sided = d["two_sided"]
+            m.two_sided = self.boolean(d["two_sided"], f"{where}.two_sided")
+        if mtype == "principled":
+            self.principled(d, where, m)
         return m
+
+    def principled(self, d, where, m):
+        """The Principled BSDF's own keys; its specular lobes must be rough (non-delta)."""
+        m.metallic = self.number(d.get("metallic", 0.0), f"{where}.metallic", 0.0, 1.0)
+        m.specular_ior_level = self.number(d.get("specular_ior_level", 0.5), f"{where}.specular_ior_level", 0.0)
+        m.specular_tint = self.rgb(d.get("specular_tint", [1.0, 1.0, 1.0]), f"{where}.specular_tint")
+        m.multiscatter = self.boolean(d.get("multiscatter", True), f"{where}.multiscatter")
+        if m.ior <= 1.0:
+            self.fail(f"{where}.ior", f"{m.ior} must be > 1 for a principled material")
+        if float(m.roughness) ** 2 < SMOOTH_ALPHA:
+            # A delta specular layer over a diffuse base is a BSDF with delta and non-delta lobes,
+            # which SPPM's visible points cannot gather (trainer/render/mitsuba/sppm.py).
+            self.fail(f"{where}.roughness", f"{m.roughness} is below {SMOOTH_ALPHA ** 0.5:.4f} "
+                                            f"(alpha {SMOOTH_ALPHA}): a smooth principled material is not supported")
 
     def shape(self, d, i, materials):
         where = f"shapes[{i}]"
@@ -433,10 +458,18 @@ class _Reader:
         keys = LIGHT_KEYS[ltype]
         self.obj(d, where, ("type",) + tuple(k for k in keys if k != "visible_camera"), keys)
         light = Light(ltype, str(d["name"]))
-        if ltype == "point":
+        if ltype in ("point", "sphere"):
             light.position = tuple(self.number(v, f"{where}.position")
                                    for v in self.array(d["position"], f"{where}.position", 3))
+        if ltype == "point":
             light.intensity = self.rgb(d["intensity"], f"{where}.intensity")
+            return light
+        if ltype == "sphere":
+            light.radius = self.number(d["radius"], f"{where}.radius", 0.0)
+            if not light.radius > 0.0:
+                self.fail(f"{where}.radius", "must be > 0 (a light of radius 0 is a point light)")
+            light.radiance = self.rgb(d["radiance"], f"{where}.radiance")
+            light.visible_camera = self.boolean(d.get("visible_camera", True), f"{where}.visible_camera")
             return light
         light.to_world = self.matrix(d["to_world"], f"{where}.to_world")
         if ltype == "spot":
@@ -451,9 +484,7 @@ class _Reader:
         size = self.array(d["size"], f"{where}.size", 2 if light.shape == "rectangle" else 1)
         light.size = tuple(self.number(v, f"{where}.size", 0.0) for v in size)
         light.radiance = self.rgb(d["radiance"], f"{where}.radiance")
-        light.visible_camera = d.get("visible_camera", True)
-        if not isinstance(light.visible_camera, bool):
-            self.fail(f"{where}.visible_camera", "must be true or false")
+        light.visible_camera = self.boolean(d.get("visible_camera", True), f"{where}.visible_camera")
         if not light.area() > 0.0:
             self.fail(where, f"zero-area {light.shape} light (size {list(light.size)})")
         return light
@@ -508,6 +539,11 @@ class _Reader:
     def choice(self, v, options, where):
         if v not in options:
             self.fail(where, f"unsupported value {v!r} (supported: {', '.join(options)})")
+        return v
+
+    def boolean(self, v, where):
+        if not isinstance(v, bool):
+            self.fail(where, "must be true or false")
         return v
 
     def rgb(self, v, where):

@@ -36,11 +36,14 @@ def gather_scene(scene, depsgraph, max_path_length):
         matrix = np.array(instance.matrix_world, dtype=np.float64)
         if obj.type == "LIGHT":
             light = _guarded(problems, f"light {obj.name!r}", gather_light, obj, matrix, shapes.unique_name(obj, instance))
-            lights += [light] if light is not None else []
+            lights += [(obj, light)] if light is not None else []
         elif obj.type == "MESH":
             shapes.add(obj, instance, matrix)
     world = _guarded(problems, "world", gather_world, scene.world, textures)
     problems += shapes.material_problems()
+    problems += [f"light {obj.name!r}: {reason}" for obj, light in lights
+                 if (reason := soft_falloff_problem(obj.data, light, shapes.bounds()))]
+    lights = [light for _, light in lights]
     if problems:
         raise ExportError(f"cannot export scene {scene.name!r} exactly ({len(problems)} problem(s)):\n  - "
                           + "\n  - ".join(problems))
@@ -101,7 +104,8 @@ def gather_light(obj, matrix, name):
 
     Of the object's ray visibility only ``visible_camera`` may be off (Cycles then skips the light
     on camera rays, the package's ``visible_camera``); a point or spot light of radius 0 is never
-    hit by a ray, so for them the switch changes nothing.
+    hit by a ray, so for them the switch changes nothing.  A point light of radius > 0 is a sphere
+    light (``soft_falloff_problem`` says when its Soft Falloff keeps it from being one).
     """
     light = obj.data
     hidden = [v for v in _RAY_VISIBILITY if v != "visible_camera" and not getattr(obj, v)]
@@ -115,15 +119,58 @@ def gather_light(obj, matrix, name):
         entry = _area_light(light, matrix, name, color)
         entry.visible_camera = bool(obj.visible_camera)
         return entry
+    if light.type == "POINT" and light.shadow_soft_size > 0.0:
+        return _sphere_light(obj, matrix, name, color)
     if light.type in ("POINT", "SPOT"):
         if light.shadow_soft_size != 0.0:
-            raise Unsupported(f"{light.type.lower()} light radius is {light.shadow_soft_size:g}; it must be 0 "
-                              "(a sphere light has no exact package equivalent)")
+            raise Unsupported(f"spot light radius is {light.shadow_soft_size:g}; it must be 0 "
+                              "(a spot of radius > 0 has no package equivalent)")
         intensity = tuple(color / (4.0 * math.pi))  # W/sr of an isotropic point: Power / 4 pi
         if light.type == "POINT":
             return Light("point", name, position=tuple(matrix[:3, 3]), intensity=intensity)
         return _spot_light(light, matrix, name, intensity)
     raise Unsupported(f"light type {light.type} is not supported (area, point and spot are)")
+
+
+def _sphere_light(obj, matrix, name, color):
+    """A point light of radius r > 0: Cycles' sphere light, radiance Power / (4 pi^2 r^2) x Color.
+
+    Cycles normalises a point light by its sphere's area, 4 pi r^2 (``Light::area``), and turns
+    flux into radiance with 1 / pi; Power = pi x area x radiance.  The object's scale does not
+    change the radius.
+    """
+    radius = float(obj.data.shadow_soft_size)
+    radiance = tuple(color / (4.0 * math.pi ** 2 * radius ** 2))
+    return Light("sphere", name, position=tuple(matrix[:3, 3]), radius=radius, radiance=radiance,
+                 visible_camera=bool(obj.visible_camera))
+
+
+# A soft-falloff point light is exported as a sphere when no geometry is nearer than this many
+# radii: there both subtend a cone of radiance L (half-angle atan(r/d) for Cycles' disk facing the
+# shading point, asin(r/d) for the sphere), and their irradiance differs by at most (r/d)^2 < 0.1%.
+SOFT_FALLOFF_DISTANCE = 32.0
+
+
+def soft_falloff_problem(light, entry, bounds):
+    """Why a soft-falloff point light cannot be exported as a sphere light (None when it can).
+
+    ``bounds`` are the world-space boxes of the shapes: the distance to a box is a lower bound of the
+    distance to its mesh, so the check never accepts a light that is too near.
+    """
+    if entry.type != "sphere" or not light.use_soft_falloff:
+        return None
+    nearest = min((_box_distance(entry.position, box) for box in bounds), default=math.inf)
+    if nearest >= SOFT_FALLOFF_DISTANCE * entry.radius:
+        return None
+    return (f"Soft Falloff is on and geometry lies {nearest:.3g} from it, nearer than {SOFT_FALLOFF_DISTANCE:g} "
+            f"radii ({SOFT_FALLOFF_DISTANCE * entry.radius:.3g}): Cycles' soft falloff (a disk facing each "
+            "shading point) differs from a sphere light there; turn Soft Falloff off (a sphere light, exact) "
+            "or make the radius smaller")
+
+
+def _box_distance(point, box):
+    lo, hi = box
+    return float(np.linalg.norm(np.maximum(np.maximum(lo - point, point - hi), 0.0)))
 
 
 def _check_light(light):
@@ -180,6 +227,7 @@ class _Instances:
         self._mesh_names = set()
         self._names = set()
         self._material_errors = {}   # material name -> (reason, [object names])
+        self._shape_meshes = []      # mesh name of each shape
 
     def unique_name(self, obj, instance):
         base = f"{instance.parent.name}/{obj.name}" if instance.is_instance and instance.parent else obj.name
@@ -205,6 +253,7 @@ class _Instances:
             if key is not None:
                 suffix = f".{slot}" if len(parts) > 1 else ""
                 self.shapes.append(Shape(name + suffix, mesh_path(mesh_name), key, tuple(map(tuple, matrix))))
+                self._shape_meshes.append(mesh_name)
 
     def _material(self, material, object_name, mesh_name):
         key = material.name if material is not None else "<none>"
@@ -225,6 +274,19 @@ class _Instances:
             self.problems.append(f"object {object_name!r}: material {key!r} is textured but the mesh has no UV map")
             return None
         return key
+
+    def bounds(self):
+        """World-space bounding boxes ``(lo, hi)`` of the shapes (their object-space boxes transformed)."""
+        boxes = []
+        for shape, mesh_name in zip(self.shapes, self._shape_meshes):
+            positions = self.meshes[mesh_name].positions
+            if len(positions):
+                corners = np.array([[x, y, z, 1.0] for x in (0, 1) for y in (0, 1) for z in (0, 1)])
+                lo, hi = positions.min(axis=0), positions.max(axis=0)
+                corners[:, :3] = lo + corners[:, :3] * (hi - lo)
+                world = corners @ np.asarray(shape.to_world, dtype=np.float64).T
+                boxes.append((world[:, :3].min(axis=0), world[:, :3].max(axis=0)))
+        return boxes
 
     def material_problems(self):
         return [f"material {name!r} (objects {', '.join(sorted(set(users)))}): {reason}"

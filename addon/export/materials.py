@@ -9,7 +9,7 @@ import os
 
 import bpy
 
-from ..core.scene_package import IDENTITY, Material, Texture, World
+from ..core.scene_package import IDENTITY, SMOOTH_ALPHA, Material, Texture, World
 
 _OUTPUT_TARGETS = ("ALL", "CYCLES")
 _COLORSPACES = {"sRGB": "srgb", "Linear Rec.709": "linear", "Non-Color": "linear"}
@@ -90,23 +90,43 @@ def _emission(node, textures):
     return Material("emission", radiance=_emitted(node, "Color", "Strength"), two_sided=True)
 
 
-# A Principled BSDF is accepted when it is exactly a Lambertian lobe: every other layer off.
-_PRINCIPLED_DIFFUSE = {"Metallic": 0.0, "Specular IOR Level": 0.0, "Transmission Weight": 0.0,
-                       "Coat Weight": 0.0, "Sheen Weight": 0.0, "Subsurface Weight": 0.0,
-                       "Diffuse Roughness": 0.0, "Emission Strength": 0.0, "Thin Film Thickness": 0.0,
-                       "Alpha": 1.0}
+# Inputs of a Principled BSDF that must keep their default: the layers and effects the package
+# has no material for (their Cycles closures are not reproduced; trainer/render/mitsuba/principled.py).
+_PRINCIPLED_OFF = {"Transmission Weight": 0.0, "Coat Weight": 0.0, "Sheen Weight": 0.0,
+                   "Subsurface Weight": 0.0, "Diffuse Roughness": 0.0, "Emission Strength": 0.0,
+                   "Thin Film Thickness": 0.0, "Anisotropic": 0.0, "Alpha": 1.0}
+_PRINCIPLED_DISTRIBUTIONS = {"GGX": False, "MULTI_GGX": True}
 
 
 def _principled(node, textures):
-    wrong = [f"{name} = {_value(node, name):g}" for name, want in _PRINCIPLED_DIFFUSE.items()
+    """A Lambertian ``diffuse`` when the specular layer is off (Metallic 0, Specular IOR Level 0),
+    else a ``principled`` material (metal, dielectric specular and diffuse, as Cycles layers them)."""
+    wrong = [f"{name} = {_value(node, name):g}" for name, want in _PRINCIPLED_OFF.items()
              if _value(node, name) != want]
     if wrong:
-        raise Unsupported(
-            f"Principled BSDF {node.name!r} is exported only as a pure diffuse lobe "
-            f"({', '.join(f'{k} {v:g}' for k, v in _PRINCIPLED_DIFFUSE.items())}); it has {', '.join(wrong)}. "
-            "Its metallic lobe uses Blender's F82 Fresnel, which no package material reproduces: "
-            "use a Glossy BSDF (GGX) for metals and a Glass BSDF for glass")
-    return Material("diffuse", color=_color(node.inputs["Base Color"], textures))
+        raise Unsupported(f"Principled BSDF {node.name!r} has {', '.join(wrong)}; supported are "
+                          f"{', '.join(f'{k} {v:g}' for k, v in _PRINCIPLED_OFF.items())} (transmission, coat, "
+                          "sheen, subsurface, diffuse roughness, emission, thin film, anisotropy and alpha are not)")
+    base = _color(node.inputs["Base Color"], textures)
+    metallic, level = _value(node, "Metallic"), _value(node, "Specular IOR Level")
+    if metallic == 0.0 and level == 0.0:
+        return Material("diffuse", color=base)
+    if node.distribution not in _PRINCIPLED_DISTRIBUTIONS:
+        raise Unsupported(f"Principled BSDF {node.name!r} uses the {node.distribution} distribution; "
+                          f"use {' or '.join(_PRINCIPLED_DISTRIBUTIONS)}")
+    roughness, ior = _value(node, "Roughness"), _value(node, "IOR")
+    if roughness ** 2 < SMOOTH_ALPHA:
+        raise Unsupported(f"Principled BSDF {node.name!r} has Roughness {roughness:g}; at least "
+                          f"{SMOOTH_ALPHA ** 0.5:.4f} is needed (a smooth specular layer over the diffuse base is "
+                          "a BSDF with delta and non-delta lobes, which SPPM cannot gather)")
+    if ior <= 1.0:
+        raise Unsupported(f"Principled BSDF {node.name!r} has IOR {ior:g}; it must be > 1")
+    tint = node.inputs["Specular Tint"]
+    if tint.is_linked:
+        raise Unsupported(f"node {node.name!r} has its Specular Tint input linked (only constants are supported)")
+    return Material("principled", color=base, roughness=roughness, ior=ior, metallic=metallic,
+                    specular_ior_level=level, specular_tint=tuple(float(c) for c in tint.default_value[:3]),
+                    multiscatter=_PRINCIPLED_DISTRIBUTIONS[node.distribution])
 
 
 _BSDFS = {

@@ -135,6 +135,9 @@ def _camera(cam, unit):
 # ---------------------------------------------------------------------------------------------
 def _check_material(name, material, shape_name):
     what = f"material {name!r} (used by shape {shape_name!r})"
+    if material.type == "principled":
+        _fail(what, "Principled BSDF (Cycles' layering of metal, specular and diffuse has no verified "
+                    "LuxCore material)")
     if material.type != "emission" and isinstance(material.color, sp.Texture):
         _fail(what, f"image texture {material.color.path!r}")
     if material.type in ("conductor", "dielectric") and material.alpha() > 0.0:

@@ -2,8 +2,8 @@
 
 Meshes are read, degenerate triangles dropped, and placed in world space by ``trainer/render/geometry.py`` (so
 the scene's bounding box and the emitter offsets are world-space facts).  Conversions:
-opaque BSDFs inside ``twosided``; GGX with ``alpha = roughness**2`` and smooth below
-``SMOOTH_ALPHA``; light objects are one-sided emitters with a ``null`` BSDF (they do not block
+opaque BSDFs inside ``twosided`` (the Principled BSDF, ``principled.py``, is two-sided itself); GGX with ``alpha = roughness**2`` and smooth below
+``SMOOTH_ALPHA``; light objects (rectangles, disks, spheres) are one-sided emitters with a ``null`` BSDF (they do not block
 camera or BSDF rays; see the tracer for shadow rays); an emissive mesh emits from both sides as
 two copies, the second flipped and moved behind the first by a tiny world-space offset, because a
 Mitsuba ``area`` emitter emits from its front side only.
@@ -28,6 +28,7 @@ import numpy as np
 from addon.core import scene_package as sp
 from trainer.render.geometry import EMITTER_OFFSET, UnitSize, flipped_behind, world_mesh
 from trainer.render import mitsuba as _variant  # noqa: F401  (selects llvm_ad_rgb)
+from trainer.render.mitsuba import principled as _principled  # noqa: F401  (registers autoblend_principled)
 
 # Local -Z (Blender's emitting direction) onto Mitsuba's local +Z.
 FLIP_Z = np.diag([1.0, -1.0, -1.0, 1.0])
@@ -154,6 +155,12 @@ def _bsdf(material, root):
     alpha = material.alpha()
     if material.type == "diffuse":
         return {"type": "twosided", "bsdf": {"type": "diffuse", "reflectance": color}}
+    if material.type == "principled":
+        return {"type": "autoblend_principled", "base_color": color, "metallic": material.metallic,
+                "roughness": material.roughness, "ior": material.ior,
+                "specular_ior_level": material.specular_ior_level,
+                "specular_tint": mi.ScalarColor3f(*material.specular_tint),
+                "multiscatter": material.multiscatter}
     if material.type == "conductor":
         lobe = {"type": "conductor", "material": "none", "specular_reflectance": color}
         if alpha > 0.0:
@@ -175,6 +182,10 @@ def _light(light, unit):
     if light.type == "point":
         return {"type": "point", "position": unit.points(light.position).tolist(),
                 "intensity": _rgb(unit.intensity(light.intensity))}
+    if light.type == "sphere":
+        return {"type": "sphere", "center": unit.points(light.position).tolist(),
+                "radius": light.radius * unit.scale, "bsdf": {"type": "null"},
+                "emitter": {"type": "area", "radiance": _rgb(light.radiance)}}
     if light.type == "spot":
         origin, forward, up = m[:3, 3], -m[:3, 2], m[:3, 1]
         return {"type": "spot", "intensity": _rgb(unit.intensity(light.intensity)),
