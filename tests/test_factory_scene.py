@@ -1,0 +1,52 @@
+"""A user's first try: ``addon/batch.py`` on Blender's factory startup scene, saved as it comes.
+
+The scene has a cube with Blender's default Principled BSDF (Multiscatter GGX), a 1000 W point
+light of radius 0.1 with Soft Falloff, hidden from the camera, and a grey world.  Only the
+resolution is shrunk (48 x 27 keeps its 16:9 aspect) so that the job takes seconds.  Before the
+Principled BSDF and sphere lights were exported, the job failed at the export.
+
+The agreement check is not asserted: SPPM at 8 iterations blurs light across the cube's edges
+(1.27x in one region here, and the same with a diffuse cube), which the job reports as a warning;
+``tests/test_principled_agreement.py`` compares Cycles with Mitsuba path tracing on this scene.
+"""
+
+import json
+import os
+import pathlib
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import bpy
+from trainer.data.exr import read_exr, rgb
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+OUTPUTS = ("A.exr", "B.exr", "weights.exr", "blended.exr", "blended.png", "summary.json", "features.npz",
+           "disagreement.exr", "disagreement.png", "factory_blended.blend")
+pytestmark = pytest.mark.slow
+
+
+def factory_scene(path, width=48, height=27):
+    """Blender's factory startup file at ``width`` x ``height`` pixels, saved to ``path``."""
+    bpy.ops.wm.read_factory_settings(use_empty=False)
+    render = bpy.context.scene.render
+    render.resolution_x, render.resolution_y, render.resolution_percentage = width, height, 100
+    bpy.ops.wm.save_as_mainfile(filepath=str(path))
+    return path
+
+
+def test_batch_job_on_the_factory_startup_scene(tmp_path):
+    blend = factory_scene(tmp_path / "factory.blend")
+    out = tmp_path / "out"
+    env = dict(os.environ, BLENDER_USER_RESOURCES=str(ROOT / ".blender-user"))
+    answer = subprocess.run([sys.executable, str(ROOT / "addon" / "batch.py"), str(blend), "--samples", "8",
+                             "--out", str(out)], capture_output=True, text=True, env=env, timeout=300, cwd=ROOT)
+    assert answer.returncode == 0, answer.stdout[-3000:] + answer.stderr[-3000:]
+    assert [name for name in OUTPUTS if not (out / name).is_file()] == []
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["pixels"]["total"] == 48 * 27 and summary["samples"] == 8
+    for name in ("A.exr", "B.exr", "blended.exr"):
+        image = rgb(read_exr(out / name))
+        assert image.shape == (27, 48, 3) and np.isfinite(image).all() and image.mean() > 0.01
