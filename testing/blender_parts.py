@@ -24,6 +24,15 @@ def new_scene(resolution=DEFAULT_RESOLUTION):
     return scene
 
 
+def factory_startup(width=48, height=27):
+    """Blender's factory startup scene (cube, default material, point light, camera) as it comes,
+    at ``width`` x ``height`` pixels (48 x 27 keeps its 16:9)."""
+    bpy.ops.wm.read_factory_settings(use_empty=False)
+    scene = bpy.context.scene
+    scene.render.resolution_x, scene.render.resolution_y, scene.render.resolution_percentage = width, height, 100
+    return scene
+
+
 def mesh_object(scene, name, vertices, faces, material=None, location=(0, 0, 0), rotation_deg=(0, 0, 0),
                 smooth=False):
     mesh = bpy.data.meshes.new(name)

@@ -20,6 +20,7 @@ import numpy as np
 import pytest
 
 import bpy
+from testing.blender_parts import factory_startup
 from trainer.data.exr import read_exr, rgb
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
@@ -28,17 +29,10 @@ OUTPUTS = ("A.exr", "B.exr", "weights.exr", "blended.exr", "blended.png", "summa
 pytestmark = pytest.mark.slow
 
 
-def factory_scene(path, width=48, height=27):
-    """Blender's factory startup file at ``width`` x ``height`` pixels, saved to ``path``."""
-    bpy.ops.wm.read_factory_settings(use_empty=False)
-    render = bpy.context.scene.render
-    render.resolution_x, render.resolution_y, render.resolution_percentage = width, height, 100
-    bpy.ops.wm.save_as_mainfile(filepath=str(path))
-    return path
-
-
 def test_batch_job_on_the_factory_startup_scene(tmp_path):
-    blend = factory_scene(tmp_path / "factory.blend")
+    factory_startup(48, 27)
+    blend = tmp_path / "factory.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(blend))
     out = tmp_path / "out"
     env = dict(os.environ, BLENDER_USER_RESOURCES=str(ROOT / ".blender-user"))
     answer = subprocess.run([sys.executable, str(ROOT / "addon" / "batch.py"), str(blend), "--samples", "8",

@@ -95,8 +95,7 @@ def test_spot_light_with_radius_is_refused(tmp_path):
 
 
 def test_factory_startup_scene_exports(tmp_path):
-    bpy.ops.wm.read_factory_settings(use_empty=False)
-    package = _export(bpy.context.scene, tmp_path)
+    package = _export(parts.factory_startup(), tmp_path)
     assert package.materials["Material"].type == "principled"
     (light,) = package.lights
     assert light.type == "sphere" and light.radius == pytest.approx(0.1) and not light.visible_camera
