@@ -84,6 +84,8 @@ CONFIGS = {
     "tinted metal": {"metallic": 0.7, "roughness": 0.35, "specular_tint": mi.ScalarColor3f(1.0, 0.6, 0.3),
                      "base_color": {"type": "rgb", "value": [0.9, 0.6, 0.3]}},
     "rough ggx": {"roughness": 0.9, "specular_ior_level": 1.0, "multiscatter": False},
+    "oren-nayar under specular": {"diffuse_roughness": 1.0},
+    "oren-nayar alone": {"specular_ior_level": 0.0, "diffuse_roughness": 0.6},
 }
 VIEWS = [(0.6, 0.0, 0.8), (0.0, 0.95, -0.3122499), (0.2, 0.1, 0.9747)]
 
@@ -126,6 +128,23 @@ def test_white_metal_keeps_all_energy_with_multiscatter_only(mu):
         albedos[multiscatter] = float(np.asarray(value)[0].sum() * d_omega)
     assert albedos[True] == pytest.approx(1.0, abs=5e-3)
     assert albedos[False] == pytest.approx(_direct(0.25, mu), abs=3e-3) and albedos[False] < 0.95
+
+
+@pytest.mark.parametrize("sigma", [0.5, 1.0])
+def test_white_oren_nayar_keeps_all_energy_and_is_not_lambert(sigma):
+    """Cycles' Oren-Nayar with its multiple-scattering term reflects all light of a white base at
+    every view (to the accuracy of its E_avg fit), yet backscatters more than it scatters forward."""
+    bsdf = _bsdf(specular_ior_level=0.0, diffuse_roughness=sigma, base_color={"type": "rgb", "value": [1.0] * 3})
+    ctx = mi.BSDFContext(CAMERA_PATH_MODE)
+    wo, d_omega = _hemisphere()
+    for mu in (0.1, 0.5, 0.95):
+        wi = (np.sqrt(1 - mu * mu), 0.0, mu)
+        albedo = float(np.asarray(bsdf.eval(ctx, _interactions(wi, wo.shape[1]), mi.Vector3f(*wo)))[0].sum()) * d_omega
+        assert albedo == pytest.approx(1.0, abs=1e-3)
+    wi = (0.8, 0.0, 0.6)
+    back, forward = (float(np.asarray(bsdf.eval(ctx, _interactions(wi, 1), mi.Vector3f(*d)))[0, 0])
+                     for d in ((0.8, 0.0, 0.6), (-0.8, 0.0, 0.6)))
+    assert back > 1.1 * forward
 
 
 def test_photon_mode_is_the_adjoint():

@@ -1,6 +1,7 @@
 """Cycles and Mitsuba path tracing agree on Blender's Principled BSDF and on sphere lights.
 
-Boards: a Cornell box whose block and tilted panel wear one Principled material, 24x24 px, path
+Boards: a Cornell box whose block and tilted panel wear one Principled material (Oren-Nayar: the
+panel a Diffuse BSDF with a Roughness), 24x24 px, path
 length 6, Cycles 6 runs x 384 spp against one tagged path tracer render of 6144 spp
 (``testing/agreement.py``: every 8x8 region and the image, per channel, judged by z against
 Student-t limits; false failure at most 1e-4).  Besides, every mean whose relative standard error
@@ -28,7 +29,11 @@ BOARDS = {
     "rough": {"Base Color": (0.2, 0.5, 0.8, 1.0), "Roughness": 0.9, "Specular IOR Level": 1.0},
     "metal": {"Base Color": (0.9, 0.6, 0.3, 1.0), "Metallic": 1.0, "Roughness": 0.35,
               "Specular Tint": (1.0, 0.8, 0.6, 1.0)},
+    "oren_nayar": {"Base Color": (0.8, 0.5, 0.3, 1.0), "Diffuse Roughness": 1.0},
 }
+# The panel of a board wears the block's material, or this one.
+PANELS = {"oren_nayar": lambda: parts.bsdf_material("Felt", "ShaderNodeBsdfDiffuse", Color=(0.3, 0.6, 0.8, 1.0),
+                                                    Roughness=0.7)}
 
 
 def board(name, distribution="MULTI_GGX", sphere_light=False):
@@ -44,7 +49,8 @@ def board(name, distribution="MULTI_GGX", sphere_light=False):
     material = parts.principled(name.title(), **BOARDS[name])
     material.node_tree.nodes["Principled BSDF"].distribution = distribution
     parts.box(scene, "Block", (0.9, 0.9, 0.9), (0.0, 0.1, 0.45), material, rotation_deg=(0, 0, 30))
-    parts.box(scene, "Panel", (1.6, 0.05, 1.2), (0.0, 0.8, 0.9), material, rotation_deg=(-20, 0, 0))
+    panel = PANELS[name]() if name in PANELS else material
+    parts.box(scene, "Panel", (1.6, 0.05, 1.2), (0.0, 0.8, 0.9), panel, rotation_deg=(-20, 0, 0))
     return scene
 
 
@@ -70,7 +76,7 @@ def _check(cycles, mitsuba):
     assert not off.any(), f"Cycles / Mitsuba beyond 1% in resolved means: {ratios[off]}"
 
 
-@pytest.mark.parametrize("name, sphere_light", [("default", True), ("rough", False)])
+@pytest.mark.parametrize("name, sphere_light", [("default", True), ("rough", False), ("oren_nayar", False)])
 def test_principled_board_agrees(name, sphere_light, tmp_path):
     _check(*render_both(board(name, sphere_light=sphere_light), tmp_path, RUNS, CYCLES_SPP, MITSUBA_SPP, LENGTH))
 

@@ -46,6 +46,18 @@ def test_principled_settings_are_exported(tmp_path):
     np.testing.assert_allclose(exported.specular_tint, (1.0, 0.5, 0.25), rtol=1e-6)
 
 
+def test_diffuse_roughness_becomes_oren_nayar(tmp_path):
+    scene = _cornell_with(tmp_path, lambda: parts.principled("Clay", **{"Diffuse Roughness": 0.7}))
+    rough = parts.bsdf_material("Felt", "ShaderNodeBsdfDiffuse", Color=(0.3, 0.6, 0.8, 1.0), Roughness=0.4)
+    bpy.data.objects["Walls"].data.materials[0] = rough
+    materials = _export(scene, tmp_path).materials
+    assert materials["Clay"].type == "principled" and materials["Clay"].diffuse_roughness == pytest.approx(0.7)
+    felt = materials["Felt"]
+    assert (felt.type, felt.metallic, felt.specular_ior_level) == ("principled", 0.0, 0.0)
+    assert felt.diffuse_roughness == pytest.approx(0.4)
+    np.testing.assert_allclose(felt.color, (0.3, 0.6, 0.8), rtol=1e-6)
+
+
 @pytest.mark.parametrize("inputs, needle", [
     ({"Transmission Weight": 1.0}, "Transmission Weight = 1"),
     ({"Coat Weight": 0.5}, "Coat Weight = 0.5"),

@@ -84,6 +84,7 @@ class Material:
     specular_ior_level: float = 0.5
     specular_tint: tuple = (1.0, 1.0, 1.0)
     multiscatter: bool = True       # Multiscatter GGX (Blender's default distribution) or GGX
+    diffuse_roughness: float = 0.0  # Oren-Nayar sigma of the diffuse base (0: Lambert)
 
     def alpha(self):
         """GGX alpha of the lobe, 0 for a smooth (delta) one (see SMOOTH_ALPHA)."""
@@ -98,7 +99,7 @@ MATERIAL_KEYS = {
     "dielectric": ("color", "ior", "roughness"),
     "emission": ("radiance", "two_sided"),
     "principled": ("color", "roughness", "ior", "metallic", "specular_ior_level", "specular_tint",
-                   "multiscatter"),
+                   "multiscatter", "diffuse_roughness"),
 }
 
 
@@ -432,9 +433,11 @@ class _Reader:
         m.specular_ior_level = self.number(d.get("specular_ior_level", 0.5), f"{where}.specular_ior_level", 0.0)
         m.specular_tint = self.rgb(d.get("specular_tint", [1.0, 1.0, 1.0]), f"{where}.specular_tint")
         m.multiscatter = self.boolean(d.get("multiscatter", True), f"{where}.multiscatter")
+        m.diffuse_roughness = self.number(d.get("diffuse_roughness", 0.0), f"{where}.diffuse_roughness", 0.0, 1.0)
         if m.ior <= 1.0:
             self.fail(f"{where}.ior", f"{m.ior} must be > 1 for a principled material")
-        if float(m.roughness) ** 2 < SMOOTH_ALPHA:
+        specular = m.metallic > 0.0 or m.specular_ior_level > 0.0
+        if specular and float(m.roughness) ** 2 < SMOOTH_ALPHA:
             # A delta specular layer over a diffuse base is a BSDF with delta and non-delta lobes,
             # which SPPM's visible points cannot gather (trainer/render/mitsuba/sppm.py).
             self.fail(f"{where}.roughness", f"{m.roughness} is below {SMOOTH_ALPHA ** 0.5:.4f} "

@@ -65,8 +65,12 @@ def gather_material(material, textures):
 
 
 def _diffuse(node, textures):
-    _require_value(node, "Roughness", 0.0, "Oren-Nayar roughness has no Mitsuba equivalent")
-    return Material("diffuse", color=_color(node.inputs["Color"], textures))
+    """Lambert, or with a Roughness Cycles' Oren-Nayar: the ``principled`` material's diffuse base
+    with its specular layer off (the same closure in Cycles)."""
+    color, roughness = _color(node.inputs["Color"], textures), _value(node, "Roughness")
+    if roughness == 0.0:
+        return Material("diffuse", color=color)
+    return Material("principled", color=color, specular_ior_level=0.0, diffuse_roughness=min(roughness, 1.0))
 
 
 def _glossy(node, textures):
@@ -93,24 +97,27 @@ def _emission(node, textures):
 # Inputs of a Principled BSDF that must keep their default: the layers and effects the package
 # has no material for (their Cycles closures are not reproduced; trainer/render/mitsuba/principled.py).
 _PRINCIPLED_OFF = {"Transmission Weight": 0.0, "Coat Weight": 0.0, "Sheen Weight": 0.0,
-                   "Subsurface Weight": 0.0, "Diffuse Roughness": 0.0, "Emission Strength": 0.0,
-                   "Thin Film Thickness": 0.0, "Anisotropic": 0.0, "Alpha": 1.0}
+                   "Subsurface Weight": 0.0, "Emission Strength": 0.0, "Thin Film Thickness": 0.0,
+                   "Anisotropic": 0.0, "Alpha": 1.0}
 _PRINCIPLED_DISTRIBUTIONS = {"GGX": False, "MULTI_GGX": True}
 
 
 def _principled(node, textures):
-    """A Lambertian ``diffuse`` when the specular layer is off (Metallic 0, Specular IOR Level 0),
-    else a ``principled`` material (metal, dielectric specular and diffuse, as Cycles layers them)."""
+    """A Lambertian ``diffuse`` when the specular layer is off (Metallic 0, Specular IOR Level 0) and
+    Diffuse Roughness is 0, else a ``principled`` material (metal, dielectric specular and diffuse,
+    as Cycles layers them)."""
     wrong = [f"{name} = {_value(node, name):g}" for name, want in _PRINCIPLED_OFF.items()
              if _value(node, name) != want]
     if wrong:
         raise Unsupported(f"Principled BSDF {node.name!r} has {', '.join(wrong)}; supported are "
                           f"{', '.join(f'{k} {v:g}' for k, v in _PRINCIPLED_OFF.items())} (transmission, coat, "
-                          "sheen, subsurface, diffuse roughness, emission, thin film, anisotropy and alpha are not)")
+                          "sheen, subsurface, emission, thin film, anisotropy and alpha are not)")
     base = _color(node.inputs["Base Color"], textures)
     metallic, level = _value(node, "Metallic"), _value(node, "Specular IOR Level")
+    sigma = min(max(_value(node, "Diffuse Roughness"), 0.0), 1.0)
     if metallic == 0.0 and level == 0.0:
-        return Material("diffuse", color=base)
+        return Material("diffuse", color=base) if sigma == 0.0 else Material(
+            "principled", color=base, specular_ior_level=0.0, diffuse_roughness=sigma)
     if node.distribution not in _PRINCIPLED_DISTRIBUTIONS:
         raise Unsupported(f"Principled BSDF {node.name!r} uses the {node.distribution} distribution; "
                           f"use {' or '.join(_PRINCIPLED_DISTRIBUTIONS)}")
@@ -126,7 +133,7 @@ def _principled(node, textures):
         raise Unsupported(f"node {node.name!r} has its Specular Tint input linked (only constants are supported)")
     return Material("principled", color=base, roughness=roughness, ior=ior, metallic=metallic,
                     specular_ior_level=level, specular_tint=tuple(float(c) for c in tint.default_value[:3]),
-                    multiscatter=_PRINCIPLED_DISTRIBUTIONS[node.distribution])
+                    multiscatter=_PRINCIPLED_DISTRIBUTIONS[node.distribution], diffuse_roughness=sigma)
 
 
 _BSDFS = {

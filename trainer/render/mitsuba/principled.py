@@ -10,9 +10,11 @@ by the exporter, so they are absent):
 2. *Dielectric specular*, weight ``w = 1 - metallic``: GGX with the real dielectric Fresnel at
    ``eta`` remapped from [F0(eta), 1] to [F0 x Specular Tint, 1]; Specular IOR Level ``l`` scales
    F0(IOR) by ``2 l`` and ``eta`` is the IOR of that F0 (l = 0.5 keeps the IOR; F0 = 0 removes the layer).
-3. *Diffuse* (Lambert), weight ``base colour x w x saturate(1 - max_c(A_c / w))``, where ``A`` is
+3. *Diffuse*, weight ``base colour x w x saturate(1 - max_c(A_c / w))``, where ``A`` is
    the specular layer's estimated albedo for the view direction (``bsdf_albedo``): its energy
-   factor below times ``mix(F0 x tint, 1, S(roughness, mu, eta))``, ``S`` a table.
+   factor below times ``mix(F0 x tint, 1, S(roughness, mu, eta))``, ``S`` a table.  Lambert, or
+   with Diffuse Roughness ``sigma`` > 0 Cycles' Oren-Nayar (``bsdf_oren_nayar.h``: Fujii's
+   improved model ``A + B t`` plus OpenPBR's energy-preserving multiple-scattering term).
 
 With Blender's default Multiscatter GGX, each GGX closure is scaled by
 ``1 + Fms (1 - E) / E`` (Kulla and Conty's compensation as Cycles applies it,
@@ -31,9 +33,8 @@ package refuses roughness whose alpha is below ``SMOOTH_ALPHA``, so every vertex
 Sampling: the glossy lobe (GGX visible normals) or a cosine-weighted diffuse direction, chosen by
 their estimated albedos at ``si.wi``; ``pdf`` is that one-sample mixture.
 
-Parameters: ``base_color`` (texture, RGB), ``metallic`` (float), ``roughness`` (float),
-``ior`` (float > 1), ``specular_ior_level`` (float), ``specular_tint`` (RGB list),
-``multiscatter`` (bool).
+The Diffuse BSDF node with a Roughness is the same plugin with the specular layer off
+(Specular IOR Level 0, Metallic 0).
 """
 
 import drjit as dr
@@ -123,6 +124,7 @@ class PrincipledBSDF(mi.BSDF):
     | ``specular_ior_level`` | float >= 0 | Specular IOR Level | 0.5 |
     | ``specular_tint`` | RGB list in [0, 1] | Specular Tint | white |
     | ``multiscatter`` | bool | Multiscatter GGX (Blender's default) or GGX | true |
+    | ``diffuse_roughness`` | float in [0, 1] | Diffuse Roughness (Oren-Nayar sigma; 0 is Lambert) | 0 |
 
     Limitations: isotropic; no normal map; the flat shading normal of the mesh (Cycles' bump
     and shadow-terminator corrections do not apply to it).
@@ -137,15 +139,18 @@ class PrincipledBSDF(mi.BSDF):
         self.specular_ior_level = max(float(props.get("specular_ior_level", 0.5)), 0.0)
         self.specular_tint = np.clip(np.asarray(props.get("specular_tint", [1.0, 1.0, 1.0]), np.float64), 0.0, None)
         self.multiscatter = bool(props.get("multiscatter", True))
+        self.sigma = min(max(float(props.get("diffuse_roughness", 0.0)), 0.0), 1.0)
         if self.ior <= 1.0:
             raise ValueError(f"autoblend_principled {self.id()!r}: ior {self.ior} must be > 1")
         self.alpha = self.roughness ** 2
         self._setup_specular()
         self._setup_energy()
+        self._setup_oren_nayar()
+        self.has_glossy = self.metallic > 0.0 or self.has_specular
         glossy = mi.BSDFFlags.GlossyReflection | mi.BSDFFlags.FrontSide | mi.BSDFFlags.BackSide
         diffuse = mi.BSDFFlags.DiffuseReflection | mi.BSDFFlags.FrontSide | mi.BSDFFlags.BackSide
-        self.m_components = [diffuse, glossy]
-        self.m_flags = diffuse | glossy | mi.BSDFFlags.NonSymmetric
+        self.m_components = [diffuse, glossy] if self.has_glossy else [diffuse]
+        self.m_flags = (diffuse | glossy if self.has_glossy else diffuse) | mi.BSDFFlags.NonSymmetric
 
     # ---- constants of the material (Cycles' closure setup) -------------------------------------
     def _setup_specular(self):
@@ -170,6 +175,26 @@ class PrincipledBSDF(mi.BSDF):
         s = min(max((fresnel_dielectric_fss(self.eta) - self.f0_real) / (1.0 - self.f0_real), 0.0), 1.0)
         self.spec_fss = self.spec_f0 + (1.0 - self.spec_f0) * s
 
+    def _setup_oren_nayar(self):
+        """Fujii's A and B and OpenPBR's mean single-scattering albedo (``bsdf_oren_nayar_setup``)."""
+        self.on_a = 1.0 / (np.pi + self.sigma * (np.pi / 2.0 - 2.0 / 3.0))
+        self.on_b = self.sigma * self.on_a
+        self.on_e_avg = self.on_a * np.pi + (2.0 * np.pi - 5.6) / 3.0 * self.on_b
+
+    def _diffuse_lobe(self, base, view, light):
+        """The diffuse closure's value per unit weight (no cosine): 1 / pi, or Oren-Nayar."""
+        if self.sigma < 1e-5:  # Cycles' CLOSURE_WEIGHT_CUTOFF: Lambert below it
+            return mi.Color3f(dr.inv_pi)
+        nv, nl = dr.maximum(view.z, 0.0), dr.maximum(light.z, 0.0)
+        t = dr.dot(light, view) - nl * nv
+        t = dr.select(t > 0.0, t / (dr.maximum(nl, nv) + 1e-30), t)
+        albedo = dr.clip(base, 0.0, 1.0)
+        e_avg = self.on_e_avg
+        e_ms = dr.inv_pi * dr.square(albedo) * (e_avg / (1.0 - e_avg)) / (1.0 - albedo * (1.0 - e_avg))
+        e_view = self.on_a * dr.pi + self.on_b * _oren_nayar_g(nv)
+        e_light = self.on_a * dr.pi + self.on_b * _oren_nayar_g(nl)
+        return (self.on_a + self.on_b * t) + e_ms * (1.0 - e_view) * (1.0 - e_light)
+
     # ---- the closures at a view direction ------------------------------------------------------
     def _layers(self, si, mu, active):
         """Weights (eval factors included) of metal, specular and diffuse, and the metal's F0 and B."""
@@ -189,11 +214,18 @@ class PrincipledBSDF(mi.BSDF):
             albedo = darkening * (f0 + (1.0 - f0) * _lookup(self.s_spec, mu))
             w_spec = weight * scale
             w_diffuse = w_diffuse * dr.clip(1.0 - dr.max(albedo), 0.0, 1.0)
-        return w_metal, w_spec, w_diffuse, metal_f0, metal_b
+        return w_metal, w_spec, w_diffuse, metal_f0, metal_b, base
 
     def _f(self, si, view, light, active):
         """Cycles' BSDF value (no cosine) for directions in the view's hemisphere (z > 0)."""
-        w_metal, w_spec, w_diffuse, metal_f0, metal_b = self._layers(si, view.z, active)
+        w_metal, w_spec, w_diffuse, metal_f0, metal_b, base = self._layers(si, view.z, active)
+        value = w_diffuse * self._diffuse_lobe(base, view, light)
+        if self.has_glossy:
+            value += self._glossy(view, light, w_metal, w_spec, metal_f0, metal_b)
+        return dr.select(active & (view.z > 0.0) & (light.z > 0.0), value, 0.0)
+
+    def _glossy(self, view, light, w_metal, w_spec, metal_f0, metal_b):
+        """The metal and specular closures' value (no cosine): their GGX lobe times their Fresnel."""
         h = dr.normalize(view + light)
         c = dr.clip(dr.dot(h, view), 0.0, 1.0)
         a2 = self.alpha * self.alpha
@@ -206,8 +238,7 @@ class PrincipledBSDF(mi.BSDF):
         s = dr.clip((fresnel_dielectric(c, self.eta) - self.f0_real) / (1.0 - self.f0_real), 0.0, 1.0)
         f0 = self.spec_f0
         f_spec = f0 + (1.0 - f0) * s
-        value = w_diffuse * dr.inv_pi + (w_metal * f_metal + w_spec * f_spec) * ggx
-        return dr.select(active & (view.z > 0.0) & (light.z > 0.0), value, 0.0)
+        return (w_metal * f_metal + w_spec * f_spec) * ggx
 
     def _view_light(self, ctx, si, wo):
         """(view, light, |cos wo|) in the view's hemisphere (the two-sided flip)."""
@@ -219,7 +250,9 @@ class PrincipledBSDF(mi.BSDF):
 
     # ---- sampling ------------------------------------------------------------------------------
     def _glossy_probability(self, si, mu, active):
-        w_metal, w_spec, w_diffuse, _, _ = self._layers(si, mu, active)
+        if not self.has_glossy:
+            return mi.Float(0.0)
+        w_metal, w_spec, w_diffuse, _, _, _ = self._layers(si, mu, active)
         f0 = self.spec_f0
         glossy = dr.mean(w_metal) + dr.mean(w_spec * (f0 + (1.0 - f0) * _lookup(self.s_spec, mu)))
         total = glossy + dr.mean(w_diffuse)
@@ -227,11 +260,13 @@ class PrincipledBSDF(mi.BSDF):
 
     def _pdf_up(self, si, wi, wo, active):
         """Mixture pdf for ``wi`` and ``wo`` flipped to the upper hemisphere."""
-        p_glossy = self._glossy_probability(si, wi.z, active)
-        distr = mi.MicrofacetDistribution(mi.MicrofacetType.GGX, self.alpha, True)
-        h = dr.normalize(wi + wo)
-        glossy = distr.pdf(wi, h) / (4.0 * dr.abs(dr.dot(wo, h)))
-        pdf = p_glossy * glossy + (1.0 - p_glossy) * mi.warp.square_to_cosine_hemisphere_pdf(wo)
+        pdf = mi.warp.square_to_cosine_hemisphere_pdf(wo)
+        if self.has_glossy:
+            p_glossy = self._glossy_probability(si, wi.z, active)
+            distr = mi.MicrofacetDistribution(mi.MicrofacetType.GGX, self.alpha, True)
+            h = dr.normalize(wi + wo)
+            glossy = distr.pdf(wi, h) / (4.0 * dr.abs(dr.dot(wo, h)))
+            pdf = p_glossy * glossy + (1.0 - p_glossy) * pdf
         return dr.select(active & (wi.z > 0.0) & (wo.z > 0.0), pdf, 0.0)
 
     def _up(self, si):
@@ -240,10 +275,12 @@ class PrincipledBSDF(mi.BSDF):
     def sample(self, ctx, si, sample1, sample2, active=True):
         flip = self._up(si)
         wi = mi.Vector3f(si.wi.x, si.wi.y, si.wi.z * flip)
-        glossy = sample1 < self._glossy_probability(si, wi.z, active)
-        distr = mi.MicrofacetDistribution(mi.MicrofacetType.GGX, self.alpha, True)
-        m, _ = distr.sample(wi, sample2)
-        wo = dr.select(glossy, mi.reflect(wi, m), mi.warp.square_to_cosine_hemisphere(sample2))
+        wo = mi.warp.square_to_cosine_hemisphere(sample2)
+        glossy = mi.Bool(False)
+        if self.has_glossy:
+            glossy = sample1 < self._glossy_probability(si, wi.z, active)
+            m, _ = mi.MicrofacetDistribution(mi.MicrofacetType.GGX, self.alpha, True).sample(wi, sample2)
+            wo = dr.select(glossy, mi.reflect(wi, m), wo)
         pdf = self._pdf_up(si, wi, wo, active)
         wo_local = mi.Vector3f(wo.x, wo.y, wo.z * flip)
         bs = dr.zeros(mi.BSDFSample3f)
@@ -275,12 +312,21 @@ class PrincipledBSDF(mi.BSDF):
     def to_string(self):
         return (f"PrincipledBSDF[metallic={self.metallic}, roughness={self.roughness}, ior={self.ior}, "
                 f"specular_ior_level={self.specular_ior_level}, specular_tint={self.specular_tint.tolist()}, "
-                f"multiscatter={self.multiscatter}, base_color={self.base_color}]")
+                f"multiscatter={self.multiscatter}, diffuse_roughness={self.sigma}, base_color={self.base_color}]")
 
 
 def _color(values):
     """A constant colour of the kernel (a literal: no host-to-device copy inside frozen kernels)."""
     return mi.ScalarColor3f(*(float(v) for v in values))
+
+
+def _oren_nayar_g(cos_theta):
+    """Cycles' ``bsdf_oren_nayar_G``: the directional part of the Oren-Nayar albedo (Taylor near 0)."""
+    sin_theta = dr.safe_sqrt(1.0 - dr.square(cos_theta))
+    theta = dr.safe_acos(cos_theta)
+    exact = (sin_theta * (theta - 2.0 / 3.0 - sin_theta * cos_theta)
+             + 2.0 / 3.0 * (sin_theta / dr.maximum(cos_theta, 1e-6)) * (1.0 - dr.square(sin_theta) * sin_theta))
+    return dr.select(cos_theta < 1e-6, (dr.pi / 2.0 - 2.0 / 3.0) - cos_theta, exact)
 
 
 def _smith_lambda(a2, cos_v):

@@ -160,7 +160,7 @@ def _bsdf(material, root):
                 "roughness": material.roughness, "ior": material.ior,
                 "specular_ior_level": material.specular_ior_level,
                 "specular_tint": mi.ScalarColor3f(*material.specular_tint),
-                "multiscatter": material.multiscatter}
+                "multiscatter": material.multiscatter, "diffuse_roughness": material.diffuse_roughness}
     if material.type == "conductor":
         lobe = {"type": "conductor", "material": "none", "specular_reflectance": color}
         if alpha > 0.0:
