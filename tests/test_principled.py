@@ -15,6 +15,8 @@ from addon.core import scene_package as sp
 from testing import packages as scenes
 from trainer.render.mitsuba import principled, principled_tables as pt
 from trainer.render.mitsuba.scene import CAMERA_PATH_MODE, LIGHT_PATH_MODE, load_scene
+from trainer.render.mitsuba.sppm import SPPM
+from trainer.render.mitsuba.tagged_path import TaggedPath
 
 
 def _hemisphere(n_cos=768, n_phi=512):
@@ -208,3 +210,34 @@ def test_sphere_light_of_radius_zero_is_refused(tmp_path):
     package.lights = [sp.Light("sphere", "Bulb", position=(0, 0, 0), radius=0.0)]
     with pytest.raises(sp.ScenePackageError, match=r"light 'Bulb'\.radius: must be > 0"):
         sp.write_package(tmp_path / "p", package, meshes)
+
+
+def _cornell_image(tmp_path, algorithm, **principled_fields):
+    """The Cornell box package at 16x16, its diffuse walls as given principled materials (none: diffuse)."""
+    package, meshes = scenes.cornell(res=16)
+    if principled_fields:
+        package.materials = {name: sp.Material("principled", color=m.color, **principled_fields)
+                             for name, m in package.materials.items()}
+    sp.write_package(tmp_path, package, meshes)
+    loaded = load_scene(tmp_path)
+    if algorithm == "sppm":
+        renderer = SPPM(loaded, seed=2, photons_per_iter=20000)
+        renderer.step()
+        renderer.step()
+    else:
+        renderer = TaggedPath(loaded, 2, spp_per_pass=16)
+        renderer.step()
+    result = renderer.result()
+    return np.stack([result[c] for c in "RGB"], -1)
+
+
+@pytest.mark.parametrize("algorithm", ["path", "sppm"])
+def test_integrators_see_a_lambertian_principled_as_diffuse(tmp_path, algorithm):
+    """With its specular layer off the plugin is Mitsuba's diffuse, down to the sampled directions
+    (cosine-weighted from the same random numbers): both integrators, photons included, give the
+    same image to float rounding.  The specular layer on (Blender's default level) changes it."""
+    diffuse = _cornell_image(tmp_path / "d", algorithm)
+    lambertian = _cornell_image(tmp_path / "l", algorithm, specular_ior_level=0.0)
+    np.testing.assert_allclose(lambertian, diffuse, rtol=1e-5, atol=1e-6 * diffuse.max())
+    layered = _cornell_image(tmp_path / "s", algorithm, specular_ior_level=0.5, roughness=0.5)
+    assert abs(layered.mean() / diffuse.mean() - 1.0) > 0.01
