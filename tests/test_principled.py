@@ -13,6 +13,7 @@ import drjit as dr
 import mitsuba as mi
 from addon.core import scene_package as sp
 from testing import packages as scenes
+from trainer.render.luxcore.scene import convert as luxcore_convert
 from trainer.render.mitsuba import principled, principled_tables as pt
 from trainer.render.mitsuba.scene import CAMERA_PATH_MODE, LIGHT_PATH_MODE, load_scene
 from trainer.render.mitsuba.sppm import SPPM
@@ -241,3 +242,16 @@ def test_integrators_see_a_lambertian_principled_as_diffuse(tmp_path, algorithm)
     np.testing.assert_allclose(lambertian, diffuse, rtol=1e-5, atol=1e-6 * diffuse.max())
     layered = _cornell_image(tmp_path / "s", algorithm, specular_ior_level=0.5, roughness=0.5)
     assert abs(layered.mean() / diffuse.mean() - 1.0) > 0.01
+
+
+def test_luxcore_refuses_principled_materials_and_sphere_lights(tmp_path):
+    package, meshes = _principled_package()
+    sp.write_package(tmp_path / "m", package, meshes)
+    with pytest.raises(sp.ScenePackageError, match=r"material '.*' \(used by shape .*Principled BSDF.*not supported by "
+                                                    r"the LuxCore backend"):
+        luxcore_convert(tmp_path / "m")
+    package, meshes = scenes.cornell()
+    package.lights = [sp.Light("sphere", "Globe", position=(0, 0, 0.5), radius=0.1, radiance=(5, 5, 5))]
+    sp.write_package(tmp_path / "l", package, meshes)
+    with pytest.raises(sp.ScenePackageError, match=r"light 'Globe': sphere light \(not supported by the LuxCore"):
+        luxcore_convert(tmp_path / "l")
