@@ -1,7 +1,7 @@
 """Cycles and Mitsuba path tracing agree on Blender's Principled BSDF and on sphere lights.
 
-Boards: a Cornell box whose block and tilted panel wear one Principled material (Oren-Nayar: the
-panel a Diffuse BSDF with a Roughness), 24x24 px, path
+Boards (``blend_files/material_board.py``): a Cornell box whose block and tilted panel wear one
+Principled material (Oren-Nayar: the panel a Diffuse BSDF with a Roughness), 24x24 px, path
 length 6, Cycles 6 runs x 384 spp against one tagged path tracer render of 6144 spp
 (``testing/agreement.py``: every 8x8 region and the image, per channel, judged by z against
 Student-t limits; false failure at most 1e-4).  Besides, every mean whose relative standard error
@@ -17,41 +17,13 @@ import numpy as np
 import pytest
 
 from bench.blender import BLOCK, region_means
+from blend_files.material_board import board
 from testing import blender_parts as parts
 from testing.agreement import judge, render_both, summary
 
 RESOLUTION, RUNS, CYCLES_SPP, MITSUBA_SPP, LENGTH = 24, 6, 384, 6144, 6
 RESOLVED = 2e-3
 pytestmark = pytest.mark.slow
-
-BOARDS = {
-    "default": {},
-    "rough": {"Base Color": (0.2, 0.5, 0.8, 1.0), "Roughness": 0.9, "Specular IOR Level": 1.0},
-    "metal": {"Base Color": (0.9, 0.6, 0.3, 1.0), "Metallic": 1.0, "Roughness": 0.35,
-              "Specular Tint": (1.0, 0.8, 0.6, 1.0)},
-    "oren_nayar": {"Base Color": (0.8, 0.5, 0.3, 1.0), "Diffuse Roughness": 1.0},
-}
-# The panel of a board wears the block's material, or this one.
-PANELS = {"oren_nayar": lambda: parts.bsdf_material("Felt", "ShaderNodeBsdfDiffuse", Color=(0.3, 0.6, 0.8, 1.0),
-                                                    Roughness=0.7)}
-
-
-def board(name, distribution="MULTI_GGX", sphere_light=False):
-    """The board of ``BOARDS[name]``; lit by the ceiling area light, or by a sphere light (point
-    light of radius 0.15, Soft Falloff off).  Both are hidden from the camera (Blender's default)."""
-    scene = parts.new_scene(RESOLUTION)
-    parts.cornell_box(scene, None if sphere_light else 40.0, light_size=0.6)
-    if sphere_light:
-        bulb = parts.light(scene, "POINT", "Bulb", (0.3, -0.4, 1.6), 60.0, shadow_soft_size=0.15)
-        bulb.data.use_soft_falloff = False
-    for light in (o for o in scene.objects if o.type == "LIGHT"):
-        light.visible_camera = False
-    material = parts.principled(name.title(), **BOARDS[name])
-    material.node_tree.nodes["Principled BSDF"].distribution = distribution
-    parts.box(scene, "Block", (0.9, 0.9, 0.9), (0.0, 0.1, 0.45), material, rotation_deg=(0, 0, 30))
-    panel = PANELS[name]() if name in PANELS else material
-    parts.box(scene, "Panel", (1.6, 0.05, 1.2), (0.0, 0.8, 0.9), panel, rotation_deg=(-20, 0, 0))
-    return scene
 
 
 def within_one_percent(first, second):
@@ -78,14 +50,15 @@ def _check(cycles, mitsuba):
 
 @pytest.mark.parametrize("name, sphere_light", [("default", True), ("rough", False), ("oren_nayar", False)])
 def test_principled_board_agrees(name, sphere_light, tmp_path):
-    _check(*render_both(board(name, sphere_light=sphere_light), tmp_path, RUNS, CYCLES_SPP, MITSUBA_SPP, LENGTH))
+    scene = board(name, RESOLUTION, sphere_light=sphere_light)
+    _check(*render_both(scene, tmp_path, RUNS, CYCLES_SPP, MITSUBA_SPP, LENGTH))
 
 
 def test_metal_agrees_with_either_distribution_and_needs_the_right_one(tmp_path):
     # Twice the samples: the glossy highlights leave the image mean at 0.27% standard error otherwise.
     spp = (2 * CYCLES_SPP, 2 * MITSUBA_SPP)
-    multi = render_both(board("metal"), tmp_path / "multi", RUNS, *spp, LENGTH)
-    single = render_both(board("metal", "GGX"), tmp_path / "single", RUNS, *spp, LENGTH)
+    multi = render_both(board("metal", RESOLUTION), tmp_path / "multi", RUNS, *spp, LENGTH)
+    single = render_both(board("metal", RESOLUTION, "GGX"), tmp_path / "single", RUNS, *spp, LENGTH)
     _check(*multi)
     _check(*single)
     crossed = judge(single[0], multi[1])
