@@ -113,7 +113,7 @@ def _energy(e, e_avg, fss):
 
 
 class PrincipledBSDF(mi.BSDF):
-    """Plugin ``autoblend_principled``: Cycles' Principled BSDF (metal, dielectric specular, Lambert).
+    """Plugin ``autoblend_principled``: Cycles' Principled BSDF (metal, dielectric specular, diffuse).
 
     | parameter | type | meaning | default |
     |---|---|---|---|
@@ -122,12 +122,13 @@ class PrincipledBSDF(mi.BSDF):
     | ``roughness`` | float in [0, 1] | Roughness (alpha = roughness^2, at least ``SMOOTH_ALPHA``) | 0.5 |
     | ``ior`` | float > 1 | IOR | 1.5 |
     | ``specular_ior_level`` | float >= 0 | Specular IOR Level | 0.5 |
-    | ``specular_tint`` | RGB list in [0, 1] | Specular Tint | white |
+    | ``specular_tint`` | RGB, >= 0 | Specular Tint | white |
     | ``multiscatter`` | bool | Multiscatter GGX (Blender's default) or GGX | true |
     | ``diffuse_roughness`` | float in [0, 1] | Diffuse Roughness (Oren-Nayar sigma; 0 is Lambert) | 0 |
 
-    Limitations: isotropic; no normal map; the flat shading normal of the mesh (Cycles' bump
-    and shadow-terminator corrections do not apply to it).
+    Limitations: isotropic; no normal map; Cycles' corrections for shading normals that differ
+    from the geometric one (``ensure_valid_specular_reflection``, bump and shadow-terminator terms)
+    are not applied, so smooth-shaded meshes carry the open question of docs/conventions.md.
     """
 
     def __init__(self, props):
