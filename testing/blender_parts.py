@@ -24,6 +24,15 @@ def new_scene(resolution=DEFAULT_RESOLUTION):
     return scene
 
 
+def factory_startup(width=48, height=27):
+    """Blender's factory startup scene (cube, default material, point light, camera) as it comes,
+    at ``width`` x ``height`` pixels (48 x 27 keeps its 16:9)."""
+    bpy.ops.wm.read_factory_settings(use_empty=False)
+    scene = bpy.context.scene
+    scene.render.resolution_x, scene.render.resolution_y, scene.render.resolution_percentage = width, height, 100
+    return scene
+
+
 def mesh_object(scene, name, vertices, faces, material=None, location=(0, 0, 0), rotation_deg=(0, 0, 0),
                 smooth=False):
     mesh = bpy.data.meshes.new(name)
@@ -62,6 +71,16 @@ def metal(name, rgb, roughness):
 
 def glass(name, ior=1.5, rgb=(1.0, 1.0, 1.0)):
     return bsdf_material(name, "ShaderNodeBsdfGlass", Color=(*rgb, 1.0), IOR=float(ior), Roughness=0.0)
+
+
+def principled(name, **inputs):
+    """A new material with Blender's own Principled BSDF node (its defaults, Multiscatter GGX
+    included), with the given socket values."""
+    material = bpy.data.materials.new(name)
+    node = next(n for n in material.node_tree.nodes if n.bl_idname == "ShaderNodeBsdfPrincipled")
+    for socket, value in inputs.items():
+        node.inputs[socket].default_value = value
+    return material
 
 
 def world_color(scene, rgb, strength=1.0):
