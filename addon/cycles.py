@@ -90,9 +90,10 @@ def render_cycles(scene, out_exr, time_s=None, samples=None, seed=0, max_path_le
     ``{"render_s", "samples", "seed", "max_path_length", "guiding", "path"}`` with the wall time the
     render took and the samples Cycles reported reaching.
 
-    ``variance=True`` renders two halves (half the time, half the samples each, seeds ``2 seed`` and
-    ``2 seed + 1``), writes their sample-weighted mean and adds ``variance.R/G/B`` (see
-    ``_combine``); the result then also has ``"halves"``: each half's ``render_s``, ``samples``, ``seed``.
+    ``variance=True`` renders two halves (half the samples each, or the time budget shared as
+    ``_half_limit`` says; seeds ``2 seed`` and ``2 seed + 1``), writes their sample-weighted mean and
+    adds ``variance.R/G/B`` (see ``_combine``); the result then also has ``"halves"``: each half's
+    ``render_s``, ``samples``, ``seed`` and ``limit_s`` (its Cycles ``time_limit``).
     """
     if time_s is None and samples is None:
         raise ValueError("render_cycles needs a time budget (time_s) or a sample count (samples)")
@@ -109,10 +110,12 @@ def render_cycles(scene, out_exr, time_s=None, samples=None, seed=0, max_path_le
             _enable_passes(scene, layer)
             render = _Renderer(scene, layer, tmp, _Progress(progress, time_s, samples))
             if variance:
-                halves = [render.pass_(f"half{i}", cycles_settings(
-                    max_path_length, None if samples is None else (int(samples) + 1 - i) // 2,
-                    None if time_s is None else time_s / 2, 2 * int(seed) + i, guiding), _half_sockets)
-                    for i in range(2)]
+                halves = []
+                for i in range(2):
+                    halves.append(render.pass_(f"half{i}", cycles_settings(
+                        max_path_length, None if samples is None else (int(samples) + 1 - i) // 2,
+                        None if time_s is None else _half_limit(time_s, halves), 2 * int(seed) + i, guiding),
+                        _half_sockets))
                 combined = _combine(render, halves, "render")
                 info = {"render_s": sum(h["render_s"] for h in halves) + combined["render_s"],
                         "samples": sum(h["samples"] for h in halves), "halves": halves}
@@ -121,6 +124,23 @@ def render_cycles(scene, out_exr, time_s=None, samples=None, seed=0, max_path_le
                                     _image_sockets)
         os.replace(os.path.join(tmp, "render.exr"), out_exr)
     return dict(info, seed=int(seed), max_path_length=int(max_path_length), guiding=bool(guiding), path=out_exr)
+
+
+# Cycles' time_limit needs a positive value (0 is no limit); it renders at least one sample anyway.
+_MIN_LIMIT_S = 0.01
+
+
+def _half_limit(time_s, halves):
+    """``time_limit`` of the next half render so that the whole call, set-up and writing included,
+    keeps ``time_s``.  Cycles' limit counts only its sampling: scene sync, reading the film and
+    writing the file come on top (at 1920x1080 a 15 s half took 30 s, and the job's Cycles 2.3x its
+    budget).  The first half gets half the budget; the second what is left once the first half's
+    overhead is charged again for itself and again for combining the two."""
+    if not halves:
+        return time_s / 2
+    first = halves[0]
+    overhead = max(first["render_s"] - first["limit_s"], 0.0)
+    return max(time_s - first["render_s"] - 2 * overhead, _MIN_LIMIT_S)
 
 
 class _Renderer:
@@ -157,7 +177,7 @@ class _Renderer:
         if not os.path.isfile(written):
             raise CyclesRenderError(f"Cycles render of scene {self.scene.name!r} wrote no file (expected {written})")
         info = {"render_s": render_s, "samples": max(reached, default=0)}
-        return info if cycles is None else dict(info, seed=cycles["seed"], name=name)
+        return info if cycles is None else dict(info, seed=cycles["seed"], name=name, limit_s=cycles["time_limit"])
 
 
 def _render_layer(scene):

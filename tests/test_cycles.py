@@ -59,6 +59,12 @@ def test_time_budget_and_samples(tmp_path):
     assert info["samples"] > 6
 
 
+@pytest.mark.parametrize("first_s, want", [(5.0, 5.0), (5.5, 3.5), (8.0, cycles._MIN_LIMIT_S)])
+def test_second_half_limit_charges_the_first_halfs_overhead(first_s, want):
+    assert cycles._half_limit(10.0, []) == 5.0
+    assert cycles._half_limit(10.0, [{"render_s": first_s, "limit_s": 5.0}]) == pytest.approx(want)
+
+
 def test_seed_decides_the_noise(tmp_path):
     scene = blender_scenes.build("cornell", 16, tmp_path)
     first = rgb(_render(scene, tmp_path / "a.exr", samples=4, seed=3)[1])
@@ -124,8 +130,12 @@ def test_two_halves_give_their_weighted_mean_and_its_variance(tmp_path):
 def test_two_halves_share_the_time_budget(tmp_path):
     scene = blender_scenes.build("cornell", 16, tmp_path)
     info, _ = _render(scene, tmp_path / "t.exr", time_s=0.6, variance=True)
-    # Each half stops on the clock at 0.3 s; set-up comes on top of each (as for one render).
-    assert all(0.25 <= h["render_s"] <= 3.0 and h["samples"] > 0 for h in info["halves"])
+    first, second = info["halves"]
+    # The first half stops on the clock at 0.3 s, set-up on top; the second gets what is left once
+    # the first one's overhead is charged for it and for combining the two.
+    assert first["limit_s"] == pytest.approx(0.3) and 0.25 <= first["render_s"] <= 3.0
+    assert second["limit_s"] == pytest.approx(cycles._half_limit(0.6, [first]))
+    assert all(h["samples"] > 0 for h in info["halves"])
     assert info["samples"] == sum(h["samples"] for h in info["halves"])
     with pytest.raises(ValueError, match="at least 2"):
         cycles.render_cycles(scene, tmp_path / "c.exr", samples=1, variance=True)
