@@ -1,0 +1,132 @@
+"""Benchmark figures of a production frame (#12): the batch job (``addon/batch.py``, the path an
+artist's headless job takes) on a bundled scene at 1920x1080 and 1280x720, with equal-time budgets.
+
+- ``hd_compile_s_first``: the Mitsuba render's ``compile_s`` with an empty Dr.Jit kernel cache (a
+  fresh ``$HOME``: what a new machine pays once); ``hd_compile_s_cached``: the same job again;
+- ``hd_peak_rss_bytes_1080p``: peak resident memory of the whole job, summed over its process tree
+  (Blender, the service and its children), sampled every 0.2 s, at 1920x1080, T = ``T_1080P``;
+- ``hd_wall_over_2T_1080p``: the job's wall time over 2T (the target ends within 2T + 15 s: 1.25 at
+  T = 30 s); ``hd_cycles_over_T_1080p``, ``hd_mitsuba_over_T_1080p``: each algorithm's time over T;
+- ``hd_sppm_iterations_per_min_1080p``: SPPM iterations per minute of its budget;
+- ``hd_blend_over_average_720p``, ``hd_blend_over_best_720p``: relMSE of the blend over that of the
+  average of A and B, and over the better of A and B (each given T, not 2T), at 1280x720 with
+  T = ``T_720P``, against a Mitsuba path-traced reference of the job's own scene package
+  (``REFERENCE_SPP`` samples in ``REFERENCE_RUNS`` runs, cached under ``bench-out/`` by
+  ``bench.sppm.cached_reference``; the reference's own noise is subtracted).
+
+Quick runs render 320x180 and 256x144 with short budgets: they check the suite, not the targets.
+"""
+
+import json
+import os
+import pathlib
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+SCENE = ROOT / "blend_files" / "caustic_sphere.blend"
+T_1080P, T_720P = 30.0, 60.0
+REFERENCE_SPP, REFERENCE_RUNS = 512, 2
+QUICK = {"1080p": ("320x180", 4.0), "720p": ("256x144", 4.0), "reference_spp": 64}
+FULL = {"1080p": ("1920x1080", T_1080P), "720p": ("1280x720", T_720P), "reference_spp": REFERENCE_SPP}
+_PAGE = os.sysconf("SC_PAGE_SIZE")
+
+
+def _processes():
+    """{pid: (parent pid, resident bytes)} of every process readable in /proc."""
+    table = {}
+    for entry in pathlib.Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            stat = (entry / "stat").read_text()
+            resident = int((entry / "statm").read_text().split()[1]) * _PAGE
+        except (OSError, IndexError, ValueError):
+            continue   # the process ended while we looked
+        table[int(entry.name)] = (int(stat[stat.rindex(")") + 2:].split()[1]), resident)
+    return table
+
+
+def tree_rss(root):
+    """Resident bytes of ``root`` and all of its descendants now."""
+    table, total, stack = _processes(), 0, [root]
+    children = {}
+    for pid, (parent, _) in table.items():
+        children.setdefault(parent, []).append(pid)
+    while stack:
+        pid = stack.pop()
+        total += table.get(pid, (0, 0))[1]
+        stack += children.get(pid, [])
+    return total
+
+
+def run_job(resolution, time_s, out, home=None):
+    """The batch job at ``resolution`` for ``time_s`` per algorithm: (wall s, peak tree RSS, summary)."""
+    env = dict(os.environ, BLENDER_USER_RESOURCES=str(ROOT / ".blender-user"))
+    if home is not None:
+        env["HOME"] = str(home)
+    command = [sys.executable, str(ROOT / "addon" / "batch.py"), str(SCENE), "--resolution", resolution,
+               "--time", str(time_s), "--out", str(out)]
+    start, peak = time.perf_counter(), 0
+    with open(pathlib.Path(out).parent / f"{pathlib.Path(out).name}.log", "w") as log:
+        job = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, env=env, cwd=ROOT)
+        while job.poll() is None:
+            peak = max(peak, tree_rss(job.pid))
+            time.sleep(0.2)
+    wall = time.perf_counter() - start
+    if job.returncode != 0:
+        raise RuntimeError(f"batch job {' '.join(command)} failed with exit {job.returncode}; see {log.name}")
+    return wall, peak, json.loads((pathlib.Path(out) / "summary.json").read_text())
+
+
+def blend_errors(out, reference_spp):
+    """relMSE of A, B, their average and the blend against a reference of the job's package."""
+    from bench.sppm import cached_reference, rel_mse
+    from trainer.data.exr import read_exr, rgb
+    from trainer.render.mitsuba.scene import load_scene
+    package = pathlib.Path(out) / "package"
+    channels, variance = cached_reference(load_scene(package), package, reference_spp, REFERENCE_RUNS)
+    reference = np.stack([channels[c] for c in "RGB"], axis=-1).astype(np.float64)
+    a, b, blended = (rgb(read_exr(pathlib.Path(out) / f"{name}.exr")).astype(np.float64)
+                     for name in ("A", "B", "blended"))
+    everywhere = np.ones(reference.shape, bool)
+    return {name: rel_mse(image, reference, everywhere, variance)
+            for name, image in (("a", a), ("b", b), ("average", 0.5 * (a + b)), ("blend", blended))}
+
+
+def run(quick=False):
+    settings = QUICK if quick else FULL
+    figures = []
+    with tempfile.TemporaryDirectory(prefix="autoblend-hd-") as tmp:
+        tmp = pathlib.Path(tmp)
+        home = tmp / "home"                       # an empty Dr.Jit kernel cache
+        home.mkdir()
+        resolution, time_s = settings["1080p"]
+        compile_s = []
+        for name in ("first", "cached"):
+            wall, peak, summary = run_job(resolution, time_s, tmp / f"hd-{name}", home)
+            compile_s.append(summary["mitsuba"]["header"]["compile_s"])
+        header, budgets = summary["mitsuba"]["header"], summary["budgets"]
+        figures += [
+            {"name": "hd_compile_s_first", "value": compile_s[0], "unit": "s"},
+            {"name": "hd_compile_s_cached", "value": compile_s[1], "unit": "s"},
+            {"name": "hd_peak_rss_bytes_1080p", "value": peak, "unit": "bytes"},
+            {"name": "hd_wall_over_2T_1080p", "value": wall / (2 * time_s), "unit": "x"},
+            {"name": "hd_cycles_over_T_1080p", "value": budgets["Cycles"]["spent_s"] / time_s, "unit": "x"},
+            {"name": "hd_mitsuba_over_T_1080p", "value": budgets["Mitsuba"]["spent_s"] / time_s, "unit": "x"},
+            {"name": "hd_sppm_iterations_per_min_1080p", "value": 60.0 * header["samples"] / header["time_s"],
+             "unit": "iterations/min"},
+        ]
+        resolution, time_s = settings["720p"]
+        run_job(resolution, time_s, tmp / "hd-720p")
+        errors = blend_errors(tmp / "hd-720p", settings["reference_spp"])
+        figures += [
+            {"name": "hd_blend_over_average_720p", "value": errors["blend"] / errors["average"], "unit": "x"},
+            {"name": "hd_blend_over_best_720p", "value": errors["blend"] / min(errors["a"], errors["b"]),
+             "unit": "x"},
+        ]
+    return figures
