@@ -1,6 +1,10 @@
 """Equal-time driver: budget held, compilation excluded and recorded, EXR written atomically."""
 
 import argparse
+import os
+import pathlib
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -13,6 +17,7 @@ from trainer.render.equal_time import run_for
 from trainer.render.mitsuba.scene import load_scene
 from trainer.render.mitsuba.tagged_path import TaggedPath
 
+ROOT = pathlib.Path(__file__).resolve().parents[1]
 HEADER_FIELDS = {"algorithm", "algorithm_version", "budget_s", "time_s", "compile_s", "samples", "seed", "resolution",
                  "scene", "mitsuba_version"}
 
@@ -46,10 +51,32 @@ def test_one_second_budget_is_held_and_recorded(cornell, tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["path.exr"]
 
 
-def test_short_budget_still_measures_compilation_separately(cornell):
-    algo = TaggedPath(load_scene(cornell), 0, spp_per_pass=4)
+def test_short_budget_renders_one_pass_and_cached_kernels_cost_no_compile(cornell):
+    run_for(TaggedPath(load_scene(cornell), 0, spp_per_pass=4), 0.05)
+    algo = TaggedPath(load_scene(cornell), 1, spp_per_pass=4)
     spent, compile_s = run_for(algo, 0.05)
-    assert algo.accumulator.passes >= 2 and spent > 0.0 and compile_s >= 0.0
+    # Every kernel of the second render is in Dr.Jit's memory: nothing is compiled afresh.
+    assert algo.accumulator.passes >= 1 and spent > 0.0 and compile_s == 0.0
+
+
+_FRESH_COMPILE = """
+import sys
+from trainer.render.equal_time import CompileClock, run_for
+from trainer.render.mitsuba.scene import load_scene
+from trainer.render.mitsuba.tagged_path import TaggedPath
+clock = CompileClock()
+print(run_for(TaggedPath(load_scene(sys.argv[1]), 0, spp_per_pass=4), 0.05, clock=clock)[1])
+"""
+
+
+def test_compile_s_is_the_kernels_compiled_afresh(cornell, tmp_path):
+    """An empty Dr.Jit cache (a new $HOME) compiles every kernel, and the clock sees it.  (Whether a
+    second process finds them on disk varies from run to run, so that is not asserted; the
+    in-memory cache is, above.)"""
+    env = dict(os.environ, HOME=str(tmp_path), PYTHONPATH=str(ROOT))
+    done = subprocess.run([sys.executable, "-c", _FRESH_COMPILE, str(cornell)], env=env, check=True,
+                          capture_output=True, text=True)
+    assert float(done.stdout.split()[-1]) > 0.05
 
 
 @pytest.mark.parametrize("algorithm,options,per_pass", [("path", {"spp_per_pass": 4}, 4),

@@ -8,6 +8,7 @@ Mitsuba is imported only when a Mitsuba algorithm renders.
 
 import importlib
 import pathlib
+import time
 
 from trainer.algorithms import ALGORITHMS, algorithm_version, names
 
@@ -25,7 +26,8 @@ def render(package_dir, algorithm, time_s, seed, out_exr, progress=None, passes=
 
     ``passes`` instead of ``time_s`` (which is then None) renders a fixed amount of work, the same
     samples on every machine (what the tests compare); the header then has ``budget_passes`` and a
-    ``compile_s`` of 0 (the compilation is inside ``time_s``).  LuxCore algorithms are
+    ``compile_s`` of 0 (the compilation is inside ``time_s``).  With a budget, ``time_s`` runs from
+    before the scene is loaded, less the kernels compiled afresh (``compile_s``, equal_time.py).  LuxCore algorithms are
     handed to ``trainer.render.luxcore.render`` (same file layout; there ``spp=`` is the fixed work).
     """
     if algorithm in names("luxcore"):
@@ -36,16 +38,18 @@ def render(package_dir, algorithm, time_s, seed, out_exr, progress=None, passes=
                          f"passes={passes})")
     if passes is not None and not int(passes) >= 1:
         raise ValueError(f"passes must be >= 1, got {passes}")
+    start = time.perf_counter()   # loading and setting up count against the budget
     import mitsuba as mi
 
     from trainer.data.exr import write_exr
-    from trainer.render.equal_time import run_for, run_passes
+    from trainer.render.equal_time import CompileClock, run_for, run_passes
     from trainer.render.mitsuba.scene import load_scene
+    clock = CompileClock() if passes is None else None
     package_dir = pathlib.Path(package_dir)
     loaded = load_scene(package_dir)
     algo = algorithm_class(algorithm)(loaded, int(seed), **opts)
     if passes is None:
-        spent, compile_s = run_for(algo, float(time_s), progress)
+        spent, compile_s = run_for(algo, float(time_s), progress, start, clock)
         budget = {"budget_s": float(time_s)}
     else:
         spent, compile_s = run_passes(algo, passes, progress), 0.0

@@ -1,9 +1,11 @@
 """Equal time: an ``Algorithm`` stepped pass by pass for a wall-clock budget or a fixed pass count.
 
-The first pass includes the one-off kernel compilation: its excess over the second pass is
-reported as ``compile_s`` and not charged to the budget.  A further pass starts only while the
-time spent plus half the last pass stays within the budget, so the overrun is at most about half
-a pass.
+The budget is charged from ``start`` (the caller passes the time before it loaded the scene, so
+loading and setting up count) to the end of the last pass, less only the kernels Dr.Jit compiled
+afresh (``CompileClock``: LLVM's time for kernels found neither in memory nor in its disk cache,
+what a new machine pays once), which is reported as ``compile_s``.  Tracing kernels and loading them
+from the cache are charged.  A further pass starts only while the time spent plus half the last
+pass stays within the budget, so the overrun is at most about half a pass.
 """
 
 import itertools
@@ -28,24 +30,45 @@ class Algorithm(Protocol):
         """The EXR channels of everything rendered so far."""
 
 
-def run_for(algo, time_s, progress=None):
-    """Step ``algo`` for ``time_s`` seconds of rendering; return (time_s spent, compile_s).
+class CompileClock:
+    """Seconds Dr.Jit spent compiling kernels it had not compiled before, from its kernel history
+    (switched on here; reading the history empties it)."""
+
+    def __init__(self):
+        import drjit as dr
+        self._dr = dr
+        dr.set_flag(dr.JitFlag.KernelHistory, True)
+        dr.kernel_history()
+        self.seconds = 0.0
+
+    def update(self):
+        dr = self._dr
+        self.seconds += sum(k.get("backend_time", 0.0) for k in dr.kernel_history()
+                            if k.get("type") == dr.KernelType.JIT
+                            and not k.get("cache_hit") and not k.get("cache_disk")) / 1e3
+        return self.seconds
+
+
+def run_for(algo, time_s, progress=None, start=None, clock=None):
+    """Step ``algo`` for a budget of ``time_s`` seconds counted from ``start`` (default: now);
+    return (time_s spent, compile_s).  ``clock``: the ``CompileClock`` started before the
+    algorithm was set up (default: one started now).
 
     ``progress(spent_s, budget_s, samples)`` is called after every pass.
     """
     if not time_s > 0:
         raise ValueError(f"time budget must be > 0 s, got {time_s}")
-    durations = []
+    clock = clock or CompileClock()
+    start = time.perf_counter() if start is None else start
     for _ in progress_bar(itertools.count(), desc=f"{algo.name} {time_s:g}s"):
-        start = time.perf_counter()
+        before = time.perf_counter() - clock.seconds
         algo.step()
-        durations.append(time.perf_counter() - start)
-        compile_s = max(durations[0] - durations[1], 0.0) if len(durations) > 1 else 0.0
-        spent = sum(durations) - compile_s
+        compile_s = clock.update()
+        now = time.perf_counter() - compile_s
+        spent, last = now - start, now - before
         if progress is not None:
             progress(spent, time_s, algo.samples)
-        # The first pass alone cannot tell compilation from rendering: always run a second.
-        if len(durations) > 1 and spent + 0.5 * durations[-1] > time_s:
+        if spent + 0.5 * last > time_s:
             return spent, compile_s
 
 
