@@ -3,7 +3,15 @@
 Jobs run one at a time, first in first out: the machine has two cores and equal-time render budgets
 mean nothing when two renders share them.  A job's function gets a ``JobContext``; it reports
 progress through ``ctx.progress`` (or the renderer callback ``ctx.render_callback`` makes), and that call is where a
-cancel request takes effect: it raises ``Cancelled`` inside the running function.
+cancel request takes effect: it raises ``Cancelled`` inside the running function.  Each report may
+carry a raw guess of the seconds left; the job's ``remaining_s`` is that guess (else the rate so far)
+smoothed (``addon.core.eta``).
+
+The job types named ``isolated`` run in a child process instead (``_JobProcess``), because their
+work sits in compiled code that reports nothing for seconds (a Mitsuba kernel compile, one SPPM
+iteration at 512x512: 3-8 s): a cancel ends that process group within ``CHILD_POLL_S``, and the
+child's staged files are deleted as a failed job's are.  The child lives on between jobs so that
+Mitsuba is imported and its kernels are loaded once.
 
 Outputs a job must not leave half-written go through ``ctx.stage(path)``: the function writes to the
 returned temporary name beside the target, and the runner renames every staged file onto its target
@@ -28,6 +36,7 @@ import os
 import pathlib
 import re
 import secrets
+import signal
 import tempfile
 import threading
 import time
@@ -36,6 +45,7 @@ import traceback
 import numpy as np
 
 from addon.core.atomic import atomic_path
+from addon.core.eta import RemainingTime
 from trainer.service.params import TABLE_NAME, ParamError, confined_path
 
 TABLE_FORMAT = "autoblend-job"
@@ -45,6 +55,8 @@ STATUSES = ("queued", "running", "done", "failed", "cancelled")
 FINISHED = frozenset({"done", "failed", "cancelled"})
 # A progress-only change is written to disk at most this often; status changes always are.
 _PERSIST_INTERVAL_S = 1.0
+# How often the worker looks for a cancel while an isolated job's child process works.
+CHILD_POLL_S = 0.05
 
 
 class Cancelled(Exception):
@@ -68,6 +80,7 @@ class Job:
     params: dict
     status: str = "queued"
     progress: float = 0.0
+    remaining_s: float = None
     message: str = ""
     result: dict = None
     error: str = None
@@ -92,7 +105,30 @@ class Job:
         return cls(**data)
 
 
-class JobContext:
+class _Reports:
+    """The renderer callbacks of a job context, built on its ``progress``: both contexts share them."""
+
+    def render_callback(self, start=0.0, end=1.0, message=None):
+        """The renderer's ``progress(spent_s, budget_s, samples)`` for a render spanning ``start..end``
+        of the job (``trainer.render.equal_time.run_for`` calls it after every pass).  The guess of
+        the time left: the rest of the job at this budget's pace (spans are shares of the budgets)."""
+        def report(spent_s, budget_s, samples):
+            fraction = start + (end - start) * _clamp(spent_s / budget_s)
+            self.progress(fraction, message or f"{samples} samples, {spent_s:.1f} of {budget_s:g} s",
+                          remaining_s=(1.0 - fraction) * budget_s / (end - start))
+        return report
+
+    def work_callback(self, samples):
+        """The renderer's progress callback for a fixed-work render of ``samples`` (``run_passes``
+        calls it after every pass with no budget): the fraction of the samples done, and the samples
+        left at the rate so far as the guess of the time left."""
+        def report(spent_s, _budget_s, done):
+            self.progress(_clamp(done / samples), f"{done} of {samples} samples, {spent_s:.1f} s",
+                          remaining_s=spent_s * (samples - done) / done if done else None)
+        return report
+
+
+class JobContext(_Reports):
     """What a running job's function sees: the work directory, progress, cancel, staged outputs."""
 
     def __init__(self, runner, job):
@@ -100,29 +136,15 @@ class JobContext:
         self._job = job
         self.workdir = runner.workdir
 
-    def progress(self, fraction, message=None):
-        """Report progress in 0..1 (clamped); raises ``Cancelled`` when a cancel was requested."""
+    def progress(self, fraction, message=None, remaining_s=None):
+        """Report progress in 0..1 (clamped) and optionally a raw guess of the seconds left; raises
+        ``Cancelled`` when a cancel was requested."""
         self.check_cancelled()
-        self._runner._set_progress(self._job, fraction, message)
+        self._runner._set_progress(self._job, fraction, message, remaining_s)
 
     def check_cancelled(self):
         if self._job.cancel_requested:
             raise Cancelled(f"job {self._job.id} cancelled")
-
-    def render_callback(self, start=0.0, end=1.0, message=None):
-        """The renderer's ``progress(spent_s, budget_s, samples)`` for a render spanning ``start..end``
-        of the job (``trainer.render.equal_time.run_for`` calls it after every pass)."""
-        def report(spent_s, budget_s, samples):
-            self.progress(start + (end - start) * _clamp(spent_s / budget_s),
-                          message or f"{samples} samples, {spent_s:.1f} of {budget_s:g} s")
-        return report
-
-    def work_callback(self, samples):
-        """The renderer's progress callback for a fixed-work render of ``samples`` (``run_passes``
-        calls it after every pass with no budget): the fraction of the samples done."""
-        def report(spent_s, _budget_s, done):
-            self.progress(_clamp(done / samples), f"{done} of {samples} samples, {spent_s:.1f} s")
-        return report
 
     def confined(self, path):
         """``path`` resolved, checked to lie inside the work directory: call it right before writing
@@ -131,15 +153,118 @@ class JobContext:
 
     def stage(self, path):
         """A temporary name beside ``path`` (same suffix) that becomes ``path`` if the job succeeds."""
-        path = self.confined(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path = self.confined(path)  # the folder just made cannot have moved out, but check the result
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".part{path.suffix}", dir=path.parent)
-        os.close(fd)
-        # Free the name again so that a function which never writes its output is caught at commit.
-        os.unlink(tmp)
-        self._runner._add_staged(self._job, tmp, path)
-        return pathlib.Path(tmp)
+        tmp, target = _staged_name(self.confined, path)
+        self._runner._add_staged(self._job, tmp, target)
+        return tmp
+
+
+def _staged_name(confined, path):
+    """(temporary name, confined target) for ``stage``: the name is free, beside the target."""
+    path = confined(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path = confined(path)  # the folder just made cannot have moved out, but check the result
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".part{path.suffix}", dir=path.parent)
+    os.close(fd)
+    # Free the name again so that a function which never writes its output is caught at commit.
+    os.unlink(tmp)
+    return pathlib.Path(tmp), path
+
+
+class _ChildContext(_Reports):
+    """``JobContext`` inside an isolated job's child process: every report is a message to the
+    runner, which records staged names before the child can write them.  A cancel needs no check
+    here: the runner ends the process."""
+
+    def __init__(self, conn, workdir):
+        self._conn = conn
+        self.workdir = workdir
+
+    def progress(self, fraction, message=None, remaining_s=None):
+        self._conn.send(("progress", float(fraction), message, remaining_s))
+
+    def check_cancelled(self):
+        """Nothing to check: a cancelled child is ended by the runner."""
+
+    def confined(self, path):
+        return confined_path(self.workdir, str(path), pathlib.Path(path).name)
+
+    def stage(self, path):
+        tmp, target = _staged_name(self.confined, path)
+        self._conn.send(("staged", str(tmp), str(target)))
+        return tmp
+
+
+class _ChildFailed(Exception):
+    """An isolated job failed in its child process; the message is the child's ``error_text``."""
+
+
+def _child_main(conn, workdir):
+    """An isolated jobs' process: run each ``(function, params)`` received, answer ("done", result)
+    or ("error", text); end when the runner closes the pipe."""
+    os.setpgrp()  # its own process group: a cancel ends it with every process it started (LuxCore's)
+    workdir = pathlib.Path(workdir)
+    while True:
+        try:
+            function, params = conn.recv()
+        except EOFError:
+            return
+        try:
+            result = _plain(function(_ChildContext(conn, workdir), **params) or {})
+        except Exception as err:  # the runner reports it; the process stays for the next job
+            conn.send(("error", error_text(err)))
+        else:
+            conn.send(("done", result))
+
+
+class _JobProcess:
+    """The child process of isolated jobs and the pipe to it (spawned: no fork of the service's threads)."""
+
+    def __init__(self, workdir):
+        import multiprocessing
+        spawn = multiprocessing.get_context("spawn")
+        self.conn, child_end = spawn.Pipe()
+        self.process = spawn.Process(target=_child_main, args=(child_end, str(workdir)),
+                                     name="autoblend-job", daemon=True)
+        self.process.start()
+        child_end.close()
+
+    def messages(self, timeout):
+        """The messages that arrived within ``timeout`` s (all that are waiting); raises
+        ``_ChildFailed`` when the process has ended."""
+        received = []
+        try:
+            if self.conn.poll(timeout):
+                while self.conn.poll():
+                    received.append(self.conn.recv())
+        except (EOFError, OSError):
+            self.process.join(1.0)
+            raise _ChildFailed(f"the job's process ended ({_exit_text(self.process.exitcode)})") from None
+        return received
+
+    def end(self):
+        """Kill the process group at once and return the messages it sent before it died."""
+        try:
+            os.killpg(self.process.pid, signal.SIGKILL)
+        except (ProcessLookupError, PermissionError):  # not yet its own group leader, or gone
+            self.process.kill()
+        self.process.join()
+        left = []
+        try:
+            while self.conn.poll():
+                left.append(self.conn.recv())
+        except (EOFError, OSError):
+            pass
+        self.conn.close()
+        return left
+
+
+def _exit_text(code):
+    if code is not None and code < 0:
+        try:
+            return f"signal {signal.Signals(-code).name}"
+        except ValueError:
+            return f"signal {-code}"
+    return f"exit code {code}"
 
 
 class JobRunner:
@@ -147,12 +272,16 @@ class JobRunner:
 
     ``job_types`` maps a type name to ``function(ctx, **params) -> result dict``.  Parameters are
     validated before ``submit`` (``JobType.validate`` below): the runner only stores and runs them.
+    The types in ``isolated`` run in the child process (their functions must pickle: module-level).
     """
 
-    def __init__(self, workdir, job_types, history_limit=500):
+    def __init__(self, workdir, job_types, history_limit=500, isolated=()):
         self.workdir = pathlib.Path(workdir).resolve()
         self.table_dir = self.workdir / TABLE_NAME
         self._job_types = dict(job_types)
+        self._isolated = frozenset(isolated)
+        self._child = None  # the _JobProcess, started by the first isolated job
+        self._estimates = {}  # job id -> RemainingTime of the running job
         self._history_limit = int(history_limit)
         self._lock = threading.RLock()
         self._wake = threading.Condition(self._lock)
@@ -226,6 +355,9 @@ class JobRunner:
             self._wake.notify_all()
         if self._worker.is_alive():
             self._worker.join(timeout)
+        if self._child is not None and not self._worker.is_alive():
+            self._child.end()
+            self._child = None
         with self._lock:
             for job in self._jobs.values():
                 if job.status == "running":
@@ -253,13 +385,17 @@ class JobRunner:
                     return
                 job = self._jobs[self._queue.popleft()]
                 job.status, job.started, job.message = "running", time.time(), "started"
+                self._estimates[job.id] = RemainingTime(start_s=time.monotonic())
                 self._persist(job)
             self._run(job)
 
     def _run(self, job):
         ctx = JobContext(self, job)
         try:
-            result = _plain(self._job_types[job.type](ctx, **job.params) or {})
+            if job.type in self._isolated:
+                result = self._run_in_child(job)
+            else:
+                result = _plain(self._job_types[job.type](ctx, **job.params) or {})
             ctx.check_cancelled()
             self._commit_staged(job)
         except Cancelled:
@@ -267,15 +403,50 @@ class JobRunner:
             self._finish(job, "cancelled", error="cancelled while running")
         except Exception as err:  # a failing job must never take the worker down
             self._discard_staged(job)
-            self._finish(job, "failed", error=error_text(err))
+            self._finish(job, "failed", error=str(err) if isinstance(err, _ChildFailed) else error_text(err))
         else:
             self._finish(job, "done", result=result)
 
+    def _run_in_child(self, job):
+        """Run an isolated job in the child process, relaying its reports, until it answers; a
+        cancel ends the child (its staged names recorded first, so that they are deleted)."""
+        if self._child is None or not self._child.process.is_alive():
+            self._child = _JobProcess(self.workdir)
+        child = self._child
+        try:
+            child.conn.send((self._job_types[job.type], job.params))
+            while not job.cancel_requested:
+                for message in child.messages(CHILD_POLL_S):
+                    if message[0] in ("done", "error"):
+                        if message[0] == "error":
+                            raise _ChildFailed(message[1])
+                        return message[1]
+                    self._relay(job, message)
+        except _ChildFailed:
+            if child.process.is_alive():
+                raise  # the job failed; the process is fine for the next one
+            self._child = None
+            raise
+        self._child = None
+        for message in child.end():
+            self._relay(job, message)
+        raise Cancelled(f"job {job.id} cancelled")
+
+    def _relay(self, job, message):
+        kind, *payload = message
+        if kind == "staged":
+            self._add_staged(job, *payload)
+        elif kind == "progress":
+            self._set_progress(job, *payload)
+
     # ---- state changes (all under the lock) ---------------------------------------------------
 
-    def _set_progress(self, job, fraction, message):
+    def _set_progress(self, job, fraction, message, remaining_s=None):
         with self._lock:
             job.progress = _clamp(fraction)
+            estimate = self._estimates.get(job.id)
+            if estimate is not None:
+                job.remaining_s = estimate.update(time.monotonic(), job.progress, remaining_s)
             if message is not None:
                 job.message = str(message)
             if time.monotonic() - self._last_persist >= _PERSIST_INTERVAL_S:
@@ -288,6 +459,8 @@ class JobRunner:
             job.message = {"done": "finished", "failed": "failed", "cancelled": "cancelled"}[status]
             if status == "done":
                 job.progress = 1.0
+            job.remaining_s = None if status != "done" else 0.0
+            self._estimates.pop(job.id, None)
             job.staged = []
             self._persist(job)
             self._wake.notify_all()

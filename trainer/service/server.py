@@ -34,6 +34,9 @@ from trainer.service.runner import JobRunner
 from trainer.service.app import DEFAULTS, FILE_CHUNK, SETTINGS, Request, ServiceApp, parse_settings
 
 IDLE_POLL_S = 0.1   # how often a shutdown "when idle" looks at the job table
+# Jobs run in the runner's child process, so that a cancel ends them within a fraction of a second
+# even inside a kernel compile or an SPPM iteration; train ends its own training process instead.
+ISOLATED_JOBS = ("render", "dataset", "features", "blend")
 ANSWER_WAIT_S = 10.0  # how long a stopping service waits for the answers it is writing
 
 
@@ -170,7 +173,7 @@ class Service:
         try:
             self.token = secrets.token_urlsafe(32)
             self.runner = JobRunner(self.workdir, {name: t.run for name, t in JOB_TYPES.items()},
-                                         history_limit=self.settings["history_limit"])
+                                    history_limit=self.settings["history_limit"], isolated=ISOLATED_JOBS)
             self.app = ServiceApp(self.runner, self.token, self.settings, on_shutdown=self.request_shutdown)
             handler = type("Handler", (_Handler,), {"app": self.app})
             server_class = type("Server", (_Server,), {"address_family": family})
