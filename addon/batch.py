@@ -15,7 +15,8 @@ With the bpy module (the .blend is the first argument)::
 ``<name>_blended.blend`` (the scene with its "Auto-blend" compositor group).  The service's work
 directory is the folder that holds every path of the run (it reads and writes only inside it): a
 service already running on that folder (another Blender session, another batch run) is used, else
-one is started and stopped at the end.  Progress goes to stdout, errors to stderr.
+one is started and stopped at the end.  Progress goes to stdout, each line with the time left,
+errors to stderr.  Ctrl-C (SIGINT) cancels within a second, also while Cycles renders (``CtrlC``).
 
 Exit codes: 0 done; 2 bad arguments or inputs (missing file, no camera, unknown scene or algorithm
 pair, unreadable model), one line on stderr; 3 the service is missing, failed to start or failed a
@@ -29,7 +30,11 @@ import importlib
 import math
 import os
 import pathlib
+import shutil
+import signal
+import socket
 import sys
+import threading
 import time
 import traceback
 
@@ -109,16 +114,67 @@ def _missing(args):
 
 
 class ProgressPrinter:
-    """Prints each progress line once: a polled service job repeats its status between changes."""
+    """Prints each progress line once (a polled service job repeats its status between changes),
+    with the time left: the job's pace so far, smoothed (``core.eta``).  The job's shares of the bar
+    follow its time (each render's budget is 40% of it), which is what makes that pace meaningful."""
 
-    def __init__(self):
+    def __init__(self, eta, clock=time.monotonic):
         self.last = None
+        self.clock = clock
+        self.remaining = eta.RemainingTime(start_s=clock())
+        self.format = eta.format_remaining
 
     def __call__(self, fraction, message):
+        left = self.remaining.update(self.clock(), fraction)
         line = f"[{fraction * 100:5.1f}%] {message}"
         if line != self.last:
-            print(line, flush=True)
+            print(f"{line} ({self.format(left)})", flush=True)
             self.last = line
+
+
+class CtrlC:
+    """Ctrl-C (SIGINT) that ends the job within a second, also while Blender renders.
+
+    Python raises KeyboardInterrupt only when the main thread runs Python code: a Cycles render
+    blocks it inside Blender for its whole budget, and Blender's Cycles add-on swallows the
+    KeyboardInterrupt raised when the render returns, so the job carried on (measured: exit 0,
+    39 s after the Ctrl-C).  ``signal.set_wakeup_fd`` wakes a thread at once instead.  It gives
+    the main thread ``GRACE_S`` to take the KeyboardInterrupt (between two polls of the service it
+    does: ``unwinding``) and ``CLEAN_EXIT_S`` to finish cancelling its service job; otherwise it ends
+    the process: the service started here is stopped (SIGTERM: it cancels its running job and
+    deletes that job's staged files), Cycles' unfinished render folder is deleted, exit 130.
+    """
+
+    GRACE_S = 0.5
+    CLEAN_EXIT_S = 5.0
+    # render_cycles' temporary folder in the output folder (addon/cycles.py).
+    CYCLES_PARTIAL = ".cycles-*"
+
+    def __init__(self):
+        self.unwinding = threading.Event()
+        self.service = None  # the ServiceProcess started here, once there is one
+        self.out = None  # the folder Cycles renders into, once known
+        self._wake, self._signal = socket.socketpair()
+        self._signal.setblocking(False)
+        signal.set_wakeup_fd(self._signal.fileno(), warn_on_full_buffer=False)
+        threading.Thread(target=self._watch, name="autoblend-ctrl-c", daemon=True).start()
+
+    def _watch(self):
+        while self._wake.recv(1) != bytes([signal.SIGINT]):
+            pass
+        if self.unwinding.wait(self.GRACE_S):
+            time.sleep(self.CLEAN_EXIT_S)
+        self.end()
+
+    def end(self):
+        """Stop the service started here, delete the unfinished Cycles render, exit 130 now."""
+        if self.service is not None and self.service.popen.poll() is None:
+            self.service.popen.terminate()
+        for partial in pathlib.Path(self.out).glob(self.CYCLES_PARTIAL) if self.out else ():
+            shutil.rmtree(partial, ignore_errors=True)
+        print("cancelled by the user", file=sys.stderr, flush=True)
+        sys.stdout.flush()
+        os._exit(EXIT_CANCELLED)
 
 
 def _open_scene(bpy, args):
@@ -136,20 +192,27 @@ def _open_scene(bpy, args):
 
 
 @contextlib.contextmanager
-def _service(pkg, args, paths):
+def _service(pkg, args, paths, ctrl_c):
     """The service, with its work directory at the common folder of ``paths``: a running one of
     that folder, else one started here and stopped at the end.  A request that cannot reach a
-    service started here says how its process ended (a crash, its exit code, its log)."""
+    service started here says how its process ended (a crash, its exit code, its log).  After a
+    Ctrl-C the service stops once idle: the job's steps, closed as the KeyboardInterrupt unwinds,
+    cancel the service job they follow."""
     defaults = pkg.preferences
     workdir = pathlib.Path(os.path.commonpath([str(pathlib.Path(p).resolve()) for p in paths]))
     process = pkg.service_client.launch(args.interpreter or defaults.default_interpreter(),
                                         args.project_root or defaults.default_project_root(), workdir)
+    if not process.shared:
+        ctrl_c.service = process
     verb = "using the running service" if process.shared else "starting the service"
     print(f"{verb} (work directory {workdir})", flush=True)
     try:
         for _ in process.ready_steps():
             time.sleep(0.1)
         yield process.client
+    except KeyboardInterrupt:
+        ctrl_c.unwinding.set()
+        raise
     except pkg.service_client.ServiceUnreachable as err:
         ended = process.ended()
         if ended is None:
@@ -159,16 +222,16 @@ def _service(pkg, args, paths):
         process.stop()
 
 
-def run(pkg, args):
+def run(pkg, args, ctrl_c):
     import bpy
 
     pipeline, props = pkg.pipeline, pkg.properties
-    progress = ProgressPrinter()
+    progress = ProgressPrinter(pkg.core.eta)
     algorithms = args.algorithms or props.DEFAULT_PAIR
     props.pair_settings(algorithms)  # an unknown pair fails before any work
     out = pathlib.Path(args.out).resolve() if args.out else None
     if args.mode == "train":
-        with _service(pkg, args, [args.dataset, out.parent]) as client:
+        with _service(pkg, args, [args.dataset, out.parent], ctrl_c) as client:
             pipeline.train_model(args.dataset, out, client, progress)
         print(f"model written: {out}")
         return
@@ -176,7 +239,8 @@ def run(pkg, args):
     if args.mode == "add-to-training":
         dataset = pathlib.Path(args.dataset).resolve()
         out = out or dataset.parent / "captures" / pipeline.scene_key(scene)
-        with _service(pkg, args, [dataset, out]) as client:
+        ctrl_c.out = out
+        with _service(pkg, args, [dataset, out], ctrl_c) as client:
             pipeline.add_to_training_set(scene, out, dataset, args.time, client, progress,
                                          algorithms=algorithms, seed=args.seed,
                                          reference_time_s=args.reference_time)
@@ -184,7 +248,8 @@ def run(pkg, args):
         return
     model = args.model or pkg.preferences.BUNDLED_MODEL
     pipeline.load_model_for(model, algorithms)  # a model of another pair fails before the service starts
-    with _service(pkg, args, [out]) as client:
+    ctrl_c.out = out
+    with _service(pkg, args, [out], ctrl_c) as client:
         files = pipeline.render_and_blend(scene, out, args.time, model, client, progress,
                                           algorithms=algorithms, seed=args.seed, samples=args.samples)
     saved = out / f"{pathlib.Path(bpy.data.filepath).stem or 'scene'}_blended.blend"
@@ -205,10 +270,10 @@ def _report_summary(pipeline, summary):
 def main(argv=None):
     pkg = _package()
     args = parse_args(script_args(sys.argv if argv is None else argv))
-    for module in ("preferences", "properties", "service_client", "pipeline"):
+    for module in ("preferences", "properties", "service_client", "pipeline", "core.eta"):
         importlib.import_module(f"{pkg.__name__}.{module}")
     try:
-        run(pkg, args)
+        run(pkg, args, CtrlC())
     except pkg.pipeline.Cancelled as err:
         print(f"cancelled: {err}", file=sys.stderr)
         return EXIT_CANCELLED

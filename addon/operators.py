@@ -16,6 +16,7 @@ import time
 import bpy
 
 from . import pipeline, service_client
+from .core.eta import RemainingTime, format_remaining
 from .preferences import settings
 from .properties import is_running
 
@@ -39,6 +40,7 @@ class JobSession:
         props = scene.autoblend
         props.cancel_requested = False
         props.running_in = os.getpid()
+        self.remaining = RemainingTime(start_s=time.monotonic())
         self.runner = pipeline.StepRunner(self._steps(), self._progress, lambda: props.cancel_requested)
 
     def _steps(self):
@@ -53,7 +55,8 @@ class JobSession:
 
     def _progress(self, fraction, message):
         props = self.scene.autoblend
-        props.progress, props.status = fraction, f"{self.label}: {message}"
+        left = format_remaining(self.remaining.update(time.monotonic(), fraction))
+        props.progress, props.status = fraction, f"{self.label}: {message} ({left})"
         wm = bpy.context.window_manager
         if wm is not None and bpy.context.window is not None:
             wm.progress_update(int(fraction * 100))

@@ -212,7 +212,7 @@ def test_failed_service_job_reports_its_error_text(registered, tmp_path):
         time.sleep(0.05)
     assert session.state == "FAILED"
     assert "train job" in session.message and "no dataset index" in session.message
-    assert "Train model: starting the service" in statuses
+    assert any(status.startswith("Train model: starting the service (") for status in statuses)
     assert registered.autoblend.status == session.message and registered.autoblend.running_in == 0
 
 

@@ -142,16 +142,15 @@ def test_add_to_training_then_train_gives_a_usable_model(tiny_blend, tmp_path):
 
 
 # The service with every Mitsuba render scaled by SCALE before it is written (variance by SCALE^2):
-# a deliberately mismatched pair made by the real service and the real pipeline.
-_SCALED_SERVICE = """
-import os, runpy, sys
-sys.path.insert(0, os.getcwd())
+# a deliberately mismatched pair made by the real service and the real pipeline.  It patches as a
+# sitecustomize module on the service's PYTHONPATH, so that it applies in the job process the
+# service starts too (multiprocessing's spawn starts a fresh interpreter with the same environment).
+_SCALED_SITECUSTOMIZE = """
+import os
 import trainer.data.exr as exr
 write, scale = exr.write_exr, float(os.environ["AUTOBLEND_TEST_SCALE"])
 exr.write_exr = lambda path, channels, header: write(path, {
     name: value * (scale ** 2 if name.startswith("variance.") else scale) for name, value in channels.items()}, header)
-sys.argv = ["trainer", *sys.argv[3:]]  # the service is started as "<python> -m trainer serve ..."
-runpy.run_module("trainer", run_name="__main__", alter_sys=True)
 """
 
 
@@ -160,9 +159,11 @@ runpy.run_module("trainer", run_name="__main__", alter_sys=True)
 def test_disagreement_warns_on_stderr(tiny_blend, tmp_path, monkeypatch, check):
     """B twice as bright as A: the job still finishes, says so on stderr and in summary.json, and
     marks the regions; with the scene's check_agreement off it checks nothing and writes no map."""
-    (tmp_path / "scaled_service.py").write_text(_SCALED_SERVICE)
+    patch = tmp_path / "patch"
+    patch.mkdir()
+    (patch / "sitecustomize.py").write_text(_SCALED_SITECUSTOMIZE)
     interpreter = tmp_path / "python-scaled"
-    interpreter.write_text(f'#!/bin/sh\nexec {sys.executable} {tmp_path / "scaled_service.py"} "$@"\n')
+    interpreter.write_text(f'#!/bin/sh\nPYTHONPATH={patch}:$PYTHONPATH exec {sys.executable} "$@"\n')
     interpreter.chmod(0o755)
     monkeypatch.setenv("AUTOBLEND_TEST_SCALE", "2.0")
     if not check:

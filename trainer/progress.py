@@ -2,8 +2,13 @@
 unless AUTOBLEND_PROGRESS=1."""
 import os
 import sys
+import threading
 
 from tqdm import tqdm
+
+# tqdm's default lock is a multiprocessing one (a named semaphore): a job process that the service
+# kills on a cancel would leak it, one resource_tracker warning per cancel.  Bars are per process.
+tqdm.set_lock(threading.RLock())
 
 
 def progress(iterable, desc, total=None):
