@@ -62,31 +62,44 @@ def _leftovers(folder):
 @pytest.mark.parametrize("phase", ["first pass", "iteration"])
 def test_service_cancel_ends_an_sppm_render_within_the_bound(service, phase):
     """``first pass``: cancelled before the first iteration at 512x512 reported (it holds the kernel
-    compile, several seconds here); ``iteration``: right after one reported, inside the next.  The
-    job is cancelled, its staged EXR deleted, the finished warm-up render kept, and the next job
-    runs (in a new job process)."""
+    compile, several seconds here); ``iteration``: right after the second reported, inside the third,
+    and it must also end in under half the time the second iteration took (an ordering that holds
+    however loaded the machine: a cancel that waits for the iteration in flight fails it).  The job
+    is cancelled, its staged EXR deleted, the finished warm-up render kept, and the next job runs
+    (in a new job process)."""
     out = f"cancelled-{phase.replace(' ', '-')}.exr"
-    job_id = service.submit("render", {"package": "big", "algorithm": "sppm", "samples": 3, "seed": 2, "out": out})
+    job_id = service.submit("render", {"package": "big", "algorithm": "sppm", "samples": 4, "seed": 2, "out": out})
     _wait(service, job_id, until=("running",))
+    iteration_s = None
     if phase == "first pass":
         time.sleep(0.3)  # inside the job process by now: loading the scene, compiling
     else:
-        while service.job(job_id)["progress"] == 0:
-            time.sleep(0.005)
+        reported = [_wait_progress(service, job_id, 0.25), _wait_progress(service, job_id, 0.5)]
+        iteration_s = reported[1] - reported[0]
     before = service.job(job_id)
-    assert before["status"] == "running" and (before["progress"] == 0) == (phase == "first pass"), before
+    assert before["status"] == "running" and before["progress"] == (0 if phase == "first pass" else 0.5), before
     start = time.monotonic()
     service.cancel(job_id)
     job = _wait(service, job_id)
     took = time.monotonic() - start
     assert job["status"] == "cancelled" and took < BOUND_S, (took, job)
-    assert job["progress"] == before["progress"] < 1  # the pass in flight never finished
+    assert iteration_s is None or took < 0.5 * iteration_s, (took, iteration_s)
+    assert job["progress"] == before["progress"]  # the pass in flight never finished
     workdir = service.workdir
     assert not (workdir / out).exists() and _leftovers(workdir) == []
     assert (workdir / "warm.exr").is_file()
     after = _wait(service, service.submit("render", {"package": "tiny", "algorithm": "path", "samples": 1,
                                                      "out": f"after-{out}"}))
     assert after["status"] == "done" and (workdir / f"after-{out}").is_file()
+
+
+def _wait_progress(client, job_id, fraction, timeout=300):
+    """The time the job's progress reached ``fraction`` (polled every 5 ms)."""
+    deadline = time.monotonic() + timeout
+    while client.job(job_id)["progress"] < fraction:
+        assert time.monotonic() < deadline
+        time.sleep(0.005)
+    return time.monotonic()
 
 
 def _start_batch(blend, out, *args):
