@@ -169,3 +169,28 @@ def _alive(pid):
     except (FileNotFoundError, IndexError):
         return False
     return state != "Z"
+
+
+@pytest.mark.slow
+def test_a_job_process_that_dies_fails_its_job_and_the_next_job_runs(tmp_path):
+    """The job process killed from outside while it renders (the OOM killer would): the job fails
+    naming the signal, nothing staged is left, and the next job gets a new process."""
+    workdir = tmp_path.resolve()
+    scenes.write(workdir / "tiny", scenes.cornell, res=16)
+    svc = server.Service(workdir)
+    threading.Thread(target=svc.serve_forever, daemon=True).start()
+    client = ServiceClient(svc.url, svc.token, workdir)
+    try:
+        job_id = client.submit("render", {"package": "tiny", "algorithm": "path", "time_s": 60.0, "out": "b.exr"})
+        while client.job(job_id)["progress"] == 0:
+            time.sleep(0.01)
+        os.kill(svc.runner._child.process.pid, signal.SIGKILL)  # the runner's own handle on it
+        job = _wait(client, job_id)
+        assert job["status"] == "failed" and "job's process ended (signal SIGKILL)" in job["error"], job
+        assert not (workdir / "b.exr").exists() and _leftovers(workdir) == []
+        after = _wait(client, client.submit("render", {"package": "tiny", "algorithm": "path", "samples": 1,
+                                                       "out": "after.exr"}))
+        assert after["status"] == "done" and (workdir / "after.exr").is_file()
+    finally:
+        svc.request_shutdown()
+        assert svc.wait_stopped(30)

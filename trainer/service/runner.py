@@ -416,24 +416,23 @@ class JobRunner:
         try:
             child.conn.send((self._job_types[job.type], job.params))
             while not job.cancel_requested:
-                for message in child.messages(CHILD_POLL_S):
-                    if message[0] in ("done", "error"):
-                        if message[0] == "error":
-                            raise _ChildFailed(message[1])
-                        return message[1]
-                    self._relay(job, message)
+                for kind, *payload in child.messages(CHILD_POLL_S):
+                    if kind == "done":
+                        return payload[0]
+                    if kind == "error":
+                        raise _ChildFailed(payload[0])
+                    self._relay(job, kind, payload)
         except _ChildFailed:
-            if child.process.is_alive():
-                raise  # the job failed; the process is fine for the next one
-            self._child = None
+            if not child.process.is_alive():
+                self._child = None  # it died (a crash): the next job starts a new one
             raise
         self._child = None
-        for message in child.end():
-            self._relay(job, message)
+        for kind, *payload in child.end():
+            self._relay(job, kind, payload)
         raise Cancelled(f"job {job.id} cancelled")
 
-    def _relay(self, job, message):
-        kind, *payload = message
+    def _relay(self, job, kind, payload):
+        """A child's report: a staged name (recorded before the child writes it) or progress."""
         if kind == "staged":
             self._add_staged(job, *payload)
         elif kind == "progress":
