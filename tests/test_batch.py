@@ -199,12 +199,13 @@ def test_disagreement_warns_on_stderr(tiny_blend, tmp_path, monkeypatch, check):
     assert {(r["x"], r["y"], r["w"], r["h"]) for r in check["regions"]} <= {(x, y, 8, 8) for x in (0, 8) for y in (0, 8)}
 
 
-# The service, crashing (SIGSEGV) as soon as a render job starts: what a native crash in a renderer does.
+# The service, crashing (SIGSEGV) as soon as a job is submitted: what a native crash in the service
+# does (a renderer's crash ends only the service's job process: tests/test_progress_cancel.py).
 _CRASHING_SERVICE = """
 import os, runpy, signal, sys
 sys.path.insert(0, os.getcwd())
-import trainer.service.job_types as job_types
-job_types.render_package = lambda *args, **kwargs: os.kill(os.getpid(), signal.SIGSEGV)
+import trainer.service.runner as runner
+runner.JobRunner.submit = lambda *args, **kwargs: os.kill(os.getpid(), signal.SIGSEGV)
 sys.argv = ["trainer", *sys.argv[3:]]
 runpy.run_module("trainer", run_name="__main__", alter_sys=True)
 """
