@@ -145,16 +145,15 @@ def test_add_to_training_then_train_gives_a_usable_model(tiny_blend, tmp_path):
 
 
 # The service with every Mitsuba render scaled by SCALE before it is written (variance by SCALE^2):
-# a deliberately mismatched pair made by the real service and the real pipeline.
-_SCALED_SERVICE = """
-import os, runpy, sys
-sys.path.insert(0, os.getcwd())
+# a deliberately mismatched pair made by the real service and the real pipeline.  It patches as a
+# sitecustomize module on the service's PYTHONPATH, so that it applies in the job process the
+# service starts too (multiprocessing's spawn starts a fresh interpreter with the same environment).
+_SCALED_SITECUSTOMIZE = """
+import os
 import trainer.data.exr as exr
 write, scale = exr.write_exr, float(os.environ["AUTOBLEND_TEST_SCALE"])
 exr.write_exr = lambda path, channels, header: write(path, {
     name: value * (scale ** 2 if name.startswith("variance.") else scale) for name, value in channels.items()}, header)
-sys.argv = ["trainer", *sys.argv[3:]]  # the service is started as "<python> -m trainer serve ..."
-runpy.run_module("trainer", run_name="__main__", alter_sys=True)
 """
 
 
@@ -163,9 +162,11 @@ runpy.run_module("trainer", run_name="__main__", alter_sys=True)
 def test_disagreement_warns_on_stderr(tiny_blend, tmp_path, monkeypatch, check):
     """B twice as bright as A: the job still finishes, says so on stderr and in summary.json, and
     marks the regions; with the scene's check_agreement off it checks nothing and writes no map."""
-    (tmp_path / "scaled_service.py").write_text(_SCALED_SERVICE)
+    patch = tmp_path / "patch"
+    patch.mkdir()
+    (patch / "sitecustomize.py").write_text(_SCALED_SITECUSTOMIZE)
     interpreter = tmp_path / "python-scaled"
-    interpreter.write_text(f'#!/bin/sh\nexec {sys.executable} {tmp_path / "scaled_service.py"} "$@"\n')
+    interpreter.write_text(f'#!/bin/sh\nPYTHONPATH={patch}:$PYTHONPATH exec {sys.executable} "$@"\n')
     interpreter.chmod(0o755)
     monkeypatch.setenv("AUTOBLEND_TEST_SCALE", "2.0")
     if not check:
@@ -201,12 +202,13 @@ def test_disagreement_warns_on_stderr(tiny_blend, tmp_path, monkeypatch, check):
     assert {(r["x"], r["y"], r["w"], r["h"]) for r in check["regions"]} <= {(x, y, 8, 8) for x in (0, 8) for y in (0, 8)}
 
 
-# The service, crashing (SIGSEGV) as soon as a render job starts: what a native crash in a renderer does.
+# The service, crashing (SIGSEGV) as soon as a job is submitted: what a native crash in the service
+# does (a renderer's crash ends only the service's job process: tests/test_progress_cancel.py).
 _CRASHING_SERVICE = """
 import os, runpy, signal, sys
 sys.path.insert(0, os.getcwd())
-import trainer.service.job_types as job_types
-job_types.render_package = lambda *args, **kwargs: os.kill(os.getpid(), signal.SIGSEGV)
+import trainer.service.runner as runner
+runner.JobRunner.submit = lambda *args, **kwargs: os.kill(os.getpid(), signal.SIGSEGV)
 sys.argv = ["trainer", *sys.argv[3:]]
 runpy.run_module("trainer", run_name="__main__", alter_sys=True)
 """
