@@ -267,8 +267,8 @@ JOB_TYPES = {job_type.name: job_type for job_type in (
                       "number of samples -> EXR", (
         Param("package", "package", "scene package directory (addon/core/SCENE_PACKAGE.md)"),
         Param("algorithm", "choice", "Mitsuba algorithm", choices=ALGORITHM_NAMES),
-        seconds("time_s", "render time budget in seconds (kernel compilation excluded); or give samples",
-                 default=None),
+        seconds("time_s", "render time budget in seconds, scene loading included, kernels compiled "
+                          "afresh excluded; or give samples", default=None),
         Param("samples", "int", "fixed work instead of time_s: samples per pixel (path), iterations (sppm)",
               None, minimum=1, maximum=MAX_SAMPLES),
         Param("out", "out", "EXR file to write", suffix=".exr"),
