@@ -6,7 +6,7 @@ node arrays (``addon.core.infer.compile_forest``).  Two changes make the walk fa
 - a node's child index and column are packed into one unsigned integer (``left << 16 | column``),
   so a step loads two numbers from the node set (that and the threshold) instead of three, and
   unsigned indices spare numba's negative-index test on each load;
-- each tree walks eight rows at once as eight independent chains of scalars: the CPU overlaps their
+- each tree walks twelve rows at once as twelve independent chains of scalars: the CPU overlaps their
   loads, where a loop over an array of node indices goes through memory at every step (each row's
   columns are read through a view of its row).
 Blocks of rows run in parallel on all cores.  Figures: docs/inference.md.  Without numba,
@@ -23,6 +23,7 @@ except ImportError:  # the service still works, at numpy speed
     numba = None
 
 BLOCK_ROWS = 256
+CHAINS = 12  # rows walked together: 8 took 5-10% more CPU time, 16 no less (docs/inference.md)
 _COLUMN_BITS = 16
 
 
@@ -77,11 +78,12 @@ if numba is not None:
                             has_nan[b] = True
             for root in roots:
                 i = start
-                while i + 8 <= stop:
-                    k0 = k1 = k2 = k3 = k4 = k5 = k6 = k7 = root
-                    x0, x1, x2, x3, x4, x5, x6, x7 = X[i], X[i + 1], X[i + 2], X[i + 3], X[i + 4], X[i + 5], X[i + 6], X[i + 7]
+                while i + CHAINS <= stop:
+                    k0 = k1 = k2 = k3 = k4 = k5 = k6 = k7 = k8 = k9 = k10 = k11 = root
+                    x0, x1, x2, x3, x4, x5 = X[i], X[i + 1], X[i + 2], X[i + 3], X[i + 4], X[i + 5]
+                    x6, x7, x8, x9, x10, x11 = X[i + 6], X[i + 7], X[i + 8], X[i + 9], X[i + 10], X[i + 11]
                     for _ in range(depth):
-                        # Eight independent chains, unrolled by hand so they stay in registers.
+                        # Twelve independent chains, unrolled by hand so they stay in registers.
                         k0 = _step(k0, x0, packed, threshold)
                         k1 = _step(k1, x1, packed, threshold)
                         k2 = _step(k2, x2, packed, threshold)
@@ -90,9 +92,13 @@ if numba is not None:
                         k5 = _step(k5, x5, packed, threshold)
                         k6 = _step(k6, x6, packed, threshold)
                         k7 = _step(k7, x7, packed, threshold)
-                    for j, k in enumerate((k0, k1, k2, k3, k4, k5, k6, k7)):
+                        k8 = _step(k8, x8, packed, threshold)
+                        k9 = _step(k9, x9, packed, threshold)
+                        k10 = _step(k10, x10, packed, threshold)
+                        k11 = _step(k11, x11, packed, threshold)
+                    for j, k in enumerate((k0, k1, k2, k3, k4, k5, k6, k7, k8, k9, k10, k11)):
                         total[i - start + j] += value[k]
-                    i += 8
+                    i += CHAINS
                 for row in range(i, stop):
                     k = root
                     for _ in range(depth):
