@@ -205,3 +205,57 @@ def test_threads_do_not_change_results(fitted, monkeypatch):
     X[1500, model.used_features()[0]] = np.nan  # a NaN in a chunk another thread ran is still named
     with pytest.raises(ValueError, match="first: row 1500"):
         infer.predict(model, X)
+
+
+def threshold_rows(model, X):
+    """``X`` with, for every split of every tree, one row whose split column sits exactly on the split's
+    float32 threshold (the other columns from ``X``'s rows in turn), where a rounding slip would show."""
+    splits = [(tree.feature[i], tree.threshold[i]) for tree in model.trees for i in np.flatnonzero(tree.feature >= 0)]
+    rows = np.arange(len(splits)) % len(X)
+    X = X[rows]
+    X[np.arange(len(splits)), [column for column, _ in splits]] = [threshold for _, threshold in splits]
+    return X
+
+
+@pytest.mark.parametrize("min_samples_leaf", [0.002, 0.0005])
+def test_larger_forests_match_sklearn_on_their_thresholds(seed, min_samples_leaf):
+    # A fresh forest per seed, with leaves as small as the paper-sized bench forest's (~0.04%).
+    X, y = synthetic_features(20_000, np.random.default_rng(seed), n_columns=N_COLUMNS, n_active=12)
+    forest = BlendForest(random_state=seed, min_samples_leaf=min_samples_leaf).fit(X, y)
+    model = forest.to_model([f"class.C{i}" for i in range(N_COLUMNS)], {})
+    rows = np.concatenate([threshold_rows(model, X[:500]), X[:1003]])
+    expected = sklearn_mean(forest, rows)
+    for name, predict in PREDICTORS.items():
+        assert_allclose(predict(model, rows), expected, rtol=1e-6, atol=1e-7, err_msg=name)
+
+
+def test_the_bundled_model_matches_sklearn_on_render_features(seed):
+    from addon.core.features import model_features
+    from addon.core.model import load_model
+    from bench.forest import DEFAULT_MODEL, sklearn_trees, synthetic_pair
+    model = load_model(DEFAULT_MODEL)
+    renders = synthetic_pair((23, 31), model.feature_names, np.random.default_rng(seed))
+    X = model_features(renders, model.feature_names)[0]
+    rows = np.concatenate([threshold_rows(model, X), X])
+    expected = np.mean([tree.predict(rows) for tree in sklearn_trees(model)], axis=0)
+    for name, predict in PREDICTORS.items():
+        assert_allclose(predict(model, rows), expected, rtol=1e-6, atol=1e-7, err_msg=name)
+
+
+def test_sklearn_trees_of_a_model_decide_like_the_fitted_sklearn_trees(fitted):
+    # bench.forest times scikit-learn on the bundled model through these: they must be its trees.
+    from bench.forest import sklearn_trees
+    forest, model = fitted
+    X = threshold_rows(model, synthetic_features(300, np.random.default_rng(10), n_columns=N_COLUMNS, n_active=12)[0])
+    for rebuilt, fitted_tree in zip(sklearn_trees(model), forest.estimators_):
+        assert_array_equal(rebuilt.apply(X), fitted_tree.apply(X))
+        assert_array_equal(rebuilt.predict(X), fitted_tree.predict(X))
+
+
+@pytest.mark.skipif(fastinfer.numba is None, reason="numba not installed")
+@pytest.mark.parametrize("n_rows", [1, fastinfer.CHAINS - 1, fastinfer.CHAINS, fastinfer.CHAINS + 1,
+                                    fastinfer.BLOCK_ROWS - 1, fastinfer.BLOCK_ROWS + fastinfer.CHAINS + 5])
+def test_numba_rows_outside_a_full_group_of_chains(fitted, n_rows):
+    _, model = fitted
+    X = synthetic_features(n_rows, np.random.default_rng(n_rows), n_columns=N_COLUMNS, n_active=12)[0]
+    assert_array_equal(fastinfer.predict(model, X), infer.predict(model, X))
