@@ -21,14 +21,13 @@ import time
 import tracemalloc
 
 import numpy as np
+from sklearn.tree import DecisionTreeRegressor
+from sklearn.tree._tree import NODE_DTYPE, Tree as SklearnTree
 
 from addon.core import infer
 from addon.core.features import model_features
 from addon.core.model import load_model, save_model
 from addon.core.paths import GROUPS, class_name
-from sklearn.tree import DecisionTreeRegressor
-from sklearn.tree._tree import NODE_DTYPE, Tree as SklearnTree
-
 from trainer.learn import fastinfer
 from trainer.learn.forest import BlendForest
 
@@ -170,14 +169,12 @@ def _interleaved_times(works, repeats):
 
 
 def _check_same_predictions(results, suffix):
-    reference = results.pop("sklearn")
     for path, predicted in results.items():
-        error = float(np.max(np.abs(predicted - reference), initial=0.0))
+        error = float(np.max(np.abs(predicted - results["sklearn"]), initial=0.0))
         if error > 1e-6:
             raise AssertionError(f"inference{path}{suffix} differs from scikit-learn's predict by {error}")
     if "_numba" in results and not np.array_equal(results["_numba"], results[""]):
         raise AssertionError(f"numba and numpy inference{suffix} are not bit-identical")
-    results["sklearn"] = reference
 
 
 def _model_bytes(model):
