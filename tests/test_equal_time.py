@@ -56,7 +56,7 @@ def test_short_budget_renders_one_pass_and_cached_kernels_cost_no_compile(cornel
     algo = TaggedPath(load_scene(cornell), 1, spp_per_pass=4)
     spent, compile_s = run_for(algo, 0.05)
     # Every kernel of the second render is in Dr.Jit's memory: nothing is compiled afresh.
-    assert algo.accumulator.passes >= 1 and spent > 0.0 and compile_s == 0.0
+    assert algo.accumulator.passes == 2 and spent > 0.0 and compile_s == 0.0   # MIN_PASSES
 
 
 _FRESH_COMPILE = """

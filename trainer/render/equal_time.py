@@ -5,7 +5,8 @@ loading and setting up count) to the end of the last pass, less only the kernels
 afresh (``CompileClock``: LLVM's time for kernels found neither in memory nor in its disk cache,
 what a new machine pays once), which is reported as ``compile_s``.  Tracing kernels and loading them
 from the cache are charged.  A further pass starts only while the time spent plus half the last
-pass stays within the budget, so the overrun is at most about half a pass.
+pass stays within the budget, so the overrun is at most about half a pass; but there are always
+``MIN_PASSES``, because a variance (the in-job agreement check's) needs two.
 """
 
 import itertools
@@ -49,6 +50,9 @@ class CompileClock:
         return self.seconds
 
 
+MIN_PASSES = 2
+
+
 def run_for(algo, time_s, progress=None, start=None, clock=None):
     """Step ``algo`` for a budget of ``time_s`` seconds counted from ``start`` (default: now);
     return (time_s spent, compile_s).  ``clock``: the ``CompileClock`` started before the
@@ -60,7 +64,7 @@ def run_for(algo, time_s, progress=None, start=None, clock=None):
         raise ValueError(f"time budget must be > 0 s, got {time_s}")
     clock = clock or CompileClock()
     start = time.perf_counter() if start is None else start
-    for _ in progress_bar(itertools.count(), desc=f"{algo.name} {time_s:g}s"):
+    for passes in progress_bar(itertools.count(1), desc=f"{algo.name} {time_s:g}s"):
         before = time.perf_counter() - clock.seconds
         algo.step()
         compile_s = clock.update()
@@ -68,7 +72,7 @@ def run_for(algo, time_s, progress=None, start=None, clock=None):
         spent, last = now - start, now - before
         if progress is not None:
             progress(spent, time_s, algo.samples)
-        if spent + 0.5 * last > time_s:
+        if passes >= MIN_PASSES and spent + 0.5 * last > time_s:
             return spent, compile_s
 
 
