@@ -8,11 +8,12 @@ artist's headless job takes) on a bundled scene at 1920x1080 and 1280x720, with 
 - ``hd_wall_over_2T_1080p``: the job's wall time over 2T (the target ends within 2T + 15 s: 1.25 at
   T = 30 s); ``hd_cycles_over_T_1080p``, ``hd_mitsuba_over_T_1080p``: each algorithm's time over T;
 - ``hd_sppm_iterations_per_min_1080p``: SPPM iterations per minute of its budget;
-- ``hd_blend_over_average_720p``, ``hd_blend_over_best_720p``: relMSE of the blend over that of the
-  average of A and B, and over the better of A and B (each given T, not 2T), at 1280x720 with
-  T = ``T_720P``, against a Mitsuba path-traced reference of the job's own scene package
-  (``REFERENCE_SPP`` samples in ``REFERENCE_RUNS`` runs, cached under ``bench-out/`` by
-  ``bench.sppm.cached_reference``; the reference's own noise is subtracted).
+- ``hd_blend_over_average_720p_<scene>``, ``hd_blend_over_best_720p_<scene>``: relMSE of the blend
+  over that of the average of A and B, and over the better of A and B (each given T, not 2T), at
+  1280x720 with T = ``T_720P``, for each of ``SCENES_720P``, against a Mitsuba path-traced
+  reference of the job's own scene package (``REFERENCE_SPP`` samples in ``REFERENCE_RUNS`` runs,
+  cached under ``bench-out/`` by ``bench.sppm.cached_reference``; the reference's own noise is
+  subtracted); ``hd_blend_over_average_720p`` and ``hd_blend_over_best_720p``: their medians.
 
 Quick runs render 320x180 and 256x144 with short budgets: they check the suite, not the targets.
 """
@@ -29,6 +30,7 @@ import numpy as np
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 SCENE = ROOT / "blend_files" / "caustic_sphere.blend"
+SCENES_720P = ("caustic_sphere", "mixed", "window_envmap")
 T_1080P, T_720P = 30.0, 60.0
 REFERENCE_SPP, REFERENCE_RUNS = 512, 2
 QUICK = {"1080p": ("320x180", 4.0), "720p": ("256x144", 4.0), "reference_spp": 64}
@@ -64,12 +66,13 @@ def tree_rss(root):
     return total
 
 
-def run_job(resolution, time_s, out, home=None):
-    """The batch job at ``resolution`` for ``time_s`` per algorithm: (wall s, peak tree RSS, summary)."""
+def run_job(resolution, time_s, out, home=None, scene=SCENE):
+    """The batch job on ``scene`` at ``resolution`` for ``time_s`` per algorithm: (wall s, peak tree
+    RSS, summary)."""
     env = dict(os.environ, BLENDER_USER_RESOURCES=str(ROOT / ".blender-user"))
     if home is not None:
         env["HOME"] = str(home)
-    command = [sys.executable, str(ROOT / "addon" / "batch.py"), str(SCENE), "--resolution", resolution,
+    command = [sys.executable, str(ROOT / "addon" / "batch.py"), str(scene), "--resolution", resolution,
                "--time", str(time_s), "--out", str(out)]
     start, peak = time.perf_counter(), 0
     with open(pathlib.Path(out).parent / f"{pathlib.Path(out).name}.log", "w") as log:
@@ -122,11 +125,14 @@ def run(quick=False):
              "unit": "iterations/min"},
         ]
         resolution, time_s = settings["720p"]
-        run_job(resolution, time_s, tmp / "hd-720p")
-        errors = blend_errors(tmp / "hd-720p", settings["reference_spp"])
-        figures += [
-            {"name": "hd_blend_over_average_720p", "value": errors["blend"] / errors["average"], "unit": "x"},
-            {"name": "hd_blend_over_best_720p", "value": errors["blend"] / min(errors["a"], errors["b"]),
-             "unit": "x"},
-        ]
+        ratios = {"average": [], "best": []}
+        for name in SCENES_720P[:1] if quick else SCENES_720P:
+            run_job(resolution, time_s, tmp / f"hd-720p-{name}", scene=ROOT / "blend_files" / f"{name}.blend")
+            errors = blend_errors(tmp / f"hd-720p-{name}", settings["reference_spp"])
+            ratios["average"].append(errors["blend"] / errors["average"])
+            ratios["best"].append(errors["blend"] / min(errors["a"], errors["b"]))
+            figures += [{"name": f"hd_blend_over_{key}_720p_{name}", "value": values[-1], "unit": "x"}
+                        for key, values in ratios.items()]
+        figures += [{"name": f"hd_blend_over_{key}_720p", "value": float(np.median(values)), "unit": "x"}
+                    for key, values in ratios.items()]
     return figures
