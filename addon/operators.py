@@ -191,9 +191,10 @@ class AUTOBLEND_OT_render_and_blend(_JobOperator, bpy.types.Operator):
         # Before any work, not when the first step runs: a scene without a camera, a model of another pair.
         pipeline.check_camera(scene)
         pipeline.load_model_for(model, props.algorithms)
+        fixed = props.work_mode == "SAMPLES"
         return lambda client: pipeline.render_and_blend_steps(
-            scene, out, props.time_budget, model, client, props.algorithms,
-            check_agreement=props.check_agreement)
+            scene, out, None if fixed else props.time_budget, model, client, props.algorithms,
+            check_agreement=props.check_agreement, samples=props.samples if fixed else None)
 
     def on_result(self, context, result):
         """Keep the weight map, the budgets and the warnings for the panel; report each warning."""

@@ -56,7 +56,18 @@ def _check_pair(key):
         raise ValueError(f"unknown algorithm pair {key!r}; known: {', '.join(ALGORITHM_PAIRS)}")
 
 
+WORK_MODES = [
+    ("TIME", "Equal time", "Each algorithm renders for the time budget (the comparison the blend is for)", 0),
+    ("SAMPLES", "Fixed samples", "Each algorithm renders a fixed amount of work: the same images on any "
+                                 "machine, however busy (to reproduce a result); Render and blend only", 1),
+]
+
+
 class AutoblendSceneProperties(bpy.types.PropertyGroup):
+    work_mode: bpy.props.EnumProperty(name="Work", items=WORK_MODES, default="TIME")
+    samples: bpy.props.IntProperty(
+        name="Samples", description="Samples per pixel for Cycles and the Mitsuba path tracer, iterations "
+                                    "for SPPM (Fixed samples)", default=64, min=2, soft_max=4096)
     time_budget: bpy.props.FloatProperty(
         name="Time budget", description="Seconds of rendering for each of the two algorithms",
         default=10.0, min=0.1, soft_max=600.0, unit="TIME_ABSOLUTE")

@@ -16,7 +16,10 @@ class AUTOBLEND_PT_render(bpy.types.Panel):
         layout = self.layout
         props = context.scene.autoblend
         layout.use_property_split = True
-        layout.prop(props, "time_budget")
+        layout.prop(props, "work_mode")
+        if props.work_mode == "SAMPLES":
+            layout.prop(props, "samples")
+        layout.prop(props, "time_budget")   # the training set is rendered at equal time either way
         layout.prop(props, "algorithms")
         layout.prop(props, "model_source")
         if props.model_source == "FILE":

@@ -270,3 +270,19 @@ def test_render_and_blend_operator_end_to_end(cornell_with_addon, tmp_path):
     assert props.last_budgets.split("\n") == pipeline.budget_lines(summary)
     assert props.last_warnings == "\n".join(summary["warnings"])
     assert bpy.ops.autoblend.show_weights() == {"FINISHED"}
+
+
+def test_render_and_blend_with_fixed_samples(cornell_with_addon, tmp_path):
+    from test_batch import _one_split_model
+
+    scene, prefs = cornell_with_addon
+    prefs.default_model = str(_one_split_model(tmp_path / "model.npz", "group.DiffDir"))
+    props = scene.autoblend
+    props.work_mode, props.samples = "SAMPLES", 6
+    try:
+        assert bpy.ops.autoblend.render_and_blend() == {"FINISHED"}
+    finally:
+        props.work_mode = "TIME"
+    summary = json.loads((tmp_path / "work" / "results" / pipeline.scene_key(scene) / "summary.json").read_text())
+    assert summary["time_s"] is None and summary["samples"] == 6
+    assert summary["cycles"]["samples"] == 6 and summary["mitsuba"]["header"]["samples"] == 6
