@@ -11,9 +11,10 @@ artist's headless job takes) on a bundled scene at 1920x1080 and 1280x720, with 
 - ``hd_blend_over_average_720p_<scene>``, ``hd_blend_over_best_720p_<scene>``: relMSE of the blend
   over that of the average of A and B, and over the better of A and B (each given T, not 2T), at
   1280x720 with T = ``T_720P``, for each of ``SCENES_720P``, against a Mitsuba path-traced
-  reference of the job's own scene package (``REFERENCE_SPP`` samples in ``REFERENCE_RUNS`` runs,
-  cached under ``bench-out/`` by ``bench.sppm.cached_reference``; the reference's own noise is
-  subtracted); ``hd_blend_over_average_720p`` and ``hd_blend_over_best_720p``: their medians.
+  reference of the job's own scene package (``reference``: ``REFERENCE_SPP`` samples in
+  ``REFERENCE_RUNS`` runs, the image only, cached under ``bench-out/hd-reference``; the reference's
+  own noise is subtracted); ``hd_blend_over_average_720p`` and ``hd_blend_over_best_720p``: their
+  medians.
 
 Quick runs render 320x180 and 256x144 with short budgets: they check the suite, not the targets.
 """
@@ -32,7 +33,9 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 SCENE = ROOT / "blend_files" / "caustic_sphere.blend"
 SCENES_720P = ("caustic_sphere", "mixed", "window_envmap")
 T_1080P, T_720P = 30.0, 60.0
-REFERENCE_SPP, REFERENCE_RUNS = 512, 2
+REFERENCE_SPP, REFERENCE_RUNS = 256, 2
+REFERENCE_SPP_PER_PASS = 16
+REFERENCE_CACHE = ROOT / "bench-out" / "hd-reference"
 QUICK = {"1080p": ("320x180", 4.0), "720p": ("256x144", 4.0), "reference_spp": 64}
 FULL = {"1080p": ("1920x1080", T_1080P), "720p": ("1280x720", T_720P), "reference_spp": REFERENCE_SPP}
 _PAGE = os.sysconf("SC_PAGE_SIZE")
@@ -86,19 +89,48 @@ def run_job(resolution, time_s, out, home=None, scene=SCENE):
     return wall, peak, json.loads((pathlib.Path(out) / "summary.json").read_text())
 
 
+def reference(package, spp, runs=REFERENCE_RUNS, cache=REFERENCE_CACHE):
+    """(H x W x 3 mean image, variance of that mean) of ``runs`` independent tagged path-traced
+    renders of ``package``, ``spp`` samples in all, cached by the package's files and the code.
+
+    A reduced render with no columns (only ``class.rest``): at 720p every class in float64 would
+    take gigabytes, and a reference needs only the image."""
+    import hashlib
+    from addon.core.atomic import atomic_path
+    from trainer.render.mitsuba.scene import load_scene
+    from trainer.render.mitsuba.tagged_path import TaggedPath
+    digest = hashlib.sha256(f"{spp} {runs} {REFERENCE_SPP_PER_PASS}".encode())
+    code = ROOT / "trainer" / "render" / "mitsuba"
+    for path in sorted(p for p in pathlib.Path(package).rglob("*") if p.is_file()) + sorted(code.glob("*.py")):
+        digest.update(path.name.encode() + path.read_bytes())
+    path = pathlib.Path(cache) / f"{digest.hexdigest()[:16]}.npz"
+    if path.exists():
+        with np.load(path) as stored:
+            return stored["mean"], stored["variance"]
+    loaded, images = load_scene(package), []
+    for run in range(runs):
+        tracer = TaggedPath(loaded, 7777 + run, spp_per_pass=REFERENCE_SPP_PER_PASS, columns=[])
+        for _ in range(max(spp // (runs * REFERENCE_SPP_PER_PASS), 1)):
+            tracer.step()
+        result = tracer.result()
+        images.append(np.stack([result[c] for c in "RGB"], axis=-1).astype(np.float64))
+    mean, variance = np.mean(images, axis=0), np.var(images, axis=0, ddof=1) / runs
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_path(path, suffix=".npz") as partial:
+        np.savez(partial, mean=mean, variance=variance)
+    return mean, variance
+
+
 def blend_errors(out, reference_spp):
     """relMSE of A, B, their average and the blend against a reference of the job's package."""
-    from bench.sppm import cached_reference, rel_mse
+    from bench.sppm import rel_mse
     from trainer.data.exr import read_exr, rgb
-    from trainer.render.mitsuba.scene import load_scene
-    package = pathlib.Path(out) / "package"
-    channels, variance = cached_reference(load_scene(package), package, reference_spp, REFERENCE_RUNS)
-    reference = np.stack([channels[c] for c in "RGB"], axis=-1).astype(np.float64)
+    image, variance = reference(pathlib.Path(out) / "package", reference_spp)
     a, b, blended = (rgb(read_exr(pathlib.Path(out) / f"{name}.exr")).astype(np.float64)
                      for name in ("A", "B", "blended"))
-    everywhere = np.ones(reference.shape, bool)
-    return {name: rel_mse(image, reference, everywhere, variance)
-            for name, image in (("a", a), ("b", b), ("average", 0.5 * (a + b)), ("blend", blended))}
+    everywhere = np.ones(image.shape, bool)
+    return {name: rel_mse(x, image, everywhere, variance)
+            for name, x in (("a", a), ("b", b), ("average", 0.5 * (a + b)), ("blend", blended))}
 
 
 def run(quick=False):

@@ -200,3 +200,24 @@ def test_registered_plugin_renders_like_the_algorithm(tmp_path):
     assert image.shape == (16, 16, 3) and np.isfinite(image).all() and image.mean() > 0
     with pytest.raises((ValueError, RuntimeError), match="max_depth must be an integer"):
         mi.load_dict({"type": "autoblend_path", "max_depth": -1})
+
+
+def test_an_overflow_list_too_small_only_costs_retraces(tmp_path, monkeypatch):
+    """The unmapped-class list of a pass is capped (MAX_OVERFLOW): when it overflows, the pass is
+    traced again for the new classes, so the render is the same as with room for everything."""
+    from trainer.render.mitsuba import tagged_path
+    loaded = load_scene(scenes.write(tmp_path / "s", scenes.glass_caustic, res=16))
+
+    def render():
+        tracer = TaggedPath(loaded, 5, spp_per_pass=4)
+        for _ in range(2):
+            tracer.step()
+        return tracer.result(), tracer.reruns
+
+    roomy, roomy_reruns = render()
+    monkeypatch.setattr(tagged_path, "MAX_OVERFLOW", 7)
+    tight, tight_reruns = render()
+    assert tight_reruns > roomy_reruns
+    assert tight.keys() == roomy.keys()
+    for name in roomy:
+        np.testing.assert_allclose(tight[name], roomy[name], rtol=1e-5, atol=1e-7)

@@ -20,6 +20,7 @@ from trainer.render.mitsuba.scene import CAMERA_PATH_MODE, hidden_from_camera
 from trainer.render.seeds import derived_seed
 
 SITES = 3  # buffers.add call sites in one trace (each needs its own overflow counter)
+MAX_OVERFLOW = 1 << 22  # contributions of unmapped classes one pass can hold per site
 
 
 class TaggedPathIntegrator(mi.SamplingIntegrator):
@@ -204,9 +205,11 @@ class TaggedPath:
         width, height = loaded.resolution
         # ``columns``: a reduced render for those feature names (trainer/render/columns.py).
         self.accumulator = Accumulator(width * height, loaded.max_depth, columns)
-        # Room for one unmapped contribution per camera path; only a first pass overflows it.  A
-        # reduced render maps every class, so it never overflows.
-        self.overflow_capacity = 1 if columns is not None else width * height * self.spp_per_pass
+        # Room for one unmapped contribution per camera path, at most MAX_OVERFLOW (a list that
+        # overflows costs a re-trace, not a loss; 256 spp per pass at 720p asked for 14 GB).  A reduced
+        # render maps every class, so it never overflows.
+        self.overflow_capacity = 1 if columns is not None else min(width * height * self.spp_per_pass,
+                                                                   MAX_OVERFLOW)
         self.reruns = 0
 
     @property
