@@ -359,7 +359,12 @@ def _check_agreement(paths, a, b, variances, mitsuba_header, blended):
     # Preview: the blend in grey, the disagreeing regions in red.
     grey = np.nan_to_num(np.clip(blended @ agreement.LUMINANCE, 0.0, 1.0))[..., None] * 0.6
     images.write_png_preview(paths["disagreement_preview"], grey + disagreement[..., 2:3] * [0.4, 0.0, 0.0])
-    return dict(result.to_json(), checked=True, a_dof=1, b_dof=b_dof, rel_floor=rel_floor, message=result.message("Cycles", "Mitsuba"))
+    # SPPM's density estimate blurs over its radius, which only shrinks with iterations: at a few
+    # iterations edges and caustics can differ beyond its bias allowance (1080p, 11 iterations: 0.8x in 1%).
+    bias = (f"SPPM's density-estimation bias after {b_dof + 1} iterations (it blurs edges and caustics)"
+            if mitsuba_header.get("algorithm") == "sppm" else None)
+    return dict(result.to_json(), checked=True, a_dof=1, b_dof=b_dof, rel_floor=rel_floor,
+                message=result.message("Cycles", "Mitsuba", bias))
 
 
 def _mitsuba_budget(header, before, after):

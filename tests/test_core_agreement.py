@@ -94,6 +94,10 @@ def test_a_local_mismatch_names_its_regions():
     message = result.message("Cycles", "Mitsuba")
     assert message == "Cycles and Mitsuba disagree by 2.25x in 13% of the image: an unsupported " \
                       "convention, please report it"
+    # A biased renderer's warning says what else may explain it.
+    assert result.message("Cycles", "Mitsuba", "SPPM's bias") == \
+        "Cycles and Mitsuba disagree by 2.25x in 13% of the image: SPPM's bias, or an unsupported " \
+        "convention, please report it if it persists with more time"
     disagreement = result.map(a.shape)
     assert disagreement[..., 2].sum() == 256 and disagreement[20, 12, 0] == pytest.approx(2.25, rel=0.05)
     assert disagreement[0, 0, 0] == 1.0 and disagreement[20, 12, 1] > disagreement[0, 0, 1]

@@ -87,13 +87,16 @@ class Agreement:
                 "untested_regions": self.untested_regions,
                 "regions": [region.to_json() for region in self.regions]}
 
-    def message(self, a_name="A", b_name="B"):
-        """The warning of a disagreement (None when the renders agree)."""
+    def message(self, a_name="A", b_name="B", bias=None):
+        """The warning of a disagreement (None when the renders agree).  ``bias``: what may explain
+        it besides a convention, for a consistent but biased renderer (SPPM at few iterations)."""
         if self.agrees:
             return None
         by = f"by {self.ratio:.3g}x" if self.ratio is not None else f"({b_name} is black where {a_name} is not)"
-        return (f"{a_name} and {b_name} disagree {by} in {self.fraction:.0%} of the image: "
-                f"an unsupported convention, please report it")
+        cause = "an unsupported convention, please report it"
+        if bias:
+            cause = f"{bias}, or {cause} if it persists with more time"
+        return f"{a_name} and {b_name} disagree {by} in {self.fraction:.0%} of the image: {cause}"
 
     def map(self, shape):
         """(H, W, 3) float map: R = region ratio A/B (1 where it agrees or has none), G = region
