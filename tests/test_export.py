@@ -145,9 +145,28 @@ def test_principled_pure_diffuse_is_accepted(tmp_path):
     np.testing.assert_allclose(package.materials["Matte"].color, (0.2, 0.4, 0.6), rtol=1e-6)
 
 
+def test_new_glass_and_glossy_nodes_export_with_their_default_distribution(tmp_path):
+    """A Glass or Glossy node as Blender creates it (Multiscatter GGX) is exported as such; GGX is
+    kept apart, and a smooth lobe is a delta lobe whatever its distribution."""
+    scene = blender_scenes.build("cornell", 16, tmp_path)
+    for name, idname in (("Frosted", "ShaderNodeBsdfGlass"), ("Satin", "ShaderNodeBsdfGlossy")):
+        material = bpy.data.materials.new(name)
+        node = material.node_tree.nodes.new(idname)
+        node.inputs["Roughness"].default_value = 0.4
+        material.node_tree.links.new(node.outputs[0], material.node_tree.nodes["Material Output"].inputs["Surface"])
+    bpy.data.materials["Satin"].node_tree.nodes["Glossy BSDF"].distribution = "GGX"
+    bpy.data.objects["Block"].data.materials[0] = bpy.data.materials["Frosted"]
+    blender_scenes.box(scene, "Panel", (0.5, 0.05, 0.5), (-0.4, 0.5, 0.3), bpy.data.materials["Satin"])
+    assert bpy.data.materials["Frosted"].node_tree.nodes["Glass BSDF"].distribution == "MULTI_GGX"
+    package = _export(scene, tmp_path)
+    frosted, satin = package.materials["Frosted"], package.materials["Satin"]
+    assert (frosted.type, frosted.multiscatter, frosted.roughness) == ("dielectric", True, pytest.approx(0.4))
+    assert (satin.type, satin.multiscatter) == ("conductor", False)
+
+
 def test_one_error_lists_every_unsupported_item(tmp_path):
     scene = blender_scenes.build("mirror", 16, tmp_path)
-    bpy.data.materials["Mirror"].node_tree.nodes["Glossy BSDF"].distribution = "MULTI_GGX"
+    bpy.data.materials["Mirror"].node_tree.nodes["Glossy BSDF"].distribution = "BECKMANN"
     bpy.data.materials["Mirror"].node_tree.nodes["Glossy BSDF"].inputs["Roughness"].default_value = 0.3
     mixed = bpy.data.materials.new("Mixed")
     tree = mixed.node_tree
@@ -159,7 +178,7 @@ def test_one_error_lists_every_unsupported_item(tmp_path):
     with pytest.raises(ExportError) as error:
         _export(scene, tmp_path)
     message = str(error.value)
-    for needle in ("'Mirror'", "Multiscatter", "'Mixed'", "objects Block", "ShaderNodeMixShader",
+    for needle in ("'Mirror'", "BECKMANN", "'Mixed'", "objects Block", "ShaderNodeMixShader",
                    "light 'Soft'", "radius", "depth of field"):
         assert needle in message
     assert not (tmp_path / "pkg").exists()

@@ -1,4 +1,4 @@
-"""Cycles and Mitsuba path tracing agree on Blender's Principled BSDF and on sphere lights.
+"""Cycles and Mitsuba path tracing agree on Blender's Principled BSDF, rough Glossy and Glass nodes and sphere lights.
 
 Boards (``blend_files/material_board.py``): a Cornell box whose block and tilted panel wear one
 Principled material (Oren-Nayar: the panel a Diffuse BSDF with a Roughness), 24x24 px, path
@@ -9,8 +9,10 @@ is at most 0.2% (the image always is, else the test fails) must be within 1% of 
 renderer's: for a true ratio of 1 that fails with probability below 30 x 5.7e-7 (5 standard
 errors), and a noisier region is left to the z-test.
 
-Negative control: Cycles' Multiscatter GGX is 5-7% brighter than plain GGX on the rough metal;
-Cycles rendered with GGX does not agree with Mitsuba rendered from the Multiscatter export.
+Negative controls: Cycles' Multiscatter GGX is 5-7% brighter than plain GGX on the rough metal
+and on the rough Glossy node; Cycles rendered with GGX does not agree with Mitsuba rendered from
+the Multiscatter export.  The rough glass board is noisier (light through two glass objects): it
+takes 5x the samples for its image mean to be resolved to 0.2%.
 """
 
 import numpy as np
@@ -59,6 +61,21 @@ def test_metal_agrees_with_either_distribution_and_needs_the_right_one(tmp_path)
     spp = (2 * CYCLES_SPP, 2 * MITSUBA_SPP)
     multi = render_both(board("metal", RESOLUTION), tmp_path / "multi", RUNS, *spp, LENGTH)
     single = render_both(board("metal", RESOLUTION, "GGX"), tmp_path / "single", RUNS, *spp, LENGTH)
+    _check(*multi)
+    _check(*single)
+    crossed = judge(single[0], multi[1])
+    assert not crossed["agree"], summary(crossed)
+
+
+def test_rough_glass_node_with_its_default_multiscatter_agrees(tmp_path):
+    spp = (5 * CYCLES_SPP, 5 * MITSUBA_SPP)
+    _check(*render_both(board("glass", RESOLUTION), tmp_path, RUNS, *spp, LENGTH))
+
+
+def test_glossy_node_agrees_with_either_distribution_and_needs_the_right_one(tmp_path):
+    multi = render_both(board("glossy", RESOLUTION), tmp_path / "multi", RUNS, CYCLES_SPP, MITSUBA_SPP, LENGTH)
+    single = render_both(board("glossy", RESOLUTION, "GGX"), tmp_path / "single", RUNS, CYCLES_SPP, MITSUBA_SPP,
+                         LENGTH)
     _check(*multi)
     _check(*single)
     crossed = judge(single[0], multi[1])

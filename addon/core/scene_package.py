@@ -22,10 +22,11 @@ import numpy as np
 from .atomic import atomic_path
 
 FORMAT = "autoblend-scene"
-VERSION = 3
+VERSION = 4
 # Versions this reader loads: 2 added the area lights' ``visible_camera`` (version 1: always true),
-# 3 the ``principled`` material and ``sphere`` lights.
-READABLE_VERSIONS = (1, 2, 3)
+# 3 the ``principled`` material and ``sphere`` lights, 4 ``multiscatter`` on ``conductor`` and
+# ``dielectric`` (before: always GGX).
+READABLE_VERSIONS = (1, 2, 3, 4)
 SCENE_FILE = "scene.json"
 MESH_DIR = "meshes"
 # A GGX lobe with alpha = roughness**2 below this is sampled as a delta lobe (an S vertex): a
@@ -95,8 +96,8 @@ class Material:
 # The JSON keys each material type carries besides "type".
 MATERIAL_KEYS = {
     "diffuse": ("color",),
-    "conductor": ("color", "roughness"),
-    "dielectric": ("color", "ior", "roughness"),
+    "conductor": ("color", "roughness", "multiscatter"),
+    "dielectric": ("color", "ior", "roughness", "multiscatter"),
     "emission": ("radiance", "two_sided"),
     "principled": ("color", "roughness", "ior", "metallic", "specular_ior_level", "specular_tint",
                    "multiscatter", "diffuse_roughness"),
@@ -423,6 +424,8 @@ class _Reader:
             m.radiance = self.rgb(d["radiance"], f"{where}.radiance")
         if "two_sided" in d:
             m.two_sided = self.boolean(d["two_sided"], f"{where}.two_sided")
+        if mtype in ("conductor", "dielectric"):
+            m.multiscatter = self.boolean(d.get("multiscatter", False), f"{where}.multiscatter")
         if mtype == "principled":
             self.principled(d, where, m)
         return m

@@ -75,19 +75,19 @@ def _diffuse(node, textures):
 
 def _glossy(node, textures):
     roughness = _value(node, "Roughness")
-    _require_ggx(node, roughness)
     _require_value(node, "Anisotropy", 0.0, "anisotropic lobes are not supported")
-    return Material("conductor", color=_color(node.inputs["Color"], textures), roughness=roughness)
+    return Material("conductor", color=_color(node.inputs["Color"], textures), roughness=roughness,
+                    multiscatter=_multiscatter(node, roughness))
 
 
 def _glass(node, textures):
     roughness = _value(node, "Roughness")
-    _require_ggx(node, roughness)
     _require_value(node, "Thin Film Thickness", 0.0, "thin film is not supported")
     ior = _value(node, "IOR")
     if ior <= 1.0:
         raise Unsupported(f"node {node.name!r} has IOR {ior}; the package needs IOR > 1")
-    return Material("dielectric", color=_color(node.inputs["Color"], textures), roughness=roughness, ior=ior)
+    return Material("dielectric", color=_color(node.inputs["Color"], textures), roughness=roughness, ior=ior,
+                    multiscatter=_multiscatter(node, roughness))
 
 
 def _emission(node, textures):
@@ -99,6 +99,7 @@ def _emission(node, textures):
 _PRINCIPLED_OFF = {"Transmission Weight": 0.0, "Coat Weight": 0.0, "Sheen Weight": 0.0,
                    "Subsurface Weight": 0.0, "Emission Strength": 0.0, "Thin Film Thickness": 0.0,
                    "Anisotropic": 0.0, "Alpha": 1.0}
+# Distribution -> Multiscatter GGX energy compensation (the same for the Glossy and Glass nodes).
 _PRINCIPLED_DISTRIBUTIONS = {"GGX": False, "MULTI_GGX": True}
 
 
@@ -146,11 +147,13 @@ _BSDFS = {
 }
 
 
-def _require_ggx(node, roughness):
-    # A zero roughness is a delta lobe whatever the distribution; otherwise only plain GGX matches.
-    if roughness > 0.0 and node.distribution != "GGX":
-        hint = " (Multiscatter GGX is 1-1.5% brighter than GGX)" if node.distribution == "MULTI_GGX" else ""
-        raise Unsupported(f"node {node.name!r} uses the {node.distribution} distribution{hint}; set GGX")
+def _multiscatter(node, roughness):
+    """Whether a Glossy / Glass node's lobe is Multiscatter GGX; a zero roughness is a delta lobe
+    whatever the distribution, otherwise only GGX and Multiscatter GGX are reproduced."""
+    if roughness > 0.0 and node.distribution not in _PRINCIPLED_DISTRIBUTIONS:
+        raise Unsupported(f"node {node.name!r} uses the {node.distribution} distribution; "
+                          f"use {' or '.join(_PRINCIPLED_DISTRIBUTIONS)}")
+    return _PRINCIPLED_DISTRIBUTIONS.get(node.distribution, False)
 
 
 def _value(node, name):

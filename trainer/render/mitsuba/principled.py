@@ -57,7 +57,7 @@ def tables():
     return _TABLES
 
 
-def _axis(x, n):
+def table_axis(x, n):
     """Cycles' lookup position on an axis of ``n`` points: (index, next index, fraction)."""
     x = min(max(float(x), 0.0), 1.0) * (n - 1)
     i = min(int(x), n - 1)
@@ -71,13 +71,13 @@ def along_mu(table, rough, z=None):
     kernel gives Cycles' multilinear lookup exactly (each step is linear in its own axis).
     """
     if z is not None:
-        k0, k1, t = _axis(z, table.shape[0])
+        k0, k1, t = table_axis(z, table.shape[0])
         table = (1.0 - t) * table[k0] + t * table[k1]
-    i0, i1, t = _axis(rough, table.shape[1])
+    i0, i1, t = table_axis(rough, table.shape[1])
     return (1.0 - t) * table[:, i0] + t * table[:, i1]
 
 
-def _lookup(curve, mu):
+def lookup(curve, mu):
     n = dr.width(curve)
     x = dr.clip(mu, 0.0, 1.0) * (n - 1)
     i = dr.minimum(mi.UInt32(x), n - 1)
@@ -106,7 +106,7 @@ def fresnel_dielectric(cos_i, eta):
     return dr.select(g2 > 0.0, 0.5 * a * a * (1.0 + b * b), 1.0)
 
 
-def _energy(e, e_avg, fss):
+def energy_factors(e, e_avg, fss):
     """Multiscatter factor of a closure's eval and of its albedo estimate: (1 + Fms (1-E)/E, E + Fms (1-E))."""
     fms = fss * e_avg / (1.0 - fss * (1.0 - e_avg))
     return 1.0 + fms * (1.0 - e) / e, e + fms * (1.0 - e)
@@ -171,7 +171,7 @@ class PrincipledBSDF(mi.BSDF):
         z = np.sqrt(abs((self.eta - 1.0) / (self.eta + 1.0)))
         self.s_spec = mi.Float(along_mu(t["ggx_gen_schlick_ior_s"], self.roughness, z))
         self.e_mu = mi.Float(along_mu(t["ggx_E"], self.roughness) if self.multiscatter else np.ones(32))
-        i0, i1, frac = _axis(self.roughness, 32)
+        i0, i1, frac = table_axis(self.roughness, 32)
         self.e_avg = float((1.0 - frac) * t["ggx_Eavg"][i0] + frac * t["ggx_Eavg"][i1])
         s = min(max((fresnel_dielectric_fss(self.eta) - self.f0_real) / (1.0 - self.f0_real), 0.0), 1.0)
         self.spec_fss = self.spec_f0 + (1.0 - self.spec_f0) * s
@@ -202,17 +202,17 @@ class PrincipledBSDF(mi.BSDF):
         base = mi.Color3f(dr.maximum(self.base_color.eval(si, active), 0.0))
         metal_f0 = dr.minimum(base, 1.0)
         metal_b = f82_tint_b(metal_f0, self.metal_tint) if self.metal_tinted else mi.Color3f(0.0)
-        e = _lookup(self.e_mu, mu)
+        e = lookup(self.e_mu, mu)
         w_metal = mi.Color3f(0.0)
         if self.metallic > 0.0:
             fss = metal_f0 + (1.0 - metal_f0) / 21.0 - metal_b / 126.0
-            w_metal = self.metallic * _energy(e, self.e_avg, fss)[0]
+            w_metal = self.metallic * energy_factors(e, self.e_avg, fss)[0]
         weight = 1.0 - self.metallic
         w_spec, w_diffuse = mi.Color3f(0.0), base * weight
         if self.has_specular:
-            scale, darkening = _energy(e, self.e_avg, self.spec_fss)
+            scale, darkening = energy_factors(e, self.e_avg, self.spec_fss)
             f0 = self.spec_f0
-            albedo = darkening * (f0 + (1.0 - f0) * _lookup(self.s_spec, mu))
+            albedo = darkening * (f0 + (1.0 - f0) * lookup(self.s_spec, mu))
             w_spec = weight * scale
             w_diffuse = w_diffuse * dr.clip(1.0 - dr.max(albedo), 0.0, 1.0)
         return w_metal, w_spec, w_diffuse, metal_f0, metal_b, base
@@ -231,7 +231,7 @@ class PrincipledBSDF(mi.BSDF):
         c = dr.clip(dr.dot(h, view), 0.0, 1.0)
         a2 = self.alpha * self.alpha
         d = a2 / (dr.pi * dr.square(h.z * h.z * (a2 - 1.0) + 1.0))
-        g2 = 1.0 / (1.0 + _smith_lambda(a2, view.z) + _smith_lambda(a2, light.z))
+        g2 = 1.0 / (1.0 + smith_lambda(a2, view.z) + smith_lambda(a2, light.z))
         ggx = d * g2 / (4.0 * view.z * light.z)
         m = 1.0 - c
         m5 = dr.square(dr.square(m)) * m
@@ -255,7 +255,7 @@ class PrincipledBSDF(mi.BSDF):
             return mi.Float(0.0)
         w_metal, w_spec, w_diffuse, _, _, _ = self._layers(si, mu, active)
         f0 = self.spec_f0
-        glossy = dr.mean(w_metal) + dr.mean(w_spec * (f0 + (1.0 - f0) * _lookup(self.s_spec, mu)))
+        glossy = dr.mean(w_metal) + dr.mean(w_spec * (f0 + (1.0 - f0) * lookup(self.s_spec, mu)))
         total = glossy + dr.mean(w_diffuse)
         return dr.select(total > 0.0, glossy / total, 0.5)
 
@@ -330,7 +330,7 @@ def _oren_nayar_g(cos_theta):
     return dr.select(cos_theta < 1e-6, (dr.pi / 2.0 - 2.0 / 3.0) - cos_theta, exact)
 
 
-def _smith_lambda(a2, cos_v):
+def smith_lambda(a2, cos_v):
     tan2 = dr.maximum(1.0 / dr.square(cos_v) - 1.0, 0.0)
     return 0.5 * (dr.sqrt(1.0 + a2 * tan2) - 1.0)
 

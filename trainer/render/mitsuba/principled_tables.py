@@ -18,6 +18,10 @@ Cycles clamps it (rough and mu to [1e-4, 1], z to [1e-4, 0.99]).
   count 0.
 - ``ggx_gen_schlick_s[z, mu, rough]`` (16^3): the same for Schlick's ``(1 - cos)^e`` with
   ``e = 5 (1 - z) / z`` (z = 0.5 is e = 5, which Cycles reads for the F82 metal).
+- ``ggx_glass_E[z, mu, rough]`` (16^3): directional albedo of GGX glass (reflection with the real
+  Fresnel F, refraction with 1 - F, colour 1) at IOR ``ior_from_F0(z^4)``, seen from outside;
+  ``ggx_glass_inv_E`` the same at 1 / IOR (seen from inside, total reflection included).
+- ``ggx_glass_Eavg[z, rough]``, ``ggx_glass_inv_Eavg`` (16 x 16): their cosine-weighted means over mu.
 """
 
 import pathlib
@@ -65,11 +69,10 @@ def _disk_points():
     return r * np.cos(phi), r * np.sin(phi)
 
 
-def _reflections(alpha, mu, disk):
-    """Visible normals of GGX (Heitz 2018) for view cosines ``mu``: (cos_HI, cos of reflection, weight).
+def _visible_normals(alpha, mu, disk):
+    """Visible normals of GGX (Heitz 2018) for view cosines ``mu``: (view, normals, Lambda(view)).
 
-    ``alpha`` and ``mu`` broadcast as columns against the disk points; the weight of a reflection
-    below the horizon is 0, else G2 / G1 (height-correlated Smith), the estimator of the albedo.
+    ``alpha`` and ``mu`` broadcast as columns against the disk points (the view in the x-z plane).
     """
     alpha = np.asarray(alpha, np.float64)[..., None]
     mu = np.asarray(mu, np.float64)[..., None]
@@ -86,12 +89,44 @@ def _reflections(alpha, mu, disk):
     h = p1 * t1 + p2 * t2 + p3 * stretched
     h = np.stack((alpha * h[0], alpha * h[1], np.maximum(0.0, h[2])))
     h /= np.linalg.norm(h, axis=0)
+    return wi, h, smith_lambda(alpha, mu)
+
+
+def _shadowing(alpha, lambda_i, cos_o, valid):
+    """G2 / G1 of the height-correlated Smith term, the albedo estimator's weight (0 where not valid)."""
+    cos_o = np.where(valid, cos_o, 1.0)
+    alpha = np.asarray(alpha, np.float64)[..., None]
+    return np.where(valid, (1.0 + lambda_i) / (1.0 + lambda_i + smith_lambda(alpha, cos_o)), 0.0)
+
+
+def _reflections(alpha, mu, disk):
+    """(cos_HI, reflection above the horizon, weight G2 / G1) per visible normal."""
+    wi, h, lambda_i = _visible_normals(alpha, mu, disk)
     cos_hi = np.sum(h * wi, axis=0)
     cos_o = 2.0 * cos_hi * h[2] - wi[2]
     above = cos_o > 0.0
-    cos_o_safe = np.where(above, cos_o, 1.0)
-    weight = (1.0 + smith_lambda(alpha, mu)) / (1.0 + smith_lambda(alpha, mu) + smith_lambda(alpha, cos_o_safe))
-    return cos_hi, above, np.where(above, weight, 0.0)
+    return cos_hi, above, _shadowing(alpha, lambda_i, cos_o, above)
+
+
+def glass_e(rough, mu, eta, disk):
+    """Directional albedo of Cycles' GGX glass (real Fresnel, colour 1) at relative IOR ``eta``.
+
+    Each visible normal reflects with probability F and refracts with 1 - F (``cos_HI`` picks F;
+    total reflection is F = 1); a reflection must end above the surface, a refraction below.  Cycles
+    treats an IOR within 1e-4 of 1 as a delta refraction of weight 1.
+    """
+    alpha = rough * rough
+    wi, h, lambda_i = _visible_normals(alpha, mu, disk)
+    cos_hi = np.sum(h * wi, axis=0)
+    f = fresnel_dielectric(np.clip(cos_hi, 0.0, 1.0), eta)
+    reflected = 2.0 * cos_hi * h[2] - wi[2]
+    sin2_t = (1.0 - cos_hi * cos_hi) / (eta * eta)
+    cos_t = np.sqrt(np.maximum(1.0 - sin2_t, 0.0))
+    refracted = (cos_hi / eta - cos_t) * h[2] - wi[2] / eta
+    reflection = f * _shadowing(alpha, lambda_i, reflected, reflected > 0.0)
+    if abs(eta - 1.0) < 1e-4:
+        return (reflection + (1.0 - f)).mean(axis=-1)
+    return (reflection + (1.0 - f) * _shadowing(alpha, lambda_i, refracted, refracted < 0.0)).mean(axis=-1)
 
 
 def ggx_e(rough, mu, disk):
@@ -133,11 +168,42 @@ def schlick_blend(cos_hi, z):
     return (1.0 - cos_hi) ** (5.0 * (1.0 - z) / z)
 
 
+def table_glass_e(disk, inverse):
+    """``[z, mu, rough]`` glass albedo at IOR ``ior_from_F0(z^4)``, or its inverse (leaving the glass)."""
+    z_axis, mu_axis, rough = _grid(16, 1e-4, 0.99), _grid(16, 1e-4, 1.0), _grid(16, 1e-4, 1.0)
+    out = np.empty((16, 16, 16))
+    for k, z in enumerate(z_axis):
+        eta = _glass_eta(z, inverse)
+        for j, mu in enumerate(mu_axis):
+            out[k, j] = glass_e(rough, np.full(16, mu), eta, disk)
+    return out
+
+
+def table_glass_eavg(disk, inverse):
+    """``[z, rough]`` cosine-weighted mean over mu of the glass albedo, 2 int E mu dmu."""
+    nodes, weights = np.polynomial.legendre.leggauss(EAVG_NODES)
+    mu, weights = 0.5 * (nodes + 1.0), 0.5 * weights
+    rough = _grid(16, 1e-4, 1.0)
+    out = np.empty((16, 16))
+    for k, z in enumerate(_grid(16, 1e-4, 0.99)):
+        eta = _glass_eta(z, inverse)
+        out[k] = [np.sum(weights * 2.0 * mu * glass_e(np.full(EAVG_NODES, r), mu, eta, disk)) for r in rough]
+    return out
+
+
+def _glass_eta(z, inverse):
+    # Cycles computes the IOR in float32: at z = 1e-4 it is exactly 1 (the delta-refraction case).
+    ior = float(np.float32(ior_from_f0(np.float32(z) ** 4)))
+    return 1.0 / ior if inverse else ior
+
+
 def compute_tables():
     disk = _disk_points()
     return {"ggx_E": table_ggx_e(disk), "ggx_Eavg": table_ggx_eavg(disk),
             "ggx_gen_schlick_ior_s": table_gen_schlick(disk, dielectric_blend),
-            "ggx_gen_schlick_s": table_gen_schlick(disk, schlick_blend)}
+            "ggx_gen_schlick_s": table_gen_schlick(disk, schlick_blend),
+            "ggx_glass_E": table_glass_e(disk, False), "ggx_glass_Eavg": table_glass_eavg(disk, False),
+            "ggx_glass_inv_E": table_glass_e(disk, True), "ggx_glass_inv_Eavg": table_glass_eavg(disk, True)}
 
 
 def main():

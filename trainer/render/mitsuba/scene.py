@@ -2,8 +2,8 @@
 
 Meshes are read, degenerate triangles dropped, and placed in world space by ``trainer/render/geometry.py`` (so
 the scene's bounding box and the emitter offsets are world-space facts).  Conversions:
-opaque BSDFs inside ``twosided`` (the Principled BSDF, ``principled.py``, is two-sided itself); GGX with ``alpha = roughness**2`` and smooth below
-``SMOOTH_ALPHA``; light objects (rectangles, disks, spheres) are one-sided emitters with a ``null`` BSDF (they do not block
+opaque BSDFs inside ``twosided`` (the Principled BSDF, ``principled.py``, is two-sided itself); rough Glossy and
+Glass as Cycles' GGX closures (``microfacet.py``, alpha = roughness**2) and smooth below ``SMOOTH_ALPHA``; light objects (rectangles, disks, spheres) are one-sided emitters with a ``null`` BSDF (they do not block
 camera or BSDF rays; see the tracer for shadow rays); an emissive mesh emits from both sides as
 two copies, the second flipped and moved behind the first by a tiny world-space offset, because a
 Mitsuba ``area`` emitter emits from its front side only.
@@ -28,6 +28,7 @@ import numpy as np
 from addon.core import scene_package as sp
 from trainer.render.geometry import EMITTER_OFFSET, UnitSize, flipped_behind, world_mesh
 from trainer.render import mitsuba as _variant  # noqa: F401  (selects llvm_ad_rgb)
+from trainer.render.mitsuba import microfacet as _microfacet  # noqa: F401  (registers autoblend_microfacet)
 from trainer.render.mitsuba import principled as _principled  # noqa: F401  (registers autoblend_principled)
 
 # Local -Z (Blender's emitting direction) onto Mitsuba's local +Z.
@@ -161,16 +162,15 @@ def _bsdf(material, root):
                 "specular_ior_level": material.specular_ior_level,
                 "specular_tint": mi.ScalarColor3f(*material.specular_tint),
                 "multiscatter": material.multiscatter, "diffuse_roughness": material.diffuse_roughness}
+    if alpha > 0.0:  # rough Glossy or Glass: Cycles' GGX closures (microfacet.py)
+        return {"type": "autoblend_microfacet", "color": color, "roughness": material.roughness,
+                "ior": material.ior if material.type == "dielectric" else 0.0,
+                "multiscatter": material.multiscatter}
     if material.type == "conductor":
-        lobe = {"type": "conductor", "material": "none", "specular_reflectance": color}
-        if alpha > 0.0:
-            lobe.update(type="roughconductor", distribution="ggx", alpha=alpha)
-        return {"type": "twosided", "bsdf": lobe}
-    lobe = {"type": "dielectric", "int_ior": material.ior, "ext_ior": 1.0,
+        return {"type": "twosided", "bsdf": {"type": "conductor", "material": "none",
+                                             "specular_reflectance": color}}
+    return {"type": "dielectric", "int_ior": material.ior, "ext_ior": 1.0,
             "specular_reflectance": color, "specular_transmittance": _color(material.color, root)}
-    if alpha > 0.0:
-        lobe.update(type="roughdielectric", distribution="ggx", alpha=alpha)
-    return lobe
 
 
 def _area(radiance):
