@@ -107,7 +107,8 @@ def test_light_power_becomes_radiance_and_intensity(tmp_path):
     area = 0.8 * 0.2  # the object scale enlarges the light, Blender keeps its power
     np.testing.assert_allclose(lights["Key"].radiance, 50.0 / (math.pi * area), rtol=1e-6)
     np.testing.assert_allclose(lights["Bulb"].intensity, np.array([1.0, 0.9, 0.7]) * 60.0 / (4 * math.pi), rtol=1e-6)
-    assert lights["Spot"].cutoff_deg == pytest.approx(25.0) and lights["Spot"].beam_width_deg == lights["Spot"].cutoff_deg
+    assert lights["Spot"].cutoff_deg == pytest.approx(25.0)
+    assert lights["Spot"].beam_width_deg == pytest.approx(lights["Spot"].cutoff_deg, abs=1e-4)  # blend 0
 
 
 def test_light_camera_visibility_is_exported_and_other_switches_are_refused(tmp_path):

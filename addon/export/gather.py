@@ -186,14 +186,16 @@ def _check_light(light):
 
 
 def _area_light(light, matrix, name, color):
+    """Rectangle (square) or disk; an ellipse is the package's disk of diameter ``size`` with its
+    local Y scaled by ``size_y / size`` (the uniform density of a disk stays uniform under the map)."""
     if not math.isclose(light.spread, math.pi, rel_tol=1e-6):
         raise Unsupported(f"area light {light.name!r} has spread {math.degrees(light.spread):g} deg; 180 is required")
     if not light.normalize:
         raise Unsupported(f"area light {light.name!r} has Normalize off; turn it on")
     shape = _AREA_SHAPES[light.shape]
     size_y = light.size_y if light.shape in ("RECTANGLE", "ELLIPSE") else light.size
-    if light.shape == "ELLIPSE" and size_y != light.size:
-        raise Unsupported(f"area light {light.name!r} is an ellipse; only disks (equal sizes) are supported")
+    if shape == "disk" and light.size > 0.0:
+        matrix = matrix @ np.diag([1.0, size_y / light.size, 1.0, 1.0])
     entry = Light("area", name, to_world=tuple(map(tuple, matrix)), shape=shape,
                   size=(light.size, size_y) if shape == "rectangle" else (light.size,))
     area = entry.area()
@@ -204,15 +206,16 @@ def _area_light(light, matrix, name, color):
 
 
 def _spot_light(light, matrix, name, intensity):
-    if light.spot_blend != 0.0:
-        raise Unsupported(f"spot light {light.name!r} has blend {light.spot_blend:g}; Cycles' smoothstep edge "
-                          "has no Mitsuba equivalent, set it to 0")
+    """A spot of radius 0: cutoff = half the Spot Size; Spot Blend b ends Cycles' smoothstep at
+    ``cos w = cos c + (1 - cos c) b``, the package's ``beam_width_deg`` w (trainer/render/mitsuba/spot.py)."""
     scale = np.linalg.norm(matrix[:3, :3], axis=0)
     if not np.allclose(scale, scale[0], rtol=1e-6):
         raise Unsupported(f"spot light {light.name!r} is scaled non-uniformly (an elliptic cone)")
-    cutoff = math.degrees(light.spot_size) / 2.0
+    half = light.spot_size / 2.0
+    cos_beam = math.cos(half) + (1.0 - math.cos(half)) * min(max(light.spot_blend, 0.0), 1.0)
+    cutoff = math.degrees(half)
     return Light("spot", name, to_world=tuple(map(tuple, _without_scale(matrix))), intensity=intensity,
-                 cutoff_deg=cutoff, beam_width_deg=cutoff)
+                 cutoff_deg=cutoff, beam_width_deg=min(math.degrees(math.acos(min(cos_beam, 1.0))), cutoff))
 
 
 # ---- meshes -----------------------------------------------------------------------------------

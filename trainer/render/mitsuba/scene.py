@@ -30,6 +30,7 @@ from trainer.render.geometry import EMITTER_OFFSET, UnitSize, flipped_behind, wo
 from trainer.render import mitsuba as _variant  # noqa: F401  (selects llvm_ad_rgb)
 from trainer.render.mitsuba import microfacet as _microfacet  # noqa: F401  (registers autoblend_microfacet)
 from trainer.render.mitsuba import principled as _principled  # noqa: F401  (registers autoblend_principled)
+from trainer.render.mitsuba import spot as _spot  # noqa: F401  (registers autoblend_spot)
 
 # Local -Z (Blender's emitting direction) onto Mitsuba's local +Z.
 FLIP_Z = np.diag([1.0, -1.0, -1.0, 1.0])
@@ -188,7 +189,7 @@ def _light(light, unit):
                 "emitter": {"type": "area", "radiance": _rgb(light.radiance)}}
     if light.type == "spot":
         origin, forward, up = m[:3, 3], -m[:3, 2], m[:3, 1]
-        return {"type": "spot", "intensity": _rgb(unit.intensity(light.intensity)),
+        return {"type": "autoblend_spot", "intensity": mi.ScalarColor3f(*unit.intensity(light.intensity)),
                 "cutoff_angle": light.cutoff_deg, "beam_width": light.beam_width_deg,
                 "to_world": mi.ScalarTransform4f().look_at(origin, origin + forward, up)}
     half = np.array(light.size, dtype=np.float64) / 2.0
