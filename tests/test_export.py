@@ -176,10 +176,11 @@ def test_one_error_lists_every_unsupported_item(tmp_path):
     bpy.data.objects["Block"].data.materials[0] = mixed
     blender_scenes.light(scene, "POINT", "Soft", (0, 0, 1), 10.0, shadow_soft_size=0.1)
     scene.camera.data.dof.use_dof = True
+    scene.camera.data.dof.aperture_blades = 6
     with pytest.raises(ExportError) as error:
         _export(scene, tmp_path)
     message = str(error.value)
     for needle in ("'Mirror'", "BECKMANN", "'Mixed'", "objects Block", "ShaderNodeMixShader",
-                   "light 'Soft'", "radius", "depth of field"):
+                   "light 'Soft'", "radius", "6-bladed aperture"):
         assert needle in message
     assert not (tmp_path / "pkg").exists()

@@ -1,4 +1,5 @@
-"""Cycles and Mitsuba path tracing agree on Blender's lights: a spot with Spot Blend, an elliptic area light.
+"""Cycles and Mitsuba path tracing agree on Blender's lights and camera: a spot with Spot Blend, an
+elliptic area light, depth of field.
 
 Each scene is the open Cornell box (``testing/blender_parts.py``) with a white block, 24x24 px,
 judged as in ``tests/test_principled_agreement.py`` (its ``_check``: here 6 Cycles runs x 1536 spp
@@ -8,7 +9,7 @@ Student-t limits with false failure at most 1e-4, and every mean resolved to 0.2
 false failure below 2e-5).
 
 Negative controls: the same Cycles render against Mitsuba rendered from a changed export (the spot
-with a hard edge; the ellipse with its axes swapped) must not agree.
+with a hard edge; the ellipse with its axes swapped; the camera without depth of field) must not agree.
 """
 
 import math
@@ -45,6 +46,18 @@ def ellipse_scene(size_x, size_y):
     return scene
 
 
+def dof_scene(use_dof=True, focus_object=False):
+    """The Cornell box lit from the ceiling (the light hidden from the camera, as Blender creates
+    it: a blurred light is too noisy to resolve the image mean), seen at f/0.06 (a 29 cm lens
+    radius) focused 1.2 m away, in front of everything (a blur of several pixels), or on the block."""
+    scene = _room()
+    parts.area_light(scene, "Key", (0.0, 0.0, 1.98), 40.0, 0.6).visible_camera = False
+    dof = scene.camera.data.dof
+    dof.use_dof, dof.aperture_fstop, dof.focus_distance = use_dof, 0.06, 1.2
+    dof.focus_object = scene.objects["Block"] if focus_object else None
+    return scene
+
+
 def _render(scene, tmp_path):
     return render_both(scene, tmp_path, RUNS, 4 * CYCLES_SPP, 4 * MITSUBA_SPP, LENGTH)
 
@@ -64,6 +77,25 @@ def test_elliptic_area_light_agrees_and_its_axes_matter(tmp_path):
     swapped = _render(ellipse_scene(0.3, 1.0), tmp_path / "swapped")
     crossed = judge(oval[0], swapped[1])
     assert not crossed["agree"], summary(crossed)
+
+
+def test_depth_of_field_agrees_and_a_pinhole_does_not(tmp_path):
+    blurred = _render(dof_scene(), tmp_path / "dof")
+    _check(*blurred)
+    sharp = _render(dof_scene(use_dof=False), tmp_path / "pinhole")
+    crossed = judge(blurred[0], sharp[1])
+    assert not crossed["agree"], summary(crossed)
+
+
+def test_focus_object_sets_the_focus_distance_along_the_view_axis(tmp_path):
+    import bpy
+    from addon.core import scene_package as sp
+    from addon.export import export_scene
+    scene = dof_scene(focus_object=True)
+    scene.objects["Block"].location = (0.7, 0.5, 0.3)  # off the view axis: only its depth counts
+    package = sp.load_package(export_scene(scene, bpy.context.evaluated_depsgraph_get(), tmp_path / "pkg"))
+    assert package.camera.focus_distance == pytest.approx(0.5 + 3.6)  # the camera at y = -3.6 looks along +y
+    assert package.camera.aperture_radius == pytest.approx(35e-3 / (2 * 0.06))
 
 
 # ---- the spot emitter plugin on its own (no Blender) -------------------------------------------
@@ -118,3 +150,14 @@ def test_spot_photons_carry_its_power(blend):
     samples = np.asarray(weight)
     assert np.all(np.abs(samples.mean(axis=1) - power) <= 5 * samples.std(axis=1) / math.sqrt(n) + 1e-4 * power)
     assert (np.asarray(ray.d.z) <= -math.cos(math.radians(35.0)) + 1e-6).all()  # inside the cone, downwards
+
+
+def test_luxcore_refuses_depth_of_field(tmp_path):
+    from addon.core import scene_package as sp
+    from testing import packages as scenes
+    from trainer.render.luxcore.scene import convert
+    package, meshes = scenes.cornell(res=8)
+    package.camera.aperture_radius, package.camera.focus_distance = 0.05, 2.0
+    sp.write_package(tmp_path / "p", package, meshes)
+    with pytest.raises(sp.ScenePackageError, match=r"camera: depth of field"):
+        convert(tmp_path / "p")

@@ -25,7 +25,7 @@ FORMAT = "autoblend-scene"
 VERSION = 4
 # Versions this reader loads: 2 added the area lights' ``visible_camera`` (version 1: always true),
 # 3 the ``principled`` material and ``sphere`` lights, 4 ``multiscatter`` on ``conductor`` and
-# ``dielectric`` (before: always GGX).
+# ``dielectric`` (before: always GGX) and the camera's ``aperture_radius`` / ``focus_distance``.
 READABLE_VERSIONS = (1, 2, 3, 4)
 SCENE_FILE = "scene.json"
 MESH_DIR = "meshes"
@@ -69,6 +69,10 @@ class Camera:
     fov_axis: str = "larger"
     near: float = 0.01
     far: float = 1000.0
+    # Depth of field (Cycles' thin lens): radius of the circular aperture (0: a pinhole) and the
+    # distance of the plane in focus along the view axis, both in scene units.
+    aperture_radius: float = 0.0
+    focus_distance: float = 1.0
 
 
 @dataclass
@@ -193,7 +197,8 @@ def to_dict(package):
         "source": package.source,
         "camera": {"to_world": _matrix_list(cam.to_world), "fov_deg": float(cam.fov_deg),
                    "fov_axis": cam.fov_axis, "resolution": [int(v) for v in cam.resolution],
-                   "near": float(cam.near), "far": float(cam.far)},
+                   "near": float(cam.near), "far": float(cam.far),
+                   "aperture_radius": float(cam.aperture_radius), "focus_distance": float(cam.focus_distance)},
         "film": {"filter": package.filter, "filter_width": float(package.filter_width)},
         "render": {"max_path_length": int(package.max_path_length)},
         "materials": {name: _entry_dict(m, MATERIAL_KEYS.get(m.type, ()))
@@ -372,7 +377,8 @@ class _Reader:
 
     # --- entries -------------------------------------------------------------------------------
     def camera(self, d):
-        self.obj(d, "camera", ("to_world", "fov_deg", "resolution"), ("fov_axis", "near", "far"))
+        self.obj(d, "camera", ("to_world", "fov_deg", "resolution"),
+                 ("fov_axis", "near", "far", "aperture_radius", "focus_distance"))
         m = self.matrix(d["to_world"], "camera.to_world")
         fov = self.number(d["fov_deg"], "camera.fov_deg")
         if not 0.0 < fov < 180.0:
@@ -387,7 +393,11 @@ class _Reader:
         far = self.number(d.get("far", 1000.0), "camera.far")
         if not 0.0 < near < far:
             self.fail("camera", f"need 0 < near < far, got near={near}, far={far}")
-        return Camera(m, fov, res, axis, near, far)
+        aperture = self.number(d.get("aperture_radius", 0.0), "camera.aperture_radius", 0.0)
+        focus = self.number(d.get("focus_distance", 1.0), "camera.focus_distance", 0.0)
+        if aperture > 0.0 and not focus > 0.0:
+            self.fail("camera.focus_distance", f"{focus} must be > 0 with an aperture")
+        return Camera(m, fov, res, axis, near, far, aperture, focus)
 
     def material_used(self, d, name, shapes):
         """A material; its error also names the shapes that use it."""

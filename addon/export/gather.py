@@ -75,9 +75,14 @@ def _gather_camera(scene, depsgraph):
         raise Unsupported("the scene has no camera")
     obj = scene.camera.evaluated_get(depsgraph)
     data, render = obj.data, scene.render
+    dof = data.dof
     checks = ((data.type == "PERSP", f"type {data.type} (only perspective)"),
               (data.shift_x == 0 and data.shift_y == 0, "lens shift"),
-              (not data.dof.use_dof, "depth of field"),
+              (not dof.use_dof or dof.aperture_blades == 0, f"a {dof.aperture_blades}-bladed aperture (only "
+                                                            "round: Blades 0)"),
+              (not dof.use_dof or dof.aperture_ratio == 1.0, f"aperture ratio {dof.aperture_ratio:g} (only 1)"),
+              (not dof.use_dof or np.allclose(obj.matrix_world.to_scale(), 1.0, rtol=1e-6),
+               "depth of field on a scaled camera object (its scale would scale the lens)"),
               (render.pixel_aspect_x == render.pixel_aspect_y, "non-square pixels"))
     unsupported = [what for ok, what in checks if not ok]
     if unsupported:
@@ -85,10 +90,23 @@ def _gather_camera(scene, depsgraph):
     sensor = data.sensor_height if data.sensor_fit == "VERTICAL" else data.sensor_width
     resolution = tuple(int(r * render.resolution_percentage / 100) for r in
                        (render.resolution_x, render.resolution_y))
-    return Camera(to_world=_without_scale(np.array(obj.matrix_world, dtype=np.float64)),
-                  fov_deg=math.degrees(2.0 * math.atan(sensor / (2.0 * data.lens))),
-                  resolution=resolution, fov_axis=_FOV_AXIS[data.sensor_fit],
-                  near=data.clip_start, far=data.clip_end)
+    to_world = _without_scale(np.array(obj.matrix_world, dtype=np.float64))
+    camera = Camera(to_world=to_world, fov_deg=math.degrees(2.0 * math.atan(sensor / (2.0 * data.lens))),
+                    resolution=resolution, fov_axis=_FOV_AXIS[data.sensor_fit], near=data.clip_start,
+                    far=data.clip_end)
+    if dof.use_dof:
+        # Cycles' thin lens: aperture radius = focal length / (2 f-stop), the lens in mm.
+        camera.aperture_radius = data.lens * 1e-3 / (2.0 * max(dof.aperture_fstop, 1e-5))
+        camera.focus_distance = _focus_distance(dof, to_world, depsgraph)
+    return camera
+
+
+def _focus_distance(dof, to_world, depsgraph):
+    """Blender's focus distance: the Focus Object's distance along the view axis, else Distance."""
+    if dof.focus_object is None:
+        return max(float(dof.focus_distance), 1e-5)
+    target = np.array(dof.focus_object.evaluated_get(depsgraph).matrix_world, dtype=np.float64)[:3, 3]
+    return max(abs(float(np.dot(-to_world[:3, 2], target - to_world[:3, 3]))), 1e-5)
 
 
 def _without_scale(matrix):

@@ -116,6 +116,8 @@ def screen_window(resolution):
 
 
 def _camera(cam, unit):
+    if cam.aperture_radius > 0.0:
+        _fail("camera", "depth of field (its match in LuxCore is not verified)")
     m = unit.matrix(cam.to_world)
     origin, forward, up = m[:3, 3], -m[:3, 2], m[:3, 1]
     return {

@@ -31,6 +31,7 @@ from trainer.render import mitsuba as _variant  # noqa: F401  (selects llvm_ad_r
 from trainer.render.mitsuba import microfacet as _microfacet  # noqa: F401  (registers autoblend_microfacet)
 from trainer.render.mitsuba import principled as _principled  # noqa: F401  (registers autoblend_principled)
 from trainer.render.mitsuba import spot as _spot  # noqa: F401  (registers autoblend_spot)
+from trainer.render.mitsuba import thinlens as _thinlens  # noqa: F401  (registers autoblend_thinlens)
 
 # Local -Z (Blender's emitting direction) onto Mitsuba's local +Z.
 FLIP_Z = np.diag([1.0, -1.0, -1.0, 1.0])
@@ -203,7 +204,10 @@ def _sensor(cam, unit):
     m = unit.matrix(cam.to_world)
     origin, forward, up = m[:3, 3], -m[:3, 2], m[:3, 1]
     width, height = cam.resolution
-    return {"type": "perspective", "fov": cam.fov_deg, "fov_axis": cam.fov_axis,
+    lens = {} if cam.aperture_radius <= 0.0 else {
+        "type": "autoblend_thinlens", "aperture_radius": cam.aperture_radius * unit.scale,
+        "focus_distance": cam.focus_distance * unit.scale}
+    return {"type": "perspective", "fov": cam.fov_deg, "fov_axis": cam.fov_axis, **lens,
             "near_clip": cam.near * unit.scale, "far_clip": cam.far * unit.scale,
             "to_world": mi.ScalarTransform4f().look_at(origin, origin + forward, up),
             "film": {"type": "hdrfilm", "width": width, "height": height,
