@@ -161,3 +161,47 @@ def test_luxcore_refuses_depth_of_field(tmp_path):
     sp.write_package(tmp_path / "p", package, meshes)
     with pytest.raises(sp.ScenePackageError, match=r"camera: depth of field"):
         convert(tmp_path / "p")
+
+
+# ---- world ------------------------------------------------------------------------------------
+
+def rotated_sky_scene(tmp_dir, degrees, vector_type="POINT"):
+    """``envmap`` (objects under an azimuth-dependent sky), its ball flat-shaded, with the map
+    turned by a Mapping node and the Background's Strength 1.7."""
+    from testing import blender_scenes
+    scene = blender_scenes.build("envmap", RESOLUTION, tmp_dir)
+    scene.objects["Ball"].data.shade_flat()  # smooth shading has its own open question (docs/conventions.md)
+    tree = scene.world.node_tree
+    coords, mapping = tree.nodes.new("ShaderNodeTexCoord"), tree.nodes.new("ShaderNodeMapping")
+    mapping.vector_type = vector_type
+    mapping.inputs["Rotation"].default_value = (0.0, 0.0, math.radians(degrees))
+    tree.links.new(coords.outputs["Generated"], mapping.inputs["Vector"])
+    environment = next(n for n in tree.nodes if n.bl_idname == "ShaderNodeTexEnvironment")
+    tree.links.new(mapping.outputs["Vector"], environment.inputs["Vector"])
+    scene.world.node_tree.nodes["Background"].inputs["Strength"].default_value = 1.7
+    return scene
+
+
+def test_rotated_hdri_world_agrees_and_the_sense_of_rotation_matters(tmp_path):
+    turned = render_both(rotated_sky_scene(tmp_path / "a", 60.0), tmp_path / "a", RUNS, CYCLES_SPP, MITSUBA_SPP,
+                         LENGTH)
+    _check(*turned)
+    # Texture mapping applies the inverse rotation: the same sky turned the other way.
+    inverse = render_both(rotated_sky_scene(tmp_path / "b", 60.0, "TEXTURE"), tmp_path / "b", RUNS, CYCLES_SPP,
+                          MITSUBA_SPP, LENGTH)
+    _check(*inverse)
+    crossed = judge(turned[0], inverse[1])
+    assert not crossed["agree"], summary(crossed)
+
+
+def test_sky_texture_and_other_world_mappings_are_refused_clearly(tmp_path):
+    import bpy
+    from addon.export import ExportError, export_scene
+    scene = rotated_sky_scene(tmp_path, 30.0)
+    scene.world.node_tree.nodes["Mapping"].inputs["Rotation"].default_value = (0.2, 0.0, 0.5)
+    with pytest.raises(ExportError, match="may only rotate about Z"):
+        export_scene(scene, bpy.context.evaluated_depsgraph_get(), tmp_path / "pkg")
+    tree = scene.world.node_tree
+    tree.links.new(tree.nodes.new("ShaderNodeTexSky").outputs["Color"], tree.nodes["Background"].inputs["Color"])
+    with pytest.raises(ExportError, match="Sky Texture"):
+        export_scene(scene, bpy.context.evaluated_depsgraph_get(), tmp_path / "pkg")

@@ -5,9 +5,11 @@ Only node setups whose Cycles rendering has an exact Mitsuba counterpart are acc
 collects the reasons of every object / material and reports them together.
 """
 
+import math
 import os
 
 import bpy
+import numpy as np
 
 from ..core.scene_package import IDENTITY, SMOOTH_ALPHA, Material, Texture, World
 
@@ -247,19 +249,61 @@ def gather_world(world, textures):
     if not color.is_linked:
         return _constant(_emitted(background, "Color", "Strength"))
     node = _linked_node(color)
+    if node.bl_idname == "ShaderNodeTexSky":
+        raise Unsupported(f"world {world.name!r} uses the Sky Texture {node.name!r} (not supported: bake it "
+                          "to an equirectangular image and use an Environment Texture)")
     if node.bl_idname != "ShaderNodeTexEnvironment" or node.image is None:
         raise Unsupported(f"world {world.name!r}: the Background colour must be a constant or an "
                           f"Environment Texture with an image, not {node.name!r} ({node.bl_idname})")
-    if node.inputs["Vector"].is_linked or node.projection != "EQUIRECTANGULAR":
-        raise Unsupported(f"world {world.name!r}: Environment Texture {node.name!r} must be "
-                          "equirectangular with unlinked Vector")
+    if node.projection != "EQUIRECTANGULAR":
+        raise Unsupported(f"world {world.name!r}: Environment Texture {node.name!r} must be equirectangular")
+    rotation = _environment_rotation(world, node.inputs["Vector"])
     if _colorspace(node.image) != "linear":
         raise Unsupported(f"world {world.name!r}: environment image {node.image.name!r} must be linear (EXR/HDR)")
     strength = _value(background, "Strength")
     if strength == 0.0:
         return None
+    to_world = _rotation_z(-rotation) @ np.array(ENVMAP_TO_WORLD)
     return World("envmap", texture=_texture_file(node.image, textures), strength=strength,
-                 to_world=ENVMAP_TO_WORLD)
+                 to_world=tuple(map(tuple, to_world)))
+
+
+def _environment_rotation(world, vector):
+    """The angle about Z by which a Mapping node turns the lookup direction (0 when unlinked).
+
+    Blender looks the map up at ``R d`` for a world direction ``d`` (Mapping types Point and
+    Vector; Texture applies ``R^-1``); only ``Texture Coordinate > Generated -> Mapping`` with a
+    rotation about Z, no location and unit scale is reproduced.
+    """
+    if not vector.is_linked:
+        return 0.0
+    mapping = _linked_node(vector)
+    where = f"world {world.name!r}: the Environment Texture's Vector"
+    if mapping.bl_idname != "ShaderNodeMapping" or mapping.vector_type not in ("POINT", "VECTOR", "TEXTURE"):
+        raise Unsupported(f"{where} must come from a Mapping node (Point, Vector or Texture), not "
+                          f"{mapping.name!r} ({mapping.bl_idname})")
+    source = mapping.inputs["Vector"]
+    if not (source.is_linked and _linked_node(source).bl_idname == "ShaderNodeTexCoord"
+            and source.links[0].from_socket.name == "Generated"):
+        raise Unsupported(f"{where}: Mapping {mapping.name!r} must map Texture Coordinate > Generated")
+    location, angles, scale = (_vector(mapping, name) for name in ("Location", "Rotation", "Scale"))
+    if angles[0] != 0.0 or angles[1] != 0.0 or scale != (1.0, 1.0, 1.0) or (
+            mapping.vector_type == "POINT" and location != (0.0, 0.0, 0.0)):
+        raise Unsupported(f"{where}: Mapping {mapping.name!r} may only rotate about Z (rotation {angles}, "
+                          f"location {location}, scale {scale})")
+    return -angles[2] if mapping.vector_type == "TEXTURE" else angles[2]
+
+
+def _vector(node, name):
+    socket = node.inputs[name]
+    if socket.is_linked:
+        raise Unsupported(f"node {node.name!r} has its {name} input linked (only constants are supported)")
+    return tuple(float(v) for v in socket.default_value)
+
+
+def _rotation_z(angle):
+    c, s = math.cos(angle), math.sin(angle)
+    return np.array([[c, -s, 0.0, 0.0], [s, c, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
 
 
 def _constant(radiance):
