@@ -9,6 +9,11 @@
 The Mitsuba side runs as ``python -m trainer render`` in a subprocess: the add-on never imports it.
 ``agreement`` (numpy only) is the statistic the tests use too.
 
+``python -m bench.blender --suite boards [--scenes metal,glass] [--json]`` prints the same two
+figures for each material board (``blend_files/material_board.py``: one board per feature of the
+Principled BSDF and the Glossy / Glass nodes) as ``agreement_mean_ratio_board_<feature>`` and
+``agreement_z_board_<feature>``, at 64x64 with equal time.
+
 ``python -m bench.blender --suite fuzz --scenes N [--json]`` is the agreement fuzzing: N hard random
 scenes (``blend_files/random_scene.py``, ``hard=True``, seeds 0..N-1), each exported, rendered by
 Cycles and by Mitsuba's tagged path tracer at fixed sample counts (``FUZZ``), and judged by the
@@ -126,15 +131,16 @@ def _read_rgb(paths):
     return [np.load(f"{path}.npy") for path in paths]
 
 
-def _scene_agreement(scene_name, tmp, resolution, time_s, runs, max_path_length):
+def _scene_agreement(name, build, tmp, time_s, runs, max_path_length):
+    """(|ratio - 1| of the worst channel's image mean, rms z of the region means) of the scene
+    ``build()`` makes, rendered ``runs`` times by each renderer for ``time_s`` seconds."""
     import bpy
 
     from addon.cycles import render_cycles
     from addon.export import export_scene
 
-    folder = pathlib.Path(tmp) / scene_name
-    from testing import blender_scenes
-    scene = blender_scenes.build(scene_name, resolution, tmp)
+    folder = pathlib.Path(tmp) / name
+    scene = build()
     package = export_scene(scene, bpy.context.evaluated_depsgraph_get(), folder / "pkg", max_path_length)
     cycles_files, mitsuba_files = [], []
     for seed in range(runs):
@@ -147,6 +153,15 @@ def _scene_agreement(scene_name, tmp, resolution, time_s, runs, max_path_length)
     cycles_runs, mitsuba_runs = _read_rgb(cycles_files), _read_rgb(mitsuba_files)
     result = agreement(cycles_runs, mitsuba_runs)
     return float(np.abs(result["mean_ratio"] - 1).max()), float(np.sqrt(np.mean(result["z"] ** 2)))
+
+
+def _builders(suite, names, resolution, tmp):
+    """``(feature name, scene builder)`` of the test scenes or of the material boards."""
+    if suite == "boards":
+        from blend_files.material_board import board
+        return [(f"board_{name}", lambda name=name: board(name, resolution)) for name in names]
+    from testing import blender_scenes
+    return [(name, lambda name=name: blender_scenes.build(name, resolution, tmp)) for name in names]
 
 
 # ---- agreement fuzzing ------------------------------------------------------------------------
@@ -268,33 +283,49 @@ def fuzz_figures(count):
     yield "agreement_fuzz_limit_z", limit, "|z|"
 
 
-def measure(scenes, resolution=64, time_s=4.0, runs=3, max_path_length=6):
-    """Yield ``(name, value, unit)`` rows."""
-    with tempfile.TemporaryDirectory(prefix="autoblend-bench-") as tmp:
-        yield "export_s_per_mtri", _export_speed(tmp), "s"
-        for name in scenes:
-            ratio, z = _scene_agreement(name, tmp, resolution, time_s, runs, max_path_length)
-            yield f"agreement_mean_ratio_{name}", ratio, "abs(ratio-1)"
-            yield f"agreement_z_{name}", z, "rms z"
+def measure(scenes, resolution=64, time_s=4.0, runs=3, max_path_length=6, suite="agreement"):
+    """``(name, value, unit)`` rows: the export speed (agreement suite), then each scene's agreement.
+    Blender's render messages go to stderr, so that stdout holds the rows only."""
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="autoblend-bench-") as tmp, _stdout_to_stderr():
+        if suite == "agreement":
+            rows.append(("export_s_per_mtri", _export_speed(tmp), "s"))
+        for name, build in _builders(suite, scenes, resolution, tmp):
+            ratio, z = _scene_agreement(name, build, tmp, time_s, runs, max_path_length)
+            rows += [(f"agreement_mean_ratio_{name}", ratio, "abs(ratio-1)"), (f"agreement_z_{name}", z, "rms z")]
+    return rows
+
+
+DEFAULT_SCENES = "cornell,glass,mirror,rough_metal,smooth,textured,envmap,point_spot"
+
+
+def _default_scenes(suite):
+    if suite == "boards":
+        from blend_files.material_board import BOARDS, NODE_BOARDS
+        return ",".join([*BOARDS, *NODE_BOARDS])
+    return DEFAULT_SCENES
 
 
 def main(argv=None):
     parser = argparse.ArgumentParser(prog="python -m bench.blender", description=__doc__.splitlines()[0])
     parser.add_argument("--json", action="store_true", help="JSON lines instead of a table")
-    parser.add_argument("--suite", choices=("agreement", "fuzz"), default="agreement",
-                        help="agreement: export speed and the test scenes' agreement; fuzz: agreement fuzzing")
-    parser.add_argument("--scenes", default="cornell,glass,mirror,rough_metal,smooth,textured,envmap,point_spot",
-                        help="agreement: test scene names; fuzz: the number of random scenes")
+    parser.add_argument("--suite", choices=("agreement", "boards", "fuzz"), default="agreement",
+                        help="agreement: export speed and the test scenes' agreement; boards: the material "
+                             "boards' agreement, one per feature; fuzz: agreement fuzzing")
+    parser.add_argument("--scenes", default=None,
+                        help="agreement: test scene names (default: %s); boards: board names (default: all); "
+                             "fuzz: the number of random scenes" % DEFAULT_SCENES)
     parser.add_argument("--time", type=float, default=4.0, help="seconds per render and renderer")
     parser.add_argument("--runs", type=int, default=3, help="independent runs per renderer")
     args = parser.parse_args(argv)
     os.environ.setdefault("BLENDER_USER_RESOURCES", str(pathlib.Path(__file__).resolve().parent.parent / ".blender-user"))
     if args.suite == "fuzz":
-        if not args.scenes.isdigit():
+        if not (args.scenes or "").isdigit():
             parser.error(f"--suite fuzz takes --scenes N (a number of scenes), got {args.scenes!r}")
         rows = fuzz_figures(int(args.scenes))
     else:
-        rows = measure(args.scenes.split(","), time_s=args.time, runs=args.runs)
+        rows = measure((args.scenes or _default_scenes(args.suite)).split(","), time_s=args.time, runs=args.runs,
+                       suite=args.suite)
     for name, value, unit in rows:
         line = json.dumps({"name": name, "value": value, "unit": unit}) if args.json else f"{name:40s} {value:12.5g} {unit}"
         print(line, flush=True)

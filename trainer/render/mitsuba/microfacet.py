@@ -17,8 +17,9 @@ Multiscatter GGX (Blender's default for a new node) scales each closure by
 ``Fms = Fss E_avg / (1 - Fss (1 - E_avg))`` and ``Fss`` the Color (both nodes: the glossy's
 constant Fresnel, the glass' transmission tint).  ``E(roughness, mu)`` is ``ggx_E`` for the glossy,
 ``ggx_glass_E(roughness, mu, z)`` for the glass seen from outside and ``ggx_glass_inv_E`` from
-inside (``z = sqrt((ior - 1) / (ior + 1))``; a relative IOR below 1 reads the other table at its inverse), ``E_avg`` their means; the tables are
-``principled_tables.py``'s, computed by quadrature.  White glass gets exactly ``1 / E``.
+inside (``z = sqrt((ior - 1) / (ior + 1))``; a relative IOR below 1 reads the other table at its
+inverse), ``E_avg`` their means; the tables are ``principled_tables.py``'s, computed by
+quadrature.  White glass gets exactly ``1 / E``.
 
 View direction: the factor (and which side the view is on) belongs to the direction towards the
 camera, as in ``principled.py``: ``si.wi`` for camera paths (``CAMERA_MODE``), ``wo`` for photons,
