@@ -42,7 +42,8 @@ def _direct_glass(alpha, mu, eta):
     h = h * np.sign(h[2])
     d = a2 / (np.pi * (h[2] ** 2 * (a2 - 1) + 1) ** 2)
     cos_hi, cos_ho = np.sum(h * wi, axis=0), np.sum(h * wo, axis=0)
-    f = pt.fresnel_dielectric(np.clip(cos_hi, 0.0, 1.0), eta)
+    with np.errstate(invalid="ignore", divide="ignore"):  # grazing half vectors: masked out below
+        f = pt.fresnel_dielectric(np.clip(cos_hi, 0.0, 1.0), eta)
     reflection = f * d * g2 / (4 * mu)
     refraction = (1 - f) * d * g2 * eta * eta * np.abs(cos_hi * cos_ho) / (length * length * mu)
     valid = np.where(up, cos_hi > 0, (cos_hi > 0) & (cos_ho < 0))
