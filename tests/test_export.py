@@ -107,7 +107,8 @@ def test_light_power_becomes_radiance_and_intensity(tmp_path):
     area = 0.8 * 0.2  # the object scale enlarges the light, Blender keeps its power
     np.testing.assert_allclose(lights["Key"].radiance, 50.0 / (math.pi * area), rtol=1e-6)
     np.testing.assert_allclose(lights["Bulb"].intensity, np.array([1.0, 0.9, 0.7]) * 60.0 / (4 * math.pi), rtol=1e-6)
-    assert lights["Spot"].cutoff_deg == pytest.approx(25.0) and lights["Spot"].beam_width_deg == lights["Spot"].cutoff_deg
+    assert lights["Spot"].cutoff_deg == pytest.approx(25.0)
+    assert lights["Spot"].beam_width_deg == pytest.approx(lights["Spot"].cutoff_deg, abs=1e-4)  # blend 0
 
 
 def test_light_camera_visibility_is_exported_and_other_switches_are_refused(tmp_path):
@@ -145,9 +146,28 @@ def test_principled_pure_diffuse_is_accepted(tmp_path):
     np.testing.assert_allclose(package.materials["Matte"].color, (0.2, 0.4, 0.6), rtol=1e-6)
 
 
+def test_new_glass_and_glossy_nodes_export_with_their_default_distribution(tmp_path):
+    """A Glass or Glossy node as Blender creates it (Multiscatter GGX) is exported as such; GGX is
+    kept apart, and a smooth lobe is a delta lobe whatever its distribution."""
+    scene = blender_scenes.build("cornell", 16, tmp_path)
+    for name, idname in (("Frosted", "ShaderNodeBsdfGlass"), ("Satin", "ShaderNodeBsdfGlossy")):
+        material = bpy.data.materials.new(name)
+        node = material.node_tree.nodes.new(idname)
+        node.inputs["Roughness"].default_value = 0.4
+        material.node_tree.links.new(node.outputs[0], material.node_tree.nodes["Material Output"].inputs["Surface"])
+    bpy.data.materials["Satin"].node_tree.nodes["Glossy BSDF"].distribution = "GGX"
+    bpy.data.objects["Block"].data.materials[0] = bpy.data.materials["Frosted"]
+    blender_scenes.box(scene, "Panel", (0.5, 0.05, 0.5), (-0.4, 0.5, 0.3), bpy.data.materials["Satin"])
+    assert bpy.data.materials["Frosted"].node_tree.nodes["Glass BSDF"].distribution == "MULTI_GGX"
+    package = _export(scene, tmp_path)
+    frosted, satin = package.materials["Frosted"], package.materials["Satin"]
+    assert (frosted.type, frosted.multiscatter, frosted.roughness) == ("dielectric", True, pytest.approx(0.4))
+    assert (satin.type, satin.multiscatter) == ("conductor", False)
+
+
 def test_one_error_lists_every_unsupported_item(tmp_path):
     scene = blender_scenes.build("mirror", 16, tmp_path)
-    bpy.data.materials["Mirror"].node_tree.nodes["Glossy BSDF"].distribution = "MULTI_GGX"
+    bpy.data.materials["Mirror"].node_tree.nodes["Glossy BSDF"].distribution = "BECKMANN"
     bpy.data.materials["Mirror"].node_tree.nodes["Glossy BSDF"].inputs["Roughness"].default_value = 0.3
     mixed = bpy.data.materials.new("Mixed")
     tree = mixed.node_tree
@@ -156,10 +176,11 @@ def test_one_error_lists_every_unsupported_item(tmp_path):
     bpy.data.objects["Block"].data.materials[0] = mixed
     blender_scenes.light(scene, "POINT", "Soft", (0, 0, 1), 10.0, shadow_soft_size=0.1)
     scene.camera.data.dof.use_dof = True
+    scene.camera.data.dof.aperture_blades = 6
     with pytest.raises(ExportError) as error:
         _export(scene, tmp_path)
     message = str(error.value)
-    for needle in ("'Mirror'", "Multiscatter", "'Mixed'", "objects Block", "ShaderNodeMixShader",
-                   "light 'Soft'", "radius", "depth of field"):
+    for needle in ("'Mirror'", "BECKMANN", "'Mixed'", "objects Block", "ShaderNodeMixShader",
+                   "light 'Soft'", "radius", "6-bladed aperture"):
         assert needle in message
     assert not (tmp_path / "pkg").exists()

@@ -75,9 +75,14 @@ def _gather_camera(scene, depsgraph):
         raise Unsupported("the scene has no camera")
     obj = scene.camera.evaluated_get(depsgraph)
     data, render = obj.data, scene.render
+    dof = data.dof
     checks = ((data.type == "PERSP", f"type {data.type} (only perspective)"),
               (data.shift_x == 0 and data.shift_y == 0, "lens shift"),
-              (not data.dof.use_dof, "depth of field"),
+              (not dof.use_dof or dof.aperture_blades == 0, f"a {dof.aperture_blades}-bladed aperture (only "
+                                                            "round: Blades 0)"),
+              (not dof.use_dof or dof.aperture_ratio == 1.0, f"aperture ratio {dof.aperture_ratio:g} (only 1)"),
+              (not dof.use_dof or np.allclose(obj.matrix_world.to_scale(), 1.0, rtol=1e-6),
+               "depth of field on a scaled camera object (its scale would scale the lens)"),
               (render.pixel_aspect_x == render.pixel_aspect_y, "non-square pixels"))
     unsupported = [what for ok, what in checks if not ok]
     if unsupported:
@@ -85,10 +90,23 @@ def _gather_camera(scene, depsgraph):
     sensor = data.sensor_height if data.sensor_fit == "VERTICAL" else data.sensor_width
     resolution = tuple(int(r * render.resolution_percentage / 100) for r in
                        (render.resolution_x, render.resolution_y))
-    return Camera(to_world=_without_scale(np.array(obj.matrix_world, dtype=np.float64)),
-                  fov_deg=math.degrees(2.0 * math.atan(sensor / (2.0 * data.lens))),
-                  resolution=resolution, fov_axis=_FOV_AXIS[data.sensor_fit],
-                  near=data.clip_start, far=data.clip_end)
+    to_world = _without_scale(np.array(obj.matrix_world, dtype=np.float64))
+    camera = Camera(to_world=to_world, fov_deg=math.degrees(2.0 * math.atan(sensor / (2.0 * data.lens))),
+                    resolution=resolution, fov_axis=_FOV_AXIS[data.sensor_fit], near=data.clip_start,
+                    far=data.clip_end)
+    if dof.use_dof:
+        # Cycles' thin lens: aperture radius = focal length / (2 f-stop), the lens in mm.
+        camera.aperture_radius = data.lens * 1e-3 / (2.0 * max(dof.aperture_fstop, 1e-5))
+        camera.focus_distance = _focus_distance(dof, to_world, depsgraph)
+    return camera
+
+
+def _focus_distance(dof, to_world, depsgraph):
+    """Blender's focus distance: the Focus Object's distance along the view axis, else Distance."""
+    if dof.focus_object is None:
+        return max(float(dof.focus_distance), 1e-5)
+    target = np.array(dof.focus_object.evaluated_get(depsgraph).matrix_world, dtype=np.float64)[:3, 3]
+    return max(abs(float(np.dot(-to_world[:3, 2], target - to_world[:3, 3]))), 1e-5)
 
 
 def _without_scale(matrix):
@@ -186,14 +204,16 @@ def _check_light(light):
 
 
 def _area_light(light, matrix, name, color):
+    """Rectangle (square) or disk; an ellipse is the package's disk of diameter ``size`` with its
+    local Y scaled by ``size_y / size`` (the uniform density of a disk stays uniform under the map)."""
     if not math.isclose(light.spread, math.pi, rel_tol=1e-6):
         raise Unsupported(f"area light {light.name!r} has spread {math.degrees(light.spread):g} deg; 180 is required")
     if not light.normalize:
         raise Unsupported(f"area light {light.name!r} has Normalize off; turn it on")
     shape = _AREA_SHAPES[light.shape]
     size_y = light.size_y if light.shape in ("RECTANGLE", "ELLIPSE") else light.size
-    if light.shape == "ELLIPSE" and size_y != light.size:
-        raise Unsupported(f"area light {light.name!r} is an ellipse; only disks (equal sizes) are supported")
+    if shape == "disk" and light.size > 0.0:
+        matrix = matrix @ np.diag([1.0, size_y / light.size, 1.0, 1.0])
     entry = Light("area", name, to_world=tuple(map(tuple, matrix)), shape=shape,
                   size=(light.size, size_y) if shape == "rectangle" else (light.size,))
     area = entry.area()
@@ -204,15 +224,16 @@ def _area_light(light, matrix, name, color):
 
 
 def _spot_light(light, matrix, name, intensity):
-    if light.spot_blend != 0.0:
-        raise Unsupported(f"spot light {light.name!r} has blend {light.spot_blend:g}; Cycles' smoothstep edge "
-                          "has no Mitsuba equivalent, set it to 0")
+    """A spot of radius 0: cutoff = half the Spot Size; Spot Blend b ends Cycles' smoothstep at
+    ``cos w = cos c + (1 - cos c) b``, the package's ``beam_width_deg`` w (trainer/render/mitsuba/spot.py)."""
     scale = np.linalg.norm(matrix[:3, :3], axis=0)
     if not np.allclose(scale, scale[0], rtol=1e-6):
         raise Unsupported(f"spot light {light.name!r} is scaled non-uniformly (an elliptic cone)")
-    cutoff = math.degrees(light.spot_size) / 2.0
+    half = light.spot_size / 2.0
+    cos_beam = math.cos(half) + (1.0 - math.cos(half)) * min(max(light.spot_blend, 0.0), 1.0)
+    cutoff = math.degrees(half)
     return Light("spot", name, to_world=tuple(map(tuple, _without_scale(matrix))), intensity=intensity,
-                 cutoff_deg=cutoff, beam_width_deg=cutoff)
+                 cutoff_deg=cutoff, beam_width_deg=min(math.degrees(math.acos(min(cos_beam, 1.0))), cutoff))
 
 
 # ---- meshes -----------------------------------------------------------------------------------

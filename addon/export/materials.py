@@ -5,9 +5,11 @@ Only node setups whose Cycles rendering has an exact Mitsuba counterpart are acc
 collects the reasons of every object / material and reports them together.
 """
 
+import math
 import os
 
 import bpy
+import numpy as np
 
 from ..core.scene_package import IDENTITY, SMOOTH_ALPHA, Material, Texture, World
 
@@ -75,19 +77,19 @@ def _diffuse(node, textures):
 
 def _glossy(node, textures):
     roughness = _value(node, "Roughness")
-    _require_ggx(node, roughness)
     _require_value(node, "Anisotropy", 0.0, "anisotropic lobes are not supported")
-    return Material("conductor", color=_color(node.inputs["Color"], textures), roughness=roughness)
+    return Material("conductor", color=_color(node.inputs["Color"], textures), roughness=roughness,
+                    multiscatter=_multiscatter(node, roughness))
 
 
 def _glass(node, textures):
     roughness = _value(node, "Roughness")
-    _require_ggx(node, roughness)
     _require_value(node, "Thin Film Thickness", 0.0, "thin film is not supported")
     ior = _value(node, "IOR")
     if ior <= 1.0:
         raise Unsupported(f"node {node.name!r} has IOR {ior}; the package needs IOR > 1")
-    return Material("dielectric", color=_color(node.inputs["Color"], textures), roughness=roughness, ior=ior)
+    return Material("dielectric", color=_color(node.inputs["Color"], textures), roughness=roughness, ior=ior,
+                    multiscatter=_multiscatter(node, roughness))
 
 
 def _emission(node, textures):
@@ -99,6 +101,7 @@ def _emission(node, textures):
 _PRINCIPLED_OFF = {"Transmission Weight": 0.0, "Coat Weight": 0.0, "Sheen Weight": 0.0,
                    "Subsurface Weight": 0.0, "Emission Strength": 0.0, "Thin Film Thickness": 0.0,
                    "Anisotropic": 0.0, "Alpha": 1.0}
+# Distribution -> Multiscatter GGX energy compensation (the same for the Glossy and Glass nodes).
 _PRINCIPLED_DISTRIBUTIONS = {"GGX": False, "MULTI_GGX": True}
 
 
@@ -146,11 +149,13 @@ _BSDFS = {
 }
 
 
-def _require_ggx(node, roughness):
-    # A zero roughness is a delta lobe whatever the distribution; otherwise only plain GGX matches.
-    if roughness > 0.0 and node.distribution != "GGX":
-        hint = " (Multiscatter GGX is 1-1.5% brighter than GGX)" if node.distribution == "MULTI_GGX" else ""
-        raise Unsupported(f"node {node.name!r} uses the {node.distribution} distribution{hint}; set GGX")
+def _multiscatter(node, roughness):
+    """Whether a Glossy / Glass node's lobe is Multiscatter GGX; a zero roughness is a delta lobe
+    whatever the distribution, otherwise only GGX and Multiscatter GGX are reproduced."""
+    if roughness > 0.0 and node.distribution not in _PRINCIPLED_DISTRIBUTIONS:
+        raise Unsupported(f"node {node.name!r} uses the {node.distribution} distribution; "
+                          f"use {' or '.join(_PRINCIPLED_DISTRIBUTIONS)}")
+    return _PRINCIPLED_DISTRIBUTIONS.get(node.distribution, False)
 
 
 def _value(node, name):
@@ -244,19 +249,61 @@ def gather_world(world, textures):
     if not color.is_linked:
         return _constant(_emitted(background, "Color", "Strength"))
     node = _linked_node(color)
+    if node.bl_idname == "ShaderNodeTexSky":
+        raise Unsupported(f"world {world.name!r} uses the Sky Texture {node.name!r} (not supported: bake it "
+                          "to an equirectangular image and use an Environment Texture)")
     if node.bl_idname != "ShaderNodeTexEnvironment" or node.image is None:
         raise Unsupported(f"world {world.name!r}: the Background colour must be a constant or an "
                           f"Environment Texture with an image, not {node.name!r} ({node.bl_idname})")
-    if node.inputs["Vector"].is_linked or node.projection != "EQUIRECTANGULAR":
-        raise Unsupported(f"world {world.name!r}: Environment Texture {node.name!r} must be "
-                          "equirectangular with unlinked Vector")
+    if node.projection != "EQUIRECTANGULAR":
+        raise Unsupported(f"world {world.name!r}: Environment Texture {node.name!r} must be equirectangular")
+    rotation = _environment_rotation(world, node.inputs["Vector"])
     if _colorspace(node.image) != "linear":
         raise Unsupported(f"world {world.name!r}: environment image {node.image.name!r} must be linear (EXR/HDR)")
     strength = _value(background, "Strength")
     if strength == 0.0:
         return None
+    to_world = _rotation_z(-rotation) @ np.array(ENVMAP_TO_WORLD)
     return World("envmap", texture=_texture_file(node.image, textures), strength=strength,
-                 to_world=ENVMAP_TO_WORLD)
+                 to_world=tuple(map(tuple, to_world)))
+
+
+def _environment_rotation(world, vector):
+    """The angle about Z by which a Mapping node turns the lookup direction (0 when unlinked).
+
+    Blender looks the map up at ``R d`` for a world direction ``d`` (Mapping types Point and
+    Vector; Texture applies ``R^-1``); only ``Texture Coordinate > Generated -> Mapping`` with a
+    rotation about Z, no location and unit scale is reproduced.
+    """
+    if not vector.is_linked:
+        return 0.0
+    mapping = _linked_node(vector)
+    where = f"world {world.name!r}: the Environment Texture's Vector"
+    if mapping.bl_idname != "ShaderNodeMapping" or mapping.vector_type not in ("POINT", "VECTOR", "TEXTURE"):
+        raise Unsupported(f"{where} must come from a Mapping node (Point, Vector or Texture), not "
+                          f"{mapping.name!r} ({mapping.bl_idname})")
+    source = mapping.inputs["Vector"]
+    if not (source.is_linked and _linked_node(source).bl_idname == "ShaderNodeTexCoord"
+            and source.links[0].from_socket.name == "Generated"):
+        raise Unsupported(f"{where}: Mapping {mapping.name!r} must map Texture Coordinate > Generated")
+    location, angles, scale = (_vector(mapping, name) for name in ("Location", "Rotation", "Scale"))
+    if angles[0] != 0.0 or angles[1] != 0.0 or scale != (1.0, 1.0, 1.0) or (
+            mapping.vector_type == "POINT" and location != (0.0, 0.0, 0.0)):
+        raise Unsupported(f"{where}: Mapping {mapping.name!r} may only rotate about Z (rotation {angles}, "
+                          f"location {location}, scale {scale})")
+    return -angles[2] if mapping.vector_type == "TEXTURE" else angles[2]
+
+
+def _vector(node, name):
+    socket = node.inputs[name]
+    if socket.is_linked:
+        raise Unsupported(f"node {node.name!r} has its {name} input linked (only constants are supported)")
+    return tuple(float(v) for v in socket.default_value)
+
+
+def _rotation_z(angle):
+    c, s = math.cos(angle), math.sin(angle)
+    return np.array([[c, -s, 0.0, 0.0], [s, c, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
 
 
 def _constant(radiance):

@@ -2,8 +2,8 @@
 
 Meshes are read, degenerate triangles dropped, and placed in world space by ``trainer/render/geometry.py`` (so
 the scene's bounding box and the emitter offsets are world-space facts).  Conversions:
-opaque BSDFs inside ``twosided`` (the Principled BSDF, ``principled.py``, is two-sided itself); GGX with ``alpha = roughness**2`` and smooth below
-``SMOOTH_ALPHA``; light objects (rectangles, disks, spheres) are one-sided emitters with a ``null`` BSDF (they do not block
+opaque BSDFs inside ``twosided`` (the Principled BSDF, ``principled.py``, is two-sided itself); rough Glossy and
+Glass as Cycles' GGX closures (``microfacet.py``, alpha = roughness**2) and smooth below ``SMOOTH_ALPHA``; light objects (rectangles, disks, spheres) are one-sided emitters with a ``null`` BSDF (they do not block
 camera or BSDF rays; see the tracer for shadow rays); an emissive mesh emits from both sides as
 two copies, the second flipped and moved behind the first by a tiny world-space offset, because a
 Mitsuba ``area`` emitter emits from its front side only.
@@ -28,7 +28,10 @@ import numpy as np
 from addon.core import scene_package as sp
 from trainer.render.geometry import EMITTER_OFFSET, UnitSize, flipped_behind, world_mesh
 from trainer.render import mitsuba as _variant  # noqa: F401  (selects llvm_ad_rgb)
+from trainer.render.mitsuba import microfacet as _microfacet  # noqa: F401  (registers autoblend_microfacet)
 from trainer.render.mitsuba import principled as _principled  # noqa: F401  (registers autoblend_principled)
+from trainer.render.mitsuba import spot as _spot  # noqa: F401  (registers autoblend_spot)
+from trainer.render.mitsuba import thinlens as _thinlens  # noqa: F401  (registers autoblend_thinlens)
 
 # Local -Z (Blender's emitting direction) onto Mitsuba's local +Z.
 FLIP_Z = np.diag([1.0, -1.0, -1.0, 1.0])
@@ -161,16 +164,15 @@ def _bsdf(material, root):
                 "specular_ior_level": material.specular_ior_level,
                 "specular_tint": mi.ScalarColor3f(*material.specular_tint),
                 "multiscatter": material.multiscatter, "diffuse_roughness": material.diffuse_roughness}
+    if alpha > 0.0:  # rough Glossy or Glass: Cycles' GGX closures (microfacet.py)
+        return {"type": "autoblend_microfacet", "color": color, "roughness": material.roughness,
+                "ior": material.ior if material.type == "dielectric" else 0.0,
+                "multiscatter": material.multiscatter}
     if material.type == "conductor":
-        lobe = {"type": "conductor", "material": "none", "specular_reflectance": color}
-        if alpha > 0.0:
-            lobe.update(type="roughconductor", distribution="ggx", alpha=alpha)
-        return {"type": "twosided", "bsdf": lobe}
-    lobe = {"type": "dielectric", "int_ior": material.ior, "ext_ior": 1.0,
+        return {"type": "twosided", "bsdf": {"type": "conductor", "material": "none",
+                                             "specular_reflectance": color}}
+    return {"type": "dielectric", "int_ior": material.ior, "ext_ior": 1.0,
             "specular_reflectance": color, "specular_transmittance": _color(material.color, root)}
-    if alpha > 0.0:
-        lobe.update(type="roughdielectric", distribution="ggx", alpha=alpha)
-    return lobe
 
 
 def _area(radiance):
@@ -188,7 +190,7 @@ def _light(light, unit):
                 "emitter": {"type": "area", "radiance": _rgb(light.radiance)}}
     if light.type == "spot":
         origin, forward, up = m[:3, 3], -m[:3, 2], m[:3, 1]
-        return {"type": "spot", "intensity": _rgb(unit.intensity(light.intensity)),
+        return {"type": "autoblend_spot", "intensity": mi.ScalarColor3f(*unit.intensity(light.intensity)),
                 "cutoff_angle": light.cutoff_deg, "beam_width": light.beam_width_deg,
                 "to_world": mi.ScalarTransform4f().look_at(origin, origin + forward, up)}
     half = np.array(light.size, dtype=np.float64) / 2.0
@@ -202,7 +204,10 @@ def _sensor(cam, unit):
     m = unit.matrix(cam.to_world)
     origin, forward, up = m[:3, 3], -m[:3, 2], m[:3, 1]
     width, height = cam.resolution
-    return {"type": "perspective", "fov": cam.fov_deg, "fov_axis": cam.fov_axis,
+    lens = {} if cam.aperture_radius <= 0.0 else {
+        "type": "autoblend_thinlens", "aperture_radius": cam.aperture_radius * unit.scale,
+        "focus_distance": cam.focus_distance * unit.scale}
+    return {"type": "perspective", "fov": cam.fov_deg, "fov_axis": cam.fov_axis, **lens,
             "near_clip": cam.near * unit.scale, "far_clip": cam.far * unit.scale,
             "to_world": mi.ScalarTransform4f().look_at(origin, origin + forward, up),
             "film": {"type": "hdrfilm", "width": width, "height": height,
