@@ -48,12 +48,14 @@ ALGORITHMS = {algorithm.name: algorithm for algorithm in (
     Algorithm("cycles_path", "blender", "groups", "Cycles path tracing"),
     Algorithm("cycles_guiding", "blender", "groups", "Cycles path tracing with path guiding"),
     # path 2: Cycles' dielectric convention (no 1/eta^2 per refraction)
-    Algorithm("path", "mitsuba", "classes", "Mitsuba 3 tagged path tracer", 2,
+    #      3: Cycles' rough Glossy / Glass (autoblend_microfacet), spot blend, thin lens
+    Algorithm("path", "mitsuba", "classes", "Mitsuba 3 tagged path tracer", 3,
               "trainer.render.mitsuba.tagged_path:TaggedPath"),
     # sppm 2: envmap photon origins on the disk perpendicular to the world direction;
     #      3: Cycles' dielectric convention (eye paths and photons)
     #      4: initial radius at most 1.5 pixel footprints (binds above ~250x250 pixels)
-    Algorithm("sppm", "mitsuba", "classes", "stochastic progressive photon mapping on Mitsuba 3", 4,
+    #      5: Cycles' rough Glossy / Glass (autoblend_microfacet), spot blend, thin lens
+    Algorithm("sppm", "mitsuba", "classes", "stochastic progressive photon mapping on Mitsuba 3", 5,
               "trainer.render.mitsuba.sppm:SPPM"),
     Algorithm("lux_bdpt", "luxcore", "none", "LuxCore BIDIRCPU (BDPT)", 1,
               settings={"renderengine.type": "BIDIRCPU", **_SOBOL}),
