@@ -145,7 +145,8 @@ def _parse_left(text):
 
 @pytest.mark.slow
 def test_batch_progress_lines_say_the_time_left(tmp_path):
-    """A real equal-time batch job (2 s per algorithm, 32x32): its bar follows its time by design
+    """A real equal-time batch job (4 s per algorithm, 32x32: the Mitsuba budget is charged from
+    its scene loading, and at 2 s its first pass took 85% of it): its bar follows its time by design
     (each render is 40% of it), so the pace so far estimates the rest."""
     bpy = pytest.importorskip("bpy")
     from testing import blender_scenes
@@ -154,7 +155,7 @@ def test_batch_progress_lines_say_the_time_left(tmp_path):
     blend = tmp_path / "cornell.blend"
     bpy.ops.wm.save_as_mainfile(filepath=str(blend))
     env = dict(os.environ, BLENDER_USER_RESOURCES=str(ROOT / ".blender-user"))
-    batch = subprocess.Popen([sys.executable, str(ROOT / "addon" / "batch.py"), str(blend), "--time", "2",
+    batch = subprocess.Popen([sys.executable, str(ROOT / "addon" / "batch.py"), str(blend), "--time", "4",
                               "--out", str(tmp_path / "out")], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                              text=True, env=env, cwd=ROOT)
     lines = [(time.monotonic(), line.rstrip("\n")) for line in batch.stdout]
