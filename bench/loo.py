@@ -46,9 +46,9 @@ QUICK = trainset.Config(resolution=16, budgets=(0.1, 0.2, 0.4), runs=2, referenc
 MAX_PIXELS = 1024  # per capture: 4096 took ~200 s per forest on the full set here
 
 
-def leave_one_out(dataset, out_dir, max_pixels=MAX_PIXELS, seed=0):
-    """(records, seconds per forest): ``trainer.evaluate.loo.leave_one_out`` with a weight-map PNG per
-    held-out scene."""
+def leave_one_out(dataset, out_dir, max_pixels=MAX_PIXELS, seed=0, held_out_scenes=None):
+    """(records, seconds per forest): ``trainer.evaluate.loo.leave_one_out`` (of ``held_out_scenes``,
+    default all) with a weight-map PNG per held-out scene."""
     train_times = []
 
     def weight_map(held_out, forest, names, train_s):
@@ -56,7 +56,7 @@ def leave_one_out(dataset, out_dir, max_pixels=MAX_PIXELS, seed=0):
         capture = dataset.load(held_out, dataset.budgets(held_out)[0], 0)
         _weight_png(pathlib.Path(out_dir) / f"weights_{held_out}.png", capture, forest_weights(forest, names, capture))
 
-    records = loo.leave_one_out(dataset, max_pixels, seed, on_forest=weight_map)
+    records = loo.leave_one_out(dataset, max_pixels, seed, on_forest=weight_map, held_out_scenes=held_out_scenes)
     return records, float(np.mean(train_times))
 
 
@@ -73,7 +73,9 @@ def _weight_png(path, capture, predicted):
     write_bytes(path, buffer.getvalue())
 
 
-def figures(records, train_s):
+def figures(records, train_s=None, prefix="loo"):
+    """The figures of error records, named ``<prefix>_...``: ``loo`` for the leave-one-out,
+    ``test`` for a final model on the test split (``bench/testsplit.py``); ``train_s`` when given."""
     def fraction(ratios, test):
         return float(np.mean([test(v) for v in ratios.values()])) if ratios else float("nan")
 
@@ -81,17 +83,18 @@ def figures(records, train_s):
     over_worse = per_scene_ratios(records, "forest", "worse")
     over_better = per_scene_ratios(records, "forest", "better")
     over_expected = per_scene_ratios(records, "forest", "expected_optimal")
-    return [
-        {"name": "loo_scenes_blend_lt_average", "value": fraction(over_average, lambda v: v < 1), "unit": "fraction"},
-        {"name": "loo_scenes_blend_le_worse", "value": fraction(over_worse, lambda v: v <= 1), "unit": "fraction"},
-        {"name": "loo_scenes_blend_lt_better_fulltime", "value": fraction(over_better, lambda v: v < 1),
+    result = [
+        {"name": "scenes_blend_lt_average", "value": fraction(over_average, lambda v: v < 1), "unit": "fraction"},
+        {"name": "scenes_blend_le_worse", "value": fraction(over_worse, lambda v: v <= 1), "unit": "fraction"},
+        {"name": "scenes_blend_lt_better_fulltime", "value": fraction(over_better, lambda v: v < 1),
          "unit": "fraction"},
-        {"name": "loo_median_blend_over_average", "value": float(np.median(list(over_average.values()))),
+        {"name": "median_blend_over_average", "value": float(np.median(list(over_average.values()))),
          "unit": "relMSE ratio"},
-        {"name": "loo_median_blend_over_expected_optimal", "value": float(np.median(list(over_expected.values()))),
+        {"name": "median_blend_over_expected_optimal", "value": float(np.median(list(over_expected.values()))),
          "unit": "relMSE ratio"},
-        {"name": "train_s", "value": train_s, "unit": "s"},
     ]
+    result = [{**figure, "name": f"{prefix}_{figure['name']}"} for figure in result]
+    return result + ([{"name": "train_s", "value": train_s, "unit": "s"}] if train_s is not None else [])
 
 
 def scene_table(records):

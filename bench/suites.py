@@ -8,7 +8,7 @@ import importlib
 import json
 import sys
 
-SUITES = ("bench.core", "bench.forest", "bench.mitsuba", "bench.memory", "bench.loo")
+SUITES = ("bench.core", "bench.forest", "bench.mitsuba", "bench.memory", "bench.loo", "bench.testsplit")
 
 
 def _load(module_name):

@@ -1,14 +1,19 @@
 """The Blender half of a training-set capture: export a .blend to a scene package, render Cycles.
 
     python -m blend_files.cycles_capture SCENE.blend --package DIR --resolution 64 \
-        --max-path-length 10 [--plan PLAN.json]
+        --max-path-length 10 [--plan PLAN.json] [--random-seed N]
 
 ``trainer/data/trainset.py`` runs this in a subprocess (the trainer never imports bpy).  The scene is
 rendered at ``--resolution`` x ``--resolution`` pixels; the package is exported at that resolution
 so that Mitsuba renders the same pixels.  ``PLAN.json`` lists the Cycles renders to make, one at a
 time, as ``[{"out": "x.exr", "time_s": 0.5, "seed": 3}, ...]``; each EXR (addon/cycles.py) is written
 atomically, then its sidecar ``x.exr.json`` (what ``render_cycles`` returned plus the budget):
-a file with its sidecar is complete.  One line per render goes to stdout.
+a file with its sidecar is complete, and a complete file is not rendered again (a killed build
+resumes).  One line per render goes to stdout.
+
+``--random-seed N``: SCENE.blend is the training set's random scene of seed N
+(``random_scene.training_scene``); when the file does not exist yet it is generated and saved
+there first (atomically: written beside it, then renamed), so a resumed capture reuses it.
 """
 
 import argparse
@@ -26,6 +31,7 @@ def parse_args(argv):
     parser.add_argument("--resolution", type=int, required=True, help="width and height in pixels")
     parser.add_argument("--max-path-length", type=int, required=True, help="segments, as Mitsuba's max_depth")
     parser.add_argument("--plan", type=pathlib.Path, help="JSON list of Cycles renders to make")
+    parser.add_argument("--random-seed", type=int, help="generate SCENE.blend as this seed's random scene if missing")
     return parser.parse_args(argv)
 
 
@@ -36,8 +42,29 @@ def write_sidecar(out, info):
     os.replace(tmp, sidecar)
 
 
+def rendered(step):
+    """Whether ``step``'s file and its sidecar exist, for the same budget and seed."""
+    sidecar = pathlib.Path(f"{step['out']}.json")
+    if not (sidecar.is_file() and pathlib.Path(step["out"]).is_file()):
+        return False
+    info = json.loads(sidecar.read_text("utf-8"))
+    return info.get("time_s") == step["time_s"] and info.get("seed") == step["seed"]
+
+
+def generate(blend_file, seed):
+    """Save the training set's random scene of ``seed`` to ``blend_file`` atomically."""
+    from blend_files import random_scene
+    from testing import blender_parts
+    random_scene.training_scene(seed)
+    # Same folder, so the paths made relative to it (the sky map) stay right after the rename.
+    tmp = blender_parts.save(blend_file.with_name(f".{blend_file.stem}.tmp.blend"))
+    os.replace(tmp, blend_file)
+
+
 def main(argv):
     args = parse_args(argv)
+    if args.random_seed is not None and not args.blend_file.is_file():
+        generate(args.blend_file, args.random_seed)
     if not args.blend_file.is_file():
         print(f"error: blend file not found: {args.blend_file}", file=sys.stderr)
         return 2
@@ -52,9 +79,11 @@ def main(argv):
     export_scene(scene, bpy.context.evaluated_depsgraph_get(), args.package, args.max_path_length)
     plan = json.loads(args.plan.read_text("utf-8")) if args.plan else []
     for i, step in enumerate(plan):
+        if rendered(step):
+            continue  # rendered before the capture was killed, not filed yet: kept (resume)
         info = render_cycles(scene, step["out"], time_s=step["time_s"], seed=step["seed"],
                              max_path_length=args.max_path_length, guiding=step.get("guiding", False))
-        write_sidecar(step["out"], {**info, "time_s": step["time_s"]})
+        write_sidecar(step["out"], {**info, "time_s": step["time_s"], "seed": step["seed"]})
         print(f"cycles {i + 1}/{len(plan)} {step['time_s']:g} s seed {step['seed']}: "
               f"{info['samples']} samples in {info['render_s']:.2f} s", flush=True)
     return 0

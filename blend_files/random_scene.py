@@ -1,6 +1,6 @@
 """Procedural random training scenes: geometry, materials, lights and camera drawn from one seed.
 
-    python -m blend_files.random_scene --seed 7 [--out DIR] [--resolution 64] [--count 1] [--hard]
+    python -m blend_files.random_scene --seed 7 [--out DIR] [--resolution 64] [--count 1] [--hard] [--varied]
 
 The paper names random scenes as future work; these give the forest more variety than ten hand-made
 scenes.  A scene is a room (open front, random size and wall colours) with 2-6 objects (box, ball,
@@ -17,6 +17,13 @@ facing the camera, nested glass, a thin glass slab, two mirrors facing each othe
 each light's ``visible_camera`` and, one time in four each, scales the whole scene by 1e-3 or 1e3
 (light powers by the square, so the image stays the same).  The draws come after the plain
 scene's, so a seed's plain scene is the same with or without them.
+
+``varied=True`` (the training set's random scenes, ``training_scene``) draws from a second stream of
+the seed, so the plain and hard draws stay as they were, each of ``VARIED_FEATURES`` by its own
+chance: Principled BSDFs on some objects (metal, dielectric specular over a diffuse base, Oren-Nayar
+diffuse; the ranges ``addon/export/materials.py`` exports), a sphere light (a point light of radius
+> 0, Soft Falloff off: exported exactly), the bundled sky map as the world, and a window in the back
+wall (a sky outside, glazed half of the time).
 """
 
 import pathlib
@@ -121,6 +128,68 @@ HARD_FEATURES = {f.__name__: f for f in (emitter_in_glass, water_sheet, facing_l
                                          facing_mirrors)}
 
 
+def principled_objects(scene, rng, room, wall):
+    """About half of the objects get a Principled BSDF: metal, dielectric specular or Oren-Nayar."""
+    for obj in [o for o in scene.objects if o.name.startswith("Obj")]:
+        if rng.random() < 0.5:
+            obj.data.materials[0] = random_principled(rng, f"{obj.name}Principled")
+
+
+def random_principled(rng, name):
+    """A Principled BSDF the exporter takes: roughness 0.1-0.7 (a smooth layer over a diffuse base
+    is refused, SPPM cannot gather it), IOR 1.3-1.8, no transmission, coat or sheen."""
+    color = (*rng.uniform(0.2, 0.9, 3), 1.0)
+    kind = rng.choice(["metal", "specular", "oren_nayar"])
+    if kind == "metal":
+        return blocks.principled(name, **{"Base Color": color, "Metallic": 1.0, "Roughness": rng.uniform(0.1, 0.7)})
+    if kind == "specular":
+        return blocks.principled(name, **{"Base Color": color, "Roughness": rng.uniform(0.1, 0.7),
+                                          "IOR": rng.uniform(1.3, 1.8), "Specular IOR Level": rng.uniform(0.2, 1.0)})
+    return blocks.principled(name, **{"Base Color": color, "Specular IOR Level": 0.0,
+                                      "Diffuse Roughness": rng.uniform(0.2, 1.0)})
+
+
+def sphere_light(scene, rng, room, wall):
+    """A point light of radius 2-15 cm high in the room, Soft Falloff off (a sphere light exactly)."""
+    width, depth, height = room
+    light = blocks.light(scene, "POINT", "SphereLight", (rng.uniform(-0.3, 0.3) * width, rng.uniform(-0.3, 0.3) * depth,
+                                                         rng.uniform(0.8, 0.9) * height),
+                         rng.uniform(20, 100), shadow_soft_size=rng.uniform(0.02, 0.15))
+    light.data.use_soft_falloff = False
+
+
+def sky(scene, rng, room, wall):
+    """The bundled equirectangular sky as the world, at a random strength (0.3-2)."""
+    world = blocks.environment_world(scene, HERE / SKY_FILE)
+    world.node_tree.nodes["Background"].inputs["Strength"].default_value = rng.uniform(0.3, 2.0)
+    # Cycles rebuilds its 1024^2 importance map for every render: 3-6 s of a 0.25 s render here.
+    # The map is 64x32, so 64 loses nothing; sampling only, the image's expectation is the same.
+    world.cycles.sampling_method = "MANUAL"
+    world.cycles.sample_map_resolution = 64
+
+
+def window(scene, rng, room, wall):
+    """A back wall around a window (open, or glazed half of the time); ``build`` puts the sky outside."""
+    width, depth, height = room
+    w, h = rng.uniform(0.3, 0.6) * width, rng.uniform(0.25, 0.5) * height
+    x, z = rng.uniform(-0.5, 0.5) * (width - w), rng.uniform(0.35, 0.6) * height
+    y, t = depth / 2, 0.05
+    left, right, bottom, top = x - w / 2, x + w / 2, z - h / 2, z + h / 2
+    for name, (x0, x1, z0, z1) in (("Sill", (-width / 2, width / 2, 0, bottom)),
+                                   ("Lintel", (-width / 2, width / 2, top, height)),
+                                   ("PierL", (-width / 2, left, bottom, top)), ("PierR", (right, width / 2, bottom, top))):
+        blocks.box(scene, f"Window{name}", (x1 - x0, t, z1 - z0), ((x0 + x1) / 2, y + t / 2, (z0 + z1) / 2), wall)
+    if rng.random() < 0.5:
+        blocks.box(scene, "WindowPane", (w, 0.01, h), (x, y + t / 2, z), blocks.glass("WindowGlass", 1.5))
+
+
+# Seeds of the second stream: (seed, VARIED_STREAM), independent of the plain scene's stream.
+VARIED_STREAM = 1
+VARIED_FEATURES = {f.__name__: f for f in (principled_objects, sphere_light, sky, window)}
+VARIED_CHANCES = {"principled_objects": 0.6, "sphere_light": 0.4, "sky": 0.25, "window": 0.3}
+SKY_FILE = "sky.exr"
+
+
 def _floor_spot(rng, room):
     return rng.uniform(-0.3, 0.3) * room[0], rng.uniform(-0.3, 0.3) * room[1]
 
@@ -152,16 +221,22 @@ def rescale(scene, s):
             obj.data.energy *= s * s
 
 
-def build(seed, resolution=blocks.DEFAULT_RESOLUTION, hard=False):
-    """Reset Blender and build the random scene of ``seed`` (with ``HARD_FEATURES`` when ``hard``);
-    returns the scene.  ``scene["autoblend_hard"]`` names what ``hard`` added."""
+def build(seed, resolution=blocks.DEFAULT_RESOLUTION, hard=False, varied=False):
+    """Reset Blender and build the random scene of ``seed`` (with ``HARD_FEATURES`` when ``hard``,
+    ``VARIED_FEATURES`` when ``varied``); returns the scene.  ``scene["autoblend_hard"]`` and
+    ``scene["autoblend_varied"]`` name what they added."""
     rng = np.random.default_rng(seed)
+    extra = np.random.default_rng([seed, VARIED_STREAM])
+    chosen = [name for name, chance in VARIED_CHANCES.items() if extra.random() < chance] if varied else []
+    if "window" in chosen and "sky" not in chosen:  # a window needs a sky outside it
+        chosen.insert(chosen.index("window"), "sky")
     scene = blocks.new_scene(resolution)
     scene.name = f"random_{seed}"
     width, depth, height = rng.uniform(1.6, 3.0), rng.uniform(1.6, 3.0), rng.uniform(1.6, 2.6)
     walls = {face: blocks.diffuse(f"Wall_{face}", tuple(rng.uniform(0.1, 0.85, 3)))
              for face in ("floor", "ceiling", "back", "left", "right")}
-    blocks.room(scene, "Room", (width, depth, height), walls)
+    # The window replaces the back wall; its colour is still drawn, so the draws after it stay.
+    blocks.room(scene, "Room", (width, depth, height), walls, omit=("front", "back") if "window" in chosen else ("front",))
     for i in range(int(rng.integers(2, 7))):
         random_object(scene, rng, i, (width / 2, depth / 2))
     for i in range(int(rng.integers(1, 3))):
@@ -176,7 +251,17 @@ def build(seed, resolution=blocks.DEFAULT_RESOLUTION, hard=False):
                   (90 - rng.uniform(0, 12), 0, 0), lens=rng.uniform(24, 40))
     if hard:
         add_hard_features(scene, rng, (width, depth, height))
+    for name in chosen:
+        VARIED_FEATURES[name](scene, extra, (width, depth, height), walls["back"])
+    if varied:
+        scene["autoblend_varied"] = ",".join(chosen)
     return scene
+
+
+def training_scene(seed, resolution=blocks.DEFAULT_RESOLUTION):
+    """The training set's random scene of ``seed``: hard and varied (water, glass enclosures,
+    mirrors, Principled materials, sphere lights, sky, windows)."""
+    return build(seed, resolution, hard=True, varied=True)
 
 
 def main(argv):
@@ -187,9 +272,10 @@ def main(argv):
     parser.add_argument("--out", type=pathlib.Path, default=HERE / "random")
     parser.add_argument("--resolution", type=int, default=blocks.DEFAULT_RESOLUTION)
     parser.add_argument("--hard", action="store_true", help="add the agreement fuzzing's hard features")
+    parser.add_argument("--varied", action="store_true", help="add Principled materials, sphere lights, sky, windows")
     args = parser.parse_args(argv)
     for seed in range(args.seed, args.seed + args.count):
-        build(seed, args.resolution, args.hard)
+        build(seed, args.resolution, args.hard, args.varied)
         print(blocks.save(args.out / f"random_{seed}.blend"), flush=True)
 
 

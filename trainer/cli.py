@@ -60,6 +60,18 @@ def positive(limit):
     return bounded(int, 1, limit, f"an integer in [1, {limit}]")
 
 
+def seed_ranges(text):
+    """An argparse type: ``0-59`` or ``0-9,20,30-35`` -> the sorted seeds it names."""
+    seeds = set()
+    for part in text.split(","):
+        low, _, high = part.partition("-")
+        first, last = SEED(low.strip()), SEED((high or low).strip())
+        if last < first:
+            raise argparse.ArgumentTypeError(f"{part!r}: a range runs from low to high, e.g. 0-59")
+        seeds.update(range(first, last + 1))
+    return sorted(seeds)
+
+
 def check_output_file(option, path):
     """An output file's folder must exist and the path must not be a folder: checked before work."""
     path = pathlib.Path(path)
@@ -140,7 +152,8 @@ def _trainset(args):
         config = Config(**{name: value for name, value in given.items() if value is not None})
     except ValueError as err:
         raise UsageError(str(err)) from None
-    build_from_folder(args.out, args.blend_files, args.scenes, config, args.scheduler, args.share, args.model)
+    build_from_folder(args.out, args.blend_files, args.scenes, config, args.scheduler, args.share, args.model,
+                      args.random_seeds)
 
 
 def _render(args):
@@ -192,6 +205,9 @@ COMMANDS = [
         (("--out",), dict(required=True, type=pathlib.Path, help="dataset folder (created or resumed)")),
         (("--blend-files",), dict(type=pathlib.Path, default=BLEND_FILES, help="folder of .blend scenes")),
         (("--scenes",), dict(nargs="*", help="scene names (default: every .blend in the folder)")),
+        (("--random-seeds",), dict(type=seed_ranges, default=[], metavar="SEEDS",
+                                   help="also the random scenes of these seeds, e.g. 0-59 or 0-9,20 "
+                                        "(1000-1019 are the test split, refused)")),
         # Unset options take trainer.data.trainset.Config's defaults.
         (("--resolution",), dict(type=positive(1 << 13), help="image width and height in pixels")),
         (("--budgets",), dict(type=SECONDS, nargs="+", help="render time budgets in seconds")),

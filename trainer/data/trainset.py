@@ -26,6 +26,14 @@ Resumable: a render whose file already holds the same algorithm, budget and seed
 lists a scene only once all its files exist, and is rewritten (atomically) after every scene.
 ``trainset.json`` records the configuration; resuming with a different one is refused.
 
+Random scenes: ``build(..., random_seeds=[0, 1, ...])`` adds the training set's random scene of each
+seed (``blend_files/random_scene.py``'s ``training_scene``, scene name ``random_<seed>``) beside the
+.blend files; the capture generates it into ``.work/random_<seed>/scene.blend`` the first time
+(deterministic per seed) and reuses it after, so it is captured and rendered like a bundled scene.
+``TEST_SEEDS`` (1000-1019) are the untouched test split: ``build_from_folder`` (the ``trainset``
+command) refuses them and ``train_model`` refuses a set that holds one; only ``bench/testsplit.py``
+builds them, into a set of their own, to evaluate a final model.
+
 Shared renders: ``build(..., share=[other sets])`` copies a missing file from another set instead
 of rendering it when that set has the same file (same relative path, algorithm, budget, seed and
 algorithm version), the same resolution, path length and seed in its ``trainset.json``, and a
@@ -63,6 +71,9 @@ REFERENCE_ALGORITHM = "path"
 CONFIG_FILE = "trainset.json"
 SKIPPED_FILE = "skipped.json"
 WORK = ".work"  # per-scene package and raw Cycles files, inside the dataset folder
+# The untouched test split (README "Which choices were made on which split"): no training set
+# may hold these random scenes.
+TEST_SEEDS = range(1000, 1020)
 
 
 class TrainsetError(RuntimeError):
@@ -115,15 +126,32 @@ def blend_scenes(folder=BLEND_FILES):
     return {path.stem: path for path in sorted(pathlib.Path(folder).glob("*.blend"))}
 
 
+def random_name(seed):
+    """The scene name of a random scene: ``random_<seed>``."""
+    return f"random_{int(seed)}"
+
+
+def test_scenes():
+    """The scene names of the test split."""
+    return {random_name(seed) for seed in TEST_SEEDS}
+
+
+def _random_files(dataset, seeds):
+    """{scene name: (where its .blend is generated, seed)} of random scenes in a set's work folder."""
+    return {random_name(seed): (pathlib.Path(dataset) / WORK / random_name(seed) / "scene.blend", int(seed))
+            for seed in seeds}
+
+
 def _log(message):
     print(message, file=sys.stderr, flush=True)
 
 
 # ---- one scene (one Dask task) ------------------------------------------------------------------
 
-def build_scene(blend, dataset, scene, config, python=sys.executable, share=()):
+def build_scene(blend, dataset, scene, config, python=sys.executable, share=(), random_seed=None):
     """Render (or copy from a ``share`` set) every missing file of one scene; return its index entry
-    (None when the pair refuses the scene, with the reason in ``refused``) and what was done."""
+    (None when the pair refuses the scene, with the reason in ``refused``) and what was done.
+    With ``random_seed``, ``blend`` is generated as that seed's random scene if it does not exist."""
     dataset, start = pathlib.Path(dataset), time.perf_counter()
     pair = parse_pair(config.pair)
     members = {"a": pair.a, "b": pair.b}
@@ -135,13 +163,13 @@ def build_scene(blend, dataset, scene, config, python=sys.executable, share=()):
     raw = [_raw_step(work, step, members[step.key]) for step in cycles]
     checked = "luxcore" in {_renderer(member) for member in members.values()}
     if checked or not raw:
-        _capture(python, blend, work, config, [])  # the package alone: checked before Cycles renders
+        _capture(python, blend, work, config, [], random_seed)  # the package alone: checked before Cycles renders
     result = {"scene": scene, "refused": _refusal(work / "package") if checked else None, "entry": None,
               "skipped": len(plan) - len(todo)}
     if result["refused"]:
         return {**result, "rendered": 0, "copied": 0, "seconds": time.perf_counter() - start}
     if raw:
-        _capture(python, blend, work, config, raw)
+        _capture(python, blend, work, config, raw, random_seed)
     for step, raw_step in zip(cycles, raw):
         _file_cycles(raw_step, dataset / step.relative, step)
     sources = _share_sources(share, scene, config, work / "package")
@@ -213,14 +241,15 @@ def _raw_step(work, step, member):
             "guiding": member == "cycles_guiding"}
 
 
-def _capture(python, blend, work, config, steps):
-    """Export the package and render ``steps`` (none: export only) with Cycles in a bpy subprocess."""
+def _capture(python, blend, work, config, steps, random_seed=None):
+    """Export the package and render ``steps`` (none: export only) with Cycles in a bpy subprocess
+    (generating ``blend`` first as the random scene of ``random_seed`` when given and missing)."""
     (work / "cycles").mkdir(parents=True, exist_ok=True)
     plan = work / "cycles_plan.json"
     ds.write_json(plan, steps)
     command = [str(python), "-m", CAPTURE_MODULE, str(blend), "--package", str(work / "package"),
                "--resolution", str(config.resolution), "--max-path-length", str(config.max_path_length),
-               "--plan", str(plan)]
+               "--plan", str(plan)] + ([] if random_seed is None else ["--random-seed", str(random_seed)])
     env = {**os.environ, "BLENDER_USER_RESOURCES": os.environ.get("BLENDER_USER_RESOURCES", str(ROOT / ".blender-user")),
            "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))}
     with tempfile.TemporaryFile("w+") as errors:
@@ -228,7 +257,7 @@ def _capture(python, blend, work, config, steps):
         process = subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=errors, text=True)
         for line in process.stdout:
             if line.startswith("cycles "):
-                _log(f"{pathlib.Path(blend).stem}: {line.rstrip()}")
+                _log(f"{work.name}: {line.rstrip()}")
         if process.wait() != 0:
             errors.seek(0)
             tail = "\n".join(errors.read().strip().splitlines()[-15:])
@@ -254,11 +283,17 @@ def _file_cycles(raw, target, step):
 
 # ---- the whole set ------------------------------------------------------------------------------
 
-def build(dataset, blend_files, config=Config(), client=None, share=()):
-    """Build (or resume) the set of ``blend_files`` ({scene: path}) in ``dataset``; return it opened.
+def build(dataset, blend_files, config=Config(), client=None, share=(), random_seeds=()):
+    """Build (or resume) the set of ``blend_files`` ({scene: path}) and of the random scenes of
+    ``random_seeds`` in ``dataset``; return it opened.
     Scenes the pair refuses are left out of it and listed in ``skipped.json`` (``skipped()``);
     renders the ``share`` sets already have are copied (module docstring)."""
     dataset = pathlib.Path(dataset)
+    sources = {name: (path, None) for name, path in blend_files.items()}
+    clash = sorted(set(sources) & {random_name(seed) for seed in random_seeds})
+    if clash:
+        raise TrainsetError(f"scene name(s) {', '.join(clash)} given both as a .blend file and as a random seed")
+    sources.update(_random_files(dataset, random_seeds))
     dataset.mkdir(parents=True, exist_ok=True)
     _check_config(dataset, config)
     index = _index(dataset, config)
@@ -268,8 +303,8 @@ def build(dataset, blend_files, config=Config(), client=None, share=()):
         client = _local_client()
     try:
         futures = [client.submit(build_scene, path, dataset, name, config, share=tuple(map(str, share)),
-                                 key=f"scene-{name}", pure=False)
-                   for name, path in sorted(blend_files.items())]
+                                 random_seed=seed, key=f"scene-{name}", pure=False)
+                   for name, (path, seed) in sorted(sources.items())]
         from dask.distributed import as_completed
         for future in progress(as_completed(futures), desc="training set", total=len(futures)):
             done = future.result()
@@ -321,13 +356,22 @@ def train_model(dataset, out, max_pixels_per_capture=4096, seed=0):
     trained on (scenes, budgets, runs, resolution, reference time) in its metadata."""
     from trainer.learn.train import train_and_save
     dataset = pathlib.Path(dataset)
+    held = sorted(test_scenes() & set(ds.Dataset.open(dataset).scenes))
+    if held:
+        raise TrainsetError(f"{dataset} holds test-split scene(s) {', '.join(held)} (seeds {TEST_SEEDS.start}-"
+                            f"{TEST_SEEDS.stop - 1} are reserved for evaluating a final model); refusing to train on it")
     trainset = json.loads((dataset / CONFIG_FILE).read_text("utf-8"))
     return train_and_save(dataset, out, max_pixels_per_capture, seed, metadata={"trainset": trainset})
 
 
-def build_from_folder(out, blend_files, scenes, config, scheduler=None, share=(), model=None):
+def build_from_folder(out, blend_files, scenes, config, scheduler=None, share=(), model=None, random_seeds=()):
     """``python -m trainer trainset``: build (or resume) the set of the .blend files in
-    ``blend_files`` (only ``scenes`` when given) into ``out``, then train ``model`` if given."""
+    ``blend_files`` (only ``scenes`` when given) and of the random scenes of ``random_seeds`` into
+    ``out``, then train ``model`` if given.  Seeds of the test split are refused."""
+    reserved = sorted(set(random_seeds) & set(TEST_SEEDS))
+    if reserved:
+        raise TrainsetError(f"random seed(s) {', '.join(map(str, reserved))} belong to the untouched test split "
+                            f"({TEST_SEEDS.start}-{TEST_SEEDS.stop - 1}): a training set may not hold them")
     files = blend_scenes(blend_files)
     if not files:
         raise TrainsetError(f"no .blend files in {blend_files}")
@@ -340,10 +384,10 @@ def build_from_folder(out, blend_files, scenes, config, scheduler=None, share=()
         client = Client(scheduler)
     start = time.perf_counter()
     chosen = {name: files[name] for name in scenes} if scenes else files
-    built = build(out, chosen, config, client, share)
+    built = build(out, chosen, config, client, share, random_seeds)
     print(f"{len(built.scenes)} scene(s) in {out} ({len(skipped(out))} skipped); "
           f"{time.perf_counter() - start:.0f} s "
-          f"({config.render_seconds(len(chosen)):.0f} s of render budgets)")
+          f"({config.render_seconds(len(chosen) + len(random_seeds)):.0f} s of render budgets)")
     if model:
         trained = train_model(out, model, seed=config.seed)
         print(f"model {model}: {model.stat().st_size} bytes, trained in {trained['train_s']:.1f} s")
