@@ -46,9 +46,9 @@ QUICK = trainset.Config(resolution=16, budgets=(0.1, 0.2, 0.4), runs=2, referenc
 MAX_PIXELS = 1024  # per capture: 4096 took ~200 s per forest on the full set here
 
 
-def leave_one_out(dataset, out_dir, max_pixels=MAX_PIXELS, seed=0, held_out_scenes=None):
-    """(records, seconds per forest): ``trainer.evaluate.loo.leave_one_out`` (of ``held_out_scenes``,
-    default all) with a weight-map PNG per held-out scene."""
+def leave_one_out(dataset, out_dir, max_pixels=MAX_PIXELS, seed=0, held_out_scenes=None, training_scenes=None):
+    """(records, seconds per forest): ``trainer.evaluate.loo.leave_one_out`` (of ``held_out_scenes``
+    trained on ``training_scenes``, default all) with a weight-map PNG per held-out scene."""
     train_times = []
 
     def weight_map(held_out, forest, names, train_s):
@@ -56,7 +56,8 @@ def leave_one_out(dataset, out_dir, max_pixels=MAX_PIXELS, seed=0, held_out_scen
         capture = dataset.load(held_out, dataset.budgets(held_out)[0], 0)
         _weight_png(pathlib.Path(out_dir) / f"weights_{held_out}.png", capture, forest_weights(forest, names, capture))
 
-    records = loo.leave_one_out(dataset, max_pixels, seed, on_forest=weight_map, held_out_scenes=held_out_scenes)
+    records = loo.leave_one_out(dataset, max_pixels, seed, on_forest=weight_map, held_out_scenes=held_out_scenes,
+                                training_scenes=training_scenes)
     return records, float(np.mean(train_times))
 
 

@@ -5,7 +5,7 @@
 
 A suite of ``python -m trainer bench`` (``run(quick=False) -> list[dict]``).  Builds (or resumes) the
 set of the random scenes of ``trainset.TEST_SEEDS`` (1000-1019; ``random_scene.training_scene``) at
-``trainset.Config()``'s settings in ``build/testset`` (``AUTOBLEND_TESTSET``), then evaluates the one
+``trainset.LARGE_SET``'s settings in ``build/testset`` (``AUTOBLEND_TESTSET``), then evaluates the one
 model file ``AUTOBLEND_MODEL`` (default ``addon/models/default.npz``) on it.  No forest is trained
 and nothing is tuned here: the split only ever sees a final model (README, "Which choices were made
 on which split").  Quick runs: the first 3 test seeds at ``bench.loo.QUICK``'s settings in
@@ -55,7 +55,7 @@ def run(quick=False, model=None, root=None):
     model = pathlib.Path(model or os.environ.get("AUTOBLEND_MODEL", DEFAULT_MODEL))
     seeds = trainset.TEST_SEEDS[:QUICK_SEEDS] if quick else trainset.TEST_SEEDS
     result = evaluate(model, pathlib.Path(root or testset_dir(quick)),
-                      bench_loo.QUICK if quick else trainset.Config(), seeds)
+                      bench_loo.QUICK if quick else trainset.LARGE_SET, seeds)
     for figure in result:
         print(json.dumps(figure))
     return result

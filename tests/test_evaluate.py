@@ -97,3 +97,19 @@ def test_results_are_written_as_csv_json_and_png(records, tmp_path):
     assert not list((tmp_path / "out").glob(".*"))
     table = format_table(records)
     assert "synthetic02" in table and "median forest / average" in table
+
+
+def test_leave_one_out_of_some_scenes_trained_on_others(small):
+    """Held-out scenes give the only records; the training pool changes the forests (its negative
+    control: the same held-out scene with the whole set as pool gives other forest errors)."""
+    first, second, third = small.scenes
+    some = leave_one_out(small, 256, held_out_scenes=[first])
+    assert {r["scene"] for r in some} == {first}
+    narrow = leave_one_out(small, 256, held_out_scenes=[first], training_scenes=[first, second])
+    assert {r["scene"] for r in narrow} == {first}
+    forest = lambda records: [r["relmse"] for r in records if r["method"] == "forest"]
+    assert forest(narrow) != forest(some)
+    baseline = lambda records: [r["relmse"] for r in records if r["method"] == "average"]
+    assert baseline(narrow) == baseline(some)
+    with pytest.raises(DatasetError, match="no_such_scene"):
+        leave_one_out(small, 256, held_out_scenes=["no_such_scene"])
