@@ -100,8 +100,9 @@ SPLIT_SEEDS = trainset.TEST_SEEDS[:2]
 
 
 def _files(root):
+    """Renders and generated .blend files (not the scene package, exported again on every build)."""
     return {p: p.stat().st_mtime_ns for p in sorted(pathlib.Path(root).rglob("*"))
-            if p.is_file() and p.suffix in (".exr", ".blend")}
+            if p.is_file() and p.suffix in (".exr", ".blend") and "package" not in p.parts}
 
 
 @pytest.fixture(scope="module")

@@ -7,6 +7,7 @@ import dataclasses
 import json
 import pathlib
 import shutil
+import sys
 
 import numpy as np
 import pytest
@@ -299,3 +300,18 @@ def test_a_set_is_shared_only_with_the_same_settings_and_package(tmp_path, chang
     (other / trainset.CONFIG_FILE).write_text(json.dumps(settings))
     sources = trainset._share_sources([other, tmp_path / "absent"], "room", TINY, package)
     assert sources == ([other] if change == "nothing" else [])
+
+
+@pytest.mark.slow
+def test_capture_killed_before_filing_keeps_its_finished_cycles_renders(tmp_path):
+    """A raw Cycles file with its sidecar (what a killed capture leaves) is not rendered again by the
+    next capture; the same file for another seed is (the negative control)."""
+    blend, work = trainset.blend_scenes()["cornell_diffuse"], tmp_path / "work"
+    step = {"out": str(work / "cycles" / "r.exr"), "time_s": 0.05, "seed": 3, "guiding": False}
+    trainset._capture(sys.executable, blend, work, TINY, [step])
+    first = pathlib.Path(step["out"]).stat().st_mtime_ns
+    trainset._capture(sys.executable, blend, work, TINY, [step])
+    assert pathlib.Path(step["out"]).stat().st_mtime_ns == first
+    trainset._capture(sys.executable, blend, work, TINY, [{**step, "seed": 4}])
+    assert pathlib.Path(step["out"]).stat().st_mtime_ns != first
+    assert json.loads(pathlib.Path(f"{step['out']}.json").read_text())["seed"] == 4
