@@ -109,10 +109,10 @@ class Config:
         return n_scenes * (self.reference_time_s + 2 * self.runs * sum(self.budgets))
 
 
-# The set of the bundled scenes and TRAINING_SEEDS' random scenes, with the test split beside it,
-# sized to build in 60 minutes on a 2-core machine (docs/trainset.md: per-scene times, reference noise).
+# The settings of the set of the bundled scenes and 60 random ones (``--random-seeds 0-59``) and of
+# the test split's set, sized so that the three build in 60 minutes on a 2-core machine
+# (docs/trainset.md: per-scene times, reference noise).
 LARGE_SET = Config(resolution=32, budgets=(0.25, 0.5, 1.0), runs=2, reference_time_s=20.0)
-TRAINING_SEEDS = range(0, 60)
 
 
 def algorithms(pair):
