@@ -137,7 +137,7 @@ def random_name(seed):
     return f"random_{int(seed)}"
 
 
-def test_scenes():
+def test_split_names():
     """The scene names of the test split."""
     return {random_name(seed) for seed in TEST_SEEDS}
 
@@ -362,7 +362,7 @@ def train_model(dataset, out, max_pixels_per_capture=4096, seed=0):
     trained on (scenes, budgets, runs, resolution, reference time) in its metadata."""
     from trainer.learn.train import train_and_save
     dataset = pathlib.Path(dataset)
-    held = sorted(test_scenes() & set(ds.Dataset.open(dataset).scenes))
+    held = sorted(test_split_names() & set(ds.Dataset.open(dataset).scenes))
     if held:
         raise TrainsetError(f"{dataset} holds test-split scene(s) {', '.join(held)} (seeds {TEST_SEEDS.start}-"
                             f"{TEST_SEEDS.stop - 1} are reserved for evaluating a final model); refusing to train on it")
