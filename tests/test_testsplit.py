@@ -174,3 +174,12 @@ def test_a_model_of_another_pair_is_refused(tmp_path):
     from trainer.evaluate.final import model_errors
     with pytest.raises(ValueError, match="lux_bdpt"):
         model_errors(dataset, tmp_path / "m.npz")
+
+
+def test_random_seed_ranges_parse_and_reject_backward_ranges():
+    import argparse
+    from trainer.cli import seed_ranges
+    assert seed_ranges("0-2,5,4-4") == [0, 1, 2, 4, 5]
+    for bad in ("5-3", "a-b", "-1", "1,,2"):
+        with pytest.raises(argparse.ArgumentTypeError):
+            seed_ranges(bad)
