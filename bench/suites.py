@@ -8,7 +8,8 @@ import importlib
 import json
 import sys
 
-SUITES = ("bench.core", "bench.forest", "bench.mitsuba", "bench.memory", "bench.hd", "bench.loo")
+SUITES = ("bench.core", "bench.forest", "bench.mitsuba", "bench.memory", "bench.hd", "bench.loo",
+          "bench.testsplit")
 
 
 def _load(module_name):
