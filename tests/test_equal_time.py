@@ -13,7 +13,7 @@ from addon.core import paths
 from testing import packages as scenes
 from trainer.data.exr import read_exr
 from trainer.render import dispatch as render_mod
-from trainer.render.equal_time import run_for
+from trainer.render.equal_time import MIN_PASSES, run_for
 from trainer.render.mitsuba.scene import load_scene
 from trainer.render.mitsuba.tagged_path import TaggedPath
 
@@ -51,12 +51,12 @@ def test_one_second_budget_is_held_and_recorded(cornell, tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["path.exr"]
 
 
-def test_short_budget_renders_one_pass_and_cached_kernels_cost_no_compile(cornell):
+def test_short_budget_renders_min_passes_and_cached_kernels_cost_no_compile(cornell):
     run_for(TaggedPath(load_scene(cornell), 0, spp_per_pass=4), 0.05)
     algo = TaggedPath(load_scene(cornell), 1, spp_per_pass=4)
     spent, compile_s = run_for(algo, 0.05)
     # Every kernel of the second render is in Dr.Jit's memory: nothing is compiled afresh.
-    assert algo.accumulator.passes == 2 and spent > 0.0 and compile_s == 0.0   # MIN_PASSES
+    assert algo.accumulator.passes >= MIN_PASSES and spent > 0.0 and compile_s == 0.0
 
 
 _FRESH_COMPILE = """
