@@ -53,7 +53,7 @@ def test_one_second_budget_is_held_and_recorded(cornell, tmp_path):
 
 def test_short_budget_renders_min_passes_and_cached_kernels_cost_no_compile(cornell):
     run_for(TaggedPath(load_scene(cornell), 0, spp_per_pass=4), 0.05)
-    algo = TaggedPath(load_scene(cornell), 1, spp_per_pass=4)
+    algo = TaggedPath(load_scene(cornell), 0, spp_per_pass=4)   # the same seed: the same classes, kernels
     spent, compile_s = run_for(algo, 0.05)
     # Every kernel of the second render is in Dr.Jit's memory: nothing is compiled afresh.
     assert algo.accumulator.passes >= MIN_PASSES and spent > 0.0 and compile_s == 0.0
