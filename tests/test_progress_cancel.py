@@ -109,8 +109,10 @@ def _start_batch(blend, out, *args):
     process = subprocess.Popen([sys.executable, str(ROOT / "addon" / "batch.py"), str(blend), "--out", str(out), *args],
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=ROOT,
                                start_new_session=True)
-    lines = []
+    lines, process.errors = [], []
     threading.Thread(target=lambda: lines.extend(process.stdout), daemon=True).start()
+    # stderr too: a pipe nobody reads blocks the job once it holds 64 KB (Cycles' log, warnings).
+    threading.Thread(target=lambda: process.errors.extend(process.stderr), daemon=True).start()
     return process, lines
 
 
@@ -134,8 +136,9 @@ def test_ctrl_c_ends_the_batch_job_within_the_bound(tmp_path, stage, waits_for):
     blend = tmp_path / "cornell.blend"
     bpy.ops.wm.save_as_mainfile(filepath=str(blend))
     out = tmp_path / "out"
-    # 3 s each when the Mitsuba render is the one to interrupt.
-    process, lines = _start_batch(blend, out, "--time", "30" if stage == "Cycles" else "3")
+    # 10 s each when the Mitsuba render is the one to interrupt: its budget counts scene loading and
+    # tracing, so at 3 s a busy machine finished it before the signal came.
+    process, lines = _start_batch(blend, out, "--time", "30" if stage == "Cycles" else "10")
     deadline = time.monotonic() + 240
     while not any(waits_for in line for line in lines) and process.poll() is None:
         assert time.monotonic() < deadline, lines
@@ -149,7 +152,7 @@ def test_ctrl_c_ends_the_batch_job_within_the_bound(tmp_path, stage, waits_for):
     process.send_signal(signal.SIGINT)
     code = process.wait(timeout=60)
     took = time.monotonic() - start
-    assert code == 130 and took < BOUND_S, (code, took, process.stderr.read(), lines)
+    assert code == 130 and took < BOUND_S, (code, took, "".join(process.errors), lines)
     assert not list(out.glob(".cycles-*")) and not [p for p in out.rglob("*") if ".part" in p.name]
     assert not (out / "mitsuba.exr").exists()
     if stage == "Mitsuba":
