@@ -17,8 +17,9 @@ spread gives ``variance.R/G/B`` (the variance of the chunk-weighted mean,
 ``chunks - 1`` degrees of freedom, +inf with one chunk).  ``time_s`` is the measured wall time
 of the sessions, set-up included (summed; an engine stops at the end of its current pass: see the
 engine settings in ``trainer/algorithms.py``), and ``compile_s`` the part of it spent setting
-sessions up (scene preprocessing).  LuxCore's halt clock counts part of that set-up: leaving it out
-of ``time_s`` let a busy machine stop at 0.86 of a 1 s budget.  Unbiased settings for every engine: Russian roulette starts beyond the longest
+sessions up (scene preprocessing): the budget is the wall time of the whole render, set-up
+included (issue #12).  With set-up left out, a busy machine once stopped at 0.86 of a 1 s budget;
+the halt-time shares then saw less overrun than there was.  Unbiased settings for every engine: Russian roulette starts beyond the longest
 path (LuxCore's BIDIR engines weight roulette inconsistently, NOTES.md), no clamping, the linear
 ``RGB`` output (no image pipeline), path depth = ``max_path_length - 1`` bounces.  Vertex
 merging renders the scene ``SCENE_SCALE`` times larger (``at_scale``): that makes a LuxCore MIS
