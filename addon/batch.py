@@ -168,6 +168,10 @@ class CtrlC:
         self.out = None  # the folder Cycles renders into, once known
         self._wake, self._signal = socket.socketpair()
         self._signal.setblocking(False)
+        # A job started in the background by a non-interactive shell inherits SIGINT ignored, and
+        # Python then leaves it ignored: Ctrl-C and a test's SIGINT did nothing (seen in a loaded
+        # stress run started with '&').  The job's contract is that SIGINT cancels it.
+        signal.signal(signal.SIGINT, signal.default_int_handler)
         signal.set_wakeup_fd(self._signal.fileno(), warn_on_full_buffer=False)
         threading.Thread(target=self._watch, name="autoblend-ctrl-c", daemon=True).start()
 
