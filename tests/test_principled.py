@@ -13,6 +13,7 @@ import drjit as dr
 import mitsuba as mi
 from addon.core import scene_package as sp
 from testing import packages as scenes
+from testing.bsdf_checks import check_sampling, interactions
 from trainer.render.luxcore.scene import convert as luxcore_convert
 from trainer.render.mitsuba import principled, principled_tables as pt
 from trainer.render.mitsuba.scene import CAMERA_PATH_MODE, LIGHT_PATH_MODE, load_scene
@@ -76,12 +77,6 @@ def _bsdf(**props):
     return mi.load_dict({"type": "autoblend_principled", **props})
 
 
-def _interactions(wi, n):
-    si = dr.zeros(mi.SurfaceInteraction3f, n)
-    si.wi = mi.Vector3f(*(float(c) for c in wi))
-    return si
-
-
 CONFIGS = {
     "default": {},
     "tinted metal": {"metallic": 0.7, "roughness": 0.35, "specular_tint": mi.ScalarColor3f(1.0, 0.6, 0.3),
@@ -98,24 +93,9 @@ VIEWS = [(0.6, 0.0, 0.8), (0.0, 0.95, -0.3122499), (0.2, 0.1, 0.9747)]
 def test_sampling_agrees_with_eval_and_pdf(config, wi):
     """Sampled weights are eval / pdf of the sampled direction, and their mean is eval's integral
     (a fixed seed, 2^18 samples; limit 5 standard errors: false failure 6e-7 per check)."""
-    bsdf, n = _bsdf(**CONFIGS[config]), 1 << 18
-    ctx = mi.BSDFContext(CAMERA_PATH_MODE)
-    rng = np.random.default_rng(7)
-    si = _interactions(wi, n)
-    bs, weight = bsdf.sample(ctx, si, mi.Float(rng.random(n)), mi.Point2f(rng.random(n), rng.random(n)))
-    value, pdf = bsdf.eval_pdf(ctx, si, bs.wo)
-    ok = np.asarray(bs.pdf) > 0
-    np.testing.assert_allclose(np.asarray(pdf)[ok], np.asarray(bs.pdf)[ok], rtol=1e-4)
-    np.testing.assert_allclose(np.asarray(weight)[:, ok], np.asarray(value)[:, ok] / np.asarray(pdf)[ok],
-                               rtol=1e-4, atol=1e-6)
-    assert not np.asarray(mi.has_flag(bs.sampled_type, mi.BSDFFlags.Delta)).any()
     wo, d_omega = _hemisphere(256, 256)
-    side = np.sign(wi[2])
-    quad = _interactions(wi, wo.shape[1])
-    integral = np.asarray(bsdf.eval(ctx, quad, mi.Vector3f(wo[0], wo[1], side * wo[2]))).sum(axis=1) * d_omega
-    samples = np.asarray(weight)
-    error = samples.std(axis=1) / np.sqrt(n)
-    assert np.all(np.abs(samples.mean(axis=1) - integral) <= 5 * error + 2e-3 * integral), (samples.mean(1), integral)
+    wo[2] *= np.sign(wi[2])   # the hemisphere on the side of wi
+    check_sampling(_bsdf(**CONFIGS[config]), mi.BSDFContext(CAMERA_PATH_MODE), wi, wo, d_omega, 2e-3)
 
 
 @pytest.mark.parametrize("mu", [0.2, 0.5, 0.9])
@@ -127,7 +107,7 @@ def test_white_metal_keeps_all_energy_with_multiscatter_only(mu):
     albedos = {}
     for multiscatter in (True, False):
         bsdf = _bsdf(metallic=1.0, base_color={"type": "rgb", "value": [1.0, 1.0, 1.0]}, multiscatter=multiscatter)
-        value = bsdf.eval(mi.BSDFContext(CAMERA_PATH_MODE), _interactions(wi, wo.shape[1]), mi.Vector3f(*wo))
+        value = bsdf.eval(mi.BSDFContext(CAMERA_PATH_MODE), interactions(wi, wo.shape[1]), mi.Vector3f(*wo))
         albedos[multiscatter] = float(np.asarray(value)[0].sum() * d_omega)
     assert albedos[True] == pytest.approx(1.0, abs=5e-3)
     assert albedos[False] == pytest.approx(_direct(0.25, mu), abs=3e-3) and albedos[False] < 0.95
@@ -142,10 +122,10 @@ def test_white_oren_nayar_keeps_all_energy_and_is_not_lambert(sigma):
     wo, d_omega = _hemisphere()
     for mu in (0.1, 0.5, 0.95):
         wi = (np.sqrt(1 - mu * mu), 0.0, mu)
-        albedo = float(np.asarray(bsdf.eval(ctx, _interactions(wi, wo.shape[1]), mi.Vector3f(*wo)))[0].sum()) * d_omega
+        albedo = float(np.asarray(bsdf.eval(ctx, interactions(wi, wo.shape[1]), mi.Vector3f(*wo)))[0].sum()) * d_omega
         assert albedo == pytest.approx(1.0, abs=1e-3)
     wi = (0.8, 0.0, 0.6)
-    back, forward = (float(np.asarray(bsdf.eval(ctx, _interactions(wi, 1), mi.Vector3f(*d)))[0, 0])
+    back, forward = (float(np.asarray(bsdf.eval(ctx, interactions(wi, 1), mi.Vector3f(*d)))[0, 0])
                      for d in ((0.8, 0.0, 0.6), (-0.8, 0.0, 0.6)))
     assert back > 1.1 * forward
 

@@ -14,6 +14,7 @@ import pytest
 import drjit as dr
 import mitsuba as mi
 from testing import packages as scenes
+from testing.bsdf_checks import check_sampling, sampled
 from trainer.render.mitsuba import microfacet, principled, principled_tables as pt
 from trainer.render.mitsuba.scene import CAMERA_PATH_MODE, LIGHT_PATH_MODE, load_scene
 from trainer.render.mitsuba.tagged_path import TaggedPath
@@ -76,12 +77,6 @@ def _bsdf(**props):
     return mi.load_dict({"type": "autoblend_microfacet", **props})
 
 
-def _interactions(wi, n):
-    si = dr.zeros(mi.SurfaceInteraction3f, n)
-    si.wi = mi.Vector3f(*(float(c) for c in wi))
-    return si
-
-
 CONFIGS = {
     "glass": {"ior": 1.5, "roughness": 0.5},
     "tinted rough glass": {"ior": 1.33, "roughness": 0.9, "color": {"type": "rgb", "value": [0.9, 0.6, 0.3]}},
@@ -91,33 +86,13 @@ CONFIGS = {
 VIEWS = [(0.6, 0.0, 0.8), (0.0, 0.95, -0.3122499), (0.2, 0.1, 0.9747)]
 
 
-def _sampled(bsdf, ctx, wi, n, seed):
-    rng = np.random.default_rng(seed)
-    si = _interactions(wi, n)
-    bs, weight = bsdf.sample(ctx, si, mi.Float(rng.random(n)), mi.Point2f(rng.random(n), rng.random(n)))
-    return si, bs, weight
-
-
 @pytest.mark.parametrize("config", CONFIGS)
 @pytest.mark.parametrize("wi", VIEWS, ids=["oblique", "inside-grazing", "near-normal"])
 def test_sampling_agrees_with_eval_and_pdf(config, wi):
     """Sampled weights are eval / pdf of the sampled direction, and their mean is eval's integral
     over the sphere (a fixed seed, 2^18 samples; limit 5 standard errors: false failure 6e-7 per check)."""
-    bsdf, n = _bsdf(**CONFIGS[config]), 1 << 18
-    ctx = mi.BSDFContext(CAMERA_PATH_MODE)
-    si, bs, weight = _sampled(bsdf, ctx, wi, n, 7)
-    value, pdf = bsdf.eval_pdf(ctx, si, bs.wo)
-    ok = np.asarray(bs.pdf) > 0
-    np.testing.assert_allclose(np.asarray(pdf)[ok], np.asarray(bs.pdf)[ok], rtol=1e-4)
-    np.testing.assert_allclose(np.asarray(weight)[:, ok], np.asarray(value)[:, ok] / np.asarray(pdf)[ok],
-                               rtol=1e-4, atol=1e-6)
-    assert not np.asarray(mi.has_flag(bs.sampled_type, mi.BSDFFlags.Delta)).any()
     wo, d_omega = _sphere(256, 256)
-    quad = _interactions(wi, wo.shape[1])
-    integral = np.asarray(bsdf.eval(ctx, quad, mi.Vector3f(*wo))).sum(axis=1) * d_omega
-    samples = np.asarray(weight)
-    error = samples.std(axis=1) / np.sqrt(n)
-    assert np.all(np.abs(samples.mean(axis=1) - integral) <= 5 * error + 3e-3 * integral), (samples.mean(1), integral)
+    check_sampling(_bsdf(**CONFIGS[config]), mi.BSDFContext(CAMERA_PATH_MODE), wi, wo, d_omega, 3e-3)
 
 
 @pytest.mark.parametrize("props", [{"ior": 1.5, "roughness": 0.7}, {"ior": 1.45, "roughness": 0.4},
@@ -129,7 +104,7 @@ def test_white_lobe_keeps_all_energy_with_multiscatter_only(props, wi):
     here).  Fixed seed, 2^18 samples: the sampled albedo's standard error is below 5e-4 (1e-4 near
     normal); limits 5e-3 and 2e-3."""
     ctx = mi.BSDFContext(CAMERA_PATH_MODE)
-    albedos = {m: np.asarray(_sampled(_bsdf(multiscatter=m, **props), ctx, wi, 1 << 18, 11)[2])[0].mean()
+    albedos = {m: np.asarray(sampled(_bsdf(multiscatter=m, **props), ctx, wi, 1 << 18, 11)[2])[0].mean()
                for m in (True, False)}
     assert albedos[True] == pytest.approx(1.0, abs=5e-3)
     assert albedos[False] < 1.0 - 2e-3
