@@ -20,7 +20,6 @@ check (``addon/core/agreement.py``) needs.  Without it the file has no ``varianc
 """
 
 import contextlib
-import ctypes
 import os
 import re
 import tempfile
@@ -29,6 +28,7 @@ import time
 
 import bpy
 
+from .core import memory
 from .core.paths import DEFAULT_MAX_LENGTH, GROUP_PREFIX, GROUPS
 
 # Cycles passes are "light only" and get multiplied by this Color pass to give a contribution.
@@ -124,15 +124,8 @@ def render_cycles(scene, out_exr, time_s=None, samples=None, seed=0, max_path_le
                 info = render.pass_("render", cycles_settings(max_path_length, samples, time_s, seed, guiding),
                                     _image_sockets)
         os.replace(os.path.join(tmp, "render.exr"), out_exr)
-    _return_memory()
+    memory.trim()   # the render's passes, halves and compositor images, while the service renders
     return dict(info, seed=int(seed), max_path_length=int(max_path_length), guiding=bool(guiding), path=out_exr)
-
-
-def _return_memory():
-    """Give the freed render buffers back to the system: Blender kept 1.9 GB after a 1080p render
-    (its passes, halves and compositor images), while the service then rendered Mitsuba."""
-    with contextlib.suppress(OSError, AttributeError):
-        ctypes.CDLL("libc.so.6").malloc_trim(0)
 
 
 # Cycles' time_limit needs a positive value (0 is no limit); it renders at least one sample anyway.

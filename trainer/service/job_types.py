@@ -6,7 +6,6 @@ what ``GET /jobs/<id>`` shows.  docs/service.md documents every type and paramet
 """
 
 import contextlib
-import ctypes
 import gc
 import pathlib
 import re
@@ -14,6 +13,7 @@ import sys
 
 import numpy as np
 
+from addon.core import memory
 from addon.core.scene_package import MAX_PIXELS
 from trainer.algorithms import names
 from trainer.data import assemble
@@ -37,8 +37,7 @@ def _memory_returned():
         gc.collect()
         if "drjit" in sys.modules:
             sys.modules["drjit"].flush_malloc_cache()
-        with contextlib.suppress(OSError, AttributeError):
-            ctypes.CDLL("libc.so.6").malloc_trim(0)
+        memory.trim()
 
 
 def _run_render(ctx, package, algorithm, time_s, out, seed, spp_per_pass, samples, columns):
