@@ -8,7 +8,8 @@ for.  Cycles renders inside Blender and blocks for its time budget; everything e
 runs in the service.
 
 Files of a render-and-blend run in its output folder (``FILES``): the scene package, the two full
-renders with their path passes, the features, the four RGB EXRs A / B / weights / blended, a PNG
+renders with their path passes, the model (``model.npz``, a copy), the features (the model's threshold
+codes: ``core/codes.py``), the four RGB EXRs A / B / weights / blended, a PNG
 beside each (the renders through the scene's view transform, the weights as grey values) and
 ``summary.json``, all written atomically; the scene gets the "Auto-blend" compositor group.
 Unless the scene's ``check_agreement`` is off, Cycles renders as two half-budget halves so that A has a
@@ -31,7 +32,7 @@ import numpy as np
 
 from . import compositor, images
 from .core import budget
-from .core.atomic import write_text
+from .core.atomic import write_bytes, write_text
 from .properties import ALGORITHM_PAIRS, DEFAULT_PAIR, pair_label, pair_settings, recorded_algorithms, trainer_pair
 
 Step = collections.namedtuple("Step", "fraction message waiting")
@@ -39,7 +40,7 @@ FILES = {
     "package": "package", "cycles": "cycles.exr", "mitsuba": "mitsuba.exr", "features": "features.npz",
     "a": "A.exr", "b": "B.exr", "weights": "weights.exr", "blended": "blended.exr",
     "a_preview": "A.png", "b_preview": "B.png", "weights_preview": "weights.png", "preview": "blended.png",
-    "summary": "summary.json",
+    "summary": "summary.json", "model": "model.npz",
     "disagreement": "disagreement.exr", "disagreement_preview": "disagreement.png",
 }
 # Files only a job with the agreement check on writes.
@@ -180,16 +181,20 @@ def render_and_blend_steps(scene, workdir, time_s, model_path, service, algorith
     cycles = _render_cycles(scene, paths["cycles"], time_s, seed, guiding, variance=check, samples=samples,
                             progress=_cycles_progress(report, (0.05, 0.45), f"Cycles render, {work}"))
     cpu.append(budget.read_cpu())
+    # Cycles renders whole samples: at a large frame it stops up to one short of its budget, and
+    # Mitsuba then gets the same time (addon/core/budget.py).
+    mitsuba_s = None if samples is not None else budget.matched_budget(time_s, cycles["render_s"])
     mitsuba = yield from follow_job(service, "render", {
         "package": service_path(service, package), "algorithm": integrator,
-        **({"time_s": float(time_s)} if samples is None else {"samples": int(samples)}),
+        **({"time_s": mitsuba_s} if samples is None else {"samples": int(samples)}),
         "seed": int(seed), "out": service_path(service, paths["mitsuba"]),
         # Only what the model reads: a 720p frame has hundreds of classes (trainer/render/columns.py).
         "columns": list(model.feature_names)}, 0.45, 0.85)
     cpu.append(budget.read_cpu())
     yield from follow_job(service, "features", {
         "a": service_path(service, paths["cycles"]), "b": service_path(service, paths["mitsuba"]),
-        "feature_names": list(model.feature_names), "out": service_path(service, paths["features"])},
+        "model": service_path(service, _copy(model_path, paths["model"])),
+        "out": service_path(service, paths["features"])},
         0.85, 0.9)
     yield Step(0.9, "predicting weights", False)
     a, b, weights, valid, variances = _predict(model, paths["features"])
@@ -198,7 +203,8 @@ def render_and_blend_steps(scene, workdir, time_s, model_path, service, algorith
     agreement = _check_agreement(paths, a, b, variances, mitsuba["header"], blended) if check else \
         {"checked": False, "reason": "turned off (scene.autoblend.check_agreement)"}
     budgets = {"Cycles": budget.budget_record(time_s, cycles["render_s"], cycles["samples"], "samples", *cpu[:2]),
-               "Mitsuba": _mitsuba_budget(mitsuba["header"], *cpu[1:])}
+               "Mitsuba": _mitsuba_budget(mitsuba["header"], *cpu[1:],
+                                          matched_to="Cycles" if mitsuba_s not in (None, time_s) else None)}
     compositor.build_blend_group(scene, paths["a"], paths["b"], paths["weights"])
     summary = _summary(scene, time_s, samples, algorithms, model_path, cycles, mitsuba, a, b, weights, valid,
                        blended, paths)
@@ -325,13 +331,17 @@ def _cycles_progress(report, span, message):
 def _predict(model, features_path):
     """A, B (H, W, 3), weights (H, W) with 0.5 where a pixel has no feature information, valid mask,
     and ``{"a": var_a, "b": var_b}`` for the renders that have a variance."""
+    from .core import codes
     from .core.infer import predict_pixels
 
     with np.load(features_path, allow_pickle=False) as data:
         try:
-            X, valid, a, b = (data[key] for key in ("X", "valid", "a", "b"))
+            valid, a, b = (data[key] for key in ("valid", "a", "b"))
+            X = data["X"] if "X" in data.files else codes.decode(model, {k: data[k] for k in ("codes8", "codes16")})
         except KeyError as err:
             raise PipelineError(f"{features_path}: missing array {err}; present: {', '.join(data.files)}")
+        except ValueError as err:
+            raise PipelineError(f"{features_path}: {err}")
         variances = {key: data[f"var_{key}"] for key in "ab" if f"var_{key}" in data.files}
     valid = valid.astype(bool)
     if X.shape[0] != valid.size:
@@ -367,9 +377,10 @@ def _check_agreement(paths, a, b, variances, mitsuba_header, blended):
                 message=result.message("Cycles", "Mitsuba", bias))
 
 
-def _mitsuba_budget(header, before, after):
+def _mitsuba_budget(header, before, after, matched_to=None):
     unit = "iterations" if header.get("algorithm") == "sppm" else "samples"
-    return budget.budget_record(header.get("budget_s"), header["time_s"], header["samples"], unit, before, after)
+    return budget.budget_record(header.get("budget_s"), header["time_s"], header["samples"], unit, before, after,
+                                matched_to)
 
 
 def _write_images(scene, paths, a, b, weights):
@@ -422,6 +433,14 @@ def budget_lines(summary):
         lines.append(f"{name}: {took}, {record['samples']} "
                      f"{record['unit']}, other processes {'unknown' if share is None else f'{share:.0%}'} of the CPU")
     return lines
+
+
+def _copy(source, target):
+    """``source`` copied to ``target`` (atomically): the model beside the job's outputs, where the
+    service may read it and where it says which model made them."""
+    if pathlib.Path(source).resolve() != pathlib.Path(target).resolve():
+        write_bytes(target, pathlib.Path(source).read_bytes())
+    return target
 
 
 def _write_json(path, data):

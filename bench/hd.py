@@ -7,6 +7,8 @@ artist's headless job takes) on a bundled scene at 1920x1080 and 1280x720, with 
   (Blender, the service and its children), sampled every 0.2 s, at 1920x1080, T = ``T_1080P``;
 - ``hd_wall_over_2T_1080p``: the job's wall time over 2T (the target ends within 2T + 15 s: 1.25 at
   T = 30 s); ``hd_cycles_over_T_1080p``, ``hd_mitsuba_over_T_1080p``: each algorithm's time over T;
+  ``hd_mitsuba_over_cycles_1080p``: the pair's equal time (Mitsuba is given Cycles' time when Cycles,
+  which renders whole samples, stops more than max(5%, 1 s) short: addon/core/budget.py);
 - ``hd_sppm_iterations_per_min_1080p``: SPPM iterations per minute of its budget;
 - ``hd_blend_over_average_720p_<scene>``, ``hd_blend_over_best_720p_<scene>``: relMSE of the blend
   over that of the average of A and B, and over the better of A and B (each given T, not 2T), at
@@ -14,7 +16,10 @@ artist's headless job takes) on a bundled scene at 1920x1080 and 1280x720, with 
   reference of the job's own scene package (``reference``: ``REFERENCE_SPP`` samples in
   ``REFERENCE_RUNS`` runs, the image only, cached under ``bench-out/hd-reference``; the reference's
   own noise is subtracted); ``hd_blend_over_average_720p`` and ``hd_blend_over_best_720p``: their
-  medians.
+  medians;
+- ``hd_blend_over_better_2T_720p_<scene>``: the blend's relMSE over that of the better of A and B
+  given 2T (a second job at 2T, its A and B), and ``hd_scenes_blend_lt_better_2T_720p``: on how many
+  of the scenes the blend beats it (the target: 2 of 3).
 
 Quick runs render 320x180 and 256x144 with short budgets: they check the suite, not the targets.
 """
@@ -153,18 +158,29 @@ def run(quick=False):
             {"name": "hd_wall_over_2T_1080p", "value": wall / (2 * time_s), "unit": "x"},
             {"name": "hd_cycles_over_T_1080p", "value": budgets["Cycles"]["spent_s"] / time_s, "unit": "x"},
             {"name": "hd_mitsuba_over_T_1080p", "value": budgets["Mitsuba"]["spent_s"] / time_s, "unit": "x"},
+            {"name": "hd_mitsuba_over_cycles_1080p", "value": budgets["Mitsuba"]["spent_s"] / budgets["Cycles"]["spent_s"],
+             "unit": "x"},
             {"name": "hd_sppm_iterations_per_min_1080p", "value": 60.0 * header["samples"] / header["time_s"],
              "unit": "iterations/min"},
         ]
         resolution, time_s = settings["720p"]
         ratios = {"average": [], "best": []}
+        over_2t = []
         for name in SCENES_720P[:1] if quick else SCENES_720P:
-            run_job(resolution, time_s, tmp / f"hd-720p-{name}", scene=ROOT / "blend_files" / f"{name}.blend")
-            errors = blend_errors(tmp / f"hd-720p-{name}", settings["reference_spp"])
-            ratios["average"].append(errors["blend"] / errors["average"])
-            ratios["best"].append(errors["blend"] / min(errors["a"], errors["b"]))
+            scene = ROOT / "blend_files" / f"{name}.blend"
+            errors = {}
+            for key, budget in (("T", time_s), ("2T", 2 * time_s)):
+                run_job(resolution, budget, tmp / f"hd-720p-{name}-{key}", scene=scene)
+                errors[key] = blend_errors(tmp / f"hd-720p-{name}-{key}", settings["reference_spp"])
+            at_t = errors["T"]
+            ratios["average"].append(at_t["blend"] / at_t["average"])
+            ratios["best"].append(at_t["blend"] / min(at_t["a"], at_t["b"]))
+            over_2t.append(at_t["blend"] / min(errors["2T"]["a"], errors["2T"]["b"]))
             figures += [{"name": f"hd_blend_over_{key}_720p_{name}", "value": values[-1], "unit": "x"}
                         for key, values in ratios.items()]
+            figures.append({"name": f"hd_blend_over_better_2T_720p_{name}", "value": over_2t[-1], "unit": "x"})
         figures += [{"name": f"hd_blend_over_{key}_720p", "value": float(np.median(values)), "unit": "x"}
                     for key, values in ratios.items()]
+        figures.append({"name": "hd_scenes_blend_lt_better_2T_720p", "value": sum(r < 1 for r in over_2t),
+                        "unit": "scenes"})
     return figures

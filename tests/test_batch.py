@@ -14,7 +14,9 @@ import pytest
 
 bpy = pytest.importorskip("bpy")
 
-from addon.core.model import Model, Tree, save_model  # noqa: E402
+from addon.core import codes  # noqa: E402
+from addon.core.budget import tolerance_s  # noqa: E402
+from addon.core.model import Model, Tree, load_model, save_model  # noqa: E402
 from trainer.data.exr import read_exr, rgb  # noqa: E402
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
@@ -96,7 +98,9 @@ def test_blend_mode_writes_every_result(tiny_blend, tmp_path):
     blended = rgb(read_exr(out / "blended.exr"))
     assert a.shape == b.shape == blended.shape == (16, 24, 3)
     with np.load(out / "features.npz", allow_pickle=False) as features:
-        valid, column = features["valid"], features["X"][:, 0].reshape(16, 24)
+        # The job stores the model's threshold codes (addon/core/codes.py): the split's side survives.
+        valid = features["valid"]
+        column = codes.decode(load_model(model), features)[:, 0].reshape(16, 24)
     expected_w = np.where(valid, np.where(column >= 0.5, 0.9, 0.2), 0.5).astype(np.float32)
     np.testing.assert_array_equal(w, expected_w)
     np.testing.assert_allclose(blended, w[..., None] * a + (1 - w[..., None]) * b, rtol=1e-6, atol=1e-7)
@@ -114,7 +118,7 @@ def test_blend_mode_writes_every_result(tiny_blend, tmp_path):
     for name, record in budgets.items():
         assert record["budget_s"] == TIME and record["spent_s"] > 0 and 0 <= record["other_cpu_share"] <= 1
         assert f"{name}: {record['spent_s']:.2f} s of {TIME:g} s, {record['samples']} {record['unit']}" in answer.stdout
-        missed = abs(record["spent_s"] / TIME - 1) > 0.05
+        missed = abs(record["spent_s"] - TIME) > tolerance_s(TIME)
         assert missed == (f"warning: {name} took {record['spent_s']:.2f} s of its {TIME:g} s budget" in answer.stderr)
     assert all(f"warning: {w}" in answer.stderr for w in summary["warnings"])
     assert (out / "blended.png").stat().st_size > 0

@@ -6,7 +6,8 @@ import sys
 
 import pytest
 
-from addon.core.budget import CpuReading, budget_record, budget_warnings, other_share, read_cpu
+from addon.core.budget import (CpuReading, budget_record, budget_warnings, matched_budget, other_share, read_cpu,
+                               tolerance_s)
 
 
 def test_other_share_is_busy_time_that_is_not_ours():
@@ -19,14 +20,36 @@ def test_other_share_is_busy_time_that_is_not_ours():
 
 def test_warnings_name_missed_budgets_and_busy_machines():
     quiet = CpuReading(0, 0, 0)
-    records = {"Cycles": budget_record(4.0, 4.65, 96, "samples", quiet, CpuReading(100, 40, 40)),
-               "Mitsuba": budget_record(4.0, 4.1, 12, "iterations", quiet, CpuReading(100, 90, 40))}
+    records = {"Cycles": budget_record(40.0, 46.5, 96, "samples", quiet, CpuReading(100, 40, 40)),
+               "Mitsuba": budget_record(40.0, 41.0, 12, "iterations", quiet, CpuReading(100, 90, 40))}
     assert records["Cycles"]["over_budget"] == pytest.approx(0.1625)
     assert budget_warnings(records) == [
-        "Cycles took 4.65 s of its 4 s budget (+16%): the comparison is not at equal time",
+        "Cycles took 46.50 s of its 40 s budget (+16%): the comparison is not at equal time",
         "other processes took 50% of the CPU during the Mitsuba render: it got fewer iterations than "
         "its budget buys on a quiet machine"]
     assert budget_record(4.0, 3.9, 1, "samples", None, None)["other_cpu_share"] is None
+
+
+def test_a_budget_is_kept_within_five_percent_or_one_second():
+    assert (tolerance_s(4.0), tolerance_s(20.0), tolerance_s(60.0)) == (1.0, 1.0, pytest.approx(3.0))
+    kept = {"Cycles": budget_record(4.0, 4.9, 96, "samples", None, None),
+            "Mitsuba": budget_record(60.0, 57.1, 12, "iterations", None, None)}
+    assert budget_warnings(kept) == []
+    missed = {"Cycles": budget_record(4.0, 5.2, 96, "samples", None, None)}
+    assert budget_warnings(missed) == ["Cycles took 5.20 s of its 4 s budget (+30%): the comparison is not at equal time"]
+
+
+def test_a_short_first_render_gives_the_second_its_time():
+    """Cycles renders whole samples: a 1080p frame can stop a sample (~5 s) short of 30 s; Mitsuba
+    then gets the same time, and the warning says the pair is still at equal time."""
+    assert matched_budget(30.0, 29.0) == 30.0      # within max(5%, 1 s): the budget stands
+    assert matched_budget(30.0, 31.2) == 30.0      # an overrun does not stretch the other render
+    assert matched_budget(30.0, 25.3) == 25.3
+    records = {"Cycles": budget_record(30.0, 25.3, 4, "samples", None, None),
+               "Mitsuba": budget_record(25.3, 25.6, 13, "iterations", None, None, matched_to="Cycles")}
+    assert budget_warnings(records) == [
+        "Cycles took 25.30 s of its 30 s budget (-16%, it renders whole samples): Mitsuba was given the same "
+        "time, so the pair is at equal time, 25.30 s each"]
 
 
 def test_fixed_work_renders_have_no_budget_to_miss():

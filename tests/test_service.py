@@ -438,6 +438,28 @@ def train_model(workdir, rng):
     return model
 
 
+def test_features_job_with_a_model_writes_its_codes(client, workdir, rng):
+    """With ``model``, the file holds the model's threshold codes (a quarter of the bytes), and the
+    add-on's decode gives the model the same weights as the float32 matrix."""
+    from addon.core import codes
+    from addon.core.features import feature_matrix
+    from addon.core.infer import predict
+    model = train_model(workdir, rng)
+    write_render(workdir / "a.exr", rng)
+    write_render(workdir / "b.exr", rng, scale=3.0)
+    a, b = read_exr(workdir / "a.exr"), read_exr(workdir / "b.exr")
+    X = feature_matrix(path_features(a.channels, b.channels)[0], model.feature_names)
+    job = client.wait(client.submit("features", {"a": "a.exr", "b": "b.exr", "model": "model.npz",
+                                                 "out": "codes.npz"}))
+    assert job["status"] == "done" and job["result"]["feature_names"] == model.feature_names, job
+    with np.load(workdir / "codes.npz", allow_pickle=False) as data:
+        assert "X" not in data.files
+        np.testing.assert_array_equal(predict(model, codes.decode(model, data)), predict(model, X))
+    job = client.wait(client.submit("features", {"a": "a.exr", "b": "b.exr", "model": "model.npz",
+                                                 "feature_names": ["class.LDE"], "out": "codes2.npz"}))
+    assert job["status"] == "failed" and "differ from the columns of model 'model.npz'" in job["error"], job
+
+
 def test_blend_job_blends_with_the_model_weights(client, workdir, rng):
     from addon.core.blend import blend
     from addon.core.features import feature_matrix

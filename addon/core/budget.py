@@ -2,7 +2,10 @@
 
 An equal-time comparison is only fair when both algorithms got their time and the machine's CPU.
 A render can overrun its budget (Cycles' set-up comes on top of its time limit) and, on a busy
-machine, other processes take CPU from it and it silently renders fewer samples.  ``CpuReading``
+machine, other processes take CPU from it and it silently renders fewer samples.  A render may land
+``tolerance_s`` from its budget: max(5%, 1 s).  Cycles renders whole samples (~5.5 s each at 1920x1080
+on 2 cores, a fifth of a 30 s budget), so it can stop well short of a large frame's budget; the other
+algorithm is then given the time Cycles took (``matched_budget``), which keeps the pair at equal time.  ``CpuReading``
 is a snapshot of the machine's CPU time (Linux ``/proc/stat``) and of the job's own processes
 (``/proc/<pid>/stat`` of a process and its descendants: Blender and the service it started);
 ``other_share`` turns two snapshots into the share of the machine's CPU capacity that other
@@ -15,6 +18,7 @@ import pathlib
 from dataclasses import dataclass
 
 TOLERANCE = 0.05
+MIN_TOLERANCE_S = 1.0
 
 
 @dataclass(frozen=True)
@@ -84,29 +88,52 @@ def _tree_ticks(proc, root_pid):
     return total
 
 
-def budget_record(budget_s, spent_s, samples, unit, before, after):
+def tolerance_s(budget_s):
+    """How far from ``budget_s`` a render may end and still count as kept: max(5%, 1 s)."""
+    return max(TOLERANCE * float(budget_s), MIN_TOLERANCE_S)
+
+
+def matched_budget(budget_s, first_spent_s):
+    """The second algorithm's budget once the first took ``first_spent_s`` of the pair's ``budget_s``:
+    the first's own time when it stopped short by more than ``tolerance_s``, else ``budget_s``.  A
+    first render that overran does not stretch the second (it is flagged as missing its budget)."""
+    if budget_s - first_spent_s > tolerance_s(budget_s):
+        return float(first_spent_s)
+    return float(budget_s)
+
+
+def budget_record(budget_s, spent_s, samples, unit, before, after, matched_to=None):
     """What ``summary.json`` records for one algorithm's render (README, "Budget honesty").
 
-    ``budget_s`` None is a fixed-work render: it has no budget to keep (``over_budget`` None)."""
+    ``budget_s`` None is a fixed-work render: it has no budget to keep (``over_budget`` None).
+    ``matched_to`` names the algorithm whose shorter time this render's budget was matched to."""
     share = other_share(before, after) if before is not None and after is not None else None
     over = None if budget_s is None else float(spent_s) / float(budget_s) - 1.0
     return {"budget_s": None if budget_s is None else float(budget_s), "spent_s": float(spent_s),
-            "samples": int(samples), "unit": unit, "over_budget": over, "other_cpu_share": share}
+            "samples": int(samples), "unit": unit, "over_budget": over, "other_cpu_share": share,
+            "matched_to": matched_to}
 
 
-def budget_warnings(records, tolerance=TOLERANCE):
-    """Warnings for ``{name: budget_record}``: a time off its budget by more than ``tolerance``, or
-    other processes that took more than ``tolerance`` of the CPU during the render.  A fixed-work
-    render gets neither: its samples do not depend on the time or the machine's load."""
+def budget_warnings(records):
+    """Warnings for ``{name: budget_record}``: a time off its budget by more than ``tolerance_s``
+    (unless another render was matched to it), or other processes that took more than 5% of the CPU
+    during the render.  A fixed-work render gets neither: its samples do not depend on the time or
+    the machine's load."""
     warnings = []
+    matched = {record.get("matched_to"): name for name, record in records.items() if record.get("matched_to")}
     for name, record in records.items():
         if record["over_budget"] is None:
             continue
-        if abs(record["over_budget"]) > tolerance:
-            warnings.append(f"{name} took {record['spent_s']:.2f} s of its {record['budget_s']:g} s budget "
+        spent, budget = record["spent_s"], record["budget_s"]
+        if name in matched:
+            warnings.append(f"{name} took {spent:.2f} s of its {budget:g} s budget ({record['over_budget']:+.0%}, "
+                            f"it renders whole {record['unit']}): {matched[name]} was given the same time, so "
+                            f"the pair is at equal time, {spent:.2f} s each")
+        elif abs(spent - budget) > tolerance_s(budget):
+            warnings.append(f"{name} took {spent:.2f} s of its {budget:g} s budget "
                             f"({record['over_budget']:+.0%}): the comparison is not at equal time")
         share = record["other_cpu_share"]
-        if share is not None and share > tolerance:
+        if share is not None and share > TOLERANCE:
             warnings.append(f"other processes took {share:.0%} of the CPU during the {name} render: "
                             f"it got fewer {record['unit']} than its budget buys on a quiet machine")
     return warnings

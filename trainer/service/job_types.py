@@ -183,25 +183,33 @@ def _features_of(image_a, image_b, names=None):
     return X, valid, names
 
 
-def _run_features(ctx, a, b, out, feature_names):
+def _run_features(ctx, a, b, out, feature_names, model):
     """The add-on's inference input: it runs the forest itself with numpy (addon/core/infer.py)."""
     with _memory_returned():
-        return _features_file(ctx, a, b, out, feature_names)
+        return _features_file(ctx, a, b, out, feature_names, model)
 
 
-def _features_file(ctx, a, b, out, feature_names):
+def _features_file(ctx, a, b, out, feature_names, model):
+    from addon.core import codes
+    from addon.core.model import load_model
     from addon.core.paths import VARIANCE_PREFIX
     from trainer.learn.apply import read_pair
     from trainer.data.exr import rgb
+    forest = None if model is None else load_model(model)
+    if forest is not None and feature_names is not None and list(feature_names) != list(forest.feature_names):
+        raise ParamError("feature_names", f"differ from the columns of model {relative(model, ctx.workdir)!r}; "
+                                          "give one or the other")
     image_a, image_b = read_pair(a, b)
-    X, valid, names = _features_of(image_a, image_b, feature_names)
+    X, valid, names = _features_of(image_a, image_b, forest.feature_names if forest else feature_names)
     ctx.progress(0.8, "writing features")
+    # A model's threshold codes instead of the matrix: a quarter of the size, the same weights.
+    matrix = {"X": X} if forest is None else codes.encode(forest, X)
     # Each render's variance.R/G/B when it has them: the add-on's agreement check needs both.
     variances = {f"var_{key}": rgb(image, VARIANCE_PREFIX) for key, image in (("a", image_a), ("b", image_b))
                  if f"{VARIANCE_PREFIX}R" in image.channels}
     with open(out, "wb") as stream:
-        np.savez(stream, X=X, valid=valid, feature_names=np.array(names, dtype=np.str_),
-                 a=rgb(image_a), b=rgb(image_b), **variances)
+        np.savez(stream, valid=valid, feature_names=np.array(names, dtype=np.str_),
+                 a=rgb(image_a), b=rgb(image_b), **matrix, **variances)
     return {"pixels": int(valid.size), "valid_pixels": int(valid.sum()), "feature_names": names}
 
 
@@ -312,7 +320,9 @@ JOB_TYPES = {job_type.name: job_type for job_type in (
         Param("b", "file", "EXR of algorithm B"),
         Param("out", "out", ".npz file to write (loads with allow_pickle=False)", suffix=".npz"),
         Param("feature_names", "strs", "column order, e.g. the model's feature_names "
-                                       "(default: every column carrying energy)", None,
+                                       "(default: the model's, else every column carrying energy)", None,
               max_items=MAX_FEATURE_NAMES),
+        Param("model", "file", "model file: write its threshold codes (codes8/codes16, addon/core/codes.py: "
+                               "a quarter of the size, the same weights from that model) instead of X", None),
     ), _run_features, _check_features_params),
 )}

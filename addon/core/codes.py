@@ -1,0 +1,64 @@
+"""A feature matrix stored for one model in a quarter of its float32 size, losslessly for that model.
+
+The render-and-blend job hands the add-on its features through a file (``features.npz``); at 1280x720
+the float32 matrix of the bundled model's columns was 259 MB, twice the two renders' EXRs.  A forest
+only ever asks ``x >= threshold`` with the thresholds of its splits, so what decides a value's path is
+how many of its column's distinct thresholds lie at or below it (its *code*).  ``encode`` stores that
+count, in one byte for columns with fewer than 255 thresholds and two otherwise; ``decode`` gives back
+a float32 matrix whose every split goes the same way as the original's: code 0 becomes -Inf (below
+every threshold), code c the c-th threshold.  NaN keeps a code of its own and comes back as NaN, so
+the inference still refuses it.  Columns no split reads are not stored and come back as 0 (the
+inference never reads them).  The decoded values are not the features: only this model may read them.
+"""
+
+import numpy as np
+
+_WIDE = 254  # more thresholds than this: two bytes (one byte keeps 255 for NaN)
+
+
+def levels(model):
+    """Per column the model's splits read: (column, sorted distinct float32 thresholds)."""
+    found = {}
+    for tree in model.trees:
+        inner = tree.feature >= 0
+        for column, threshold in zip(tree.feature[inner], tree.threshold[inner]):
+            found.setdefault(int(column), set()).add(np.float32(threshold))
+    return [(column, np.array(sorted(found[column]), np.float32)) for column in sorted(found)]
+
+
+def encode(model, X):
+    """``{"codes8": uint8 (n, k8), "codes16": uint16 (n, k16)}``: the codes of the model's columns
+    of ``X``, one-byte columns first, in ``levels`` order within each width."""
+    X = np.asarray(X, np.float32)
+    narrow, wide = [], []
+    for column, thresholds in levels(model):
+        values = X[:, column]
+        code = np.searchsorted(thresholds, values, side="right")
+        code[np.isnan(values)] = len(thresholds) + 1
+        (wide if len(thresholds) > _WIDE else narrow).append(code)
+    return {"codes8": _stack(narrow, np.uint8, len(X)), "codes16": _stack(wide, np.uint16, len(X))}
+
+
+def decode(model, codes):
+    """The float32 (n, n_features) matrix of ``encode``'s codes: the same decisions for ``model``;
+    a ``ValueError`` when the codes do not fit the model (another model's file)."""
+    narrow, wide = np.asarray(codes["codes8"]), np.asarray(codes["codes16"])
+    columns = levels(model)
+    split = [(c, t) for c, t in columns if len(t) <= _WIDE], [(c, t) for c, t in columns if len(t) > _WIDE]
+    if narrow.shape[1] != len(split[0]) or wide.shape[1] != len(split[1]) or len(narrow) != len(wide):
+        raise ValueError(f"feature codes of shapes {narrow.shape} and {wide.shape} do not fit this model "
+                         f"({len(split[0])} one-byte and {len(split[1])} two-byte columns)")
+    X = np.zeros((len(narrow), len(model.feature_names)), np.float32)
+    for stored, chosen in ((narrow, split[0]), (wide, split[1])):
+        for j, (column, thresholds) in enumerate(chosen):
+            table = np.concatenate([[-np.inf], thresholds, [np.nan]]).astype(np.float32)
+            code = stored[:, j]
+            if code.size and code.max() >= len(table):
+                raise ValueError(f"feature code {int(code.max())} of column {model.feature_names[column]!r} is "
+                                 f"beyond its {len(thresholds)} thresholds: another model's codes")
+            X[:, column] = table[code]
+    return X
+
+
+def _stack(codes, dtype, n):
+    return np.stack(codes, axis=1).astype(dtype) if codes else np.zeros((n, 0), dtype)
