@@ -4,6 +4,7 @@ artist's headless job takes) on a bundled scene at 1920x1080 and 1280x720, with 
 - ``hd_compile_s_first``: the Mitsuba render's ``compile_s`` with an empty Dr.Jit kernel cache (a
   fresh ``$HOME``: what a new machine pays once); ``hd_compile_s_cached``: the same job again;
   ``hd_compile_s_other_resolution``: the same scene at 1280x720 with that cache (the first 720p job);
+- ``hd_features_over_exrs_720p``: that job's ``features.npz`` over its two renders' EXRs (target <= 1);
 - ``hd_peak_rss_bytes_1080p``: peak resident memory of the whole job, summed over its process tree
   (Blender, the service and its children), sampled every 0.2 s, at 1920x1080, T = ``T_1080P``;
 - ``hd_wall_over_2T_1080p``: the job's wall time over 2T (the target ends within 2T + 15 s: 1.25 at
@@ -175,8 +176,12 @@ def run(quick=False):
                 cache = home if (name, key) == (SCENES_720P[0], "T") else None
                 summary = run_job(resolution, budget, tmp / f"hd-720p-{name}-{key}", cache, scene)[2]
                 if cache is not None:
-                    figures.append({"name": "hd_compile_s_other_resolution", "unit": "s",
-                                    "value": summary["mitsuba"]["header"]["compile_s"]})
+                    job = tmp / f"hd-720p-{name}-{key}"
+                    figures += [{"name": "hd_compile_s_other_resolution", "unit": "s",
+                                 "value": summary["mitsuba"]["header"]["compile_s"]},
+                                {"name": "hd_features_over_exrs_720p", "unit": "x",
+                                 "value": (job / "features.npz").stat().st_size
+                                 / sum((job / f).stat().st_size for f in ("cycles.exr", "mitsuba.exr"))}]
                 errors[key] = blend_errors(tmp / f"hd-720p-{name}-{key}", settings["reference_spp"])
             at_t = errors["T"]
             ratios["average"].append(at_t["blend"] / at_t["average"])
