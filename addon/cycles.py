@@ -75,9 +75,11 @@ def cycles_settings(max_path_length=DEFAULT_MAX_LENGTH, samples=None, time_s=Non
     return settings
 
 
+# The render border is kept (the exporter writes it as the package's crop) and always cropped:
+# the pipeline works on the border's pixels, never on a full frame with black around them.
 _RENDER_SETTINGS = {
     "engine": "CYCLES", "use_compositing": True, "film_transparent": False,
-    "use_motion_blur": False, "use_border": False,
+    "use_motion_blur": False, "use_crop_to_border": True,
 }
 
 

@@ -78,7 +78,7 @@ def _user_state(scene):
     layer = scene.view_layers[0]
     return ({k: getattr(scene.cycles, k) for k in cycles.cycles_settings()},
             {k: getattr(scene.render, k) for k in ("engine", "use_compositing", "film_transparent",
-                                                  "use_motion_blur", "use_border")},
+                                                  "use_motion_blur", "use_crop_to_border")},
             {k: getattr(layer, k) for k in cycles._VIEW_LAYER_PASSES},
             scene.compositing_node_group, [l.use for l in scene.view_layers], len(bpy.data.node_groups))
 
@@ -88,7 +88,7 @@ def test_user_settings_are_restored(tmp_path):
     scene.cycles.samples, scene.cycles.pixel_filter_type, scene.cycles.filter_width = 7, "GAUSSIAN", 2.5
     scene.cycles.use_denoising, scene.cycles.use_adaptive_sampling, scene.cycles.max_bounces = True, True, 3
     scene.cycles.sample_clamp_indirect, scene.cycles.blur_glossy, scene.cycles.seed = 4.0, 0.7, 11
-    scene.render.film_transparent, scene.render.use_motion_blur = True, True
+    scene.render.film_transparent, scene.render.use_motion_blur, scene.render.use_crop_to_border = True, True, False
     scene.view_layers[0].use_pass_diffuse_direct = False
     scene.view_layers.new("Second")
     scene.compositing_node_group = bpy.data.node_groups.new("Mine", "CompositorNodeTree")

@@ -22,11 +22,12 @@ import numpy as np
 from .atomic import atomic_path
 
 FORMAT = "autoblend-scene"
-VERSION = 4
+VERSION = 5
 # Versions this reader loads: 2 added the area lights' ``visible_camera`` (version 1: always true),
 # 3 the ``principled`` material and ``sphere`` lights, 4 ``multiscatter`` on ``conductor`` and
-# ``dielectric`` (before: always GGX) and the camera's ``aperture_radius`` / ``focus_distance``.
-READABLE_VERSIONS = (1, 2, 3, 4)
+# ``dielectric`` (before: always GGX) and the camera's ``aperture_radius`` / ``focus_distance``,
+# 5 the camera's ``crop`` (render border), the orthographic camera and ``sun`` lights.
+READABLE_VERSIONS = (1, 2, 3, 4, 5)
 SCENE_FILE = "scene.json"
 MESH_DIR = "meshes"
 # A GGX lobe with alpha = roughness**2 below this is sampled as a delta lobe (an S vertex): a
@@ -38,6 +39,7 @@ LIGHT_TYPES = ("area", "point", "spot", "sphere")
 AREA_SHAPES = ("rectangle", "disk")
 WORLD_TYPES = ("constant", "envmap")
 FOV_AXES = ("x", "y", "larger")
+CAMERA_TYPES = ("perspective", "orthographic")
 COLORSPACES = ("srgb", "linear")
 # Film size limit: 2**27 pixels (e.g. 16384 x 8192) is 1.5 GB per float32 RGB buffer, and a
 # renderer keeps several; larger films fail in the allocator mid-render instead of here.
@@ -73,6 +75,17 @@ class Camera:
     # distance of the plane in focus along the view axis, both in scene units.
     aperture_radius: float = 0.0
     focus_distance: float = 1.0
+    # Render border: the rendered window (x, y, width, height) in pixels of the full frame
+    # ``resolution``, x from the left, y from the top; None renders the full frame.
+    crop: object = None
+    # "orthographic": parallel rays, ``ortho_scale`` scene units across the ``fov_axis``
+    # (``fov_deg`` is then unused).
+    type: str = "perspective"
+    ortho_scale: float = 1.0
+
+    def image_size(self):
+        """(width, height) of the rendered image: the crop's, else the full frame's."""
+        return tuple(self.crop[2:]) if self.crop is not None else tuple(self.resolution)
 
 
 @dataclass
@@ -198,7 +211,9 @@ def to_dict(package):
         "camera": {"to_world": _matrix_list(cam.to_world), "fov_deg": float(cam.fov_deg),
                    "fov_axis": cam.fov_axis, "resolution": [int(v) for v in cam.resolution],
                    "near": float(cam.near), "far": float(cam.far),
-                   "aperture_radius": float(cam.aperture_radius), "focus_distance": float(cam.focus_distance)},
+                   "aperture_radius": float(cam.aperture_radius), "focus_distance": float(cam.focus_distance),
+                   "type": cam.type, "ortho_scale": float(cam.ortho_scale),
+                   **({} if cam.crop is None else {"crop": [int(v) for v in cam.crop]})},
         "film": {"filter": package.filter, "filter_width": float(package.filter_width)},
         "render": {"max_path_length": int(package.max_path_length)},
         "materials": {name: _entry_dict(m, MATERIAL_KEYS.get(m.type, ()))
@@ -378,7 +393,7 @@ class _Reader:
     # --- entries -------------------------------------------------------------------------------
     def camera(self, d):
         self.obj(d, "camera", ("to_world", "fov_deg", "resolution"),
-                 ("fov_axis", "near", "far", "aperture_radius", "focus_distance"))
+                 ("fov_axis", "near", "far", "aperture_radius", "focus_distance", "crop", "type", "ortho_scale"))
         m = self.matrix(d["to_world"], "camera.to_world")
         fov = self.number(d["fov_deg"], "camera.fov_deg")
         if not 0.0 < fov < 180.0:
@@ -397,7 +412,22 @@ class _Reader:
         focus = self.number(d.get("focus_distance", 1.0), "camera.focus_distance", 0.0)
         if aperture > 0.0 and not focus > 0.0:
             self.fail("camera.focus_distance", f"{focus} must be > 0 with an aperture")
-        return Camera(m, fov, res, axis, near, far, aperture, focus)
+        kind = self.choice(d.get("type", "perspective"), CAMERA_TYPES, "camera.type")
+        ortho_scale = self.number(d.get("ortho_scale", 1.0), "camera.ortho_scale", 0.0)
+        if kind == "orthographic" and not ortho_scale > 0.0:
+            self.fail("camera.ortho_scale", f"{ortho_scale} must be > 0")
+        if kind == "orthographic" and aperture > 0.0:
+            self.fail("camera", "an orthographic camera has no depth of field (aperture_radius must be 0)")
+        crop = None if d.get("crop") is None else self.crop(d["crop"], res)
+        return Camera(m, fov, res, axis, near, far, aperture, focus, crop, kind, ortho_scale)
+
+    def crop(self, v, resolution):
+        """``[x, y, width, height]``: a window of at least one pixel inside the full frame."""
+        x, y, w, h = (self.integer(c, "camera.crop", 0, 1 << 16) for c in self.array(v, "camera.crop", 4))
+        if w < 1 or h < 1 or x + w > resolution[0] or y + h > resolution[1]:
+            self.fail("camera.crop", f"{[x, y, w, h]} is not a window of at least 1 x 1 pixels inside the "
+                                     f"{resolution[0]}x{resolution[1]} frame")
+        return (x, y, w, h)
 
     def material_used(self, d, name, shapes):
         """A material; its error also names the shapes that use it."""

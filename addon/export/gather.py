@@ -76,8 +76,9 @@ def _gather_camera(scene, depsgraph):
     obj = scene.camera.evaluated_get(depsgraph)
     data, render = obj.data, scene.render
     dof = data.dof
-    checks = ((data.type == "PERSP", f"type {data.type} (only perspective)"),
+    checks = ((data.type != "PANO", "a panoramic camera (only perspective and orthographic)"),
               (data.shift_x == 0 and data.shift_y == 0, "lens shift"),
+              (not dof.use_dof or data.type == "PERSP", "depth of field on an orthographic camera"),
               (not dof.use_dof or dof.aperture_blades == 0, f"a {dof.aperture_blades}-bladed aperture (only "
                                                             "round: Blades 0)"),
               (not dof.use_dof or dof.aperture_ratio == 1.0, f"aperture ratio {dof.aperture_ratio:g} (only 1)"),
@@ -93,12 +94,37 @@ def _gather_camera(scene, depsgraph):
     to_world = _without_scale(np.array(obj.matrix_world, dtype=np.float64))
     camera = Camera(to_world=to_world, fov_deg=math.degrees(2.0 * math.atan(sensor / (2.0 * data.lens))),
                     resolution=resolution, fov_axis=_FOV_AXIS[data.sensor_fit], near=data.clip_start,
-                    far=data.clip_end)
+                    far=data.clip_end, crop=render_border(render, resolution))
+    if data.type == "ORTHO":
+        # Ortho Scale spans the sensor-fit axis (AUTO: the larger one), as fov_deg does.
+        camera.type, camera.ortho_scale = "orthographic", float(data.ortho_scale)
     if dof.use_dof:
         # Cycles' thin lens: aperture radius = focal length / (2 f-stop), the lens in mm.
         camera.aperture_radius = data.lens * 1e-3 / (2.0 * max(dof.aperture_fstop, 1e-5))
         camera.focus_distance = _focus_distance(dof, to_world, depsgraph)
     return camera
+
+
+def render_border(render, resolution):
+    """The render border as the package's crop ``(x, y, width, height)`` (pixels of the full frame,
+    y from the top), None without one.
+
+    Blender turns the border into pixels by truncating float32 products, ``border.xmin * width``
+    (``render_init_from_main``), with ``min_y`` at the bottom of the frame; the pipeline always
+    renders the crop (``addon/cycles.py`` turns Crop to Border on), so both renderers' images are
+    the crop's pixels.  A border covering the whole frame is no crop.
+    """
+    if not render.use_border:
+        return None
+    width, height = resolution
+    x0, x1 = (int(np.float32(b) * np.float32(width)) for b in (render.border_min_x, render.border_max_x))
+    y0, y1 = (int(np.float32(b) * np.float32(height)) for b in (render.border_min_y, render.border_max_y))
+    if x1 - x0 < 1 or y1 - y0 < 1:
+        raise Unsupported(f"the render border is {x1 - x0} x {y1 - y0} pixels of the {width}x{height} frame; "
+                          "it needs at least one pixel (Blender: 'Image too small')")
+    if (x0, y0, x1, y1) == (0, 0, width, height):
+        return None
+    return (x0, height - y1, x1 - x0, y1 - y0)
 
 
 def _focus_distance(dof, to_world, depsgraph):

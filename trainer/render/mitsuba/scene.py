@@ -29,6 +29,7 @@ from addon.core import scene_package as sp
 from trainer.render.geometry import EMITTER_OFFSET, UnitSize, flipped_behind, world_mesh
 from trainer.render import mitsuba as _variant  # noqa: F401  (selects llvm_ad_rgb)
 from trainer.render.mitsuba import microfacet as _microfacet  # noqa: F401  (registers autoblend_microfacet)
+from trainer.render.mitsuba import ortho as _ortho  # noqa: F401  (registers autoblend_ortho)
 from trainer.render.mitsuba import principled as _principled  # noqa: F401  (registers autoblend_principled)
 from trainer.render.mitsuba import spot as _spot  # noqa: F401  (registers autoblend_spot)
 from trainer.render.mitsuba import thinlens as _thinlens  # noqa: F401  (registers autoblend_thinlens)
@@ -51,7 +52,7 @@ _SERIALS = itertools.count()
 class LoadedScene:
     mi_scene: object          # mi.Scene
     package: sp.ScenePackage
-    resolution: tuple         # (W, H)
+    resolution: tuple         # (W, H) of the image: the camera's crop (render border), else its full frame
     max_depth: int            # Mitsuba max_depth = scene package max_path_length (segments)
     # Bounding-box diagonal of the geometry in Mitsuba units: what SPPM's radius is relative to.
     # 1.0 after normalisation (and for a scene without geometry).
@@ -63,6 +64,11 @@ class LoadedScene:
     # Unique per load in this process: keys recorded kernels (dr.freeze) to this very scene,
     # where id() could be reused by a later scene once this one is freed.
     serial: int = dataclasses.field(default_factory=lambda: next(_SERIALS))
+    full_resolution: tuple = None  # (W, H) of the full frame (SPPM's photon count follows it)
+
+    def __post_init__(self):
+        if self.full_resolution is None:
+            self.full_resolution = tuple(self.resolution)
 
 
 def load_scene(package_dir):
@@ -87,9 +93,9 @@ def load_scene(package_dir):
         scene[f"light{i}" + ("" if light.visible_camera else CAMERA_HIDDEN)] = _light(light, unit)
     if package.world is not None:
         scene["world"] = _world(package.world, root)
-    return LoadedScene(mi.load_dict(scene), package, tuple(package.camera.resolution),
+    return LoadedScene(mi.load_dict(scene), package, package.camera.image_size(),
                        package.max_path_length, unit.extent, package_dir, dropped,
-                       unit.scale, tuple(unit.center))
+                       unit.scale, tuple(unit.center), full_resolution=tuple(package.camera.resolution))
 
 
 def hidden_from_camera(scene, si):
@@ -204,15 +210,29 @@ def _sensor(cam, unit):
     m = unit.matrix(cam.to_world)
     origin, forward, up = m[:3, 3], -m[:3, 2], m[:3, 1]
     width, height = cam.resolution
+    film = {"type": "hdrfilm", "width": width, "height": height, "rfilter": {"type": "box"}, "pixel_format": "rgb"}
+    if cam.crop is not None:
+        # Mitsuba's crop window, like the render border, keeps the full frame's projection.
+        film.update(crop_offset_x=cam.crop[0], crop_offset_y=cam.crop[1], crop_width=cam.crop[2],
+                    crop_height=cam.crop[3])
+    look_at = mi.ScalarTransform4f().look_at(origin, origin + forward, up)
+    common = {"near_clip": cam.near * unit.scale, "far_clip": cam.far * unit.scale, "film": film,
+              "sampler": {"type": "independent", "sample_count": 1}}
+    if cam.type == "orthographic":
+        return {"type": "autoblend_ortho", "width": _ortho_width(cam) * unit.scale, "to_world": look_at, **common}
     lens = {} if cam.aperture_radius <= 0.0 else {
         "type": "autoblend_thinlens", "aperture_radius": cam.aperture_radius * unit.scale,
         "focus_distance": cam.focus_distance * unit.scale}
-    return {"type": "perspective", "fov": cam.fov_deg, "fov_axis": cam.fov_axis, **lens,
-            "near_clip": cam.near * unit.scale, "far_clip": cam.far * unit.scale,
-            "to_world": mi.ScalarTransform4f().look_at(origin, origin + forward, up),
-            "film": {"type": "hdrfilm", "width": width, "height": height,
-                     "rfilter": {"type": "box"}, "pixel_format": "rgb"},
-            "sampler": {"type": "independent", "sample_count": 1}}
+    return {"type": "perspective", "fov": cam.fov_deg, "fov_axis": cam.fov_axis, **lens, **common,
+            "to_world": look_at}
+
+
+def _ortho_width(cam):
+    """The full frame's view width in scene units: Blender's ``ortho_scale`` spans the sensor-fit
+    axis (AUTO: the larger side)."""
+    width, height = cam.resolution
+    axis = cam.fov_axis if cam.fov_axis != "larger" else ("x" if width >= height else "y")
+    return cam.ortho_scale * (1.0 if axis == "x" else width / height)
 
 
 def _world(world, root):

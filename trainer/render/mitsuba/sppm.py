@@ -84,6 +84,7 @@ class _SceneView:
     resolution: tuple
     max_depth: int
     extent: float
+    full_resolution: tuple  # the film's full frame, of which ``resolution`` may be a crop
 
 
 @dataclasses.dataclass
@@ -148,7 +149,9 @@ class SPPM:
         self._width, self._height = (int(v) for v in loaded.resolution)
         self._max_depth = int(loaded.max_depth)
         self._seed = int(seed)
-        self._photons = int(default_photons(loaded.resolution) if photons_per_iter is None else photons_per_iter)
+        # A crop (render border) keeps the full frame's photons: the same photon density per pixel.
+        self._photons = int(default_photons(loaded.full_resolution) if photons_per_iter is None
+                            else photons_per_iter)
         self._alpha = float(alpha)
         self._check_config(loaded)
         r0 = RADIUS_FRACTION * float(loaded.extent) if initial_radius is None else float(initial_radius)
@@ -436,7 +439,7 @@ class SPPMIntegrator(mi.SamplingIntegrator):
             sensor = scene.sensors()[sensor]
         bbox = scene.bbox()
         view = _SceneView(scene, tuple(int(v) for v in sensor.film().crop_size()), self.max_depth,
-                          float(dr.norm(bbox.max - bbox.min)))
+                          float(dr.norm(bbox.max - bbox.min)), tuple(int(v) for v in sensor.film().size()))
         sppm = SPPM(view, int(seed), self.photons_per_iter, self.alpha, self.initial_radius,
                     sensor=sensor)
         for _ in range(spp or sensor.sampler().sample_count()):
