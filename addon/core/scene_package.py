@@ -35,7 +35,7 @@ MESH_DIR = "meshes"
 SMOOTH_ALPHA = 1e-3
 MAX_PATH_LENGTH_RANGE = (1, 24)
 MATERIAL_TYPES = ("diffuse", "conductor", "dielectric", "emission", "principled")
-LIGHT_TYPES = ("area", "point", "spot", "sphere")
+LIGHT_TYPES = ("area", "point", "spot", "sphere", "sun")
 AREA_SHAPES = ("rectangle", "disk")
 WORLD_TYPES = ("constant", "envmap")
 FOV_AXES = ("x", "y", "larger")
@@ -142,6 +142,8 @@ class Light:
     cutoff_deg: float = 30.0
     beam_width_deg: float = 25.0
     radius: float = 0.0            # sphere lights
+    direction: tuple = (0.0, 0.0, -1.0)   # sun: the direction its light travels (unit vector)
+    irradiance: tuple = (1.0, 1.0, 1.0)   # sun: W/m^2 on a surface facing it
     visible_camera: bool = True    # area and sphere lights: seen by camera rays (Blender's ray visibility)
 
     def area(self):
@@ -159,6 +161,7 @@ LIGHT_KEYS = {
     "point": ("name", "position", "intensity"),
     "spot": ("name", "to_world", "intensity", "cutoff_deg", "beam_width_deg"),
     "sphere": ("name", "position", "radius", "radiance", "visible_camera"),
+    "sun": ("name", "direction", "irradiance"),
 }
 
 
@@ -509,6 +512,14 @@ class _Reader:
                                    for v in self.array(d["position"], f"{where}.position", 3))
         if ltype == "point":
             light.intensity = self.rgb(d["intensity"], f"{where}.intensity")
+            return light
+        if ltype == "sun":
+            direction = np.array([self.number(v, f"{where}.direction")
+                                  for v in self.array(d["direction"], f"{where}.direction", 3)])
+            if not abs(np.linalg.norm(direction) - 1.0) < 1e-6:
+                self.fail(f"{where}.direction", f"{direction.tolist()} is not a unit vector")
+            light.direction = tuple(float(v) for v in direction)
+            light.irradiance = self.rgb(d["irradiance"], f"{where}.irradiance")
             return light
         if ltype == "sphere":
             light.radius = self.number(d["radius"], f"{where}.radius", 0.0)

@@ -42,7 +42,8 @@ def gather_scene(scene, depsgraph, max_path_length):
     world = _guarded(problems, "world", gather_world, scene.world, textures)
     problems += shapes.material_problems()
     problems += [f"light {obj.name!r}: {reason}" for obj, light in lights
-                 if (reason := soft_falloff_problem(obj.data, light, shapes.bounds()))]
+                 if (reason := soft_falloff_problem(obj.data, light, shapes.bounds())
+                     or sun_angle_problem(obj.data, shapes.materials))]
     lights = [light for _, light in lights]
     if problems:
         raise ExportError(f"cannot export scene {scene.name!r} exactly ({len(problems)} problem(s)):\n  - "
@@ -163,6 +164,8 @@ def gather_light(obj, matrix, name):
         entry = _area_light(light, matrix, name, color)
         entry.visible_camera = bool(obj.visible_camera)
         return entry
+    if light.type == "SUN":
+        return _sun_light(obj, matrix, name, color)
     if light.type == "POINT" and light.shadow_soft_size > 0.0:
         return _sphere_light(obj, matrix, name, color)
     if light.type in ("POINT", "SPOT"):
@@ -173,7 +176,7 @@ def gather_light(obj, matrix, name):
         if light.type == "POINT":
             return Light("point", name, position=tuple(matrix[:3, 3]), intensity=intensity)
         return _spot_light(light, matrix, name, intensity)
-    raise Unsupported(f"light type {light.type} is not supported (area, point and spot are)")
+    raise Unsupported(f"light type {light.type} is not supported (area, point, spot and sun are)")
 
 
 def _sphere_light(obj, matrix, name, color):
@@ -187,6 +190,60 @@ def _sphere_light(obj, matrix, name, color):
     radiance = tuple(color / (4.0 * math.pi ** 2 * radius ** 2))
     return Light("sphere", name, position=tuple(matrix[:3, 3]), radius=radius, radiance=radiance,
                  visible_camera=bool(obj.visible_camera))
+
+
+def _sun_light(obj, matrix, name, color):
+    """A sun: parallel light along its local -Z, irradiance Strength x Color (W/m^2).
+
+    Cycles' sun of Angle t is a cone of half-angle t/2 of uniform radiance Strength / (pi sin^2(t/2))
+    (``distant.eval_fac`` with Normalize on), whose irradiance on a surface facing it is Strength:
+    the package's parallel light carries that irradiance (``sun_angle_problem`` says when the
+    cone may be taken as parallel).  A sun of angle > 0 seen by the camera would show its disk.
+    """
+    light = obj.data
+    if light.angle > 0.0 and not light.normalize:
+        raise Unsupported(f"sun {light.name!r} has Normalize off; turn it on")
+    if light.angle > 0.0 and obj.visible_camera:
+        raise Unsupported(f"sun {light.name!r} of angle {math.degrees(light.angle):.3g} deg is visible to the camera "
+                          "(its disk would show); turn off its Camera ray visibility (Blender's default)")
+    direction = -matrix[:3, 2] / np.linalg.norm(matrix[:3, 2])
+    return Light("sun", name, direction=tuple(direction), irradiance=tuple(color))
+
+
+# A sun of half-angle a is exported as parallel light when every glossy lobe is at least
+# 1 / SUN_SHARPNESS times wider (GGX alpha >= a / SUN_SHARPNESS): Lambertian and Oren-Nayar
+# surfaces see the same irradiance from the cone and from its axis (the cone's cosine-weighted
+# mean direction is the axis), and a GGX highlight of width alpha blurred by the sun's disk
+# changes by about (a / alpha)^2 < 0.1% at its peak.  Blender's default sun (0.526 deg) needs
+# alpha >= 0.145 (roughness >= 0.38).
+SUN_SHARPNESS = 1e-3 ** 0.5
+
+
+def sun_angle_problem(light, materials):
+    """Why a sun's angle keeps it from being parallel light in this scene (None when it does not).
+
+    Delta (smooth) mirrors and glass show the sun's disk, and a parallel light can reach no
+    camera path through them (no L S+ path from a delta light), so any angle > 0 is refused with
+    them; rough lobes must be wide against the sun (``SUN_SHARPNESS``).
+    """
+    if light.type != "SUN" or light.angle == 0.0:
+        return None
+    half = light.angle / 2.0
+    smooth = sorted(name for name, m in materials.items() if m.type in ("conductor", "dielectric") and m.alpha() == 0)
+    if smooth:
+        return (f"sun of angle {math.degrees(light.angle):.3g} deg with smooth mirror or glass material(s) "
+                f"{', '.join(map(repr, smooth))}: they would show its disk; set the sun's Angle to 0 (a parallel "
+                "light, exact) or give them a roughness")
+    lobes = {name: m.alpha() if m.type != "principled" else float(m.roughness) ** 2 for name, m in materials.items()
+             if m.type in ("conductor", "dielectric")
+             or (m.type == "principled" and (m.metallic > 0.0 or m.specular_ior_level > 0.0))}
+    sharp = sorted(name for name, alpha in lobes.items() if half > SUN_SHARPNESS * alpha)
+    if not sharp:
+        return None
+    need = (half / SUN_SHARPNESS) ** 0.5
+    return (f"sun of angle {math.degrees(light.angle):.3g} deg over glossy material(s) {', '.join(map(repr, sharp))} "
+            f"sharper than roughness {need:.3g}: their highlights would differ by more than 0.1%; set the sun's "
+            "Angle to 0 (a parallel light, exact), make it smaller, or the materials rougher")
 
 
 # A soft-falloff point light is exported as a sphere when no geometry is nearer than this many

@@ -190,6 +190,8 @@ def _light(light, unit):
     if light.type == "point":
         return {"type": "point", "position": unit.points(light.position).tolist(),
                 "intensity": _rgb(unit.intensity(light.intensity))}
+    if light.type == "sun":  # parallel light: irradiance does not depend on the scene's size
+        return {"type": "directional", "direction": list(light.direction), "irradiance": _rgb(light.irradiance)}
     if light.type == "sphere":
         return {"type": "sphere", "center": unit.points(light.position).tolist(),
                 "radius": light.radius * unit.scale, "bsdf": {"type": "null"},
