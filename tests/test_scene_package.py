@@ -23,12 +23,15 @@ def test_round_trip_keeps_every_field(tmp_path):
     package.lights.append(sp.Light("spot", "Spot", to_world=scenes.translate(0, 0.5, 0),
                                    intensity=(2, 2, 2), cutoff_deg=40.0, beam_width_deg=30.0))
     package.lights.append(sp.Light("point", "Bulb", position=(0.1, 0.2, 0.3), intensity=(1, 2, 3)))
+    package.lights.append(sp.Light("sun", "Sun", direction=(0.6, 0.0, -0.8), irradiance=(3, 2, 1)))
+    package.camera.crop, package.camera.type, package.camera.ortho_scale = (1, 2, 10, 20), "orthographic", 2.5
     sp.write_package(tmp_path / "p", package, meshes)
     back = sp.load_package(tmp_path / "p")
     assert back.root == tmp_path / "p"
     back.root = package.root = None
     assert sp.to_dict(back) == sp.to_dict(package)
-    assert back.materials["Glass"].ior == 1.5 and back.lights[-1].intensity == (1.0, 2.0, 3.0)
+    assert back.materials["Glass"].ior == 1.5 and back.lights[-2].intensity == (1.0, 2.0, 3.0)
+    assert back.lights[-1].irradiance == (3.0, 2.0, 1.0) and back.camera.crop == (1, 2, 10, 20)
 
 
 def test_ply_round_trip_through_trimesh(tmp_path):
@@ -118,6 +121,12 @@ BAD_CASES = {
     "visible_camera": (_set("lights", 0, "visible_camera", "no"), "light 'Key'.visible_camera"),
     "fov": (_set("camera", "fov_deg", 180), "camera.fov_deg"),
     "resolution": (_set("camera", "resolution", [0, 4]), "camera.resolution"),
+    "crop outside": (_set("camera", "crop", [30, 0, 4, 4]), "camera.crop"),
+    "empty crop": (_set("camera", "crop", [0, 0, 0, 4]), "camera.crop"),
+    "camera type": (_set("camera", "type", "panoramic"), "camera.type"),
+    "ortho scale": (lambda d: d["camera"].update(type="orthographic", ortho_scale=0.0), "camera.ortho_scale"),
+    "sun direction": (lambda d: d["lights"].append({"type": "sun", "name": "Sun", "direction": [0, 0, -2],
+                                                     "irradiance": [1, 1, 1]}), "light 'Sun'.direction"),
     "filter": (_set("film", "filter", "gaussian"), "box filter"),
     "path length": (_set("render", "max_path_length", 0), "max_path_length"),
     "world": (_set("world", {"type": "sky"}), "world.type"),

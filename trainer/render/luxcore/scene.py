@@ -31,7 +31,7 @@ Cycles, and so the project's Mitsuba tracers, do neither: an emitter inside IOR-
 every path that enters and leaves, so open dielectric surfaces and emitters or the camera inside
 glass are refused (``_check_dielectrics``); image textures, rough conductors and rough dielectrics (LuxCore's
 ``metal2`` / ``roughglass`` use other Fresnel and microfacet terms), point lights (LuxCore's
-bidirectional engines are biased with them), area lights hidden from the camera, spot lights (another falloff curve), environment maps (orientation not verified), and shapes without a usable triangle.
+bidirectional engines are biased with them), area lights hidden from the camera, spot lights (another falloff curve), sun lights, orthographic cameras and the render border (crop; none verified), environment maps (orientation not verified), and shapes without a usable triangle.
 """
 
 import dataclasses
@@ -118,6 +118,10 @@ def screen_window(resolution):
 def _camera(cam, unit):
     if cam.aperture_radius > 0.0:
         _fail("camera", "depth of field (its match in LuxCore is not verified)")
+    if cam.type != "perspective":
+        _fail("camera", f"{cam.type} camera (its match in LuxCore is not verified)")
+    if cam.crop is not None:
+        _fail("camera", "render border (crop; its match in LuxCore, one row off already, is not verified)")
     m = unit.matrix(cam.to_world)
     origin, forward, up = m[:3, 3], -m[:3, 2], m[:3, 1]
     return {
