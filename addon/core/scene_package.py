@@ -144,6 +144,7 @@ class Light:
     radius: float = 0.0            # sphere lights
     direction: tuple = (0.0, 0.0, -1.0)   # sun: the direction its light travels (unit vector)
     irradiance: tuple = (1.0, 1.0, 1.0)   # sun: W/m^2 on a surface facing it
+    angle_deg: float = 0.0                # sun: the full angle of its disk (0: parallel light)
     visible_camera: bool = True    # area and sphere lights: seen by camera rays (Blender's ray visibility)
 
     def area(self):
@@ -161,7 +162,7 @@ LIGHT_KEYS = {
     "point": ("name", "position", "intensity"),
     "spot": ("name", "to_world", "intensity", "cutoff_deg", "beam_width_deg"),
     "sphere": ("name", "position", "radius", "radiance", "visible_camera"),
-    "sun": ("name", "direction", "irradiance"),
+    "sun": ("name", "direction", "irradiance", "angle_deg"),
 }
 
 
@@ -520,6 +521,7 @@ class _Reader:
                 self.fail(f"{where}.direction", f"{direction.tolist()} is not a unit vector")
             light.direction = tuple(float(v) for v in direction)
             light.irradiance = self.rgb(d["irradiance"], f"{where}.irradiance")
+            light.angle_deg = self.number(d["angle_deg"], f"{where}.angle_deg", 0.0, 179.0)
             return light
         if ltype == "sphere":
             light.radius = self.number(d["radius"], f"{where}.radius", 0.0)

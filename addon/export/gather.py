@@ -43,7 +43,7 @@ def gather_scene(scene, depsgraph, max_path_length):
     problems += shapes.material_problems()
     problems += [f"light {obj.name!r}: {reason}" for obj, light in lights
                  if (reason := soft_falloff_problem(obj.data, light, shapes.bounds())
-                     or sun_angle_problem(obj.data, shapes.materials))]
+                     or sun_view_problem(light, camera))]
     lights = [light for _, light in lights]
     if problems:
         raise ExportError(f"cannot export scene {scene.name!r} exactly ({len(problems)} problem(s)):\n  - "
@@ -193,57 +193,49 @@ def _sphere_light(obj, matrix, name, color):
 
 
 def _sun_light(obj, matrix, name, color):
-    """A sun: parallel light along its local -Z, irradiance Strength x Color (W/m^2).
+    """A sun along its local -Z: irradiance Strength x Color (W/m^2) and its Angle.
 
     Cycles' sun of Angle t is a cone of half-angle t/2 of uniform radiance Strength / (pi sin^2(t/2))
-    (``distant.eval_fac`` with Normalize on), whose irradiance on a surface facing it is Strength:
-    the package's parallel light carries that irradiance (``sun_angle_problem`` says when the
-    cone may be taken as parallel).  A sun of angle > 0 seen by the camera would show its disk.
+    (``distant.eval_fac`` with Normalize on), whose irradiance on a surface facing it is Strength;
+    Normalize off makes the radiance Strength itself.  ``sun_view_problem`` says when a sun hidden
+    from the camera cannot be exported.
     """
     light = obj.data
     if light.angle > 0.0 and not light.normalize:
         raise Unsupported(f"sun {light.name!r} has Normalize off; turn it on")
-    if light.angle > 0.0 and obj.visible_camera:
-        raise Unsupported(f"sun {light.name!r} of angle {math.degrees(light.angle):.3g} deg is visible to the camera "
-                          "(its disk would show); turn off its Camera ray visibility (Blender's default)")
     direction = -matrix[:3, 2] / np.linalg.norm(matrix[:3, 2])
-    return Light("sun", name, direction=tuple(direction), irradiance=tuple(color))
+    return Light("sun", name, direction=tuple(direction), irradiance=tuple(color),
+                 angle_deg=math.degrees(light.angle), visible_camera=bool(obj.visible_camera))
 
 
-# A sun of half-angle a is exported as parallel light when every glossy lobe is at least
-# 1 / SUN_SHARPNESS times wider (GGX alpha >= a / SUN_SHARPNESS): Lambertian and Oren-Nayar
-# surfaces see the same irradiance from the cone and from its axis (the cone's cosine-weighted
-# mean direction is the axis), and a GGX highlight of width alpha blurred by the sun's disk
-# changes by about (a / alpha)^2 < 0.1% at its peak.  Blender's default sun (0.526 deg) needs
-# alpha >= 0.145 (roughness >= 0.38).
-SUN_SHARPNESS = 1e-3 ** 0.5
+def sun_view_problem(entry, camera):
+    """Why a sun hidden from the camera cannot be exported (None when it can).
 
-
-def sun_angle_problem(light, materials):
-    """Why a sun's angle keeps it from being parallel light in this scene (None when it does not).
-
-    Delta (smooth) mirrors and glass show the sun's disk, and a parallel light can reach no
-    camera path through them (no L S+ path from a delta light), so any angle > 0 is refused with
-    them; rough lobes must be wide against the sun (``SUN_SHARPNESS``).
+    Cycles' camera rays do not see a sun whose Camera ray visibility is off (Blender's default); the
+    Mitsuba sky (``trainer/render/mitsuba/sky.py``) is one environment emitter that camera rays see,
+    so such a sun of angle > 0 is refused when its disk may come into view: within its half-angle
+    of the view's cone (perspective: the frame's half-diagonal around the view axis; orthographic:
+    the view axis itself).  A sun of angle 0 is never seen.
     """
-    if light.type != "SUN" or light.angle == 0.0:
+    if entry.type != "sun" or entry.visible_camera or entry.angle_deg == 0.0 or camera is None:
         return None
-    half = light.angle / 2.0
-    smooth = sorted(name for name, m in materials.items() if m.type in ("conductor", "dielectric") and m.alpha() == 0)
-    if smooth:
-        return (f"sun of angle {math.degrees(light.angle):.3g} deg with smooth mirror or glass material(s) "
-                f"{', '.join(map(repr, smooth))}: they would show its disk; set the sun's Angle to 0 (a parallel "
-                "light, exact) or give them a roughness")
-    lobes = {name: m.alpha() if m.type != "principled" else float(m.roughness) ** 2 for name, m in materials.items()
-             if m.type in ("conductor", "dielectric")
-             or (m.type == "principled" and (m.metallic > 0.0 or m.specular_ior_level > 0.0))}
-    sharp = sorted(name for name, alpha in lobes.items() if half > SUN_SHARPNESS * alpha)
-    if not sharp:
+    forward = -np.asarray(camera.to_world, dtype=np.float64)[:3, 2]
+    towards = -np.asarray(entry.direction, dtype=np.float64)
+    off_axis = math.degrees(math.acos(min(max(float(np.dot(forward, towards)), -1.0), 1.0)))
+    if off_axis > _view_half_diagonal_deg(camera) + entry.angle_deg / 2.0:
         return None
-    need = (half / SUN_SHARPNESS) ** 0.5
-    return (f"sun of angle {math.degrees(light.angle):.3g} deg over glossy material(s) {', '.join(map(repr, sharp))} "
-            f"sharper than roughness {need:.3g}: their highlights would differ by more than 0.1%; set the sun's "
-            "Angle to 0 (a parallel light, exact), make it smaller, or the materials rougher")
+    return (f"sun of angle {entry.angle_deg:.3g} deg is hidden from the camera but may be in view "
+            f"({off_axis:.3g} deg off the view axis): turn on its Camera ray visibility, or set its Angle to 0")
+
+
+def _view_half_diagonal_deg(camera):
+    if camera.type == "orthographic":
+        return 0.0
+    width, height = camera.resolution
+    axis = camera.fov_axis if camera.fov_axis != "larger" else ("x" if width >= height else "y")
+    spanned = width if axis == "x" else height
+    half = math.tan(math.radians(camera.fov_deg) / 2.0)
+    return math.degrees(math.atan(half * math.hypot(width, height) / spanned))
 
 
 # A soft-falloff point light is exported as a sphere when no geometry is nearer than this many

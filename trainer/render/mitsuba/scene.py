@@ -31,6 +31,7 @@ from trainer.render import mitsuba as _variant  # noqa: F401  (selects llvm_ad_r
 from trainer.render.mitsuba import microfacet as _microfacet  # noqa: F401  (registers autoblend_microfacet)
 from trainer.render.mitsuba import ortho as _ortho  # noqa: F401  (registers autoblend_ortho)
 from trainer.render.mitsuba import principled as _principled  # noqa: F401  (registers autoblend_principled)
+from trainer.render.mitsuba.sky import SkyEmitter  # registers autoblend_sky
 from trainer.render.mitsuba import spot as _spot  # noqa: F401  (registers autoblend_spot)
 from trainer.render.mitsuba import thinlens as _thinlens  # noqa: F401  (registers autoblend_thinlens)
 
@@ -89,11 +90,20 @@ def load_scene(package_dir):
         mesh = dataclasses.replace(mesh, positions=unit.points(mesh.positions))
         for j, obj in enumerate(_shape_objects(shape, mesh, material, root)):
             scene[f"shape{i}_{j}"] = obj
+    cones = [light for light in package.lights if light.type == "sun" and light.angle_deg > 0.0]
     for i, light in enumerate(package.lights):
-        scene[f"light{i}" + ("" if light.visible_camera else CAMERA_HIDDEN)] = _light(light, unit)
-    if package.world is not None:
-        scene["world"] = _world(package.world, root)
-    return LoadedScene(mi.load_dict(scene), package, package.camera.image_size(),
+        if not any(light is cone for cone in cones):
+            scene[f"light{i}" + ("" if light.visible_camera else CAMERA_HIDDEN)] = _light(light, unit)
+    world = None if package.world is None else _world(package.world, root)
+    if cones:
+        scene["world"] = _sky(world, cones)
+    elif world is not None:
+        scene["world"] = world
+    mi_scene = mi.load_dict(scene)
+    for emitter in mi_scene.emitters():
+        if isinstance(emitter, SkyEmitter):
+            emitter.set_bounds(mi_scene.bbox())
+    return LoadedScene(mi_scene, package, package.camera.image_size(),
                        package.max_path_length, unit.extent, package_dir, dropped,
                        unit.scale, tuple(unit.center), full_resolution=tuple(package.camera.resolution))
 
@@ -190,7 +200,7 @@ def _light(light, unit):
     if light.type == "point":
         return {"type": "point", "position": unit.points(light.position).tolist(),
                 "intensity": _rgb(unit.intensity(light.intensity))}
-    if light.type == "sun":  # parallel light: irradiance does not depend on the scene's size
+    if light.type == "sun":  # angle 0: parallel light, whose irradiance does not depend on the scene's size
         return {"type": "directional", "direction": list(light.direction), "irradiance": _rgb(light.irradiance)}
     if light.type == "sphere":
         return {"type": "sphere", "center": unit.points(light.position).tolist(),
@@ -243,6 +253,29 @@ def _world(world, root):
     return {"type": "envmap", "bitmap": _blender_rows(root / world.texture),
             "scale": world.strength,
             "to_world": mi.ScalarTransform4f(np.asarray(world.to_world).tolist())}
+
+
+def _sky(world, suns):
+    """The world and the suns of angle > 0 as one environment emitter (``sky.py``): a sun is a cone of
+    half-angle a of radiance irradiance / (pi sin^2 a) (Cycles' normalised distant light)."""
+    props = {"type": "autoblend_sky", "suns": len(suns)}
+    if world is not None:
+        props["world"] = mi.load_dict(world)
+        props["world_weight"] = _world_weight(world)
+    for i, sun in enumerate(suns):
+        half = np.radians(sun.angle_deg) / 2.0
+        props[f"sun{i}_to"] = mi.ScalarVector3f(*(-np.asarray(sun.direction, dtype=np.float64)))
+        props[f"sun{i}_cos"] = float(np.cos(half))
+        props[f"sun{i}_radiance"] = mi.ScalarColor3f(*(np.asarray(sun.irradiance) / (np.pi * np.sin(half) ** 2)))
+    return props
+
+
+def _world_weight(world):
+    """pi x the world's mean radiance (its irradiance, roughly): how often the sky samples it."""
+    if world["type"] == "constant":
+        return float(np.pi * max(world["radiance"]["value"]))
+    rows = np.asarray(world["bitmap"], dtype=np.float64)
+    return float(np.pi * world["scale"] * rows.reshape(-1, rows.shape[-1])[:, :3].mean(axis=0).max())
 
 
 def _blender_rows(path):
