@@ -92,8 +92,10 @@ def _facing_the_camera(scene):
 
 @pytest.mark.parametrize("change, message", [
     (lambda s: setattr(s.objects["Sun"].data, "normalize", False), "Normalize off"),
+    (lambda s: setattr(s.objects["Sun"].data.cycles, "use_multiple_importance_sampling", False),
+     "Multiple Importance off"),
     (_facing_the_camera, "hidden from the camera but may be in view"),
-], ids=["not_normalized", "hidden_in_view"])
+], ids=["not_normalized", "no_mis", "hidden_in_view"])
 def test_sun_that_cannot_be_exported_is_refused(change, message, tmp_path):
     from addon.export.gather import ExportError
     scene = sun_scene()

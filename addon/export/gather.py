@@ -203,6 +203,9 @@ def _sun_light(obj, matrix, name, color):
     light = obj.data
     if light.angle > 0.0 and not light.normalize:
         raise Unsupported(f"sun {light.name!r} has Normalize off; turn it on")
+    if light.angle > 0.0 and not light.cycles.use_multiple_importance_sampling:
+        raise Unsupported(f"sun {light.name!r} has Multiple Importance off (Cycles' rays then never hit its disk, "
+                          "mirrors do not show it); turn it on")
     direction = -matrix[:3, 2] / np.linalg.norm(matrix[:3, 2])
     return Light("sun", name, direction=tuple(direction), irradiance=tuple(color),
                  angle_deg=math.degrees(light.angle), visible_camera=bool(obj.visible_camera))

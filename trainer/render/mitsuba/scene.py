@@ -6,7 +6,10 @@ opaque BSDFs inside ``twosided`` (the Principled BSDF, ``principled.py``, is two
 Glass as Cycles' GGX closures (``microfacet.py``, alpha = roughness**2) and smooth below ``SMOOTH_ALPHA``; light objects (rectangles, disks, spheres) are one-sided emitters with a ``null`` BSDF (they do not block
 camera or BSDF rays; see the tracer for shadow rays); an emissive mesh emits from both sides as
 two copies, the second flipped and moved behind the first by a tiny world-space offset, because a
-Mitsuba ``area`` emitter emits from its front side only.
+Mitsuba ``area`` emitter emits from its front side only; a sun of angle 0 is a ``directional``
+emitter, suns of angle > 0 and the world one ``autoblend_sky`` (``sky.py``: Mitsuba takes one
+environment emitter); an orthographic camera is ``autoblend_ortho`` (``ortho.py``), the render
+border the film's crop window (``LoadedScene.resolution`` is the crop's size).
 
 Unit size: the Mitsuba scene is the package's scene moved and scaled so that its geometry's
 bounding box is centred on the origin with a diagonal of 1 (``p_mi = (p - center) * scale``).
