@@ -11,7 +11,17 @@ light's edge dominates a region's noise.  Flat-shaded boxes only (smooth shading
 open question, docs/conventions.md).  Not part of the training set: the boards are written where
 ``--out`` says, never into this folder (``trainer/data/trainset.py`` trains on every .blend here).
 ``tests/test_principled_agreement.py`` renders them.
+
+Camera and light boards (``SETUP_BOARDS``) are the default board with one camera or light setting,
+not a material: ``border`` (a render border off the frame's centre), ``ortho`` (an orthographic
+camera) and ``sun`` (Blender's default sun, 0.526 deg, shining in through the open front).  They
+are variants rather than objects on a board because each changes the whole frame; ``python -m
+bench.blender --suite boards`` measures them when named (``--scenes border,ortho,sun``), and
+``tests/test_camera_border_ortho.py`` and ``tests/test_sun.py`` test the same settings on their own
+rooms.
 """
+
+import math
 
 import sys
 
@@ -36,10 +46,34 @@ PANELS = {"oren_nayar": lambda: parts.bsdf_material("Felt", "ShaderNodeBsdfDiffu
                                                     Roughness=0.7)}
 
 
+def _border(scene):
+    render = scene.render
+    render.use_border = True
+    render.border_min_x, render.border_max_x, render.border_min_y, render.border_max_y = 0.25, 0.875, 0.125, 0.625
+
+
+def _ortho(scene):
+    scene.camera.data.type, scene.camera.data.ortho_scale = "ORTHO", 2.4
+
+
+def _sun(scene):
+    # From behind the camera, 30 deg above the horizon: through the open front onto the block and walls.
+    parts.light(scene, "SUN", "Sun", (0.0, -4.0, 3.0), 2.0, rotation_deg=(60, 0, 15), visible_camera=False,
+                angle=math.radians(0.526))
+
+
+SETUP_BOARDS = {"border": _border, "ortho": _ortho, "sun": _sun}
+
+
 def board(name, resolution=24, distribution="MULTI_GGX", sphere_light=False):
-    """Reset Blender and build the board ``name`` of ``BOARDS`` or ``NODE_BOARDS`` with ``distribution``."""
+    """Reset Blender and build the board ``name`` of ``BOARDS``, ``NODE_BOARDS`` (with ``distribution``)
+    or ``SETUP_BOARDS`` (the default board with that setting)."""
+    if name in SETUP_BOARDS:
+        scene = board("default", resolution, distribution, sphere_light)
+        SETUP_BOARDS[name](scene)
+        return scene
     if name not in BOARDS and name not in NODE_BOARDS:
-        raise ValueError(f"unknown board {name!r}; known: {', '.join([*BOARDS, *NODE_BOARDS])}")
+        raise ValueError(f"unknown board {name!r}; known: {', '.join([*BOARDS, *NODE_BOARDS, *SETUP_BOARDS])}")
     scene = parts.new_scene(resolution)
     parts.cornell_box(scene, None if sphere_light else 40.0, light_size=0.6)
     if sphere_light:
@@ -75,7 +109,7 @@ def _material(name, distribution):
 def main(argv):
     import argparse
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--board", choices=[*BOARDS, *NODE_BOARDS], required=True)
+    parser.add_argument("--board", choices=[*BOARDS, *NODE_BOARDS, *SETUP_BOARDS], required=True)
     parser.add_argument("--out", required=True, help="the .blend file to write")
     parser.add_argument("--resolution", type=int, default=64)
     parser.add_argument("--distribution", choices=["MULTI_GGX", "GGX"], default="MULTI_GGX")

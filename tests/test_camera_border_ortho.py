@@ -10,6 +10,9 @@ the window of a full Mitsuba render, and the Cycles crop against the Mitsuba cro
 ``testing/agreement.py``'s z-test (false failure at most 1e-4 each) and, for the latter, the
 within-1% test of resolved means (``tests/test_principled_agreement.py``'s ``_check``).
 
+The camera and light variants of the material board (``blend_files/material_board.py``'s
+``SETUP_BOARDS``: border, ortho, sun) agree as the boards do.
+
 Orthographic camera: ``ortho_scale`` across the sensor-fit axis, a Mitsuba ``orthographic``
 sensor scaled to it; a 40x24 frame (AUTO fit spans the width) and a VERTICAL fit, judged as the
 lights' tests (``tests/test_lights_world_camera.py``).  Negative control: Mitsuba rendered with
@@ -150,3 +153,11 @@ def test_orthographic_package_and_panoramic_refusal(tmp_path):
     from addon.export.gather import ExportError
     with pytest.raises(ExportError, match="panoramic camera"):
         _export(scene, tmp_path / "pano")
+
+
+# The border board renders 15 x 12 of the 24 x 24 pixels: twice the samples resolve its mean to 0.2%.
+@pytest.mark.parametrize("name, factor", [("border", 2), ("ortho", 1), ("sun", 1)])
+def test_setup_boards_agree(name, factor, tmp_path):
+    from blend_files.material_board import board
+    from tests.test_principled_agreement import RESOLUTION
+    _check(*render_both(board(name, RESOLUTION), tmp_path, RUNS, factor * CYCLES_SPP, factor * MITSUBA_SPP, LENGTH))
