@@ -23,7 +23,7 @@ def test_round_trip_keeps_every_field(tmp_path):
     package.lights.append(sp.Light("spot", "Spot", to_world=scenes.translate(0, 0.5, 0),
                                    intensity=(2, 2, 2), cutoff_deg=40.0, beam_width_deg=30.0))
     package.lights.append(sp.Light("point", "Bulb", position=(0.1, 0.2, 0.3), intensity=(1, 2, 3)))
-    package.lights.append(sp.Light("sun", "Sun", direction=(0.6, 0.0, -0.8), irradiance=(3, 2, 1)))
+    package.lights.append(sp.Light("sun", "Sun", direction=(0.6, 0.0, -0.8), irradiance=(3, 2, 1), angle_deg=2.0))
     package.camera.crop, package.camera.type, package.camera.ortho_scale = (1, 2, 10, 20), "orthographic", 2.5
     sp.write_package(tmp_path / "p", package, meshes)
     back = sp.load_package(tmp_path / "p")
@@ -126,7 +126,10 @@ BAD_CASES = {
     "camera type": (_set("camera", "type", "panoramic"), "camera.type"),
     "ortho scale": (lambda d: d["camera"].update(type="orthographic", ortho_scale=0.0), "camera.ortho_scale"),
     "sun direction": (lambda d: d["lights"].append({"type": "sun", "name": "Sun", "direction": [0, 0, -2],
-                                                     "irradiance": [1, 1, 1]}), "light 'Sun'.direction"),
+                                                     "irradiance": [1, 1, 1], "angle_deg": 0.5}),
+                      "light 'Sun'.direction"),
+    "sun angle": (lambda d: d["lights"].append({"type": "sun", "name": "Sun", "direction": [0, 0, -1],
+                                                 "irradiance": [1, 1, 1], "angle_deg": 180}), "light 'Sun'.angle_deg"),
     "filter": (_set("film", "filter", "gaussian"), "box filter"),
     "path length": (_set("render", "max_path_length", 0), "max_path_length"),
     "world": (_set("world", {"type": "sky"}), "world.type"),
