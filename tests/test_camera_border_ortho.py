@@ -161,3 +161,20 @@ def test_setup_boards_agree(name, factor, tmp_path):
     from blend_files.material_board import board
     from tests.test_principled_agreement import RESOLUTION
     _check(*render_both(board(name, RESOLUTION), tmp_path, RUNS, factor * CYCLES_SPP, factor * MITSUBA_SPP, LENGTH))
+
+
+def test_the_pipeline_works_on_the_crop(tmp_path):
+    """``addon/batch.py`` on a .blend with a render border: every image of the job is the crop's."""
+    import bpy
+    from tests.test_batch import TIME, _batch, _one_split_model
+    from trainer.data.exr import read_exr, rgb
+    border_scene()
+    blend = tmp_path / "border.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(blend))
+    out = tmp_path / "out"
+    answer = _batch(blend, "--time", TIME, "--model", _one_split_model(tmp_path / "m.npz", "group.DiffDir"),
+                    "--out", out)
+    assert answer.returncode == 0, answer.stdout[-3000:] + answer.stderr[-3000:]
+    shapes = {name: rgb(read_exr(out / f"{name}.exr")).shape for name in ("A", "B", "blended")}
+    assert set(shapes.values()) == {(CROP[3], CROP[2], 3)}, shapes
+    assert read_exr(out / "weights.exr").size == tuple(CROP[2:])
