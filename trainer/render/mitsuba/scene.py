@@ -6,7 +6,10 @@ opaque BSDFs inside ``twosided`` (the Principled BSDF, ``principled.py``, is two
 Glass as Cycles' GGX closures (``microfacet.py``, alpha = roughness**2) and smooth below ``SMOOTH_ALPHA``; light objects (rectangles, disks, spheres) are one-sided emitters with a ``null`` BSDF (they do not block
 camera or BSDF rays; see the tracer for shadow rays); an emissive mesh emits from both sides as
 two copies, the second flipped and moved behind the first by a tiny world-space offset, because a
-Mitsuba ``area`` emitter emits from its front side only.
+Mitsuba ``area`` emitter emits from its front side only; a sun of angle 0 is a ``directional``
+emitter, suns of angle > 0 and the world one ``autoblend_sky`` (``sky.py``: Mitsuba takes one
+environment emitter); an orthographic camera is ``autoblend_ortho`` (``ortho.py``), the render
+border the film's crop window (``LoadedScene.resolution`` is the crop's size).
 
 Unit size: the Mitsuba scene is the package's scene moved and scaled so that its geometry's
 bounding box is centred on the origin with a diagonal of 1 (``p_mi = (p - center) * scale``).
@@ -29,7 +32,9 @@ from addon.core import scene_package as sp
 from trainer.render.geometry import EMITTER_OFFSET, UnitSize, flipped_behind, world_mesh
 from trainer.render import mitsuba as _variant  # noqa: F401  (selects llvm_ad_rgb)
 from trainer.render.mitsuba import microfacet as _microfacet  # noqa: F401  (registers autoblend_microfacet)
+from trainer.render.mitsuba import ortho as _ortho  # noqa: F401  (registers autoblend_ortho)
 from trainer.render.mitsuba import principled as _principled  # noqa: F401  (registers autoblend_principled)
+from trainer.render.mitsuba.sky import SkyEmitter  # registers autoblend_sky
 from trainer.render.mitsuba import spot as _spot  # noqa: F401  (registers autoblend_spot)
 from trainer.render.mitsuba import thinlens as _thinlens  # noqa: F401  (registers autoblend_thinlens)
 
@@ -51,7 +56,7 @@ _SERIALS = itertools.count()
 class LoadedScene:
     mi_scene: object          # mi.Scene
     package: sp.ScenePackage
-    resolution: tuple         # (W, H)
+    resolution: tuple         # (W, H) of the image: the camera's crop (render border), else its full frame
     max_depth: int            # Mitsuba max_depth = scene package max_path_length (segments)
     # Bounding-box diagonal of the geometry in Mitsuba units: what SPPM's radius is relative to.
     # 1.0 after normalisation (and for a scene without geometry).
@@ -63,6 +68,11 @@ class LoadedScene:
     # Unique per load in this process: keys recorded kernels (dr.freeze) to this very scene,
     # where id() could be reused by a later scene once this one is freed.
     serial: int = dataclasses.field(default_factory=lambda: next(_SERIALS))
+    full_resolution: tuple = None  # (W, H) of the full frame (SPPM's photon count follows it)
+
+    def __post_init__(self):
+        if self.full_resolution is None:
+            self.full_resolution = tuple(self.resolution)
 
 
 def load_scene(package_dir):
@@ -83,13 +93,22 @@ def load_scene(package_dir):
         mesh = dataclasses.replace(mesh, positions=unit.points(mesh.positions))
         for j, obj in enumerate(_shape_objects(shape, mesh, material, root)):
             scene[f"shape{i}_{j}"] = obj
+    cones = [light for light in package.lights if light.type == "sun" and light.angle_deg > 0.0]
     for i, light in enumerate(package.lights):
-        scene[f"light{i}" + ("" if light.visible_camera else CAMERA_HIDDEN)] = _light(light, unit)
-    if package.world is not None:
-        scene["world"] = _world(package.world, root)
-    return LoadedScene(mi.load_dict(scene), package, tuple(package.camera.resolution),
+        if not any(light is cone for cone in cones):
+            scene[f"light{i}" + ("" if light.visible_camera else CAMERA_HIDDEN)] = _light(light, unit)
+    world = None if package.world is None else _world(package.world, root)
+    if cones:
+        scene["world"] = _sky(world, cones)
+    elif world is not None:
+        scene["world"] = world
+    mi_scene = mi.load_dict(scene)
+    for emitter in mi_scene.emitters():
+        if isinstance(emitter, SkyEmitter):
+            emitter.set_bounds(mi_scene.bbox())
+    return LoadedScene(mi_scene, package, package.camera.image_size(),
                        package.max_path_length, unit.extent, package_dir, dropped,
-                       unit.scale, tuple(unit.center))
+                       unit.scale, tuple(unit.center), full_resolution=tuple(package.camera.resolution))
 
 
 def hidden_from_camera(scene, si):
@@ -184,6 +203,8 @@ def _light(light, unit):
     if light.type == "point":
         return {"type": "point", "position": unit.points(light.position).tolist(),
                 "intensity": _rgb(unit.intensity(light.intensity))}
+    if light.type == "sun":  # angle 0: parallel light, whose irradiance does not depend on the scene's size
+        return {"type": "directional", "direction": list(light.direction), "irradiance": _rgb(light.irradiance)}
     if light.type == "sphere":
         return {"type": "sphere", "center": unit.points(light.position).tolist(),
                 "radius": light.radius * unit.scale, "bsdf": {"type": "null"},
@@ -204,15 +225,29 @@ def _sensor(cam, unit):
     m = unit.matrix(cam.to_world)
     origin, forward, up = m[:3, 3], -m[:3, 2], m[:3, 1]
     width, height = cam.resolution
+    film = {"type": "hdrfilm", "width": width, "height": height, "rfilter": {"type": "box"}, "pixel_format": "rgb"}
+    if cam.crop is not None:
+        # Mitsuba's crop window, like the render border, keeps the full frame's projection.
+        film.update(crop_offset_x=cam.crop[0], crop_offset_y=cam.crop[1], crop_width=cam.crop[2],
+                    crop_height=cam.crop[3])
+    look_at = mi.ScalarTransform4f().look_at(origin, origin + forward, up)
+    common = {"near_clip": cam.near * unit.scale, "far_clip": cam.far * unit.scale, "film": film,
+              "sampler": {"type": "independent", "sample_count": 1}}
+    if cam.type == "orthographic":
+        return {"type": "autoblend_ortho", "width": _ortho_width(cam) * unit.scale, "to_world": look_at, **common}
     lens = {} if cam.aperture_radius <= 0.0 else {
         "type": "autoblend_thinlens", "aperture_radius": cam.aperture_radius * unit.scale,
         "focus_distance": cam.focus_distance * unit.scale}
-    return {"type": "perspective", "fov": cam.fov_deg, "fov_axis": cam.fov_axis, **lens,
-            "near_clip": cam.near * unit.scale, "far_clip": cam.far * unit.scale,
-            "to_world": mi.ScalarTransform4f().look_at(origin, origin + forward, up),
-            "film": {"type": "hdrfilm", "width": width, "height": height,
-                     "rfilter": {"type": "box"}, "pixel_format": "rgb"},
-            "sampler": {"type": "independent", "sample_count": 1}}
+    return {"type": "perspective", "fov": cam.fov_deg, "fov_axis": cam.fov_axis, **lens, **common,
+            "to_world": look_at}
+
+
+def _ortho_width(cam):
+    """The full frame's view width in scene units: Blender's ``ortho_scale`` spans the sensor-fit
+    axis (AUTO: the larger side)."""
+    width, height = cam.resolution
+    axis = cam.fov_axis if cam.fov_axis != "larger" else ("x" if width >= height else "y")
+    return cam.ortho_scale * (1.0 if axis == "x" else width / height)
 
 
 def _world(world, root):
@@ -221,6 +256,29 @@ def _world(world, root):
     return {"type": "envmap", "bitmap": _blender_rows(root / world.texture),
             "scale": world.strength,
             "to_world": mi.ScalarTransform4f(np.asarray(world.to_world).tolist())}
+
+
+def _sky(world, suns):
+    """The world and the suns of angle > 0 as one environment emitter (``sky.py``): a sun is a cone of
+    half-angle a of radiance irradiance / (pi sin^2 a) (Cycles' normalised distant light)."""
+    props = {"type": "autoblend_sky", "suns": len(suns)}
+    if world is not None:
+        props["world"] = mi.load_dict(world)
+        props["world_weight"] = _world_weight(world)
+    for i, sun in enumerate(suns):
+        half = np.radians(sun.angle_deg) / 2.0
+        props[f"sun{i}_to"] = mi.ScalarVector3f(*(-np.asarray(sun.direction, dtype=np.float64)))
+        props[f"sun{i}_cos"] = float(np.cos(half))
+        props[f"sun{i}_radiance"] = mi.ScalarColor3f(*(np.asarray(sun.irradiance) / (np.pi * np.sin(half) ** 2)))
+    return props
+
+
+def _world_weight(world):
+    """pi x the world's mean radiance (its irradiance, roughly): how often the sky samples it."""
+    if world["type"] == "constant":
+        return float(np.pi * max(world["radiance"]["value"]))
+    rows = np.asarray(world["bitmap"], dtype=np.float64)
+    return float(np.pi * world["scale"] * rows.reshape(-1, rows.shape[-1])[:, :3].mean(axis=0).max())
 
 
 def _blender_rows(path):
