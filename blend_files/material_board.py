@@ -25,6 +25,10 @@ BOARDS = {
     "metal": {"Base Color": (0.9, 0.6, 0.3, 1.0), "Metallic": 1.0, "Roughness": 0.35,
               "Specular Tint": (1.0, 0.8, 0.6, 1.0)},
     "oren_nayar": {"Base Color": (0.8, 0.5, 0.3, 1.0), "Diffuse Roughness": 1.0},
+    # Principled glass (Transmission Weight 1): white reflection, sqrt(Base Color) per crossing.
+    "glass_principled": {"Transmission Weight": 1.0, "Base Color": (0.9, 0.6, 0.35, 1.0), "Roughness": 0.45},
+    "glass_principled_smooth": {"Transmission Weight": 1.0, "Base Color": (0.9, 0.6, 0.35, 1.0), "Roughness": 0.0,
+                                "IOR": 1.45},
 }
 # Glossy and Glass nodes with the given inputs (rough: their Multiscatter GGX matters).
 NODE_BOARDS = {
@@ -33,7 +37,11 @@ NODE_BOARDS = {
 }
 # The panel of a board wears the block's material, or this one.
 PANELS = {"oren_nayar": lambda: parts.bsdf_material("Felt", "ShaderNodeBsdfDiffuse", Color=(0.3, 0.6, 0.8, 1.0),
-                                                    Roughness=0.7)}
+                                                    Roughness=0.7),
+          # One glass object, seen against a diffuse panel: light through two smooth glasses is
+          # too noisy for a test-sized render.
+          "glass_principled_smooth": lambda: parts.bsdf_material("Card", "ShaderNodeBsdfDiffuse",
+                                                                 Color=(0.7, 0.7, 0.7, 1.0))}
 
 
 def board(name, resolution=24, distribution="MULTI_GGX", sphere_light=False):

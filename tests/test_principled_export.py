@@ -59,7 +59,7 @@ def test_diffuse_roughness_becomes_oren_nayar(tmp_path):
 
 
 @pytest.mark.parametrize("inputs, needle", [
-    ({"Transmission Weight": 1.0}, "Transmission Weight = 1"),
+    ({"Transmission Weight": 0.3}, "Transmission Weight 0.3; only 0 or 1"),
     ({"Coat Weight": 0.5}, "Coat Weight = 0.5"),
     ({"Sheen Weight": 0.2}, "Sheen Weight = 0.2"),
     ({"Alpha": 0.5}, "Alpha = 0.5"),

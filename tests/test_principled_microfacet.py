@@ -14,7 +14,7 @@ import pytest
 import drjit as dr
 import mitsuba as mi
 from testing import packages as scenes
-from testing.bsdf_checks import check_sampling, sampled
+from testing.bsdf_checks import check_sampling, interactions, sampled
 from trainer.render.mitsuba import microfacet, principled, principled_tables as pt
 from trainer.render.mitsuba.scene import CAMERA_PATH_MODE, LIGHT_PATH_MODE, load_scene
 from trainer.render.mitsuba.tagged_path import TaggedPath
@@ -82,6 +82,8 @@ CONFIGS = {
     "tinted rough glass": {"ior": 1.33, "roughness": 0.9, "color": {"type": "rgb", "value": [0.9, 0.6, 0.3]}},
     "glass ggx": {"ior": 1.5, "roughness": 0.3, "multiscatter": False},
     "glossy": {"roughness": 0.6, "color": {"type": "rgb", "value": [0.9, 0.6, 0.3]}},
+    "principled glass": {"ior": 1.45, "roughness": 0.45, "color": {"type": "rgb", "value": [0.95, 0.77, 0.6]},
+                         "reflection_color": {"type": "rgb", "value": [1.0, 1.0, 1.0]}},
 }
 VIEWS = [(0.6, 0.0, 0.8), (0.0, 0.95, -0.3122499), (0.2, 0.1, 0.9747)]
 
@@ -144,3 +146,21 @@ def test_glass_vertices_are_s_when_smooth_and_d_when_rough(roughness, letter_s, 
     algo.step()
     classes = [name for name in algo.result() if name.startswith("class.") and name.endswith(".R")]
     assert classes and any("S" in name.split(".")[1] for name in classes) == letter_s, classes
+
+
+def test_a_white_reflection_tint_changes_only_the_reflection():
+    """A Principled glass (``reflection_color`` white) against a Glass node of the same Color: the
+    reflection loses the Color's tint, the refraction and the energy compensation (by the Color,
+    the transmission tint) do not change."""
+    color = [0.95, 0.77, 0.6]
+    node = _bsdf(ior=1.45, roughness=0.45, color={"type": "rgb", "value": color})
+    glass = _bsdf(ior=1.45, roughness=0.45, color={"type": "rgb", "value": color},
+                  reflection_color={"type": "rgb", "value": [1.0, 1.0, 1.0]})
+    wo, _ = _sphere(64, 32)
+    ctx = mi.BSDFContext(CAMERA_PATH_MODE)
+    si = interactions((0.6, 0.0, 0.8), wo.shape[1])
+    by_node, by_glass = (np.asarray(b.eval(ctx, si, mi.Vector3f(*wo))) for b in (node, glass))
+    up = wo[2] > 0
+    assert by_node[:, up].max() > 0 and by_node[:, ~up].max() > 0
+    np.testing.assert_allclose(by_glass[:, up], by_node[:, up] / np.array(color)[:, None], rtol=1e-5, atol=1e-9)
+    np.testing.assert_allclose(by_glass[:, ~up], by_node[:, ~up], rtol=1e-6, atol=0)

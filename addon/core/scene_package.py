@@ -22,11 +22,11 @@ import numpy as np
 from .atomic import atomic_path
 
 FORMAT = "autoblend-scene"
-VERSION = 4
+VERSION = 5
 # Versions this reader loads: 2 added the area lights' ``visible_camera`` (version 1: always true),
 # 3 the ``principled`` material and ``sphere`` lights, 4 ``multiscatter`` on ``conductor`` and
 # ``dielectric`` (before: always GGX) and the camera's ``aperture_radius`` / ``focus_distance``.
-READABLE_VERSIONS = (1, 2, 3, 4)
+READABLE_VERSIONS = (1, 2, 3, 4, 5)
 SCENE_FILE = "scene.json"
 MESH_DIR = "meshes"
 # A GGX lobe with alpha = roughness**2 below this is sampled as a delta lobe (an S vertex): a
@@ -90,6 +90,9 @@ class Material:
     specular_tint: tuple = (1.0, 1.0, 1.0)
     multiscatter: bool = True       # Multiscatter GGX (Blender's default distribution) or GGX
     diffuse_roughness: float = 0.0  # Oren-Nayar sigma of the diffuse base (0: Lambert)
+    # Dielectric: the tint of the reflection, when it is not ``color`` (the transmission's): a
+    # Principled BSDF's glass reflects white and tints what it transmits (a Glass node tints both).
+    reflection_color: object = None
 
     def alpha(self):
         """GGX alpha of the lobe, 0 for a smooth (delta) one (see SMOOTH_ALPHA)."""
@@ -101,7 +104,7 @@ class Material:
 MATERIAL_KEYS = {
     "diffuse": ("color",),
     "conductor": ("color", "roughness", "multiscatter"),
-    "dielectric": ("color", "ior", "roughness", "multiscatter"),
+    "dielectric": ("color", "ior", "roughness", "multiscatter", "reflection_color"),
     "emission": ("radiance", "two_sided"),
     "principled": ("color", "roughness", "ior", "metallic", "specular_ior_level", "specular_tint",
                    "multiscatter", "diffuse_roughness"),
@@ -215,6 +218,8 @@ def _entry_dict(obj, keys):
     out = {"type": obj.type}
     for key in keys:
         value = getattr(obj, key)
+        if value is None:   # an optional key left at its default
+            continue
         if key == "to_world":
             value = _matrix_list(value)
         elif isinstance(value, Texture):
@@ -436,6 +441,8 @@ class _Reader:
             m.two_sided = self.boolean(d["two_sided"], f"{where}.two_sided")
         if mtype in ("conductor", "dielectric"):
             m.multiscatter = self.boolean(d.get("multiscatter", False), f"{where}.multiscatter")
+        if "reflection_color" in d:
+            m.reflection_color = self.color(d["reflection_color"], f"{where}.reflection_color")
         if mtype == "principled":
             self.principled(d, where, m)
         return m

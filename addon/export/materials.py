@@ -98,7 +98,7 @@ def _emission(node, textures):
 
 # Inputs of a Principled BSDF that must keep their default: the layers and effects the package
 # has no material for (their Cycles closures are not reproduced; trainer/render/mitsuba/principled.py).
-_PRINCIPLED_OFF = {"Transmission Weight": 0.0, "Coat Weight": 0.0, "Sheen Weight": 0.0,
+_PRINCIPLED_OFF = {"Coat Weight": 0.0, "Sheen Weight": 0.0,
                    "Subsurface Weight": 0.0, "Emission Strength": 0.0, "Thin Film Thickness": 0.0,
                    "Anisotropic": 0.0, "Alpha": 1.0}
 # Distribution -> Multiscatter GGX energy compensation (the same for the Glossy and Glass nodes).
@@ -113,8 +113,11 @@ def _principled(node, textures):
              if _value(node, name) != want]
     if wrong:
         raise Unsupported(f"Principled BSDF {node.name!r} has {', '.join(wrong)}; supported are "
-                          f"{', '.join(f'{k} {v:g}' for k, v in _PRINCIPLED_OFF.items())} (transmission, coat, "
+                          f"{', '.join(f'{k} {v:g}' for k, v in _PRINCIPLED_OFF.items())} (coat, "
                           "sheen, subsurface, emission, thin film, anisotropy and alpha are not)")
+    transmission = _value(node, "Transmission Weight")
+    if transmission > 0.0:
+        return _principled_glass(node, transmission)
     base = _color(node.inputs["Base Color"], textures)
     metallic, level = _value(node, "Metallic"), _value(node, "Specular IOR Level")
     sigma = min(max(_value(node, "Diffuse Roughness"), 0.0), 1.0)
@@ -137,6 +140,32 @@ def _principled(node, textures):
     return Material("principled", color=base, roughness=roughness, ior=ior, metallic=metallic,
                     specular_ior_level=level, specular_tint=tuple(float(c) for c in tint.default_value[:3]),
                     multiscatter=_PRINCIPLED_DISTRIBUTIONS[node.distribution], diffuse_roughness=sigma)
+
+
+def _principled_glass(node, transmission):
+    """Transmission Weight 1: Cycles' Principled glass closure alone (its diffuse and specular
+    layers get weight 1 - 1 = 0): reflection with the dielectric Fresnel in white, refraction tinted
+    by sqrt(Base Color) at each crossing, GGX of Roughness^2 with the node's distribution."""
+    if transmission < 1.0:
+        raise Unsupported(f"Principled BSDF {node.name!r} has Transmission Weight {transmission:g}; only 0 or 1 "
+                          "(between them it mixes glass with the diffuse base: not supported)")
+    _require_value(node, "Metallic", 0.0, "a metallic glass mixes a metal with the glass")
+    tint = node.inputs["Specular Tint"]
+    if tint.is_linked or tuple(tint.default_value[:3]) != (1.0, 1.0, 1.0):
+        raise Unsupported(f"Principled BSDF {node.name!r} is a glass with a Specular Tint; only white is supported")
+    if node.inputs["Base Color"].is_linked:
+        raise Unsupported(f"Principled BSDF {node.name!r} is a glass with a linked Base Color; only a constant "
+                          "colour is supported (its transmission tint is the square root of it)")
+    ior, roughness = _value(node, "IOR"), _value(node, "Roughness")
+    if ior <= 1.0:
+        raise Unsupported(f"Principled BSDF {node.name!r} has IOR {ior:g}; it must be > 1")
+    if roughness > 0.0 and node.distribution not in _PRINCIPLED_DISTRIBUTIONS:
+        raise Unsupported(f"Principled BSDF {node.name!r} uses the {node.distribution} distribution; "
+                          f"use {' or '.join(_PRINCIPLED_DISTRIBUTIONS)}")
+    base = np.clip(np.asarray(node.inputs["Base Color"].default_value[:3], np.float64), 0.0, 1.0)
+    return Material("dielectric", color=tuple(float(c) for c in np.sqrt(base)), roughness=roughness, ior=ior,
+                    multiscatter=_PRINCIPLED_DISTRIBUTIONS.get(node.distribution, False),
+                    reflection_color=(1.0, 1.0, 1.0))
 
 
 _BSDFS = {

@@ -8,7 +8,8 @@ BSDFs use the separable ``G1 G1``, which the albedo tables do not describe).
 - *Glossy* (no ``ior``): reflection with a constant Fresnel, the Color.  Two-sided like every
   opaque Cycles BSDF.
 - *Glass* (``ior`` > 0): reflection with the real dielectric Fresnel F and refraction with 1 - F,
-  both times the Color; the relative IOR is ``ior`` from the front (outside) and ``1 / ior`` from
+  both times the Color (the reflection times ``reflection_color`` when given: a Principled BSDF's
+  glass reflects white and tints only what it transmits, by sqrt(Base Color) per crossing); the relative IOR is ``ior`` from the front (outside) and ``1 / ior`` from
   the back.  The refraction is Cycles', Walter's BTDF times ``eta^2``: no 1/eta^2 per crossing
   (docs/conventions.md, "Dielectric radiance scaling").
 
@@ -50,11 +51,14 @@ class MicrofacetBSDF(mi.BSDF):
     | ``roughness`` | float in (0, 1] | Roughness (alpha = roughness^2) | 0.5 |
     | ``ior`` | float > 0, != 1, or 0 | IOR of the glass (inside over outside); 0 is the Glossy BSDF | 0 |
     | ``multiscatter`` | bool | Multiscatter GGX (Blender's default) or GGX | true |
+    | ``reflection_color`` | texture | glass: the reflection's tint instead of Color (the energy compensation keeps Color's) | Color |
     """
 
     def __init__(self, props):
         mi.BSDF.__init__(self, props)
         self.color = props.get_texture("color", 1.0)
+        self.reflection_color = props.get_texture("reflection_color") if props.has_property("reflection_color") \
+            else self.color
         self.roughness = min(max(float(props.get("roughness", 0.5)), 0.0), 1.0)
         self.ior = float(props.get("ior", 0.0))
         self.multiscatter = bool(props.get("multiscatter", True))
@@ -116,7 +120,11 @@ class MicrofacetBSDF(mi.BSDF):
         else:
             valid = reflect
             value = d * g2 / (4.0 * view.z)
-        value = color * self._energy(color, view.z, front) * value
+        if self.reflection_color is not self.color:
+            color_r = mi.Color3f(dr.maximum(self.reflection_color.eval(si, active), 0.0))
+            value = dr.select(reflect, color_r, color) * self._energy(color, view.z, front) * value
+        else:
+            value = color * self._energy(color, view.z, front) * value
         return dr.select(active & valid & (view.z > 0.0), value, 0.0)
 
     def _eta(self, front):
@@ -189,6 +197,8 @@ class MicrofacetBSDF(mi.BSDF):
 
     def traverse(self, callback):
         callback.put("color", self.color, mi.ParamFlags.NonDifferentiable)
+        if self.reflection_color is not self.color:
+            callback.put("reflection_color", self.reflection_color, mi.ParamFlags.NonDifferentiable)
 
     def to_string(self):
         kind = f"glass, ior={self.ior}" if self.glass else "glossy"

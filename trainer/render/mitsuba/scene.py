@@ -164,15 +164,17 @@ def _bsdf(material, root):
                 "specular_ior_level": material.specular_ior_level,
                 "specular_tint": mi.ScalarColor3f(*material.specular_tint),
                 "multiscatter": material.multiscatter, "diffuse_roughness": material.diffuse_roughness}
+    # A dielectric's reflection tint: a Glass node's Color, a Principled glass' white.
+    reflection = None if material.reflection_color is None else _color(material.reflection_color, root)
     if alpha > 0.0:  # rough Glossy or Glass: Cycles' GGX closures (microfacet.py)
         return {"type": "autoblend_microfacet", "color": color, "roughness": material.roughness,
                 "ior": material.ior if material.type == "dielectric" else 0.0,
-                "multiscatter": material.multiscatter}
+                "multiscatter": material.multiscatter, **({"reflection_color": reflection} if reflection else {})}
     if material.type == "conductor":
         return {"type": "twosided", "bsdf": {"type": "conductor", "material": "none",
                                              "specular_reflectance": color}}
     return {"type": "dielectric", "int_ior": material.ior, "ext_ior": 1.0,
-            "specular_reflectance": color, "specular_transmittance": _color(material.color, root)}
+            "specular_reflectance": reflection or _color(material.color, root), "specular_transmittance": color}
 
 
 def _area(radiance):
