@@ -81,6 +81,42 @@ def scene_textured(scene, tmp_dir):
     uv.data.foreach_set("uv", [0, 0, 1, 0, 1, 1, 0, 1])
 
 
+def scene_mix(scene, tmp_dir):
+    """Mix Shaders: a block half diffuse, half rough Multiscatter glossy (Fac 0.35), and a quad whose
+    Fac is a Non-Color image (the ramps of ``checker_png``: Cycles takes a colour's luminance)."""
+    cornell(scene)
+    block = bpy.data.materials.new("HalfGlossy")
+    tree = block.node_tree
+    tree.nodes.clear()
+    mix = tree.nodes.new("ShaderNodeMixShader")
+    mix.inputs["Fac"].default_value = 0.35
+    matte = tree.nodes.new("ShaderNodeBsdfDiffuse")
+    matte.inputs["Color"].default_value = (0.8, 0.3, 0.2, 1.0)
+    shiny = tree.nodes.new("ShaderNodeBsdfGlossy")
+    shiny.inputs["Color"].default_value, shiny.inputs["Roughness"].default_value = (0.9, 0.9, 0.7, 1.0), 0.4
+    tree.links.new(matte.outputs[0], mix.inputs[1])
+    tree.links.new(shiny.outputs[0], mix.inputs[2])
+    tree.links.new(mix.outputs[0], tree.nodes.new("ShaderNodeOutputMaterial").inputs["Surface"])
+    box(scene, "Block", (0.6, 0.6, 0.6), (-0.35, -0.1, 0.302), block, rotation_deg=(0, 0, 25))
+    masked = bpy.data.materials.new("Masked")
+    tree = masked.node_tree
+    tree.nodes.clear()
+    texture = tree.nodes.new("ShaderNodeTexImage")
+    texture.image = bpy.data.images.load(str(checker_png(tmp_dir / "mask.png")))
+    texture.image.colorspace_settings.name = "Non-Color"
+    mix = tree.nodes.new("ShaderNodeMixShader")
+    white, blue = (tree.nodes.new("ShaderNodeBsdfDiffuse") for _ in range(2))
+    white.inputs["Color"].default_value, blue.inputs["Color"].default_value = (0.9, 0.9, 0.9, 1.0), (0.1, 0.2, 0.8, 1.0)
+    tree.links.new(texture.outputs["Color"], mix.inputs["Fac"])
+    tree.links.new(white.outputs[0], mix.inputs[1])
+    tree.links.new(blue.outputs[0], mix.inputs[2])
+    tree.links.new(mix.outputs[0], tree.nodes.new("ShaderNodeOutputMaterial").inputs["Surface"])
+    quad = mesh_object(scene, "Panel", [(0.0, 0.9, 0.2), (0.9, 0.9, 0.2), (0.9, 0.9, 1.6), (0.0, 0.9, 1.6)],
+                       [(0, 1, 2, 3)], masked)
+    uv = quad.data.uv_layers.new(name="UVMap")
+    uv.data.foreach_set("uv", [0, 0, 1, 0, 1, 1, 0, 1])
+
+
 def checker_png(path):
     """A 64x64 sRGB PNG of smooth, asymmetric ramps: red grows along u, blue along v.
 
@@ -171,6 +207,7 @@ SCENES = {
     "rough_metal": scene_rough_metal,
     "smooth": scene_smooth,
     "textured": scene_textured,
+    "mix": scene_mix,
     "envmap": scene_envmap,
     "point_spot": scene_point_spot,
     "emitter_in_glass": scene_emitter_in_glass,

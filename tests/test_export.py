@@ -180,7 +180,7 @@ def test_one_error_lists_every_unsupported_item(tmp_path):
     with pytest.raises(ExportError) as error:
         _export(scene, tmp_path)
     message = str(error.value)
-    for needle in ("'Mirror'", "BECKMANN", "'Mixed'", "objects Block", "ShaderNodeMixShader",
+    for needle in ("'Mirror'", "BECKMANN", "'Mixed'", "objects Block", "empty Shader input",
                    "light 'Soft'", "radius", "6-bladed aperture"):
         assert needle in message
     assert not (tmp_path / "pkg").exists()

@@ -33,7 +33,8 @@ MESH_DIR = "meshes"
 # near-delta microfacet lobe has a pdf too peaked to sample or evaluate stably in float32.
 SMOOTH_ALPHA = 1e-3
 MAX_PATH_LENGTH_RANGE = (1, 24)
-MATERIAL_TYPES = ("diffuse", "conductor", "dielectric", "emission", "principled")
+MATERIAL_TYPES = ("diffuse", "conductor", "dielectric", "emission", "principled", "mix")
+MAX_MIX_DEPTH = 4  # mixes of mixes: a deeper tree is refused (a cycle cannot be written, a typo can)
 LIGHT_TYPES = ("area", "point", "spot", "sphere")
 AREA_SHAPES = ("rectangle", "disk")
 WORLD_TYPES = ("constant", "envmap")
@@ -93,11 +94,26 @@ class Material:
     # Dielectric: the tint of the reflection, when it is not ``color`` (the transmission's): a
     # Principled BSDF's glass reflects white and tints what it transmits (a Glass node tints both).
     reflection_color: object = None
+    # Mix Shader: (1 - factor) x layers[0] + factor x layers[1]; ``factor`` in [0, 1] or a Texture
+    # (its luminance, as Cycles converts a colour to a float).
+    factor: object = 0.5
+    layers: tuple = ()
 
     def alpha(self):
         """GGX alpha of the lobe, 0 for a smooth (delta) one (see SMOOTH_ALPHA)."""
         a = float(self.roughness) ** 2
         return 0.0 if a < SMOOTH_ALPHA else a
+
+    def delta(self):
+        """Whether every lobe is delta (a smooth mirror or glass, or a mix of such)."""
+        if self.type == "mix":
+            return all(layer.delta() for layer in self.layers)
+        return self.type in ("conductor", "dielectric") and self.alpha() == 0.0
+
+    def textured(self):
+        """Whether an image texture drives any of its inputs (the mesh then needs UVs)."""
+        values = (self.color, self.factor, self.reflection_color)
+        return any(isinstance(v, Texture) for v in values) or any(layer.textured() for layer in self.layers)
 
 
 # The JSON keys each material type carries besides "type".
@@ -108,6 +124,7 @@ MATERIAL_KEYS = {
     "emission": ("radiance", "two_sided"),
     "principled": ("color", "roughness", "ior", "metallic", "specular_ior_level", "specular_tint",
                    "multiscatter", "diffuse_roughness"),
+    "mix": ("factor", "layers"),
 }
 
 
@@ -222,6 +239,8 @@ def _entry_dict(obj, keys):
             continue
         if key == "to_world":
             value = _matrix_list(value)
+        elif key == "layers":
+            value = [_entry_dict(layer, MATERIAL_KEYS[layer.type]) for layer in value]
         elif isinstance(value, Texture):
             value = {"texture": value.path, "colorspace": value.colorspace}
         elif isinstance(value, (tuple, list, np.ndarray)):
@@ -416,7 +435,7 @@ class _Reader:
             used = ", ".join(map(repr, users))
             raise ScenePackageError(f"{err} (used by shape {used})") from None
 
-    def material(self, d, where):
+    def material(self, d, where, depth=0):
         self.obj(d, where, ("type",), None)
         mtype = d["type"]
         if mtype not in MATERIAL_TYPES:
@@ -424,6 +443,8 @@ class _Reader:
                              f"{', '.join(MATERIAL_TYPES)})")
         self.obj(d, where, ("type",), MATERIAL_KEYS[mtype])
         m = Material(mtype)
+        if mtype == "mix":
+            return self.mix(d, where, m, depth)
         if "color" in d:
             m.color = self.color(d["color"], f"{where}.color")
         if "roughness" in d:
@@ -445,6 +466,24 @@ class _Reader:
             m.reflection_color = self.color(d["reflection_color"], f"{where}.reflection_color")
         if mtype == "principled":
             self.principled(d, where, m)
+        return m
+
+    def mix(self, d, where, m, depth):
+        """A Mix Shader of two materials; SPPM gathers at the first vertex with a non-delta lobe,
+        so both sides must be delta or both not (trainer/render/mitsuba/sppm.py)."""
+        self.obj(d, where, ("type", "factor", "layers"), ())
+        if depth >= MAX_MIX_DEPTH:
+            self.fail(where, f"mixes nested deeper than {MAX_MIX_DEPTH}")
+        factor = d["factor"]
+        m.factor = self.color(factor, f"{where}.factor") if isinstance(factor, dict) else \
+            self.number(factor, f"{where}.factor", 0.0, 1.0)
+        m.layers = tuple(self.material(layer, f"{where}.layers[{i}]", depth + 1)
+                         for i, layer in enumerate(self.array(d["layers"], f"{where}.layers", 2)))
+        if any(layer.type == "emission" for layer in m.layers):
+            self.fail(where, "an emission inside a mix is not supported")
+        if m.layers[0].delta() != m.layers[1].delta():
+            self.fail(where, "mixes a smooth (delta) lobe with a non-delta one: SPPM gathers at the first "
+                             "non-delta vertex and would lose the delta lobe")
         return m
 
     def principled(self, d, where, m):

@@ -291,7 +291,7 @@ class _Instances:
         return self._textured_needs_uvs(key, object_name, mesh_name)
 
     def _textured_needs_uvs(self, key, object_name, mesh_name):
-        if not isinstance(self.materials[key].color, tuple) and self.meshes[mesh_name].uvs is None:
+        if self.materials[key].textured() and self.meshes[mesh_name].uvs is None:
             self.problems.append(f"object {object_name!r}: material {key!r} is textured but the mesh has no UV map")
             return None
         return key

@@ -56,7 +56,11 @@ def gather_material(material, textures):
         raise Unsupported("no material (Cycles renders it with its default grey surface)")
     if material.node_tree is None:
         return Material("diffuse", color=tuple(material.diffuse_color[:3]))
-    node = surface_node(material.node_tree, f"material {material.name!r}")
+    return _shader(surface_node(material.node_tree, f"material {material.name!r}"), textures)
+
+
+def _shader(node, textures):
+    """The ``Material`` of a shader node (a BSDF, an emission or a Mix Shader of those)."""
     gather = _BSDFS.get(node.bl_idname)
     if gather is None:
         raise Unsupported(f"shader node {node.name!r} ({node.bl_idname}) is not supported; "
@@ -64,6 +68,29 @@ def gather_material(material, textures):
     if "Normal" in node.inputs and node.inputs["Normal"].is_linked:
         raise Unsupported(f"node {node.name!r} has a Normal input linked (normal maps are not supported)")
     return gather(node, textures)
+
+
+def _mix(node, textures):
+    """Cycles' Mix Shader: (1 - Fac) x the first shader + Fac x the second (Fac clamped to [0, 1],
+    constant or an Image Texture's Color, whose luminance Cycles takes).  Both shaders must be
+    linked and neither may emit; both must be smooth (delta) or both not (the package's rule)."""
+    fac, first, second = node.inputs[0], node.inputs[1], node.inputs[2]
+    layers = []
+    for socket in (first, second):
+        if not socket.is_linked:
+            raise Unsupported(f"Mix Shader {node.name!r} has an empty Shader input (it adds nothing: "
+                              "connect a BSDF, or use the other shader alone)")
+        layers.append(_shader(_linked_node(socket), textures))
+    if any(layer.type == "emission" for layer in layers):
+        raise Unsupported(f"Mix Shader {node.name!r} mixes an emission (not supported: emit from a separate material)")
+    if layers[0].delta() != layers[1].delta():
+        raise Unsupported(f"Mix Shader {node.name!r} mixes a smooth (Roughness 0) mirror or glass with a rough or "
+                          "diffuse BSDF; SPPM cannot gather such a surface (give the smooth one a Roughness)")
+    if fac.is_linked:
+        factor = _color(fac, textures)
+    else:
+        factor = min(max(float(fac.default_value), 0.0), 1.0)
+    return Material("mix", factor=factor, layers=tuple(layers))
 
 
 def _diffuse(node, textures):
@@ -175,6 +202,7 @@ _BSDFS = {
     "ShaderNodeBsdfGlass": _glass,
     "ShaderNodeEmission": _emission,
     "ShaderNodeBsdfPrincipled": _principled,
+    "ShaderNodeMixShader": _mix,
 }
 
 

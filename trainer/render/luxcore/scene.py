@@ -14,7 +14,7 @@ Conversions, each checked against Mitsuba's tagged path tracer (``docs/luxcore.m
   film row ``y`` to raster ``H - y - 1`` instead of ``H - y``);
 - ``diffuse`` -> ``matte``; smooth ``conductor`` -> ``mirror`` (``kr`` = color: Fresnel 1, as
   Mitsuba's ``conductor`` with ``material='none'``); smooth ``dielectric`` -> ``glass``
-  (``kr`` = ``kt`` = color, exterior IOR 1);
+  (``kr`` = the reflection colour, ``kt`` = color, exterior IOR 1);
 - emissive meshes and area lights -> ``emission`` (gain 1, radiance as given), one-sided along the
   triangle normal; two-sided emissive meshes get the flipped copy of the Mitsuba loader.  A light
   object (which must not block camera or BSDF rays) is an IOR-1 ``glass`` with ``kr`` 0: rays go
@@ -209,7 +209,8 @@ def _material(material):
     if material.type == "conductor":
         return {"type": "mirror", "kr": _floats(material.color)}
     if material.type == "dielectric":
-        return {"type": "glass", "kr": _floats(material.color), "kt": _floats(material.color),
+        reflection = material.color if material.reflection_color is None else material.reflection_color
+        return {"type": "glass", "kr": _floats(reflection), "kt": _floats(material.color),
                 "interiorior": float(material.ior), "exteriorior": 1.0}
     return _emitter({"type": "matte", "kd": [0.0, 0.0, 0.0]}, material.radiance)
 

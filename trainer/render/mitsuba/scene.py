@@ -154,6 +154,11 @@ def _color(value, root):
 
 
 def _bsdf(material, root):
+    if material.type == "mix":  # Cycles' Mix Shader: the same weighted sum, one side sampled by weight
+        factor = material.factor
+        weight = _color(factor, root) if isinstance(factor, sp.Texture) else float(factor)
+        return {"type": "blendbsdf", "weight": weight,
+                "bsdf_0": _bsdf(material.layers[0], root), "bsdf_1": _bsdf(material.layers[1], root)}
     color = _color(material.color, root)
     alpha = material.alpha()
     if material.type == "diffuse":
