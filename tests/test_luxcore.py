@@ -298,6 +298,9 @@ UNSUPPORTED = {
     "texture": (lambda p, t: (p.materials.__setitem__(
         "Green", sp.Material("diffuse", sp.Texture("textures/t.png"))), _texture(t))[1],
         r"material 'Green'.*image texture 'textures/t.png'"),
+    "mix": (lambda p, t: p.materials.__setitem__("White", sp.Material(
+        "mix", factor=0.5, layers=(sp.Material("diffuse"), sp.Material("diffuse", (0.2, 0.2, 0.2))))),
+        r"material 'White'.*Mix Shader"),
     "point light": (lambda p, t: p.lights.append(sp.Light("point", "Bulb")), r"light 'Bulb': point light"),
     "spot light": (lambda p, t: p.lights.append(sp.Light("spot", "Spot")), r"light 'Spot': spot light"),
     "envmap": (lambda p, t: (setattr(p, "world", sp.World("envmap", texture="textures/t.png")),

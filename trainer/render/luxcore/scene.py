@@ -140,6 +140,8 @@ def _check_material(name, material, shape_name):
     if material.type == "principled":
         _fail(what, "Principled BSDF (Cycles' layering of metal, specular and diffuse has no verified "
                     "LuxCore material)")
+    if material.type == "mix":
+        _fail(what, "Mix Shader (LuxCore's mix material was not verified against Cycles')")
     if material.type != "emission" and isinstance(material.color, sp.Texture):
         _fail(what, f"image texture {material.color.path!r}")
     if material.type in ("conductor", "dielectric") and material.alpha() > 0.0:
