@@ -26,7 +26,8 @@ VERSION = 5
 # Versions this reader loads: 2 added the area lights' ``visible_camera`` (version 1: always true),
 # 3 the ``principled`` material and ``sphere`` lights, 4 ``multiscatter`` on ``conductor`` and
 # ``dielectric`` (before: always GGX) and the camera's ``aperture_radius`` / ``focus_distance``,
-# 5 the camera's ``crop`` (render border), the orthographic camera and ``sun`` lights.
+# 5 the camera's ``crop`` (render border), the orthographic camera, ``sun`` lights, the
+# dielectric's ``reflection_color`` and the ``mix`` material.
 READABLE_VERSIONS = (1, 2, 3, 4, 5)
 SCENE_FILE = "scene.json"
 MESH_DIR = "meshes"
@@ -34,7 +35,8 @@ MESH_DIR = "meshes"
 # near-delta microfacet lobe has a pdf too peaked to sample or evaluate stably in float32.
 SMOOTH_ALPHA = 1e-3
 MAX_PATH_LENGTH_RANGE = (1, 24)
-MATERIAL_TYPES = ("diffuse", "conductor", "dielectric", "emission", "principled")
+MATERIAL_TYPES = ("diffuse", "conductor", "dielectric", "emission", "principled", "mix")
+MAX_MIX_DEPTH = 4  # mixes of mixes: a deeper tree is refused (a cycle cannot be written, a typo can)
 LIGHT_TYPES = ("area", "point", "spot", "sphere", "sun")
 AREA_SHAPES = ("rectangle", "disk")
 WORLD_TYPES = ("constant", "envmap")
@@ -103,21 +105,40 @@ class Material:
     specular_tint: tuple = (1.0, 1.0, 1.0)
     multiscatter: bool = True       # Multiscatter GGX (Blender's default distribution) or GGX
     diffuse_roughness: float = 0.0  # Oren-Nayar sigma of the diffuse base (0: Lambert)
+    # Dielectric: the tint of the reflection, when it is not ``color`` (the transmission's): a
+    # Principled BSDF's glass reflects white and tints what it transmits (a Glass node tints both).
+    reflection_color: object = None
+    # Mix Shader: (1 - factor) x layers[0] + factor x layers[1]; ``factor`` in [0, 1] or a Texture
+    # (its luminance, as Cycles converts a colour to a float).
+    factor: object = 0.5
+    layers: tuple = ()
 
     def alpha(self):
         """GGX alpha of the lobe, 0 for a smooth (delta) one (see SMOOTH_ALPHA)."""
         a = float(self.roughness) ** 2
         return 0.0 if a < SMOOTH_ALPHA else a
 
+    def delta(self):
+        """Whether every lobe is delta (a smooth mirror or glass, or a mix of such)."""
+        if self.type == "mix":
+            return all(layer.delta() for layer in self.layers)
+        return self.type in ("conductor", "dielectric") and self.alpha() == 0.0
+
+    def textured(self):
+        """Whether an image texture drives any of its inputs (the mesh then needs UVs)."""
+        values = (self.color, self.factor, self.reflection_color)
+        return any(isinstance(v, Texture) for v in values) or any(layer.textured() for layer in self.layers)
+
 
 # The JSON keys each material type carries besides "type".
 MATERIAL_KEYS = {
     "diffuse": ("color",),
     "conductor": ("color", "roughness", "multiscatter"),
-    "dielectric": ("color", "ior", "roughness", "multiscatter"),
+    "dielectric": ("color", "ior", "roughness", "multiscatter", "reflection_color"),
     "emission": ("radiance", "two_sided"),
     "principled": ("color", "roughness", "ior", "metallic", "specular_ior_level", "specular_tint",
                    "multiscatter", "diffuse_roughness"),
+    "mix": ("factor", "layers"),
 }
 
 
@@ -234,8 +255,12 @@ def _entry_dict(obj, keys):
     out = {"type": obj.type}
     for key in keys:
         value = getattr(obj, key)
+        if value is None:   # an optional key left at its default
+            continue
         if key == "to_world":
             value = _matrix_list(value)
+        elif key == "layers":
+            value = [_entry_dict(layer, MATERIAL_KEYS[layer.type]) for layer in value]
         elif isinstance(value, Texture):
             value = {"texture": value.path, "colorspace": value.colorspace}
         elif isinstance(value, (tuple, list, np.ndarray)):
@@ -445,7 +470,7 @@ class _Reader:
             used = ", ".join(map(repr, users))
             raise ScenePackageError(f"{err} (used by shape {used})") from None
 
-    def material(self, d, where):
+    def material(self, d, where, depth=0):
         self.obj(d, where, ("type",), None)
         mtype = d["type"]
         if mtype not in MATERIAL_TYPES:
@@ -453,6 +478,8 @@ class _Reader:
                              f"{', '.join(MATERIAL_TYPES)})")
         self.obj(d, where, ("type",), MATERIAL_KEYS[mtype])
         m = Material(mtype)
+        if mtype == "mix":
+            return self.mix(d, where, m, depth)
         if "color" in d:
             m.color = self.color(d["color"], f"{where}.color")
         if "roughness" in d:
@@ -470,8 +497,28 @@ class _Reader:
             m.two_sided = self.boolean(d["two_sided"], f"{where}.two_sided")
         if mtype in ("conductor", "dielectric"):
             m.multiscatter = self.boolean(d.get("multiscatter", False), f"{where}.multiscatter")
+        if "reflection_color" in d:
+            m.reflection_color = self.color(d["reflection_color"], f"{where}.reflection_color")
         if mtype == "principled":
             self.principled(d, where, m)
+        return m
+
+    def mix(self, d, where, m, depth):
+        """A Mix Shader of two materials; SPPM gathers at the first vertex with a non-delta lobe,
+        so both sides must be delta or both not (trainer/render/mitsuba/sppm.py)."""
+        self.obj(d, where, ("type", "factor", "layers"), ())
+        if depth >= MAX_MIX_DEPTH:
+            self.fail(where, f"mixes nested deeper than {MAX_MIX_DEPTH}")
+        factor = d["factor"]
+        m.factor = self.color(factor, f"{where}.factor") if isinstance(factor, dict) else \
+            self.number(factor, f"{where}.factor", 0.0, 1.0)
+        m.layers = tuple(self.material(layer, f"{where}.layers[{i}]", depth + 1)
+                         for i, layer in enumerate(self.array(d["layers"], f"{where}.layers", 2)))
+        if any(layer.type == "emission" for layer in m.layers):
+            self.fail(where, "an emission inside a mix is not supported")
+        if m.layers[0].delta() != m.layers[1].delta():
+            self.fail(where, "mixes a smooth (delta) lobe with a non-delta one: SPPM gathers at the first "
+                             "non-delta vertex and would lose the delta lobe")
         return m
 
     def principled(self, d, where, m):

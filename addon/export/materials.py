@@ -56,7 +56,11 @@ def gather_material(material, textures):
         raise Unsupported("no material (Cycles renders it with its default grey surface)")
     if material.node_tree is None:
         return Material("diffuse", color=tuple(material.diffuse_color[:3]))
-    node = surface_node(material.node_tree, f"material {material.name!r}")
+    return _shader(surface_node(material.node_tree, f"material {material.name!r}"), textures)
+
+
+def _shader(node, textures):
+    """The ``Material`` of a shader node (a BSDF, an emission or a Mix Shader of those)."""
     gather = _BSDFS.get(node.bl_idname)
     if gather is None:
         raise Unsupported(f"shader node {node.name!r} ({node.bl_idname}) is not supported; "
@@ -64,6 +68,29 @@ def gather_material(material, textures):
     if "Normal" in node.inputs and node.inputs["Normal"].is_linked:
         raise Unsupported(f"node {node.name!r} has a Normal input linked (normal maps are not supported)")
     return gather(node, textures)
+
+
+def _mix(node, textures):
+    """Cycles' Mix Shader: (1 - Fac) x the first shader + Fac x the second (Fac clamped to [0, 1],
+    constant or an Image Texture's Color, whose luminance Cycles takes).  Both shaders must be
+    linked and neither may emit; both must be smooth (delta) or both not (the package's rule)."""
+    fac, first, second = node.inputs[0], node.inputs[1], node.inputs[2]
+    layers = []
+    for socket in (first, second):
+        if not socket.is_linked:
+            raise Unsupported(f"Mix Shader {node.name!r} has an empty Shader input (it adds nothing: "
+                              "connect a BSDF, or use the other shader alone)")
+        layers.append(_shader(_linked_node(socket), textures))
+    if any(layer.type == "emission" for layer in layers):
+        raise Unsupported(f"Mix Shader {node.name!r} mixes an emission (not supported: emit from a separate material)")
+    if layers[0].delta() != layers[1].delta():
+        raise Unsupported(f"Mix Shader {node.name!r} mixes a smooth (Roughness 0) mirror or glass with a rough or "
+                          "diffuse BSDF; SPPM cannot gather such a surface (give the smooth one a Roughness)")
+    if fac.is_linked:
+        factor = _color(fac, textures)
+    else:
+        factor = min(max(float(fac.default_value), 0.0), 1.0)
+    return Material("mix", factor=factor, layers=tuple(layers))
 
 
 def _diffuse(node, textures):
@@ -98,7 +125,7 @@ def _emission(node, textures):
 
 # Inputs of a Principled BSDF that must keep their default: the layers and effects the package
 # has no material for (their Cycles closures are not reproduced; trainer/render/mitsuba/principled.py).
-_PRINCIPLED_OFF = {"Transmission Weight": 0.0, "Coat Weight": 0.0, "Sheen Weight": 0.0,
+_PRINCIPLED_OFF = {"Coat Weight": 0.0, "Sheen Weight": 0.0,
                    "Subsurface Weight": 0.0, "Emission Strength": 0.0, "Thin Film Thickness": 0.0,
                    "Anisotropic": 0.0, "Alpha": 1.0}
 # Distribution -> Multiscatter GGX energy compensation (the same for the Glossy and Glass nodes).
@@ -113,8 +140,11 @@ def _principled(node, textures):
              if _value(node, name) != want]
     if wrong:
         raise Unsupported(f"Principled BSDF {node.name!r} has {', '.join(wrong)}; supported are "
-                          f"{', '.join(f'{k} {v:g}' for k, v in _PRINCIPLED_OFF.items())} (transmission, coat, "
+                          f"{', '.join(f'{k} {v:g}' for k, v in _PRINCIPLED_OFF.items())} (coat, "
                           "sheen, subsurface, emission, thin film, anisotropy and alpha are not)")
+    transmission = _value(node, "Transmission Weight")
+    if transmission > 0.0:
+        return _principled_glass(node, transmission)
     base = _color(node.inputs["Base Color"], textures)
     metallic, level = _value(node, "Metallic"), _value(node, "Specular IOR Level")
     sigma = min(max(_value(node, "Diffuse Roughness"), 0.0), 1.0)
@@ -139,6 +169,32 @@ def _principled(node, textures):
                     multiscatter=_PRINCIPLED_DISTRIBUTIONS[node.distribution], diffuse_roughness=sigma)
 
 
+def _principled_glass(node, transmission):
+    """Transmission Weight 1: Cycles' Principled glass closure alone (its diffuse and specular
+    layers get weight 1 - 1 = 0): reflection with the dielectric Fresnel in white, refraction tinted
+    by sqrt(Base Color) at each crossing, GGX of Roughness^2 with the node's distribution."""
+    if transmission < 1.0:
+        raise Unsupported(f"Principled BSDF {node.name!r} has Transmission Weight {transmission:g}; only 0 or 1 "
+                          "(between them it mixes glass with the diffuse base: not supported)")
+    _require_value(node, "Metallic", 0.0, "a metallic glass mixes a metal with the glass")
+    tint = node.inputs["Specular Tint"]
+    if tint.is_linked or tuple(tint.default_value[:3]) != (1.0, 1.0, 1.0):
+        raise Unsupported(f"Principled BSDF {node.name!r} is a glass with a Specular Tint; only white is supported")
+    if node.inputs["Base Color"].is_linked:
+        raise Unsupported(f"Principled BSDF {node.name!r} is a glass with a linked Base Color; only a constant "
+                          "colour is supported (its transmission tint is the square root of it)")
+    ior, roughness = _value(node, "IOR"), _value(node, "Roughness")
+    if ior <= 1.0:
+        raise Unsupported(f"Principled BSDF {node.name!r} has IOR {ior:g}; it must be > 1")
+    if roughness > 0.0 and node.distribution not in _PRINCIPLED_DISTRIBUTIONS:
+        raise Unsupported(f"Principled BSDF {node.name!r} uses the {node.distribution} distribution; "
+                          f"use {' or '.join(_PRINCIPLED_DISTRIBUTIONS)}")
+    base = np.clip(np.asarray(node.inputs["Base Color"].default_value[:3], np.float64), 0.0, 1.0)
+    return Material("dielectric", color=tuple(float(c) for c in np.sqrt(base)), roughness=roughness, ior=ior,
+                    multiscatter=_PRINCIPLED_DISTRIBUTIONS.get(node.distribution, False),
+                    reflection_color=(1.0, 1.0, 1.0))
+
+
 _BSDFS = {
     "ShaderNodeBsdfDiffuse": _diffuse,
     "ShaderNodeBsdfGlossy": _glossy,
@@ -146,6 +202,7 @@ _BSDFS = {
     "ShaderNodeBsdfGlass": _glass,
     "ShaderNodeEmission": _emission,
     "ShaderNodeBsdfPrincipled": _principled,
+    "ShaderNodeMixShader": _mix,
 }
 
 
