@@ -76,7 +76,7 @@ def parse_args(args):
     parser.add_argument("--time", type=float, help="seconds of rendering per algorithm (blend, add-to-training)")
     parser.add_argument("--samples", type=int, help="blend: a fixed amount of work instead of --time, the same "
                         "images on any machine: samples per pixel (Cycles, Mitsuba path) or SPPM iterations")
-    parser.add_argument("--model", help="model file for blend (default: the bundled model)")
+    parser.add_argument("--model", help="model file for blend (default: the bundled model of the algorithm pair)")
     parser.add_argument("--out", help="output folder (blend, add-to-training) or model file (train)")
     parser.add_argument("--dataset", help="training set folder (add-to-training, train)")
     parser.add_argument("--algorithms", default=None, help="algorithm pair, e.g. PATH_SPPM (default), "
@@ -265,7 +265,7 @@ def run(pkg, args, ctrl_c):
                                          reference_time_s=args.reference_time)
         print(f"scene {scene.name!r} added to {dataset}")
         return
-    model = args.model or pkg.preferences.BUNDLED_MODEL
+    model = args.model or pkg.preferences.default_model("", algorithms)
     pipeline.load_model_for(model, algorithms)  # a model of another pair fails before the service starts
     ctrl_c.out = out
     with _service(pkg, args, [out], ctrl_c) as client:

@@ -15,7 +15,7 @@ import time
 
 import bpy
 
-from . import pipeline, service_client
+from . import pipeline, preferences, service_client
 from .core.eta import RemainingTime, format_remaining
 from .preferences import settings
 from .properties import is_running
@@ -170,7 +170,8 @@ def _dataset_dir(prefs, props):
 
 def model_path(prefs, props):
     """The model file the scene asks for; an unset or missing file is an error naming it."""
-    path = prefs.default_model if props.model_source == "DEFAULT" else bpy.path.abspath(props.model_path)
+    path = (preferences.default_model(prefs.default_model, props.algorithms) if props.model_source == "DEFAULT"
+            else bpy.path.abspath(props.model_path))
     if not path:
         raise pipeline.PipelineError("no model file chosen (set Model file, or use the default model)")
     if not os.path.isfile(path):

@@ -263,7 +263,9 @@ def load_model_for(model_path, algorithms):
 
     path = pathlib.Path(model_path)
     if not path.is_file():
-        raise PipelineError(f"model file not found: {path}")
+        raise PipelineError(f"model file not found: {path}; train one for {pair_label(algorithms)} (python -m "
+                            f"trainer trainset --pair {trainer_pair(algorithms)} --out DATASET --model {path.name}) "
+                            f"or choose another model file")
     try:
         model = load_model(path)
         recorded = model.algorithms()

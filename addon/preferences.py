@@ -13,7 +13,19 @@ import tempfile
 import bpy
 
 ADDON_DIR = pathlib.Path(__file__).resolve().parent
-BUNDLED_MODEL = ADDON_DIR / "models" / "default.npz"
+# The bundled model of each algorithm pair of the panel (properties.ALGORITHM_PAIRS), in addon/models/.
+BUNDLED_MODELS = {"PATH_SPPM": "default.npz", "PATH_PATH": "cycles_path_path.npz",
+                  "GUIDING_SPPM": "cycles_guiding_sppm.npz"}
+BUNDLED_MODEL = ADDON_DIR / "models" / BUNDLED_MODELS["PATH_SPPM"]
+
+
+def default_model(preferred, pair):
+    """The model file of the "Default model" choice for the algorithm pair ``pair``: the
+    preferences' Default model when one is set, else the pair's bundled model (a preference left
+    at the bundled Cycles + SPPM model, the old default, counts as unset)."""
+    if preferred and pathlib.Path(preferred).resolve() != BUNDLED_MODEL:
+        return str(preferred)
+    return str(ADDON_DIR / "models" / BUNDLED_MODELS[pair])
 
 
 def default_project_root():
@@ -49,8 +61,9 @@ class AutoblendPreferences(bpy.types.AddonPreferences):
         name="Working directory", subtype="DIR_PATH", default=default_workdir(),
         description="Renders, datasets, models and the service's job table go here")
     default_model: bpy.props.StringProperty(
-        name="Default model", subtype="FILE_PATH", default=str(BUNDLED_MODEL),
-        description="Model used when a scene asks for the default one")
+        name="Default model", subtype="FILE_PATH", default="",
+        description="Model used when a scene asks for the default one (empty: the bundled model of "
+                    "the scene's algorithm pair)")
 
     def draw(self, context):
         layout = self.layout
@@ -78,7 +91,7 @@ def settings(context):
         prefs = addon.preferences
         return Settings(bpy.path.abspath(prefs.interpreter), bpy.path.abspath(prefs.project_root),
                         bpy.path.abspath(prefs.workdir), bpy.path.abspath(prefs.default_model))
-    return Settings(default_interpreter(), default_project_root(), default_workdir(), str(BUNDLED_MODEL))
+    return Settings(default_interpreter(), default_project_root(), default_workdir(), "")
 
 
 classes = (AutoblendPreferences,)

@@ -20,7 +20,8 @@ ALGORITHM_PAIRS = {
 }
 DEFAULT_PAIR = "PATH_SPPM"
 MODEL_SOURCES = (
-    ("DEFAULT", "Default model", "The model set in the add-on preferences (bundled by default)", 0),
+    ("DEFAULT", "Default model", "The model set in the add-on preferences, else the bundled model of the "
+                                 "algorithm pair", 0),
     ("FILE", "Model file", "A model file trained with Train model", 1),
 )
 # The name a training set, and so a model's metadata["algorithms"], gives an algorithm when it is not

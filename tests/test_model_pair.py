@@ -39,17 +39,29 @@ def test_panel_pairs_are_the_trainers_pairs(key):
     assert properties.recorded_algorithms(key) == algorithms(pair.name)
 
 
-def test_bundled_model_is_for_the_default_pair_only():
-    bundled = preferences.BUNDLED_MODEL
-    model, warnings = pipeline.load_model_for(bundled, properties.DEFAULT_PAIR)
-    assert warnings == [] and model.algorithms() == properties.recorded_algorithms(properties.DEFAULT_PAIR)
-    for other in set(properties.ALGORITHM_PAIRS) - {properties.DEFAULT_PAIR}:
+@pytest.mark.parametrize("key", list(properties.ALGORITHM_PAIRS))
+def test_every_pair_has_a_bundled_model_trained_for_it_alone(key):
+    bundled = preferences.default_model("", key)
+    assert pathlib.Path(bundled).is_file() and pathlib.Path(bundled).stat().st_size <= 100_000
+    model, warnings = pipeline.load_model_for(bundled, key)
+    assert warnings == [] and model.algorithms() == properties.recorded_algorithms(key)
+    for other in set(properties.ALGORITHM_PAIRS) - {key}:
         with pytest.raises(pipeline.PipelineError) as refused:
             pipeline.load_model_for(bundled, other)
         message = str(refused.value)
-        assert f"model {bundled} was trained for Cycles path + Mitsuba SPPM (cycles + sppm)" in message
+        assert f"model {bundled} was trained for {properties.pair_label(key)}" in message
         assert f"this job renders {properties.pair_label(other)} ({other})" in message
         assert f"--pair {properties.trainer_pair(other)}" in message
+
+
+def test_the_default_model_is_the_preference_else_the_pairs_bundled_one(tmp_path):
+    assert set(preferences.BUNDLED_MODELS) == set(properties.ALGORITHM_PAIRS)
+    chosen = tmp_path / "mine.npz"
+    assert preferences.default_model(str(chosen), "PATH_PATH") == str(chosen)
+    # Unset, or left at the bundled Cycles + SPPM model (the old default): the pair's own.
+    for preferred in ("", str(preferences.BUNDLED_MODEL)):
+        assert preferences.default_model(preferred, "PATH_PATH") == str(
+            preferences.ADDON_DIR / "models" / preferences.BUNDLED_MODELS["PATH_PATH"])
 
 
 def test_a_pair_no_panel_pair_has_is_named_by_its_algorithms(tmp_path):
@@ -102,7 +114,7 @@ def test_panel_refuses_a_model_of_another_pair_before_any_work(registered_with_c
     assert pipeline.load_model_for(props.model_path, "PATH_PATH")[1] == []
 
 
-def test_batch_refuses_the_bundled_model_for_another_pair_before_rendering(tmp_path):
+def test_batch_refuses_a_model_of_another_pair_before_rendering(tmp_path):
     from testing import blender_scenes
 
     blender_scenes.build("cornell", resolution=8)
@@ -111,7 +123,7 @@ def test_batch_refuses_the_bundled_model_for_another_pair_before_rendering(tmp_p
     out = tmp_path / "out"
     env = dict(os.environ, BLENDER_USER_RESOURCES=str(ROOT / ".blender-user"))
     answer = subprocess.run([sys.executable, str(ROOT / "addon" / "batch.py"), str(blend), "--time", "1",
-                             "--algorithms", "PATH_PATH", "--out", str(out)],
+                             "--algorithms", "PATH_PATH", "--model", str(preferences.BUNDLED_MODEL), "--out", str(out)],
                             capture_output=True, text=True, env=env, timeout=240, cwd=ROOT)
     assert answer.returncode == 2, answer.stdout[-2000:] + answer.stderr[-2000:]
     assert f"error: model {preferences.BUNDLED_MODEL} was trained for Cycles path + Mitsuba SPPM" in answer.stderr
