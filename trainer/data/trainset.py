@@ -113,6 +113,11 @@ class Config:
 # the test split's set, sized so that the three build in 60 minutes on a 2-core machine
 # (docs/trainset.md: per-scene times, reference noise).
 LARGE_SET = Config(resolution=32, budgets=(0.25, 0.5, 1.0), runs=2, reference_time_s=20.0)
+# The ten bundled scenes at 256x256 (no random ones): 1-4 s at 256x256 give a pixel the samples 30-120 s
+# give it at 1920x1080 (31.6x the pixels); trained on together with ``LARGE_SET``'s set
+# (``train_model`` of both) and held out of both by the bench's 256x256 leave-one-out
+# (docs/trainset.md: build time, reference noise).
+BUNDLED_256 = Config(resolution=256, budgets=(1.0, 2.0, 4.0), runs=2, reference_time_s=120.0)
 
 
 def algorithms(pair):
@@ -358,16 +363,20 @@ def _index(dataset, config):
 
 
 def train_model(dataset, out, max_pixels_per_capture=4096, seed=0):
-    """Train the blend forest on every scene of a set built here and save it with what it was
-    trained on (scenes, budgets, runs, resolution, reference time) in its metadata."""
+    """Train the blend forest on every scene of a set built here, or of several (a list of folders,
+    e.g. ``LARGE_SET``'s and ``BUNDLED_256``'s: one forest, ``trainer.learn.train.Sets``), and save it
+    with what it was trained on (scenes, budgets, runs, resolution, reference time: the set's
+    ``trainset.json``, a list of them for several sets) in its metadata."""
     from trainer.learn.train import train_and_save
-    dataset = pathlib.Path(dataset)
-    held = sorted(test_split_names() & set(ds.Dataset.open(dataset).scenes))
-    if held:
-        raise TrainsetError(f"{dataset} holds test-split scene(s) {', '.join(held)} (seeds {TEST_SEEDS.start}-"
-                            f"{TEST_SEEDS.stop - 1} are reserved for evaluating a final model); refusing to train on it")
-    trainset = json.loads((dataset / CONFIG_FILE).read_text("utf-8"))
-    return train_and_save(dataset, out, max_pixels_per_capture, seed, metadata={"trainset": trainset})
+    folders = [pathlib.Path(dataset)] if isinstance(dataset, (str, os.PathLike)) else list(map(pathlib.Path, dataset))
+    for folder in folders:
+        held = sorted(test_split_names() & set(ds.Dataset.open(folder).scenes))
+        if held:
+            raise TrainsetError(f"{folder} holds test-split scene(s) {', '.join(held)} (seeds {TEST_SEEDS.start}-"
+                                f"{TEST_SEEDS.stop - 1} are reserved for evaluating a final model); refusing to train on it")
+    settings = [json.loads((folder / CONFIG_FILE).read_text("utf-8")) for folder in folders]
+    return train_and_save(folders[0] if len(folders) == 1 else folders, out, max_pixels_per_capture, seed,
+                          metadata={"trainset": settings[0] if len(folders) == 1 else settings})
 
 
 def build_from_folder(out, blend_files, scenes, config, scheduler=None, share=(), model=None, random_seeds=()):
