@@ -20,6 +20,15 @@ Figures (one ratio per held-out scene: the geometric mean over its budgets of re
 Every pair gives each figure with its tag appended (``loo_scenes_blend_lt_average_sppm_lux_bdpt``),
 plus ``loo_scenes_skipped_<tag>``; the default pair also gives them under the names above.
 
+At 256x256 (issue 12), when both sets exist (they are not built here: ~20 and ~30 min): each bundled
+scene held out of the 32x32 set of the bundled and random scenes (``trainset.LARGE_SET``,
+``build/manyscenes`` or ``AUTOBLEND_MANYSCENES``) and of the bundled scenes at 256x256
+(``trainset.BUNDLED_256``, ``build/bundled256`` or ``AUTOBLEND_BUNDLED256``), the forest trained on
+both and evaluated on the held-out scene's 256x256 captures; the same figures with ``_256``
+appended (``loo_median_blend_over_expected_optimal_256``, ``train_s_256``), results in
+``results/`` of the 256x256 set.  Quick runs stand in the quick set (16x16) and the same three
+scenes at 32x32 (``build/trainset-quick-32``, built or resumed) for the two.
+
 The expected-optimal blend (``trainer.evaluate.records.expected_optimal_weights``) is the ceiling of any
 per-pixel blend.
 """
@@ -29,12 +38,14 @@ import io
 import json
 import os
 import pathlib
+import sys
 
 import numpy as np
 
 from addon.core.atomic import write_bytes
 from addon.core.blend import optimal_weights
 from trainer.evaluate import loo
+from trainer.data import dataset as ds
 from trainer.data import trainset
 from trainer.evaluate.records import per_scene_ratios
 from trainer.evaluate.report import format_table, write_results
@@ -46,9 +57,11 @@ QUICK = trainset.Config(resolution=16, budgets=(0.1, 0.2, 0.4), runs=2, referenc
 MAX_PIXELS = 1024  # per capture: 4096 took ~200 s per forest on the full set here
 
 
-def leave_one_out(dataset, out_dir, max_pixels=MAX_PIXELS, seed=0, held_out_scenes=None, training_scenes=None):
+def leave_one_out(dataset, out_dir, max_pixels=MAX_PIXELS, seed=0, held_out_scenes=None, training_scenes=None,
+                  also_train_on=()):
     """(records, seconds per forest): ``trainer.evaluate.loo.leave_one_out`` (of ``held_out_scenes``
-    trained on ``training_scenes``, default all) with a weight-map PNG per held-out scene."""
+    trained on ``training_scenes``, default all, of ``dataset`` and the ``also_train_on`` sets) with a
+    weight-map PNG per held-out scene."""
     train_times = []
 
     def weight_map(held_out, forest, names, train_s):
@@ -57,7 +70,7 @@ def leave_one_out(dataset, out_dir, max_pixels=MAX_PIXELS, seed=0, held_out_scen
         _weight_png(pathlib.Path(out_dir) / f"weights_{held_out}.png", capture, forest_weights(forest, names, capture))
 
     records = loo.leave_one_out(dataset, max_pixels, seed, on_forest=weight_map, held_out_scenes=held_out_scenes,
-                                training_scenes=training_scenes)
+                                training_scenes=training_scenes, also_train_on=also_train_on)
     return records, float(np.mean(train_times))
 
 
@@ -151,6 +164,43 @@ def run_pair(files, root, config, share=()):
 BENCH_PAIRS = (DEFAULT_PAIR.name, *(pair.name for pair in PAPER_PAIRS), "sppm+lux_vcm")
 
 
+# The quick stand-in of the 256x256 set: the quick set's scenes at twice its resolution.
+QUICK_HIGH = dataclasses.replace(QUICK, resolution=2 * QUICK.resolution)
+HIGH_SUFFIX = "_256"
+
+
+def high_resolution_dirs(quick):
+    """(the low-resolution set, the 256x256 set) of the 256x256 leave-one-out (module docstring)."""
+    if quick:
+        low = dataset_dir(True)
+        return low, low.with_name(f"{low.name}-{QUICK_HIGH.resolution}")
+    build = trainset.ROOT / "build"
+    return (pathlib.Path(os.environ.get("AUTOBLEND_MANYSCENES", build / "manyscenes")),
+            pathlib.Path(os.environ.get("AUTOBLEND_BUNDLED256", build / "bundled256")))
+
+
+def run_high_resolution(quick=False):
+    """The 256x256 leave-one-out's figures (``..._256``), or none with a note when a set is missing;
+    quick runs build (or resume) their two small sets instead."""
+    low_root, high_root = high_resolution_dirs(quick)
+    if quick:
+        files = {name: trainset.blend_scenes()[name] for name in QUICK_SCENES}
+        low, high = trainset.build(low_root, files, QUICK), trainset.build(high_root, files, QUICK_HIGH)
+    else:
+        missing = [str(root) for root in (low_root, high_root) if not (root / ds.INDEX).is_file()]
+        if missing:
+            print(f"note: no 256x256 leave-one-out: no set in {', '.join(missing)} (docs/trainset.md builds them)",
+                  file=sys.stderr)
+            return []
+        low, high = ds.Dataset.open(low_root), ds.Dataset.open(high_root)
+    records, train_s = leave_one_out(high, high_root / "results", MAX_PIXELS, also_train_on=[low])
+    write_results(records, high_root / "results")
+    print(f"== {high_root.name}: held out of {low_root.name} and {high_root.name} ==")
+    print(format_table(records))
+    print(scene_table(records))
+    return [{**figure, "name": figure["name"] + HIGH_SUFFIX} for figure in figures(records, train_s)]
+
+
 def run(quick=False, pairs=BENCH_PAIRS):
     files = trainset.blend_scenes()
     if quick:
@@ -160,6 +210,7 @@ def run(quick=False, pairs=BENCH_PAIRS):
         config = dataclasses.replace(QUICK if quick else trainset.Config(), pair=pair)
         result += run_pair(files, dataset_dir(quick, pair), config, share=built)
         built.append(dataset_dir(quick, pair))   # its references (and shared members) serve the next pairs
+    result += run_high_resolution(quick)
     for figure in result:
         print(json.dumps(figure))
     return result

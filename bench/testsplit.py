@@ -6,7 +6,8 @@
 A suite of ``python -m trainer bench`` (``run(quick=False) -> list[dict]``).  Builds (or resumes) the
 set of the random scenes of ``trainset.TEST_SEEDS`` (1000-1019; ``random_scene.training_scene``) at
 ``trainset.LARGE_SET``'s settings in ``build/testset`` (``AUTOBLEND_TESTSET``), then evaluates the one
-model file ``AUTOBLEND_MODEL`` (default ``addon/models/default.npz``) on it.  No forest is trained
+model file ``AUTOBLEND_MODEL`` (default ``addon/models/default.npz``) on it; a set that holds every
+test scene already is only opened (``trainset.open_built``), not resumed.  No forest is trained
 and nothing is tuned here: the split only ever sees a final model (README, "Which choices were made
 on which split").  Quick runs: the first 3 test seeds at ``bench.loo.QUICK``'s settings in
 ``build/testset-quick``.
@@ -39,9 +40,11 @@ def testset_dir(quick):
 
 
 def evaluate(model, root, config, seeds=trainset.TEST_SEEDS):
-    """Build or resume the test split's set in ``root`` and return the figures of ``model`` on it;
-    prints the error and per-scene tables, writes ``results/``."""
-    dataset = trainset.build(root, {}, config, random_seeds=seeds)
+    """Build or resume the test split's set in ``root`` (only opened when it holds every scene already:
+    ``trainset.open_built``) and return the figures of ``model`` on it; prints the error and
+    per-scene tables, writes ``results/``."""
+    dataset = (trainset.open_built(root, config, map(trainset.random_name, seeds))
+               or trainset.build(root, {}, config, random_seeds=seeds))
     records = model_errors(dataset, model)
     write_results(records, root / "results")
     print(f"== test split: {model} on {len(dataset.scenes)} scenes ({root}) ==")

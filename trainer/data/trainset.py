@@ -338,6 +338,20 @@ def build(dataset, blend_files, config=Config(), client=None, share=(), random_s
     return ds.Dataset.open(dataset)
 
 
+def open_built(dataset, config, scenes):
+    """The set at ``dataset`` opened if it was built with ``config`` and its index lists every one of
+    ``scenes``, else None (``build`` resumes it then).  Opening reads two JSON files; a resume would
+    start a Blender per scene to export its package again, and regenerate a random scene's .blend
+    when the set's ``.work`` folder was removed."""
+    dataset = pathlib.Path(dataset)
+    try:
+        settings = {"pair": DEFAULT_PAIR.name, **json.loads((dataset / CONFIG_FILE).read_text("utf-8"))}
+        opened = ds.Dataset.open(dataset)
+    except (OSError, ValueError):   # no set yet, or one a resume must repair or refuse
+        return None
+    return opened if settings == config.as_dict() and set(scenes) <= set(opened.scenes) else None
+
+
 def _local_client():
     from dask.distributed import Client, LocalCluster
     # One worker, one thread, in this process: one render at a time (see the module docstring).
