@@ -15,6 +15,7 @@ are generators that yield while they wait, so a modal operator can step them fro
 batch run can drive them with a sleep (``pipeline.StepRunner``).
 """
 
+import http.client
 import json
 import os
 import pathlib
@@ -62,7 +63,8 @@ class ServiceClient:
         except urllib.error.HTTPError as err:
             raise ServiceError(f"service refused {method} {path}: HTTP {err.code}: "
                                f"{_error_text(err)}") from err
-        except (urllib.error.URLError, OSError) as err:
+        except (urllib.error.URLError, OSError, http.client.HTTPException) as err:
+            # HTTPException: the connection broke mid-answer (IncompleteRead), as when the service dies.
             reason = getattr(err, "reason", err)
             raise ServiceUnreachable(f"cannot reach the Auto-blend service at {self.url}: {reason}") from err
         return json.loads(text) if text.strip() else {}

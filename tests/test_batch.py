@@ -209,10 +209,15 @@ def test_disagreement_warns_on_stderr(tiny_blend, tmp_path, monkeypatch, check):
 # The service, crashing (SIGSEGV) as soon as a job is submitted: what a native crash in the service
 # does (a renderer's crash ends only the service's job process: tests/test_progress_cancel.py).
 _CRASHING_SERVICE = """
-import os, runpy, signal, sys
+import os, runpy, signal, sys, time
 sys.path.insert(0, os.getcwd())
 import trainer.service.runner as runner
-runner.JobRunner.submit = lambda *args, **kwargs: os.kill(os.getpid(), signal.SIGSEGV)
+def crash(*args, **kwargs):
+    # A real crash never returns: the signal may reach another thread of the server a moment
+    # later, and a submit that returned None would answer HTTP 500 first (seen on a loaded run).
+    os.kill(os.getpid(), signal.SIGSEGV)
+    time.sleep(60)
+runner.JobRunner.submit = crash
 sys.argv = ["trainer", *sys.argv[3:]]
 runpy.run_module("trainer", run_name="__main__", alter_sys=True)
 """
