@@ -42,7 +42,8 @@ def gather_scene(scene, depsgraph, max_path_length):
     world = _guarded(problems, "world", gather_world, scene.world, textures)
     problems += shapes.material_problems()
     problems += [f"light {obj.name!r}: {reason}" for obj, light in lights
-                 if (reason := soft_falloff_problem(obj.data, light, shapes.bounds()))]
+                 if (reason := soft_falloff_problem(obj.data, light, shapes.bounds())
+                     or sun_view_problem(light, camera))]
     lights = [light for _, light in lights]
     if problems:
         raise ExportError(f"cannot export scene {scene.name!r} exactly ({len(problems)} problem(s)):\n  - "
@@ -76,8 +77,9 @@ def _gather_camera(scene, depsgraph):
     obj = scene.camera.evaluated_get(depsgraph)
     data, render = obj.data, scene.render
     dof = data.dof
-    checks = ((data.type == "PERSP", f"type {data.type} (only perspective)"),
+    checks = ((data.type != "PANO", "a panoramic camera (only perspective and orthographic)"),
               (data.shift_x == 0 and data.shift_y == 0, "lens shift"),
+              (not dof.use_dof or data.type == "PERSP", "depth of field on an orthographic camera"),
               (not dof.use_dof or dof.aperture_blades == 0, f"a {dof.aperture_blades}-bladed aperture (only "
                                                             "round: Blades 0)"),
               (not dof.use_dof or dof.aperture_ratio == 1.0, f"aperture ratio {dof.aperture_ratio:g} (only 1)"),
@@ -93,12 +95,37 @@ def _gather_camera(scene, depsgraph):
     to_world = _without_scale(np.array(obj.matrix_world, dtype=np.float64))
     camera = Camera(to_world=to_world, fov_deg=math.degrees(2.0 * math.atan(sensor / (2.0 * data.lens))),
                     resolution=resolution, fov_axis=_FOV_AXIS[data.sensor_fit], near=data.clip_start,
-                    far=data.clip_end)
+                    far=data.clip_end, crop=render_border(render, resolution))
+    if data.type == "ORTHO":
+        # Ortho Scale spans the sensor-fit axis (AUTO: the larger one), as fov_deg does.
+        camera.type, camera.ortho_scale = "orthographic", float(data.ortho_scale)
     if dof.use_dof:
         # Cycles' thin lens: aperture radius = focal length / (2 f-stop), the lens in mm.
         camera.aperture_radius = data.lens * 1e-3 / (2.0 * max(dof.aperture_fstop, 1e-5))
         camera.focus_distance = _focus_distance(dof, to_world, depsgraph)
     return camera
+
+
+def render_border(render, resolution):
+    """The render border as the package's crop ``(x, y, width, height)`` (pixels of the full frame,
+    y from the top), None without one.
+
+    Blender turns the border into pixels by truncating float32 products, ``border.xmin * width``
+    (``render_init_from_main``), with ``min_y`` at the bottom of the frame; the pipeline always
+    renders the crop (``addon/cycles.py`` turns Crop to Border on), so both renderers' images are
+    the crop's pixels.  A border covering the whole frame is no crop.
+    """
+    if not render.use_border:
+        return None
+    width, height = resolution
+    x0, x1 = (int(np.float32(b) * np.float32(width)) for b in (render.border_min_x, render.border_max_x))
+    y0, y1 = (int(np.float32(b) * np.float32(height)) for b in (render.border_min_y, render.border_max_y))
+    if x1 - x0 < 1 or y1 - y0 < 1:
+        raise Unsupported(f"the render border is {x1 - x0} x {y1 - y0} pixels of the {width}x{height} frame; "
+                          "it needs at least one pixel (Blender: 'Image too small')")
+    if (x0, y0, x1, y1) == (0, 0, width, height):
+        return None
+    return (x0, height - y1, x1 - x0, y1 - y0)
 
 
 def _focus_distance(dof, to_world, depsgraph):
@@ -137,6 +164,8 @@ def gather_light(obj, matrix, name):
         entry = _area_light(light, matrix, name, color)
         entry.visible_camera = bool(obj.visible_camera)
         return entry
+    if light.type == "SUN":
+        return _sun_light(obj, matrix, name, color)
     if light.type == "POINT" and light.shadow_soft_size > 0.0:
         return _sphere_light(obj, matrix, name, color)
     if light.type in ("POINT", "SPOT"):
@@ -147,7 +176,7 @@ def gather_light(obj, matrix, name):
         if light.type == "POINT":
             return Light("point", name, position=tuple(matrix[:3, 3]), intensity=intensity)
         return _spot_light(light, matrix, name, intensity)
-    raise Unsupported(f"light type {light.type} is not supported (area, point and spot are)")
+    raise Unsupported(f"light type {light.type} is not supported (area, point, spot and sun are)")
 
 
 def _sphere_light(obj, matrix, name, color):
@@ -161,6 +190,55 @@ def _sphere_light(obj, matrix, name, color):
     radiance = tuple(color / (4.0 * math.pi ** 2 * radius ** 2))
     return Light("sphere", name, position=tuple(matrix[:3, 3]), radius=radius, radiance=radiance,
                  visible_camera=bool(obj.visible_camera))
+
+
+def _sun_light(obj, matrix, name, color):
+    """A sun along its local -Z: irradiance Strength x Color (W/m^2) and its Angle.
+
+    Cycles' sun of Angle t is a cone of half-angle t/2 of uniform radiance Strength / (pi sin^2(t/2))
+    (``distant.eval_fac`` with Normalize on), whose irradiance on a surface facing it is Strength;
+    Normalize off makes the radiance Strength itself.  ``sun_view_problem`` says when a sun hidden
+    from the camera cannot be exported.
+    """
+    light = obj.data
+    if light.angle > 0.0 and not light.normalize:
+        raise Unsupported(f"sun {light.name!r} has Normalize off; turn it on")
+    if light.angle > 0.0 and not light.cycles.use_multiple_importance_sampling:
+        raise Unsupported(f"sun {light.name!r} has Multiple Importance off (Cycles' rays then never hit its disk, "
+                          "mirrors do not show it); turn it on")
+    direction = -matrix[:3, 2] / np.linalg.norm(matrix[:3, 2])
+    return Light("sun", name, direction=tuple(direction), irradiance=tuple(color),
+                 angle_deg=math.degrees(light.angle), visible_camera=bool(obj.visible_camera))
+
+
+def sun_view_problem(entry, camera):
+    """Why a sun hidden from the camera cannot be exported (None when it can).
+
+    Cycles' camera rays do not see a sun whose Camera ray visibility is off (Blender's default); the
+    Mitsuba sky (``trainer/render/mitsuba/sky.py``) is one environment emitter that camera rays see,
+    so such a sun of angle > 0 is refused when its disk may come into view: within its half-angle
+    of the view's cone (perspective: the frame's half-diagonal around the view axis; orthographic:
+    the view axis itself).  A sun of angle 0 is never seen.
+    """
+    if entry.type != "sun" or entry.visible_camera or entry.angle_deg == 0.0 or camera is None:
+        return None
+    forward = -np.asarray(camera.to_world, dtype=np.float64)[:3, 2]
+    towards = -np.asarray(entry.direction, dtype=np.float64)
+    off_axis = math.degrees(math.acos(min(max(float(np.dot(forward, towards)), -1.0), 1.0)))
+    if off_axis > _view_half_diagonal_deg(camera) + entry.angle_deg / 2.0:
+        return None
+    return (f"sun of angle {entry.angle_deg:.3g} deg is hidden from the camera but may be in view "
+            f"({off_axis:.3g} deg off the view axis): turn on its Camera ray visibility, or set its Angle to 0")
+
+
+def _view_half_diagonal_deg(camera):
+    if camera.type == "orthographic":
+        return 0.0
+    width, height = camera.resolution
+    axis = camera.fov_axis if camera.fov_axis != "larger" else ("x" if width >= height else "y")
+    spanned = width if axis == "x" else height
+    half = math.tan(math.radians(camera.fov_deg) / 2.0)
+    return math.degrees(math.atan(half * math.hypot(width, height) / spanned))
 
 
 # A soft-falloff point light is exported as a sphere when no geometry is nearer than this many
