@@ -11,6 +11,12 @@ atomically, then its sidecar ``x.exr.json`` (what ``render_cycles`` returned plu
 a file with its sidecar is complete, and a complete file is not rendered again (a killed build
 resumes).  One line per render goes to stdout.
 
+``--frame W H``: the capture is the centred ``--resolution`` square of a W x H frame (Blender's
+render border, exported as the package camera's crop).  A plan step may then give ``samples``
+instead of ``time_s`` (a fixed amount of work).  ``--calibrate OUT.json`` also exports the whole
+frame to ``PACKAGE_full`` (the Mitsuba members' calibration) and times Cycles on the whole frame at
+1 and 3 samples per pixel: OUT.json gets ``{"cycles_s_per_sample": ...}``.
+
 ``--random-seed N``: SCENE.blend is the training set's random scene of seed N
 (``random_scene.training_scene``); when the file does not exist yet it is generated and saved
 there first (atomically: written beside it, then renamed), so a resumed capture reuses it.
@@ -32,7 +38,22 @@ def parse_args(argv):
     parser.add_argument("--max-path-length", type=int, required=True, help="segments, as Mitsuba's max_depth")
     parser.add_argument("--plan", type=pathlib.Path, help="JSON list of Cycles renders to make")
     parser.add_argument("--random-seed", type=int, help="generate SCENE.blend as this seed's random scene if missing")
+    parser.add_argument("--frame", type=int, nargs=2, metavar=("W", "H"), help="capture the centred crop of this frame")
+    parser.add_argument("--calibrate", type=pathlib.Path, help="time Cycles on the whole frame into this JSON")
+    parser.add_argument("--guiding", action="store_true", help="calibrate Cycles with path guiding")
     return parser.parse_args(argv)
+
+
+def centred_border(render, frame, side):
+    """Blender's render border on the centred ``side`` x ``side`` square of ``frame``.  Each edge is a
+    quarter pixel inside its pixel boundary: Blender truncates ``border * size`` in float32, and an
+    exact ratio can land a hair below its integer."""
+    (width, height), pixels = frame, []
+    for size in (width, height):
+        low = (size - side) // 2
+        pixels.append(((low + 0.25) / size, (low + side + 0.25) / size))
+    (render.border_min_x, render.border_max_x), (render.border_min_y, render.border_max_y) = pixels
+    render.use_border = True
 
 
 def write_sidecar(out, info):
@@ -48,7 +69,8 @@ def rendered(step):
     if not (sidecar.is_file() and pathlib.Path(step["out"]).is_file()):
         return False
     info = json.loads(sidecar.read_text("utf-8"))
-    return info.get("time_s") == step["time_s"] and info.get("seed") == step["seed"]
+    return (info.get("time_s") == step["time_s"] and info.get("seed") == step["seed"]
+            and info.get("samples_asked") == step.get("samples"))
 
 
 def generate(blend_file, seed):
@@ -74,19 +96,42 @@ def main(argv):
 
     bpy.ops.wm.open_mainfile(filepath=str(args.blend_file.resolve()))
     scene = bpy.context.scene
-    scene.render.resolution_x = scene.render.resolution_y = args.resolution
     scene.render.resolution_percentage = 100
-    export_scene(scene, bpy.context.evaluated_depsgraph_get(), args.package, args.max_path_length)
+    depsgraph = bpy.context.evaluated_depsgraph_get()
+    if args.frame:
+        scene.render.resolution_x, scene.render.resolution_y = args.frame
+        scene.render.use_border = False
+        if args.calibrate:
+            export_scene(scene, depsgraph, args.package.with_name(f"{args.package.name}_full"), args.max_path_length)
+            calibrate(scene, args.calibrate, args.max_path_length, args.guiding, render_cycles)
+        centred_border(scene.render, args.frame, args.resolution)
+    else:
+        scene.render.resolution_x = scene.render.resolution_y = args.resolution
+    export_scene(scene, depsgraph, args.package, args.max_path_length)
     plan = json.loads(args.plan.read_text("utf-8")) if args.plan else []
     for i, step in enumerate(plan):
         if rendered(step):
             continue  # rendered before the capture was killed, not filed yet: kept (resume)
-        info = render_cycles(scene, step["out"], time_s=step["time_s"], seed=step["seed"],
-                             max_path_length=args.max_path_length, guiding=step.get("guiding", False))
-        write_sidecar(step["out"], {**info, "time_s": step["time_s"], "seed": step["seed"]})
+        work = {"samples": step["samples"]} if step.get("samples") else {"time_s": step["time_s"]}
+        info = render_cycles(scene, step["out"], seed=step["seed"], max_path_length=args.max_path_length,
+                             guiding=step.get("guiding", False), **work)
+        write_sidecar(step["out"], {**info, "time_s": step["time_s"], "seed": step["seed"],
+                                    "samples_asked": step.get("samples")})
         print(f"cycles {i + 1}/{len(plan)} {step['time_s']:g} s seed {step['seed']}: "
               f"{info['samples']} samples in {info['render_s']:.2f} s", flush=True)
     return 0
+
+
+def calibrate(scene, out, max_path_length, guiding, render_cycles):
+    """Cycles' seconds per sample on the whole frame: (t(3 spp) - t(1 spp)) / 2, which leaves out
+    what a render costs whatever its samples (scene sync, film, file)."""
+    seconds = []
+    for samples in (1, 3):
+        target = out.with_name(f".{out.stem}_{samples}.exr")
+        seconds.append(render_cycles(scene, target, samples=samples, seed=0, max_path_length=max_path_length,
+                                     guiding=guiding)["render_s"])
+        target.unlink()
+    write_sidecar(out.with_suffix(""), {"cycles_s_per_sample": max((seconds[1] - seconds[0]) / 2, seconds[1] / 6)})
 
 
 if __name__ == "__main__":

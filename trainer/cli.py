@@ -147,7 +147,7 @@ def _trainset(args):
     from trainer.data.trainset import Config, build_from_folder
     given = {"resolution": args.resolution, "budgets": args.budgets, "runs": args.runs,
              "reference_time_s": args.reference_time, "max_path_length": args.max_path_length,
-             "seed": args.seed, "pair": args.pair}
+             "seed": args.seed, "pair": args.pair, "frame": args.frame}
     try:
         config = Config(**{name: value for name, value in given.items() if value is not None})
     except ValueError as err:
@@ -210,6 +210,9 @@ COMMANDS = [
                                         "(1000-1019 are the test split, refused)")),
         # Unset options take trainer.data.trainset.Config's defaults.
         (("--resolution",), dict(type=positive(1 << 13), help="image width and height in pixels")),
+        (("--frame",), dict(type=positive(1 << 14), nargs=2, metavar=("W", "H"),
+                            help="capture the centred --resolution square of a W x H frame, each render with "
+                                 "the work the whole frame gets in its budget (docs/trainset.md, crops)")),
         (("--budgets",), dict(type=SECONDS, nargs="+", help="render time budgets in seconds")),
         (("--runs",), dict(type=positive(1000), help="independent runs per budget")),
         (("--reference-time",), dict(type=SECONDS, help="seconds of each reference render")),

@@ -26,6 +26,16 @@ Resumable: a render whose file already holds the same algorithm, budget and seed
 lists a scene only once all its files exist, and is rewritten (atomically) after every scene.
 ``trainset.json`` records the configuration; resuming with a different one is refused.
 
+Crops of a production frame: ``Config(frame=(1280, 720), resolution=256)`` captures the centred
+256x256 square of a 1280x720 frame (Blender's render border, the package camera's crop), so a
+pixel has the footprint of the frame's and SPPM its photon count per iteration
+(trainer/render/mitsuba/sppm.py).  A crop rendered for the frame's budget would get ~14x the
+frame's samples, and SPPM's photon pass costs the same whatever the crop, so each render is instead
+a fixed amount of work: the samples (Cycles, the path tracer) or iterations (SPPM) the whole frame
+gets in its budget on this machine, from seconds per sample measured once per scene on the whole
+frame (``.work/<scene>/rates.json``, from a 3- and a 1-sample render).  The header keeps the
+budget; the reference is ``reference_time_s`` of path tracing of the crop.
+
 Random scenes: ``build(..., random_seeds=[0, 1, ...])`` adds the training set's random scene of each
 seed (``blend_files/random_scene.py``'s ``training_scene``, scene name ``random_<seed>``) beside the
 .blend files; the capture generates it into ``.work/random_<seed>/scene.blend`` the first time
@@ -92,6 +102,10 @@ class Config:
     max_path_length: int = 10
     seed: int = 0
     pair: str = DEFAULT_PAIR.name
+    # Crops of a production frame (``frame`` = (width, height)): each capture is the centred
+    # ``resolution`` x ``resolution`` crop (Blender's render border), rendered with the work the
+    # whole frame gets in each budget on this machine (module docstring, "Crops").
+    frame: tuple = None
 
     def __post_init__(self):
         parse_pair(self.pair)  # a PairError (a ValueError) names a bad pair
@@ -100,9 +114,21 @@ class Config:
         if not self.budgets or min(self.budgets) <= 0 or self.reference_time_s <= 0:
             raise ValueError(f"budgets and reference_time_s must be positive: {self}")
         object.__setattr__(self, "budgets", tuple(float(b) for b in self.budgets))
+        if self.frame is not None:
+            frame = tuple(int(v) for v in self.frame)
+            if len(frame) != 2 or min(frame) < self.resolution:
+                raise ValueError(f"frame must be (width, height), each at least the crop's {self.resolution} px: "
+                                 f"{self.frame}")
+            object.__setattr__(self, "frame", frame)
 
     def as_dict(self):
-        return {**dataclasses.asdict(self), "budgets": list(self.budgets)}
+        # No "frame" key for a whole-frame set: the sets built before crops existed resume.
+        values = {**dataclasses.asdict(self), "budgets": list(self.budgets)}
+        if self.frame is None:
+            del values["frame"]
+        else:
+            values["frame"] = list(self.frame)
+        return values
 
     def render_seconds(self, n_scenes):
         """Render time the set asks for (compilation, scene loading and start-up come on top)."""
@@ -118,6 +144,9 @@ LARGE_SET = Config(resolution=32, budgets=(0.25, 0.5, 1.0), runs=2, reference_ti
 # (``train_model`` of both) and held out of both by the bench's 256x256 leave-one-out
 # (docs/trainset.md: build time, reference noise).
 BUNDLED_256 = Config(resolution=256, budgets=(1.0, 2.0, 4.0), runs=2, reference_time_s=120.0)
+# The ten bundled scenes as 256x256 crops of a 1280x720 frame at 15-60 s per algorithm: a pixel gets
+# the samples a 720p job of that budget gives it (about what 35-135 s give at 1920x1080).
+CROPS_720P = Config(resolution=256, budgets=(15.0, 30.0, 60.0), runs=2, reference_time_s=120.0, frame=(1280, 720))
 
 
 def algorithms(pair):
@@ -173,6 +202,10 @@ def build_scene(blend, dataset, scene, config, python=sys.executable, share=(), 
     cycles = [step for step in todo if step.key in members and _renderer(members[step.key]) == "blender"]
     raw = [_raw_step(work, step, members[step.key]) for step in cycles]
     checked = "luxcore" in {_renderer(member) for member in members.values()}
+    rates = _frame_rates(python, blend, work, config, members, random_seed) if config.frame else None
+    if rates is not None:   # crops: each render is the whole frame's work in its budget
+        for step in raw:
+            step["samples"] = _work(rates, "cycles", step["time_s"])
     if checked or not raw:
         _capture(python, blend, work, config, [], random_seed)  # the package alone: checked before Cycles renders
     result = {"scene": scene, "refused": _refusal(work / "package") if checked else None, "entry": None,
@@ -198,7 +231,12 @@ def build_scene(blend, dataset, scene, config, python=sys.executable, share=(), 
 
     def render(step, out, _start, _end):
         _log(f"{scene}: {step.algorithm} {step.time_s:g} s -> {step.relative}")
-        render_package(work / "package", step.algorithm, step.time_s, step.seed, out)
+        if rates is None or step.key == "reference":   # a crop's reference: its own time on the crop
+            render_package(work / "package", step.algorithm, step.time_s, step.seed, out)
+        else:
+            render_package(work / "package", step.algorithm, None, step.seed, out,
+                           samples=_work(rates, step.algorithm, step.time_s))
+            _set_budget(out, step.time_s)
 
     made = assemble.assemble([step for step in todo if step not in cycles], out_path, render, shared, copy)
     return {**result, "entry": assemble.scene_entry(scene, config.budgets, config.runs, plan[0].relative),
@@ -216,7 +254,8 @@ def _share_sources(share, scene, config, package):
         if not settings.is_file() or not (other / WORK / scene / "package").is_dir():
             continue
         theirs = json.loads(settings.read_text("utf-8"))
-        if not all(theirs.get(key) == getattr(config, key) for key in same):
+        if not all(theirs.get(key) == getattr(config, key) for key in same) or \
+                theirs.get("frame") != config.as_dict().get("frame"):
             continue
         ours = ours or _digest(package)
         if _digest(other / WORK / scene / "package") == ours:
@@ -252,7 +291,56 @@ def _raw_step(work, step, member):
             "guiding": member == "cycles_guiding"}
 
 
-def _capture(python, blend, work, config, steps, random_seed=None):
+def _frame_rates(python, blend, work, config, members, random_seed):
+    """Seconds per sample (Cycles, the Mitsuba path tracer) or per iteration (SPPM) of the whole
+    ``config.frame`` on this machine, measured once per scene and kept in ``rates.json``: the
+    difference of a 3- and a 1-sample render over 2, so that what every render costs once (loading,
+    sync, writing) is left out, as an equal-time job's budget mostly buys samples."""
+    path = work / "rates.json"
+    cycles = [m for m in members.values() if _renderer(m) == "blender"]
+    mitsuba = [m for m in members.values() if _renderer(m) != "blender"]
+    needed = {"frame", *mitsuba, *(["cycles", "guiding"] if cycles else [])}
+    if path.is_file():
+        rates = json.loads(path.read_text("utf-8"))
+        if rates.get("frame") == list(config.frame) and set(rates) >= needed and (
+                not cycles or rates["guiding"] == (cycles[0] == "cycles_guiding")):
+            return rates
+    rates = {"frame": list(config.frame)}
+    calibration = work / "rates_cycles.json"
+    guiding = bool(cycles) and cycles[0] == "cycles_guiding"
+    _capture(python, blend, work, config, [], random_seed, calibrate=calibration if cycles else None,
+             guiding=guiding)
+    if cycles:
+        rates["guiding"] = guiding
+        rates["cycles"] = json.loads(calibration.read_text("utf-8"))["cycles_s_per_sample"]
+    for member in mitsuba:
+        seconds = []
+        for samples in (1, 3):
+            with tempfile.TemporaryDirectory(dir=work) as tmp:
+                header = render_package(work / "package_full", member, None, 0, pathlib.Path(tmp) / "rate.exr",
+                                        samples=samples)
+            seconds.append(float(header["time_s"]))
+        rates[member] = max((seconds[1] - seconds[0]) / 2, seconds[1] / 6)
+    _log(f"{work.name}: {config.frame[0]}x{config.frame[1]} frame rates (s per sample or iteration): "
+         + ", ".join(f"{k} {v:.3f}" for k, v in rates.items() if k not in ("frame", "guiding")))
+    ds.write_json(path, rates)
+    return rates
+
+
+def _work(rates, key, budget_s):
+    """Samples (``"cycles"``, ``"path"``) or iterations (``"sppm"``) the whole frame gets in
+    ``budget_s``: at least 1."""
+    return max(1, int(budget_s / rates[key]))
+
+
+def _set_budget(out, budget_s):
+    """A fixed-work crop render's header with the budget it stands for (what the index, resume and
+    the 2T comparison read)."""
+    image = read_exr(out)
+    write_exr(out, image.channels, {**image.header, "budget_s": float(budget_s)})
+
+
+def _capture(python, blend, work, config, steps, random_seed=None, calibrate=None, guiding=False):
     """Export the package and render ``steps`` (none: export only) with Cycles in a bpy subprocess
     (generating ``blend`` first as the random scene of ``random_seed`` when given and missing)."""
     (work / "cycles").mkdir(parents=True, exist_ok=True)
@@ -261,6 +349,9 @@ def _capture(python, blend, work, config, steps, random_seed=None):
     command = [str(python), "-m", CAPTURE_MODULE, str(blend), "--package", str(work / "package"),
                "--resolution", str(config.resolution), "--max-path-length", str(config.max_path_length),
                "--plan", str(plan)] + ([] if random_seed is None else ["--random-seed", str(random_seed)])
+    if config.frame is not None:
+        command += ["--frame", *map(str, config.frame)]
+        command += [] if calibrate is None else ["--calibrate", str(calibrate)] + (["--guiding"] if guiding else [])
     env = {**os.environ, "BLENDER_USER_RESOURCES": os.environ.get("BLENDER_USER_RESOURCES", str(ROOT / ".blender-user")),
            "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))}
     with tempfile.TemporaryFile("w+") as errors:
