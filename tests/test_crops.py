@@ -6,7 +6,6 @@ the headers keep the budget; a resume renders nothing; the crop is Blender's cen
 
 import json
 
-import numpy as np
 import pytest
 
 from trainer.data import trainset
