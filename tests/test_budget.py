@@ -72,3 +72,19 @@ def test_read_cpu_counts_this_process_and_its_children():
     assert after.total > before.total and after.busy > before.busy
     assert after.own - before.own >= 40  # 0.5 s of CPU at 100 ticks per second, at least 0.4 s
     assert 0.0 <= other_share(before, after) <= 1.0
+
+
+def test_quiet_seconds_count_cpu_not_waiting():
+    """A rate measured while other processes take the cores must not change: waiting costs nothing,
+    one thread spinning for c CPU seconds counts c / cores (what the cores would take idle)."""
+    import os
+    import time
+
+    from addon.core.budget import quiet_seconds
+    assert quiet_seconds(lambda: time.sleep(0.3)) < 0.05
+
+    def spin(cpu_s=0.3):
+        start = time.process_time()
+        while time.process_time() - start < cpu_s:
+            pass
+    assert quiet_seconds(spin) == pytest.approx(0.3 / (os.cpu_count() or 1), rel=0.2)

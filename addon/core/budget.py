@@ -15,6 +15,7 @@ Standard library only: both sides of the project import it.
 
 import os
 import pathlib
+import time
 from dataclasses import dataclass
 
 TOLERANCE = 0.05
@@ -42,6 +43,15 @@ def other_share(before, after):
         return None
     others = (after.busy - before.busy) - (after.own - before.own)
     return min(max(others / total, 0.0), 1.0)
+
+
+def quiet_seconds(work):
+    """Run ``work()``; the wall seconds it would take on this machine idle: this process's CPU time
+    (every thread's) over the cores.  Wall time would measure the load instead (a rate taken while
+    other renders ran came out 3.5x too slow), and the renderers use every core."""
+    start = time.process_time()
+    work()
+    return (time.process_time() - start) / (os.cpu_count() or 1)
 
 
 def read_cpu(root_pid=None, proc="/proc"):

@@ -33,7 +33,8 @@ pixel has the footprint of the frame's and SPPM its photon count per iteration
 frame's samples, and SPPM's photon pass costs the same whatever the crop, so each render is instead
 a fixed amount of work: the samples (Cycles, the path tracer) or iterations (SPPM) the whole frame
 gets in its budget on this machine, from seconds per sample measured once per scene on the whole
-frame (``.work/<scene>/rates.json``, from a 3- and a 1-sample render).  The header keeps the
+frame (``.work/<scene>/rates.json``, from the CPU time of a 3- and a 1-sample render, so that the
+machine's load does not change them).  The header keeps the
 budget; the reference is ``reference_time_s`` of path tracing of the crop.
 
 Random scenes: ``build(..., random_seeds=[0, 1, ...])`` adds the training set's random scene of each
@@ -63,6 +64,7 @@ import tempfile
 import time
 
 from addon.core.atomic import write_bytes
+from addon.core.budget import quiet_seconds
 from addon.core.scene_package import ScenePackageError
 from trainer.data import dataset as ds
 from trainer.data.exr import read_exr, write_exr
@@ -293,9 +295,9 @@ def _raw_step(work, step, member):
 
 def _frame_rates(python, blend, work, config, members, random_seed):
     """Seconds per sample (Cycles, the Mitsuba path tracer) or per iteration (SPPM) of the whole
-    ``config.frame`` on this machine, measured once per scene and kept in ``rates.json``: the
-    difference of a 3- and a 1-sample render over 2, so that what every render costs once (loading,
-    sync, writing) is left out, as an equal-time job's budget mostly buys samples."""
+    ``config.frame`` on this machine idle (``quiet_seconds``), measured once per scene and kept in
+    ``rates.json``: the difference of a 3- and a 1-sample render over 2, so that what every render
+    costs once (loading, sync, writing) is left out, as an equal-time job's budget mostly buys samples."""
     path = work / "rates.json"
     cycles = [m for m in members.values() if _renderer(m) == "blender"]
     mitsuba = [m for m in members.values() if _renderer(m) != "blender"]
@@ -317,9 +319,8 @@ def _frame_rates(python, blend, work, config, members, random_seed):
         seconds = []
         for samples in (1, 3):
             with tempfile.TemporaryDirectory(dir=work) as tmp:
-                header = render_package(work / "package_full", member, None, 0, pathlib.Path(tmp) / "rate.exr",
-                                        samples=samples)
-            seconds.append(float(header["time_s"]))
+                seconds.append(quiet_seconds(lambda: render_package(
+                    work / "package_full", member, None, 0, pathlib.Path(tmp) / "rate.exr", samples=samples)))
         rates[member] = max((seconds[1] - seconds[0]) / 2, seconds[1] / 6)
     _log(f"{work.name}: {config.frame[0]}x{config.frame[1]} frame rates (s per sample or iteration): "
          + ", ".join(f"{k} {v:.3f}" for k, v in rates.items() if k not in ("frame", "guiding")))
