@@ -123,18 +123,18 @@ def main(argv):
 
 
 def calibrate(scene, out, max_path_length, guiding, render_cycles):
-    """Cycles' seconds per sample on the whole frame on this machine when it is idle: (c(3 spp) -
-    c(1 spp)) / 2 of the process's CPU time over the cores (``addon.core.budget.quiet_seconds``),
+    """Cycles' seconds per sample on the whole frame on this machine when it is idle: (c(5 spp) -
+    c(1 spp)) / 4 of the process's CPU time over the cores (``addon.core.budget.quiet_seconds``),
     which leaves out what a render costs whatever its samples (scene sync, film, file) and what
     other processes take meanwhile."""
     from addon.core.budget import quiet_seconds
     seconds = []
-    for samples in (1, 3):
+    for samples in (1, 5):
         target = out.with_name(f".{out.stem}_{samples}.exr")
         seconds.append(quiet_seconds(lambda: render_cycles(scene, target, samples=samples, seed=0,
                                                            max_path_length=max_path_length, guiding=guiding)))
         target.unlink()
-    write_sidecar(out.with_suffix(""), {"cycles_s_per_sample": max((seconds[1] - seconds[0]) / 2, seconds[1] / 6)})
+    write_sidecar(out.with_suffix(""), {"cycles_s_per_sample": max((seconds[1] - seconds[0]) / 4, 1e-4)})
 
 
 if __name__ == "__main__":

@@ -33,7 +33,7 @@ pixel has the footprint of the frame's and SPPM its photon count per iteration
 frame's samples, and SPPM's photon pass costs the same whatever the crop, so each render is instead
 a fixed amount of work: the samples (Cycles, the path tracer) or iterations (SPPM) the whole frame
 gets in its budget on this machine, from seconds per sample measured once per scene on the whole
-frame (``.work/<scene>/rates.json``, from the CPU time of a 3- and a 1-sample render, so that the
+frame (``.work/<scene>/rates.json``, from the CPU time of a 5- and a 1-sample render, so that the
 machine's load does not change them).  The header keeps the
 budget; the reference is ``reference_time_s`` of path tracing of the crop.
 
@@ -296,7 +296,7 @@ def _raw_step(work, step, member):
 def _frame_rates(python, blend, work, config, members, random_seed):
     """Seconds per sample (Cycles, the Mitsuba path tracer) or per iteration (SPPM) of the whole
     ``config.frame`` on this machine idle (``quiet_seconds``), measured once per scene and kept in
-    ``rates.json``: the difference of a 3- and a 1-sample render over 2, so that what every render
+    ``rates.json``: the difference of a 5- and a 1-sample render over 2, so that what every render
     costs once (loading, sync, writing) is left out, as an equal-time job's budget mostly buys samples."""
     path = work / "rates.json"
     cycles = [m for m in members.values() if _renderer(m) == "blender"]
@@ -317,11 +317,11 @@ def _frame_rates(python, blend, work, config, members, random_seed):
         rates["cycles"] = json.loads(calibration.read_text("utf-8"))["cycles_s_per_sample"]
     for member in mitsuba:
         seconds = []
-        for samples in (1, 3):
+        for samples in (1, 5):
             with tempfile.TemporaryDirectory(dir=work) as tmp:
                 seconds.append(quiet_seconds(lambda: render_package(
                     work / "package_full", member, None, 0, pathlib.Path(tmp) / "rate.exr", samples=samples)))
-        rates[member] = max((seconds[1] - seconds[0]) / 2, seconds[1] / 6)
+        rates[member] = max((seconds[1] - seconds[0]) / 4, 1e-4)
     _log(f"{work.name}: {config.frame[0]}x{config.frame[1]} frame rates (s per sample or iteration): "
          + ", ".join(f"{k} {v:.3f}" for k, v in rates.items() if k not in ("frame", "guiding")))
     ds.write_json(path, rates)
