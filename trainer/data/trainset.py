@@ -296,7 +296,7 @@ def _raw_step(work, step, member):
 def _frame_rates(python, blend, work, config, members, random_seed):
     """Seconds per sample (Cycles, the Mitsuba path tracer) or per iteration (SPPM) of the whole
     ``config.frame`` on this machine idle (``quiet_seconds``), measured once per scene and kept in
-    ``rates.json``: the difference of a 5- and a 1-sample render over 2, so that what every render
+    ``rates.json``: the difference of a 5- and a 1-sample render over 4, so that what every render
     costs once (loading, sync, writing) is left out, as an equal-time job's budget mostly buys samples."""
     path = work / "rates.json"
     cycles = [m for m in members.values() if _renderer(m) == "blender"]
