@@ -319,8 +319,11 @@ def _frame_rates(python, blend, work, config, members, random_seed):
         seconds = []
         for samples in (1, 5):
             with tempfile.TemporaryDirectory(dir=work) as tmp:
+                # The image alone (no class columns, as a job's reduced render nearly is): every
+                # class of a 1280x720 frame would take ~19 GB.
                 seconds.append(quiet_seconds(lambda: render_package(
-                    work / "package_full", member, None, 0, pathlib.Path(tmp) / "rate.exr", samples=samples)))
+                    work / "package_full", member, None, 0, pathlib.Path(tmp) / "rate.exr", samples=samples,
+                    columns=[])))
         rates[member] = max((seconds[1] - seconds[0]) / 4, 1e-4)
     _log(f"{work.name}: {config.frame[0]}x{config.frame[1]} frame rates (s per sample or iteration): "
          + ", ".join(f"{k} {v:.3f}" for k, v in rates.items() if k not in ("frame", "guiding")))
