@@ -167,6 +167,7 @@ BENCH_PAIRS = (DEFAULT_PAIR.name, *(pair.name for pair in PAPER_PAIRS), "sppm+lu
 # The quick stand-in of the 256x256 set: the quick set's scenes at twice its resolution.
 QUICK_HIGH = dataclasses.replace(QUICK, resolution=2 * QUICK.resolution)
 HIGH_SUFFIX = "_256"
+CROPS_SUFFIX = "_720crop"
 
 
 def high_resolution_dirs(quick):
@@ -180,25 +181,39 @@ def high_resolution_dirs(quick):
 
 
 def run_high_resolution(quick=False):
-    """The 256x256 leave-one-out's figures (``..._256``), or none with a note when a set is missing;
-    quick runs build (or resume) their two small sets instead."""
+    """The 256x256 leave-one-out's figures (``..._256``) and, when the set of 256x256 crops of a
+    1280x720 frame exists (``AUTOBLEND_CROPS720``, default ``build/crops720``: trainset.CROPS_720P),
+    the same held out at those crops (``..._720crop``, trained on all three sets); none, with a note,
+    when a set is missing.  Quick runs build (or resume) their two small sets instead."""
     low_root, high_root = high_resolution_dirs(quick)
     if quick:
         files = {name: trainset.blend_scenes()[name] for name in QUICK_SCENES}
         low, high = trainset.build(low_root, files, QUICK), trainset.build(high_root, files, QUICK_HIGH)
+        return _held_out_at(high, [low], HIGH_SUFFIX)
+    missing = [str(root) for root in (low_root, high_root) if not (root / ds.INDEX).is_file()]
+    if missing:
+        print(f"note: no 256x256 leave-one-out: no set in {', '.join(missing)} (docs/trainset.md builds them)",
+              file=sys.stderr)
+        return []
+    low, high = ds.Dataset.open(low_root), ds.Dataset.open(high_root)
+    result = _held_out_at(high, [low], HIGH_SUFFIX)
+    crops_root = pathlib.Path(os.environ.get("AUTOBLEND_CROPS720", trainset.ROOT / "build" / "crops720"))
+    if (crops_root / ds.INDEX).is_file():
+        result += _held_out_at(ds.Dataset.open(crops_root), [low, high], CROPS_SUFFIX)
     else:
-        missing = [str(root) for root in (low_root, high_root) if not (root / ds.INDEX).is_file()]
-        if missing:
-            print(f"note: no 256x256 leave-one-out: no set in {', '.join(missing)} (docs/trainset.md builds them)",
-                  file=sys.stderr)
-            return []
-        low, high = ds.Dataset.open(low_root), ds.Dataset.open(high_root)
-    records, train_s = leave_one_out(high, high_root / "results", MAX_PIXELS, also_train_on=[low])
-    write_results(records, high_root / "results")
-    print(f"== {high_root.name}: held out of {low_root.name} and {high_root.name} ==")
+        print(f"note: no 720p-crop leave-one-out: no set in {crops_root}", file=sys.stderr)
+    return result
+
+
+def _held_out_at(held, others, suffix):
+    """Leave-one-out of ``held``'s scenes, each forest trained on the other scenes of ``held`` and
+    ``others``; the figures with ``suffix``."""
+    records, train_s = leave_one_out(held, held.root / "results", MAX_PIXELS, also_train_on=others)
+    write_results(records, held.root / "results")
+    print(f"== {held.root.name}: held out of {', '.join(s.root.name for s in [*others, held])} ==")
     print(format_table(records))
     print(scene_table(records))
-    return [{**figure, "name": figure["name"] + HIGH_SUFFIX} for figure in figures(records, train_s)]
+    return [{**figure, "name": figure["name"] + suffix} for figure in figures(records, train_s)]
 
 
 def run(quick=False, pairs=BENCH_PAIRS):

@@ -169,10 +169,12 @@ def test_bench_prints_the_256_figures_when_both_sets_exist(real, monkeypatch, ca
     assert bench_loo.run_high_resolution() == []
     assert "no 256x256 leave-one-out" in capsys.readouterr().err
     monkeypatch.setenv("AUTOBLEND_MANYSCENES", str(low.root))
+    monkeypatch.setenv("AUTOBLEND_CROPS720", str(tmp_path / "no-crops"))
     figures = {f["name"]: f["value"] for f in bench_loo.run_high_resolution()}
     assert set(figures) == {name + "_256" for name in LOO_FIGURES}
+    captured = capsys.readouterr()
+    assert "no 720p-crop leave-one-out" in captured.err and "held out of" in captured.out
     assert all(0 <= figures[k] <= 1 for k in figures if k.startswith("loo_scenes_blend"))
     assert figures["train_s_256"] > 0
     records = json.loads((high.root / "results" / "errors.json").read_text())["records"]
     assert {r["scene"] for r in records} == set(SCENES)
-    assert "held out of" in capsys.readouterr().out
