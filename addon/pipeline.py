@@ -330,6 +330,9 @@ def _cycles_progress(report, span, message):
     return lambda share: report(start + (end - start) * share, f"{message}: {share:.0%}")
 
 
+_PREDICT_ROWS = 1 << 18
+
+
 def _predict(model, features_path):
     """A, B (H, W, 3), weights (H, W) with 0.5 where a pixel has no feature information, valid mask,
     and ``{"a": var_a, "b": var_b}`` for the renders that have a variance."""
@@ -339,16 +342,24 @@ def _predict(model, features_path):
     with np.load(features_path, allow_pickle=False) as data:
         try:
             valid, a, b = (data[key] for key in ("valid", "a", "b"))
-            X = data["X"] if "X" in data.files else codes.decode(model, {k: data[k] for k in ("codes8", "codes16")})
+            stored = {"X": data["X"]} if "X" in data.files else {k: data[k] for k in ("codes8", "codes16")}
         except KeyError as err:
             raise PipelineError(f"{features_path}: missing array {err}; present: {', '.join(data.files)}")
-        except ValueError as err:
-            raise PipelineError(f"{features_path}: {err}")
         variances = {key: data[f"var_{key}"] for key in "ab" if f"var_{key}" in data.files}
     valid = valid.astype(bool)
-    if X.shape[0] != valid.size:
-        raise PipelineError(f"{features_path}: {X.shape[0]} feature rows for {valid.size} pixels")
-    return a, b, predict_pixels(model, X, valid), valid, variances
+    rows = len(next(iter(stored.values())))
+    if rows != valid.size:
+        raise PipelineError(f"{features_path}: {rows} feature rows for {valid.size} pixels")
+    flat, weights = valid.ravel(), np.empty(valid.size, np.float32)
+    # Codes are decoded a block of pixels at a time: a 1080p frame's float32 matrix is 0.4 GB.
+    for start in range(0, valid.size, _PREDICT_ROWS):
+        block = {key: array[start:start + _PREDICT_ROWS] for key, array in stored.items()}
+        try:
+            X = block["X"] if "X" in block else codes.decode(model, block)
+        except ValueError as err:
+            raise PipelineError(f"{features_path}: {err}") from None
+        weights[start:start + len(X)] = predict_pixels(model, X, flat[start:start + len(X)])
+    return a, b, weights.reshape(valid.shape), valid, variances
 
 
 def _check_agreement(paths, a, b, variances, mitsuba_header, blended):

@@ -29,14 +29,33 @@ def levels(model):
 def encode(model, X):
     """``{"codes8": uint8 (n, k8), "codes16": uint16 (n, k16)}``: the codes of the model's columns
     of ``X``, one-byte columns first, in ``levels`` order within each width."""
-    X = np.asarray(X, np.float32)
-    narrow, wide = [], []
-    for column, thresholds in levels(model):
-        values = X[:, column]
-        code = np.searchsorted(thresholds, values, side="right")
-        code[np.isnan(values)] = len(thresholds) + 1
-        (wide if len(thresholds) > _WIDE else narrow).append(code)
-    return {"codes8": _stack(narrow, np.uint8, len(X)), "codes16": _stack(wide, np.uint16, len(X))}
+    encoder = Encoder(model, len(X))
+    encoder.put(0, X)
+    return encoder.arrays
+
+
+class Encoder:
+    """The codes of ``n`` rows filled block by block (``put``), so that no float32 matrix of the
+    whole image is ever held (a 1920x1080 frame's is 0.4 GB, and numpy's int64 search results of
+    every column at once were 0.8 GB more)."""
+
+    def __init__(self, model, n):
+        columns = levels(model)
+        self.narrow = [(c, t) for c, t in columns if len(t) <= _WIDE]
+        self.wide = [(c, t) for c, t in columns if len(t) > _WIDE]
+        self.arrays = {"codes8": np.zeros((n, len(self.narrow)), np.uint8),
+                       "codes16": np.zeros((n, len(self.wide)), np.uint16)}
+
+    def put(self, start, X):
+        """The codes of ``X``'s rows, rows ``start`` .. ``start + len(X)`` of the image."""
+        X = np.asarray(X, np.float32)
+        for key, chosen in (("codes8", self.narrow), ("codes16", self.wide)):
+            out = self.arrays[key][start:start + len(X)]
+            for j, (column, thresholds) in enumerate(chosen):
+                values = X[:, column]
+                code = np.searchsorted(thresholds, values, side="right")
+                code[np.isnan(values)] = len(thresholds) + 1
+                out[:, j] = code
 
 
 def decode(model, codes):
@@ -58,7 +77,3 @@ def decode(model, codes):
                                  f"beyond its {len(thresholds)} thresholds: another model's codes")
             X[:, column] = table[code]
     return X
-
-
-def _stack(codes, dtype, n):
-    return np.stack(codes, axis=1).astype(dtype) if codes else np.zeros((n, 0), dtype)

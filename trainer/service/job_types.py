@@ -183,6 +183,19 @@ def _features_of(image_a, image_b, names=None):
     return X, valid, names
 
 
+def _feature_codes(image_a, image_b, model):
+    """(codes arrays, valid mask, column names) of the model's columns, computed and encoded one
+    block of image rows at a time (``addon.core.codes.Encoder``)."""
+    from addon.core import codes
+    from addon.core.features import feature_blocks
+    height, width = image_a.channels["R"].shape
+    encoder, valid = codes.Encoder(model, height * width), np.zeros(height * width, bool)
+    for rows, X, mask in feature_blocks((image_a.channels, image_b.channels), model.feature_names):
+        encoder.put(rows.start * width, X)
+        valid[rows.start * width:rows.stop * width] = mask
+    return encoder.arrays, valid.reshape(height, width), list(model.feature_names)
+
+
 def _run_features(ctx, a, b, out, feature_names, model):
     """The add-on's inference input: it runs the forest itself with numpy (addon/core/infer.py)."""
     with _memory_returned():
@@ -190,7 +203,6 @@ def _run_features(ctx, a, b, out, feature_names, model):
 
 
 def _features_file(ctx, a, b, out, feature_names, model):
-    from addon.core import codes
     from addon.core.model import load_model
     from addon.core.paths import VARIANCE_PREFIX
     from trainer.learn.apply import read_pair
@@ -200,10 +212,12 @@ def _features_file(ctx, a, b, out, feature_names, model):
         raise ParamError("feature_names", f"differ from the columns of model {relative(model, ctx.workdir)!r}; "
                                           "give one or the other")
     image_a, image_b = read_pair(a, b)
-    X, valid, names = _features_of(image_a, image_b, forest.feature_names if forest else feature_names)
+    if forest is None:
+        X, valid, names = _features_of(image_a, image_b, feature_names)
+        matrix = {"X": X}
+    else:   # the model's threshold codes, block by block: a quarter of the size, the same weights
+        matrix, valid, names = _feature_codes(image_a, image_b, forest)
     ctx.progress(0.8, "writing features")
-    # A model's threshold codes instead of the matrix: a quarter of the size, the same weights.
-    matrix = {"X": X} if forest is None else codes.encode(forest, X)
     # Each render's variance.R/G/B when it has them: the add-on's agreement check needs both.
     variances = {f"var_{key}": rgb(image, VARIANCE_PREFIX) for key, image in (("a", image_a), ("b", image_b))
                  if f"{VARIANCE_PREFIX}R" in image.channels}
