@@ -11,9 +11,12 @@ the inference still refuses it.  Columns no split reads are not stored and come 
 inference never reads them).  The decoded values are not the features: only this model may read them.
 """
 
+import weakref
+
 import numpy as np
 
 _WIDE = 254  # more thresholds than this: two bytes (one byte keeps 255 for NaN)
+_TABLES = weakref.WeakKeyDictionary()
 
 
 def levels(model):
@@ -24,6 +27,18 @@ def levels(model):
         for column, threshold in zip(tree.feature[inner], tree.threshold[inner]):
             found.setdefault(int(column), set()).add(np.float32(threshold))
     return [(column, np.array(sorted(found[column]), np.float32)) for column in sorted(found)]
+
+
+def _widths(model):
+    """``{"codes8": [...], "codes16": [...]}``: the ``levels`` of the one-byte and the two-byte
+    columns, built once per model object (models are not mutated)."""
+    widths = _TABLES.get(model)
+    if widths is None:
+        columns = levels(model)
+        widths = {"codes8": [(c, t) for c, t in columns if len(t) <= _WIDE],
+                  "codes16": [(c, t) for c, t in columns if len(t) > _WIDE]}
+        _TABLES[model] = widths
+    return widths
 
 
 def encode(model, X):
@@ -40,18 +55,16 @@ class Encoder:
     every column at once were 0.8 GB more)."""
 
     def __init__(self, model, n):
-        columns = levels(model)
-        self.narrow = [(c, t) for c, t in columns if len(t) <= _WIDE]
-        self.wide = [(c, t) for c, t in columns if len(t) > _WIDE]
-        self.arrays = {"codes8": np.zeros((n, len(self.narrow)), np.uint8),
-                       "codes16": np.zeros((n, len(self.wide)), np.uint16)}
+        self.widths = _widths(model)
+        self.arrays = {key: np.zeros((n, len(columns)), dtype)
+                       for (key, columns), dtype in zip(self.widths.items(), (np.uint8, np.uint16))}
 
     def put(self, start, X):
         """The codes of ``X``'s rows, rows ``start`` .. ``start + len(X)`` of the image."""
         X = np.asarray(X, np.float32)
-        for key, chosen in (("codes8", self.narrow), ("codes16", self.wide)):
+        for key, columns in self.widths.items():
             out = self.arrays[key][start:start + len(X)]
-            for j, (column, thresholds) in enumerate(chosen):
+            for j, (column, thresholds) in enumerate(columns):
                 values = X[:, column]
                 code = np.searchsorted(thresholds, values, side="right")
                 code[np.isnan(values)] = len(thresholds) + 1
@@ -61,17 +74,18 @@ class Encoder:
 def decode(model, codes):
     """The float32 (n, n_features) matrix of ``encode``'s codes: the same decisions for ``model``;
     a ``ValueError`` when the codes do not fit the model (another model's file)."""
-    narrow, wide = np.asarray(codes["codes8"]), np.asarray(codes["codes16"])
-    columns = levels(model)
-    split = [(c, t) for c, t in columns if len(t) <= _WIDE], [(c, t) for c, t in columns if len(t) > _WIDE]
-    if narrow.shape[1] != len(split[0]) or wide.shape[1] != len(split[1]) or len(narrow) != len(wide):
-        raise ValueError(f"feature codes of shapes {narrow.shape} and {wide.shape} do not fit this model "
-                         f"({len(split[0])} one-byte and {len(split[1])} two-byte columns)")
-    X = np.zeros((len(narrow), len(model.feature_names)), np.float32)
-    for stored, chosen in ((narrow, split[0]), (wide, split[1])):
-        for j, (column, thresholds) in enumerate(chosen):
+    widths = _widths(model)
+    stored = {key: np.asarray(codes[key]) for key in widths}
+    shapes = {key: array.shape for key, array in stored.items()}
+    if any(array.shape[1] != len(widths[key]) for key, array in stored.items()) or \
+            len(stored["codes8"]) != len(stored["codes16"]):
+        raise ValueError(f"feature codes of shapes {shapes['codes8']} and {shapes['codes16']} do not fit this model "
+                         f"({len(widths['codes8'])} one-byte and {len(widths['codes16'])} two-byte columns)")
+    X = np.zeros((len(stored["codes8"]), len(model.feature_names)), np.float32)
+    for key, columns in widths.items():
+        for j, (column, thresholds) in enumerate(columns):
             table = np.concatenate([[-np.inf], thresholds, [np.nan]]).astype(np.float32)
-            code = stored[:, j]
+            code = stored[key][:, j]
             if code.size and code.max() >= len(table):
                 raise ValueError(f"feature code {int(code.max())} of column {model.feature_names[column]!r} is "
                                  f"beyond its {len(thresholds)} thresholds: another model's codes")
