@@ -15,7 +15,7 @@ resumes).  One line per render goes to stdout.
 render border, exported as the package camera's crop).  A plan step may then give ``samples``
 instead of ``time_s`` (a fixed amount of work).  ``--calibrate OUT.json`` also exports the whole
 frame to ``PACKAGE_full`` (the Mitsuba members' calibration) and times Cycles on the whole frame at
-1 and 3 samples per pixel: OUT.json gets ``{"cycles_s_per_sample": ...}``.
+1 and 5 samples per pixel: OUT.json gets ``{"cycles_s_per_sample": ...}``.
 
 ``--random-seed N``: SCENE.blend is the training set's random scene of seed N
 (``random_scene.training_scene``); when the file does not exist yet it is generated and saved
@@ -56,11 +56,16 @@ def centred_border(render, frame, side):
     render.use_border = True
 
 
+def write_json(path, data):
+    """``data`` as JSON at ``path``, atomically (written beside it, then renamed)."""
+    path = pathlib.Path(path)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(data, indent=1), "utf-8")
+    os.replace(tmp, path)
+
+
 def write_sidecar(out, info):
-    sidecar = pathlib.Path(f"{out}.json")
-    tmp = sidecar.with_name(f".{sidecar.name}.tmp")
-    tmp.write_text(json.dumps(info, indent=1), "utf-8")
-    os.replace(tmp, sidecar)
+    write_json(f"{out}.json", info)
 
 
 def rendered(step):
@@ -123,18 +128,16 @@ def main(argv):
 
 
 def calibrate(scene, out, max_path_length, guiding, render_cycles):
-    """Cycles' seconds per sample on the whole frame on this machine when it is idle: (c(5 spp) -
-    c(1 spp)) / 4 of the process's CPU time over the cores (``addon.core.budget.quiet_seconds``),
-    which leaves out what a render costs whatever its samples (scene sync, film, file) and what
-    other processes take meanwhile."""
-    from addon.core.budget import quiet_seconds
-    seconds = []
-    for samples in (1, 5):
-        target = out.with_name(f".{out.stem}_{samples}.exr")
-        seconds.append(quiet_seconds(lambda: render_cycles(scene, target, samples=samples, seed=0,
-                                                           max_path_length=max_path_length, guiding=guiding)))
+    """Cycles' seconds per sample on the whole frame on this machine idle
+    (``addon.core.budget.seconds_per_sample``) into ``out``."""
+    from addon.core.budget import seconds_per_sample
+    target = out.with_name(f".{out.stem}.exr")
+
+    def render(samples):
+        render_cycles(scene, target, samples=samples, seed=0, max_path_length=max_path_length, guiding=guiding)
         target.unlink()
-    write_sidecar(out.with_suffix(""), {"cycles_s_per_sample": max((seconds[1] - seconds[0]) / 4, 1e-4)})
+
+    write_json(out, {"cycles_s_per_sample": seconds_per_sample(render)})
 
 
 if __name__ == "__main__":

@@ -88,3 +88,17 @@ def test_quiet_seconds_count_cpu_not_waiting():
         while time.process_time() - start < cpu_s:
             pass
     assert quiet_seconds(spin) == pytest.approx(0.3 / (os.cpu_count() or 1), rel=0.2)
+
+
+def test_seconds_per_sample_leave_out_what_every_render_costs():
+    """A render of n samples costing 0.2 s of set-up and 0.05 s a sample: 0.05 s (over the cores)."""
+    import os
+    import time
+
+    from addon.core.budget import seconds_per_sample
+
+    def render(samples):
+        start = time.process_time()
+        while time.process_time() - start < 0.2 + 0.05 * samples:
+            pass
+    assert seconds_per_sample(render) == pytest.approx(0.05 / (os.cpu_count() or 1), rel=0.2)

@@ -54,6 +54,14 @@ def quiet_seconds(work):
     return (time.process_time() - start) / (os.cpu_count() or 1)
 
 
+def seconds_per_sample(render):
+    """What one more sample (or iteration) of ``render(samples)`` costs this machine idle: the
+    ``quiet_seconds`` of 5 samples less those of 1, over 4, so that what a render costs whatever
+    its samples (loading, compiling, sync, writing) is left out."""
+    one, five = (quiet_seconds(lambda n=n: render(n)) for n in (1, 5))
+    return max((five - one) / 4, 1e-4)
+
+
 def read_cpu(root_pid=None, proc="/proc"):
     """A ``CpuReading`` now: the machine from ``/proc/stat``, ``root_pid`` (default: this process)
     and all its descendants from ``/proc/<pid>/stat``.  None where there is no ``/proc`` (not Linux)."""

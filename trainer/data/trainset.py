@@ -64,7 +64,7 @@ import tempfile
 import time
 
 from addon.core.atomic import write_bytes
-from addon.core.budget import quiet_seconds
+from addon.core.budget import seconds_per_sample
 from addon.core.scene_package import ScenePackageError
 from trainer.data import dataset as ds
 from trainer.data.exr import read_exr, write_exr
@@ -295,9 +295,9 @@ def _raw_step(work, step, member):
 
 def _frame_rates(python, blend, work, config, members, random_seed):
     """Seconds per sample (Cycles, the Mitsuba path tracer) or per iteration (SPPM) of the whole
-    ``config.frame`` on this machine idle (``quiet_seconds``), measured once per scene and kept in
-    ``rates.json``: the difference of a 5- and a 1-sample render over 4, so that what every render
-    costs once (loading, sync, writing) is left out, as an equal-time job's budget mostly buys samples."""
+    ``config.frame`` on this machine idle (``addon.core.budget.seconds_per_sample``: what every
+    render costs once is left out, as an equal-time job's budget mostly buys samples), measured once
+    per scene and kept in ``rates.json``."""
     path = work / "rates.json"
     cycles = [m for m in members.values() if _renderer(m) == "blender"]
     mitsuba = [m for m in members.values() if _renderer(m) != "blender"]
@@ -316,15 +316,12 @@ def _frame_rates(python, blend, work, config, members, random_seed):
         rates["guiding"] = guiding
         rates["cycles"] = json.loads(calibration.read_text("utf-8"))["cycles_s_per_sample"]
     for member in mitsuba:
-        seconds = []
-        for samples in (1, 5):
-            with tempfile.TemporaryDirectory(dir=work) as tmp:
-                # The image alone (no class columns, as a job's reduced render nearly is): every
-                # class of a 1280x720 frame would take ~19 GB.
-                seconds.append(quiet_seconds(lambda: render_package(
-                    work / "package_full", member, None, 0, pathlib.Path(tmp) / "rate.exr", samples=samples,
-                    columns=[])))
-        rates[member] = max((seconds[1] - seconds[0]) / 4, 1e-4)
+        with tempfile.TemporaryDirectory(dir=work) as tmp:
+            # The image alone (no class columns, as a job's reduced render nearly is): every
+            # class of a 1280x720 frame would take ~19 GB.
+            rates[member] = seconds_per_sample(lambda samples, member=member: render_package(
+                work / "package_full", member, None, 0, pathlib.Path(tmp) / "rate.exr", samples=samples,
+                columns=[]))
     _log(f"{work.name}: {config.frame[0]}x{config.frame[1]} frame rates (s per sample or iteration): "
          + ", ".join(f"{k} {v:.3f}" for k, v in rates.items() if k not in ("frame", "guiding")))
     ds.write_json(path, rates)
