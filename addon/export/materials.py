@@ -186,13 +186,9 @@ def _principled_glass(node, transmission):
     ior, roughness = _value(node, "IOR"), _value(node, "Roughness")
     if ior <= 1.0:
         raise Unsupported(f"Principled BSDF {node.name!r} has IOR {ior:g}; it must be > 1")
-    if roughness > 0.0 and node.distribution not in _PRINCIPLED_DISTRIBUTIONS:
-        raise Unsupported(f"Principled BSDF {node.name!r} uses the {node.distribution} distribution; "
-                          f"use {' or '.join(_PRINCIPLED_DISTRIBUTIONS)}")
     base = np.clip(np.asarray(node.inputs["Base Color"].default_value[:3], np.float64), 0.0, 1.0)
     return Material("dielectric", color=tuple(float(c) for c in np.sqrt(base)), roughness=roughness, ior=ior,
-                    multiscatter=_PRINCIPLED_DISTRIBUTIONS.get(node.distribution, False),
-                    reflection_color=(1.0, 1.0, 1.0))
+                    multiscatter=_multiscatter(node, roughness), reflection_color=(1.0, 1.0, 1.0))
 
 
 _BSDFS = {
