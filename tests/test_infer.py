@@ -252,10 +252,11 @@ def test_sklearn_trees_of_a_model_decide_like_the_fitted_sklearn_trees(fitted):
         assert_array_equal(rebuilt.predict(X), fitted_tree.predict(X))
 
 
-@pytest.mark.skipif(fastinfer.numba is None, reason="numba not installed")
 @pytest.mark.parametrize("n_rows", [1, fastinfer.CHAINS - 1, fastinfer.CHAINS, fastinfer.CHAINS + 1,
                                     fastinfer.BLOCK_ROWS - 1, fastinfer.BLOCK_ROWS + fastinfer.CHAINS + 5])
 def test_numba_rows_outside_a_full_group_of_chains(fitted, n_rows):
+    # numba is a requirement (requirements.txt): without it this would compare numpy with itself.
+    assert fastinfer.numba is not None
     _, model = fitted
     X = synthetic_features(n_rows, np.random.default_rng(n_rows), n_columns=N_COLUMNS, n_active=12)[0]
     assert_array_equal(fastinfer.predict(model, X), infer.predict(model, X))
