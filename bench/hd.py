@@ -174,15 +174,15 @@ def run(quick=False):
             for key, budget in (("T", time_s), ("2T", 2 * time_s)):
                 # The first job uses the 1080p jobs' kernel cache: is it kept across resolutions?
                 cache = home if (name, key) == (SCENES_720P[0], "T") else None
-                summary = run_job(resolution, budget, tmp / f"hd-720p-{name}-{key}", cache, scene)[2]
+                out = tmp / f"hd-720p-{name}-{key}"
+                summary = run_job(resolution, budget, out, cache, scene)[2]
                 if cache is not None:
-                    job = tmp / f"hd-720p-{name}-{key}"
                     figures += [{"name": "hd_compile_s_other_resolution", "unit": "s",
                                  "value": summary["mitsuba"]["header"]["compile_s"]},
                                 {"name": "hd_features_over_exrs_720p", "unit": "x",
-                                 "value": (job / "features.npz").stat().st_size
-                                 / sum((job / f).stat().st_size for f in ("cycles.exr", "mitsuba.exr"))}]
-                errors[key] = blend_errors(tmp / f"hd-720p-{name}-{key}", settings["reference_spp"])
+                                 "value": (out / "features.npz").stat().st_size
+                                 / sum((out / f).stat().st_size for f in ("cycles.exr", "mitsuba.exr"))}]
+                errors[key] = blend_errors(out, settings["reference_spp"])
             at_t = errors["T"]
             ratios["average"].append(at_t["blend"] / at_t["average"])
             ratios["best"].append(at_t["blend"] / min(at_t["a"], at_t["b"]))
