@@ -330,7 +330,7 @@ def _cycles_progress(report, span, message):
     return lambda share: report(start + (end - start) * share, f"{message}: {share:.0%}")
 
 
-_PREDICT_ROWS = 1 << 18
+_PREDICT_ROWS = 1 << 16  # 1 << 18: the block's float32 codes took 4x longer to build
 
 
 def _predict(model, features_path):
@@ -351,14 +351,16 @@ def _predict(model, features_path):
     if rows != valid.size:
         raise PipelineError(f"{features_path}: {rows} feature rows for {valid.size} pixels")
     flat, weights = valid.ravel(), np.empty(valid.size, np.float32)
-    # Codes are decoded a block of pixels at a time: a 1080p frame's float32 matrix is 0.4 GB.
+    # The forest reads the codes themselves (codes.code_model), a block of pixels at a time: a 1080p
+    # frame's float32 matrix is 0.4 GB.
+    reader = model if "X" in stored else codes.code_model(model)
     for start in range(0, valid.size, _PREDICT_ROWS):
         block = {key: array[start:start + _PREDICT_ROWS] for key, array in stored.items()}
         try:
-            X = block["X"] if "X" in block else codes.decode(model, block)
+            X = block["X"] if "X" in block else codes.code_matrix(model, block)
+            weights[start:start + len(X)] = predict_pixels(reader, X, flat[start:start + len(X)])
         except ValueError as err:
             raise PipelineError(f"{features_path}: {err}") from None
-        weights[start:start + len(X)] = predict_pixels(model, X, flat[start:start + len(X)])
     return a, b, weights.reshape(valid.shape), valid, variances
 
 

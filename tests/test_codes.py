@@ -11,6 +11,10 @@ from addon.core.features import model_features
 from trainer.learn.forest import BlendForest
 
 
+def predict_codes(model, stored):
+    return infer.predict(codes.code_model(model), codes.code_matrix(model, stored))
+
+
 @pytest.fixture(scope="module")
 def bundled():
     return load_model(DEFAULT_MODEL)
@@ -20,7 +24,7 @@ def test_codes_give_the_bundled_model_the_same_weights_in_a_quarter_of_the_bytes
     X, _ = model_features(synthetic_pair((96, 128), bundled.feature_names, np.random.default_rng(3)),
                           bundled.feature_names)
     stored = codes.encode(bundled, X)
-    np.testing.assert_array_equal(infer.predict(bundled, codes.decode(bundled, stored)), infer.predict(bundled, X))
+    np.testing.assert_array_equal(predict_codes(bundled, stored), infer.predict(bundled, X))
     assert sum(a.nbytes for a in stored.values()) <= X.nbytes / 3
 
 
@@ -40,17 +44,28 @@ def test_values_on_thresholds_extremes_and_wide_columns_keep_their_side(seed):
     X = np.stack([rng.permutation(values) for _ in range(3)], axis=1)
     stored = codes.encode(model, X)
     assert stored["codes16"].shape[1] >= 1
-    np.testing.assert_array_equal(infer.predict(model, codes.decode(model, stored)), infer.predict(model, X))
+    np.testing.assert_array_equal(predict_codes(model, stored), infer.predict(model, X))
 
 
 def test_nan_stays_nan_and_other_models_codes_are_refused(bundled):
     X = np.zeros((4, len(bundled.feature_names)), np.float32)
     used = codes.levels(bundled)[0][0]
     X[2, used] = np.nan
-    decoded = codes.decode(bundled, codes.encode(bundled, X))
-    assert np.isnan(decoded[2, used]) and not np.isnan(np.delete(decoded, 2, axis=0)).any()
-    with pytest.raises(ValueError, match="NaN"):
-        infer.predict(bundled, decoded)
+    stored = codes.encode(bundled, X)
+    coded = codes.code_matrix(bundled, stored)
+    assert np.isnan(coded[2]).sum() == 1 and not np.isnan(np.delete(coded, 2, axis=0)).any()
+    with pytest.raises(ValueError, match=f"NaN in 1 of 4 rows .*column '{bundled.feature_names[used]}'"):
+        infer.predict(codes.code_model(bundled), coded)
     small = BlendForest(random_state=0).fit(np.random.default_rng(0).random((500, 2)), np.full(500, 0.5))
     with pytest.raises(ValueError, match="do not fit this model"):
-        codes.decode(bundled, codes.encode(small.to_model(["x", "y"], {}), np.zeros((4, 2), np.float32)))
+        codes.code_matrix(bundled, codes.encode(small.to_model(["x", "y"], {}), np.zeros((4, 2), np.float32)))
+    stored["codes8"][1, 0] = len(codes.levels(bundled)[0][1]) + 2  # past the column's NaN code
+    with pytest.raises(ValueError, match="another model's codes"):
+        codes.code_matrix(bundled, stored)
+
+
+def test_a_forest_that_never_splits_reads_no_codes():
+    model = BlendForest(random_state=0).fit(np.zeros((50, 2)), np.full(50, 0.25)).to_model(["x", "y"], {})
+    stored = codes.encode(model, np.ones((3, 2), np.float32))
+    assert [a.shape for a in stored.values()] == [(3, 0), (3, 0)]
+    np.testing.assert_array_equal(predict_codes(model, stored), infer.predict(model, np.ones((3, 2), np.float32)))

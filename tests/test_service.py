@@ -440,7 +440,7 @@ def train_model(workdir, rng):
 
 def test_features_job_with_a_model_writes_its_codes(client, workdir, rng):
     """With ``model``, the file holds the model's threshold codes (a quarter of the bytes), and the
-    add-on's decode gives the model the same weights as the float32 matrix."""
+    model reading them (``codes.code_model``) gives the same weights as the model on the float32 matrix."""
     from addon.core import codes
     from addon.core.features import feature_matrix
     from addon.core.infer import predict
@@ -454,7 +454,8 @@ def test_features_job_with_a_model_writes_its_codes(client, workdir, rng):
     assert job["status"] == "done" and job["result"]["feature_names"] == model.feature_names, job
     with np.load(workdir / "codes.npz", allow_pickle=False) as data:
         assert "X" not in data.files
-        np.testing.assert_array_equal(predict(model, codes.decode(model, data)), predict(model, X))
+        np.testing.assert_array_equal(predict(codes.code_model(model), codes.code_matrix(model, data)),
+                                      predict(model, X))
     job = client.wait(client.submit("features", {"a": "a.exr", "b": "b.exr", "model": "model.npz",
                                                  "feature_names": ["class.LDE"], "out": "codes2.npz"}))
     assert job["status"] == "failed" and "differ from the columns of model 'model.npz'" in job["error"], job
