@@ -2,7 +2,8 @@
 
 ``render_cycles`` configures Cycles so that its image converges to the same value as the Mitsuba
 render of the exported scene package (CPU, box filter 1 px, no denoising / adaptive sampling /
-clamping / glossy blur / light threshold, every bounce limit from the maximum path length), renders,
+clamping / glossy blur / light threshold / shadow-terminator offsets, every bounce limit from the
+maximum path length), renders,
 and restores every setting it touched, whatever happens.
 
 Output file (multi-part OpenEXR written by a temporary compositor File Output node, float32):
@@ -39,6 +40,12 @@ _VIEW_LAYER_PASSES = (
     "use_pass_glossy_direct", "use_pass_glossy_indirect", "use_pass_glossy_color",
     "use_pass_transmission_direct", "use_pass_transmission_indirect", "use_pass_transmission_color",
 )
+# Cycles' shadow-terminator fixes (object settings; the geometry offset is 0.1 by default) move the
+# shadow rays of smooth-shaded triangles off the flat faces, so the terminator of a coarse smooth mesh
+# is lit where Mitsuba's flat triangles shadow themselves: an 80-face ball was 6.8 standard errors
+# brighter in Cycles with the default, 2.8 (within noise) with 0 (docs/conventions.md).
+_TERMINATOR = {"shadow_terminator_geometry_offset": 0.0, "shadow_terminator_normal_offset": 0.0,
+               "shadow_terminator_shading_offset": 0.0}
 _SAMPLE_RE = re.compile(r"Sample (\d+)/(\d+)")
 # With a time budget the sample count only has to be out of reach; Cycles stops on the clock.
 _UNBOUNDED_SAMPLES = 1 << 24
@@ -110,6 +117,8 @@ def render_cycles(scene, out_exr, time_s=None, samples=None, seed=0, max_path_le
     with tempfile.TemporaryDirectory(prefix=".cycles-", dir=os.path.dirname(out_exr) or ".") as tmp:
         with _saved_settings(scene, layer):
             _apply(scene.render, _RENDER_SETTINGS)
+            for owner in _terminator_owners(scene):
+                _apply(owner, {name: 0.0 for name in _TERMINATOR if hasattr(owner, name)})
             _enable_passes(scene, layer)
             render = _Renderer(scene, layer, tmp, _Progress(progress, time_s, samples))
             if variance:
@@ -216,6 +225,8 @@ def _saved_settings(scene, layer):
         (layer, _VIEW_LAYER_PASSES),
     )]
     saved += [(other, {"use": other.use}) for other in scene.view_layers]
+    saved += [(owner, {name: getattr(owner, name) for name in _TERMINATOR if hasattr(owner, name)})
+              for owner in _terminator_owners(scene)]
     compositor = scene.compositing_node_group
     try:
         yield
@@ -223,6 +234,16 @@ def _saved_settings(scene, layer):
         for owner, values in saved:
             _apply(owner, values)
         scene.compositing_node_group = compositor
+
+
+def _terminator_owners(scene):
+    """The objects (and their older ``cycles`` copies of the settings) whose shadow-terminator offsets
+    the render sets to 0; linked objects cannot be changed and keep theirs."""
+    for obj in scene.objects:
+        if obj.library is None and obj.type in {"MESH", "CURVE", "SURFACE", "META", "FONT"}:
+            yield obj
+            if any(hasattr(obj.cycles, name) for name in _TERMINATOR):
+                yield obj.cycles
 
 
 class _Progress:

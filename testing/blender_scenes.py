@@ -56,9 +56,9 @@ def scene_rough_metal(scene, tmp_dir):
 
 def scene_smooth(scene, tmp_dir):
     white = cornell(scene)
-    # Smooth shading of a 1280-face icosphere.  On a coarse (80-face) one Cycles came out 5-6
-    # standard errors brighter on the ball than Mitsuba (docs/conventions.md).
-    sphere(scene, "Ball", 0.55, (0.0, 0.1, 0.55), white, smooth=True, subdivisions=3)
+    # Smooth shading of a coarse (80-face) icosphere, whose shadow terminator Cycles lit brighter
+    # than Mitsuba until render_cycles turned Cycles' terminator offsets off (docs/conventions.md).
+    sphere(scene, "Ball", 0.55, (0.0, 0.1, 0.55), white, smooth=True, subdivisions=2)
 
 
 def scene_textured(scene, tmp_dir):

@@ -93,9 +93,23 @@ def test_user_settings_are_restored(tmp_path):
     scene.view_layers.new("Second")
     scene.compositing_node_group = bpy.data.node_groups.new("Mine", "CompositorNodeTree")
     scene.render.engine = "BLENDER_EEVEE"
-    before = _user_state(scene)
-    cycles.render_cycles(scene, tmp_path / "c.exr", samples=2, seed=5, max_path_length=4, guiding=True)
-    assert _user_state(scene) == before
+    block = scene.objects["Block"]
+    block.shadow_terminator_geometry_offset, block.shadow_terminator_shading_offset = 0.3, 0.2
+    before = _user_state(scene), _terminator(block)
+    seen = []
+    handler = lambda *_: seen.append(_terminator(block))  # noqa: E731
+    bpy.app.handlers.render_pre.append(handler)
+    try:
+        cycles.render_cycles(scene, tmp_path / "c.exr", samples=2, seed=5, max_path_length=4, guiding=True)
+    finally:
+        bpy.app.handlers.render_pre.remove(handler)
+    assert (_user_state(scene), _terminator(block)) == before
+    # Cycles renders without its shadow-terminator offsets, which Mitsuba does not have.
+    assert seen and all(values == (0.0, 0.0, 0.0) for values in seen), seen
+
+
+def _terminator(obj):
+    return tuple(getattr(obj, name) for name in cycles._TERMINATOR)
 
 
 def test_bad_requests_are_refused(tmp_path):
