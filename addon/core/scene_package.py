@@ -22,21 +22,24 @@ import numpy as np
 from .atomic import atomic_path
 
 FORMAT = "autoblend-scene"
-VERSION = 5
+VERSION = 6
 # Versions this reader loads: 2 added the area lights' ``visible_camera`` (version 1: always true),
 # 3 the ``principled`` material and ``sphere`` lights, 4 ``multiscatter`` on ``conductor`` and
 # ``dielectric`` (before: always GGX) and the camera's ``aperture_radius`` / ``focus_distance``,
 # 5 the camera's ``crop`` (render border), the orthographic camera, ``sun`` lights, the
-# dielectric's ``reflection_color`` and the ``mix`` material.
-READABLE_VERSIONS = (1, 2, 3, 4, 5)
+# dielectric's ``reflection_color`` and the ``mix`` material, 6 the ``add`` material.
+READABLE_VERSIONS = (1, 2, 3, 4, 5, 6)
 SCENE_FILE = "scene.json"
 MESH_DIR = "meshes"
 # A GGX lobe with alpha = roughness**2 below this is sampled as a delta lobe (an S vertex): a
 # near-delta microfacet lobe has a pdf too peaked to sample or evaluate stably in float32.
 SMOOTH_ALPHA = 1e-3
 MAX_PATH_LENGTH_RANGE = (1, 24)
-MATERIAL_TYPES = ("diffuse", "conductor", "dielectric", "emission", "principled", "mix")
-MAX_MIX_DEPTH = 4  # mixes of mixes: a deeper tree is refused (a cycle cannot be written, a typo can)
+MATERIAL_TYPES = ("diffuse", "conductor", "dielectric", "emission", "principled", "mix", "add")
+# Materials made of two ``layers`` (Blender's Mix and Add Shaders), and how deep they may nest in
+# one another: a deeper tree is refused (a cycle cannot be written, a typo can).
+COMBINED_TYPES = ("mix", "add")
+MAX_MIX_DEPTH = 4
 LIGHT_TYPES = ("area", "point", "spot", "sphere", "sun")
 AREA_SHAPES = ("rectangle", "disk")
 WORLD_TYPES = ("constant", "envmap")
@@ -109,7 +112,7 @@ class Material:
     # Principled BSDF's glass reflects white and tints what it transmits (a Glass node tints both).
     reflection_color: object = None
     # Mix Shader: (1 - factor) x layers[0] + factor x layers[1]; ``factor`` in [0, 1] or a Texture
-    # (its luminance, as Cycles converts a colour to a float).
+    # (its luminance, as Cycles converts a colour to a float).  Add Shader: layers[0] + layers[1].
     factor: object = 0.5
     layers: tuple = ()
 
@@ -119,8 +122,8 @@ class Material:
         return 0.0 if a < SMOOTH_ALPHA else a
 
     def delta(self):
-        """Whether every lobe is delta (a smooth mirror or glass, or a mix of such)."""
-        if self.type == "mix":
+        """Whether every lobe is delta (a smooth mirror or glass, or a mix or sum of such)."""
+        if self.type in COMBINED_TYPES:
             return all(layer.delta() for layer in self.layers)
         return self.type in ("conductor", "dielectric") and self.alpha() == 0.0
 
@@ -139,6 +142,7 @@ MATERIAL_KEYS = {
     "principled": ("color", "roughness", "ior", "metallic", "specular_ior_level", "specular_tint",
                    "multiscatter", "diffuse_roughness"),
     "mix": ("factor", "layers"),
+    "add": ("layers",),
 }
 
 
@@ -478,8 +482,8 @@ class _Reader:
                              f"{', '.join(MATERIAL_TYPES)})")
         self.obj(d, where, ("type",), MATERIAL_KEYS[mtype])
         m = Material(mtype)
-        if mtype == "mix":
-            return self.mix(d, where, m, depth)
+        if mtype in COMBINED_TYPES:
+            return self.combined(d, where, m, depth)
         if "color" in d:
             m.color = self.color(d["color"], f"{where}.color")
         if "roughness" in d:
@@ -503,21 +507,24 @@ class _Reader:
             self.principled(d, where, m)
         return m
 
-    def mix(self, d, where, m, depth):
-        """A Mix Shader of two materials; SPPM gathers at the first vertex with a non-delta lobe,
-        so both sides must be delta or both not (trainer/render/mitsuba/sppm.py)."""
-        self.obj(d, where, ("type", "factor", "layers"), ())
+    def combined(self, d, where, m, depth):
+        """A Mix Shader (with its ``factor``) or an Add Shader of two materials; SPPM gathers at the
+        first vertex with a non-delta lobe, so both sides must be delta or both not
+        (trainer/render/mitsuba/sppm.py)."""
+        self.obj(d, where, ("type",) + MATERIAL_KEYS[m.type], ())
         if depth >= MAX_MIX_DEPTH:
-            self.fail(where, f"mixes nested deeper than {MAX_MIX_DEPTH}")
-        factor = d["factor"]
-        m.factor = self.color(factor, f"{where}.factor") if isinstance(factor, dict) else \
-            self.number(factor, f"{where}.factor", 0.0, 1.0)
+            self.fail(where, f"mixes and adds nested deeper than {MAX_MIX_DEPTH}")
+        if m.type == "mix":
+            factor = d["factor"]
+            m.factor = self.color(factor, f"{where}.factor") if isinstance(factor, dict) else \
+                self.number(factor, f"{where}.factor", 0.0, 1.0)
         m.layers = tuple(self.material(layer, f"{where}.layers[{i}]", depth + 1)
                          for i, layer in enumerate(self.array(d["layers"], f"{where}.layers", 2)))
+        verb = "mixes" if m.type == "mix" else "adds"
         if any(layer.type == "emission" for layer in m.layers):
-            self.fail(where, "an emission inside a mix is not supported")
+            self.fail(where, f"an emission inside {'a mix' if m.type == 'mix' else 'an add'} is not supported")
         if m.layers[0].delta() != m.layers[1].delta():
-            self.fail(where, "mixes a smooth (delta) lobe with a non-delta one: SPPM gathers at the first "
+            self.fail(where, f"{verb} a smooth (delta) lobe with a non-delta one: SPPM gathers at the first "
                              "non-delta vertex and would lose the delta lobe")
         return m
 

@@ -60,7 +60,7 @@ def gather_material(material, textures):
 
 
 def _shader(node, textures):
-    """The ``Material`` of a shader node (a BSDF, an emission or a Mix Shader of those)."""
+    """The ``Material`` of a shader node (a BSDF, an emission, or a Mix or Add Shader of those)."""
     gather = _BSDFS.get(node.bl_idname)
     if gather is None:
         raise Unsupported(f"shader node {node.name!r} ({node.bl_idname}) is not supported; "
@@ -72,25 +72,38 @@ def _shader(node, textures):
 
 def _mix(node, textures):
     """Cycles' Mix Shader: (1 - Fac) x the first shader + Fac x the second (Fac clamped to [0, 1],
-    constant or an Image Texture's Color, whose luminance Cycles takes).  Both shaders must be
-    linked and neither may emit; both must be smooth (delta) or both not (the package's rule)."""
-    fac, first, second = node.inputs[0], node.inputs[1], node.inputs[2]
-    layers = []
-    for socket in (first, second):
-        if not socket.is_linked:
-            raise Unsupported(f"Mix Shader {node.name!r} has an empty Shader input (it adds nothing: "
-                              "connect a BSDF, or use the other shader alone)")
-        layers.append(_shader(_linked_node(socket), textures))
-    if any(layer.type == "emission" for layer in layers):
-        raise Unsupported(f"Mix Shader {node.name!r} mixes an emission (not supported: emit from a separate material)")
-    if layers[0].delta() != layers[1].delta():
-        raise Unsupported(f"Mix Shader {node.name!r} mixes a smooth (Roughness 0) mirror or glass with a rough or "
-                          "diffuse BSDF; SPPM cannot gather such a surface (give the smooth one a Roughness)")
+    constant or an Image Texture's Color, whose luminance Cycles takes)."""
+    fac = node.inputs[0]
+    layers = _layers(node, node.inputs[1:3], "Mix Shader", "mixes", textures)
     if fac.is_linked:
         factor = _color(fac, textures)
     else:
         factor = min(max(float(fac.default_value), 0.0), 1.0)
-    return Material("mix", factor=factor, layers=tuple(layers))
+    return Material("mix", factor=factor, layers=layers)
+
+
+def _add(node, textures):
+    """Cycles' Add Shader: the sum of the two shaders' closures, each at full weight (no
+    normalisation: two BSDFs of albedo 0.6 reflect 1.2)."""
+    return Material("add", layers=_layers(node, node.inputs[0:2], "Add Shader", "adds", textures))
+
+
+def _layers(node, sockets, kind, verb, textures):
+    """The two materials of a Mix or Add Shader: both shaders must be linked and neither may emit;
+    both must be smooth (delta) or both not (the package's rule: SPPM gathers at the first vertex
+    with a non-delta lobe)."""
+    layers = []
+    for socket in sockets:
+        if not socket.is_linked:
+            raise Unsupported(f"{kind} {node.name!r} has an empty Shader input (it adds nothing: "
+                              "connect a BSDF, or use the other shader alone)")
+        layers.append(_shader(_linked_node(socket), textures))
+    if any(layer.type == "emission" for layer in layers):
+        raise Unsupported(f"{kind} {node.name!r} {verb} an emission (not supported: emit from a separate material)")
+    if layers[0].delta() != layers[1].delta():
+        raise Unsupported(f"{kind} {node.name!r} {verb} a smooth (Roughness 0) mirror or glass with a rough or "
+                          "diffuse BSDF; SPPM cannot gather such a surface (give the smooth one a Roughness)")
+    return tuple(layers)
 
 
 def _diffuse(node, textures):
@@ -199,6 +212,7 @@ _BSDFS = {
     "ShaderNodeEmission": _emission,
     "ShaderNodeBsdfPrincipled": _principled,
     "ShaderNodeMixShader": _mix,
+    "ShaderNodeAddShader": _add,
 }
 
 

@@ -146,6 +146,8 @@ def _check_material(name, material, shape_name):
                     "LuxCore material)")
     if material.type == "mix":
         _fail(what, "Mix Shader (LuxCore's mix material was not verified against Cycles')")
+    if material.type == "add":
+        _fail(what, "Add Shader (LuxCore has no additive material verified against Cycles')")
     if material.type != "emission" and isinstance(material.color, sp.Texture):
         _fail(what, f"image texture {material.color.path!r}")
     if material.type in ("conductor", "dielectric") and material.alpha() > 0.0:

@@ -2,7 +2,8 @@
 
 Meshes are read, degenerate triangles dropped, and placed in world space by ``trainer/render/geometry.py`` (so
 the scene's bounding box and the emitter offsets are world-space facts).  Conversions:
-opaque BSDFs inside ``twosided`` (the Principled BSDF, ``principled.py``, is two-sided itself); rough Glossy and
+opaque BSDFs inside ``twosided`` (the Principled BSDF, ``principled.py``, is two-sided itself); the Mix Shader
+as ``blendbsdf``, the Add Shader as ``autoblend_add`` (``add.py``: the sum of its two BSDFs); rough Glossy and
 Glass as Cycles' GGX closures (``microfacet.py``, alpha = roughness**2) and smooth below ``SMOOTH_ALPHA``; light objects (rectangles, disks, spheres) are one-sided emitters with a ``null`` BSDF (they do not block
 camera or BSDF rays; see the tracer for shadow rays); an emissive mesh emits from both sides as
 two copies, the second flipped and moved behind the first by a tiny world-space offset, because a
@@ -31,6 +32,7 @@ import numpy as np
 from addon.core import scene_package as sp
 from trainer.render.geometry import EMITTER_OFFSET, UnitSize, flipped_behind, world_mesh
 from trainer.render import mitsuba as _variant  # noqa: F401  (selects llvm_ad_rgb)
+from trainer.render.mitsuba import add as _add  # noqa: F401  (registers autoblend_add)
 from trainer.render.mitsuba import microfacet as _microfacet  # noqa: F401  (registers autoblend_microfacet)
 from trainer.render.mitsuba import ortho as _ortho  # noqa: F401  (registers autoblend_ortho)
 from trainer.render.mitsuba import principled as _principled  # noqa: F401  (registers autoblend_principled)
@@ -178,6 +180,9 @@ def _bsdf(material, root):
         weight = _color(factor, root) if isinstance(factor, sp.Texture) else float(factor)
         return {"type": "blendbsdf", "weight": weight,
                 "bsdf_0": _bsdf(material.layers[0], root), "bsdf_1": _bsdf(material.layers[1], root)}
+    if material.type == "add":  # Cycles' Add Shader: the plain sum (add.py; Mitsuba has no additive BSDF)
+        return {"type": "autoblend_add", "bsdf_0": _bsdf(material.layers[0], root),
+                "bsdf_1": _bsdf(material.layers[1], root)}
     color = _color(material.color, root)
     alpha = material.alpha()
     if material.type == "diffuse":
