@@ -68,6 +68,7 @@ class AddBSDF(mi.BSDF):
         bs_0, weight_0 = self.bsdf_0.sample(ctx, si, rescaled, sample2, active & ~second)
         bs_1, weight_1 = self.bsdf_1.sample(ctx, si, rescaled, sample2, active & second)
         bs = dr.select(second, bs_1, bs_0)
+        bs.sampled_component += dr.select(second, mi.UInt32(self.bsdf_0.component_count()), 0)
         picked = dr.select(second, 1.0 - P_FIRST, P_FIRST)
         sampled = active & (bs.pdf > 0.0)
         # ---- delta lobe: the child's estimate over the chance of picking it ----
