@@ -62,12 +62,15 @@ def test_an_add_is_its_two_layers():
     assert material.layers[1].multiscatter   # the Glossy node's default distribution
     both_delta = gather_material(add_material("Shine", MIRROR, GLASS), {})
     assert [layer.type for layer in both_delta.layers] == ["conductor", "dielectric"] and both_delta.delta()
+    # An empty input adds nothing in Cycles: the other shader alone.
+    alone = gather_material(add_material("Half", (None, {}), DIFFUSE), {})
+    assert alone.type == "diffuse" and alone.color == pytest.approx(DIFFUSE[1]["Color"][:3])
 
 
 @pytest.mark.parametrize("first, second, reason", [
     (DIFFUSE, MIRROR, "Add Shader 'Add Shader' adds a smooth"),
     (DIFFUSE, ("ShaderNodeEmission", {"Strength": 2.0}), "adds an emission"),
-    (DIFFUSE, (None, {}), "Add Shader 'Add Shader' has an empty Shader input"),
+    ((None, {}), (None, {}), "Add Shader 'Add Shader' has an empty Shader input"),
     (DIFFUSE, ("ShaderNodeBsdfTranslucent", {}), "'Translucent BSDF' .*ShaderNodeBsdfTranslucent"),
 ])
 def test_adds_it_cannot_reproduce_are_refused(first, second, reason):

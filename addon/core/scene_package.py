@@ -520,9 +520,9 @@ class _Reader:
                 self.number(factor, f"{where}.factor", 0.0, 1.0)
         m.layers = tuple(self.material(layer, f"{where}.layers[{i}]", depth + 1)
                          for i, layer in enumerate(self.array(d["layers"], f"{where}.layers", 2)))
-        verb = "mixes" if m.type == "mix" else "adds"
+        verb, noun = ("mixes", "a mix") if m.type == "mix" else ("adds", "an add")
         if any(layer.type == "emission" for layer in m.layers):
-            self.fail(where, f"an emission inside {'a mix' if m.type == 'mix' else 'an add'} is not supported")
+            self.fail(where, f"an emission inside {noun} is not supported")
         if m.layers[0].delta() != m.layers[1].delta():
             self.fail(where, f"{verb} a smooth (delta) lobe with a non-delta one: SPPM gathers at the first "
                              "non-delta vertex and would lose the delta lobe")

@@ -84,7 +84,11 @@ def _mix(node, textures):
 
 def _add(node, textures):
     """Cycles' Add Shader: the sum of the two shaders' closures, each at full weight (no
-    normalisation: two BSDFs of albedo 0.6 reflect 1.2)."""
+    normalisation: two BSDFs of albedo 0.6 reflect 1.2).  With one input empty it is the other
+    shader alone (an unlinked closure input compiles to nothing)."""
+    linked = [socket for socket in node.inputs[0:2] if socket.is_linked]
+    if len(linked) == 1:
+        return _shader(_linked_node(linked[0]), textures)
     return Material("add", layers=_layers(node, node.inputs[0:2], "Add Shader", "adds", textures))
 
 
