@@ -98,10 +98,11 @@ def test_blend_mode_writes_every_result(tiny_blend, tmp_path):
     blended = rgb(read_exr(out / "blended.exr"))
     assert a.shape == b.shape == blended.shape == (16, 24, 3)
     with np.load(out / "features.npz", allow_pickle=False) as features:
-        # The job stores the model's threshold codes (addon/core/codes.py): the split's side survives.
+        # The job stores the model's threshold codes (addon/core/codes.py): a pixel's code is the number
+        # of the column's thresholds at or below its value, so code >= 1 is the split's x >= 0.5.
         valid = features["valid"]
-        column = codes.decode(load_model(model), features)[:, 0].reshape(16, 24)
-    expected_w = np.where(valid, np.where(column >= 0.5, 0.9, 0.2), 0.5).astype(np.float32)
+        code = codes.code_matrix(load_model(model), features)[:, 0].reshape(16, 24)
+    expected_w = np.where(valid, np.where(code >= 1, 0.9, 0.2), 0.5).astype(np.float32)
     np.testing.assert_array_equal(w, expected_w)
     np.testing.assert_allclose(blended, w[..., None] * a + (1 - w[..., None]) * b, rtol=1e-6, atol=1e-7)
     assert summary["pixels"]["with_features"] == int(valid.sum()) > 0
