@@ -28,7 +28,8 @@ def _subparsers():
 
 def test_every_subcommand_and_option_has_help():
     subparsers = _subparsers()
-    assert set(subparsers) == {"train", "blend", "evaluate", "synth", "demo", "bench", "trainset", "render", "serve"}
+    assert set(subparsers) == {"train", "blend", "evaluate", "plot", "synth", "demo", "bench", "trainset", "render",
+                               "serve"}
     for name, sub in subparsers.items():
         assert sub.description, name
         for action in sub._actions:
@@ -88,6 +89,22 @@ def test_synth_and_evaluate_through_python_dash_m(tmp_path):
     assert {p.name for p in (tmp_path / "r").iterdir()} == {"errors.csv", "errors.json", "errors.png", "scaled.png"}
     done = run("evaluate", "--dataset", str(tmp_path / "nothing"), "--out", str(tmp_path / "r2"))
     assert done.returncode == 2 and "index.json" in done.stderr
+
+
+def test_plot_draws_the_error_against_time_of_an_errors_json(tmp_path, capsys):
+    records = [{"scene": scene, "budget": t, "total_time": 2 * t, "method": method, "relmse": 1.0 / t + k,
+                "rmse": 1.0, "runs": 2}
+               for scene in ("one", "two") for t in (1.0, 2.0) for k, method in enumerate(("a_full", "forest"))]
+    (tmp_path / "errors.json").write_text(json.dumps({"records": records}))
+    assert main(["plot", "--records", str(tmp_path / "errors.json"), "--out", str(tmp_path / "e.png"),
+                 "--scenes", "two", "--title", "T"]) == 0
+    assert (tmp_path / "e.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert main(["plot", "--records", str(tmp_path / "errors.json"), "--out", str(tmp_path / "f.png"),
+                 "--scenes", "three"]) == 2
+    assert "no records of scene(s) three" in capsys.readouterr().err
+    (tmp_path / "bad.json").write_text("[1, 2]")
+    assert main(["plot", "--records", str(tmp_path / "bad.json"), "--out", str(tmp_path / "f.png")]) == 2
+    assert "not an errors.json" in capsys.readouterr().err and not (tmp_path / "f.png").exists()
 
 
 def test_demo_prints_the_error_table(tmp_path, capsys):

@@ -115,6 +115,23 @@ def _evaluate(args):
     print(f"results in {args.out}")
 
 
+def _plot(args):
+    import json
+    from trainer.evaluate.report import plot_error_against_time
+    try:
+        records = json.loads(args.records.read_text())["records"]
+    except (ValueError, KeyError, TypeError) as err:
+        raise UsageError(f"{args.records}: not an errors.json of 'evaluate' ({type(err).__name__}: {err})") from None
+    if args.scenes:
+        missing = sorted(set(args.scenes) - {r["scene"] for r in records})
+        if missing:
+            raise UsageError(f"{args.records}: no records of scene(s) {', '.join(missing)}")
+        records = [r for r in records if r["scene"] in args.scenes]
+    check_output_file("--out", args.out)
+    plot_error_against_time(records, args.out, title=args.title)
+    print(f"wrote {args.out}")
+
+
 def _synth(args):
     from trainer.data.synthetic import SyntheticConfig, make_dataset
     config = SyntheticConfig(n_scenes=args.scenes, size=args.size, runs=args.runs, seed=args.seed)
@@ -186,6 +203,11 @@ COMMANDS = [
         _DATASET,
         (("--out",), dict(required=True, type=pathlib.Path, help="folder for errors.csv/json/png")),
         _MAX_PIXELS, _SEED]),
+    ("plot", _plot, "relMSE against total render time of A, B, their average and the blend (errors.json)", [
+        (("--records",), dict(required=True, type=pathlib.Path, help="errors.json written by 'evaluate' or the bench")),
+        (("--out",), dict(required=True, type=pathlib.Path, help="PNG to write")),
+        (("--scenes",), dict(nargs="*", help="only these scenes (default: all)")),
+        (("--title",), dict(help="a line above the panels"))]),
     ("synth", _synth, "write a synthetic dataset", [
         (("--out",), dict(required=True, type=pathlib.Path, help="dataset folder to create")),
         (("--scenes",), dict(type=positive(1000), default=6, help="number of scenes")),

@@ -53,24 +53,42 @@ def _pyplot():
     return plt
 
 
-def _plot_errors(records, path):
-    """Per scene, relMSE against total render time, one line per method (log-log)."""
+# The paper's Fig. 5: each algorithm alone against the average and the blend at the same total time.
+ERROR_TIME_METHODS = {"a_full": "A alone, 2T", "b_full": "B alone, 2T", "average": "average of A_T and B_T",
+                      "forest": "blend of A_T and B_T"}
+
+
+def plot_error_against_time(records, path, methods=ERROR_TIME_METHODS, title=None):
+    """Per scene, relMSE against total render time 2T, one line per method (log-log), written
+    atomically; ``methods``: method -> legend label (every method of the records by default in
+    ``write_results``)."""
     plt = _pyplot()
     scenes = sorted({r["scene"] for r in records})
-    figure, axes = plt.subplots(1, len(scenes), figsize=(3.2 * len(scenes), 3.2), squeeze=False)
+    if not scenes:
+        raise ValueError("no error records to plot")
+    figure, axes = plt.subplots(1, len(scenes), figsize=(3.2 * len(scenes), 3.4), squeeze=False)
     for axis, scene in zip(axes[0], scenes):
-        for method in METHODS:
+        for method, label in methods.items():
             points = sorted((r["total_time"], r["relmse"]) for r in records
                             if r["scene"] == scene and r["method"] == method)
             if points:
-                axis.loglog(*zip(*points), marker="o", label=method)
-        axis.set_title(scene)
-        axis.set_xlabel("total render time")
+                axis.loglog(*zip(*points), marker="o", label=label)
+        times = sorted({r["total_time"] for r in records if r["scene"] == scene})
+        axis.set_xticks(times, [f"{t:g}" for t in times])
+        axis.minorticks_off()
+        axis.set_title(scene, fontsize=9)
+        axis.set_xlabel("total render time 2T (s)")
     axes[0][0].set_ylabel("relMSE")
     axes[0][-1].legend(fontsize=7)
+    if title:
+        figure.suptitle(title, fontsize=9)
     figure.tight_layout()
     _save_figure(figure, path)
     plt.close(figure)
+
+
+def _plot_errors(records, path):
+    plot_error_against_time(records, path, {method: method for method in METHODS})
 
 
 def _plot_scaled(records, path):
