@@ -125,7 +125,7 @@ def compare(a, var_a, dof_a, b, var_b, dof_b, false_alarm=FALSE_ALARM, block=Non
     ``dof_a`` / ``dof_b``: degrees of freedom of each per-pixel variance estimate (``math.inf``
     for a known variance).  Returns an ``Agreement``.
     """
-    a, var_a, b, var_b = (np.asarray(x, dtype=np.float64) for x in (a, var_a, b, var_b))
+    a, var_a, b, var_b = (_real(x) for x in (a, var_a, b, var_b))
     if not (a.shape == var_a.shape == b.shape == var_b.shape and a.ndim == 3 and a.shape[-1] == 3):
         raise ValueError(f"compare needs four (H, W, 3) arrays of one shape, got {a.shape}, {var_a.shape}, "
                          f"{b.shape}, {var_b.shape}")
@@ -139,9 +139,10 @@ def compare(a, var_a, dof_a, b, var_b, dof_b, false_alarm=FALSE_ALARM, block=Non
     block = block or block_size(height, width)
     with np.errstate(invalid="ignore", over="ignore"):
         valid = np.all([np.isfinite(x).all(-1) & (x >= 0).all(-1) for x in (a, var_a, b, var_b)], axis=0)
-    a, var_a, b, var_b = (np.where(valid[..., None], x, 0.0) for x in (a, var_a, b, var_b))
+    a, var_a, b, var_b = (np.where(valid[..., None], x, x.dtype.type(0)) for x in (a, var_a, b, var_b))
     sums = {name: _region_sums(x, block) for name, x in
-            (("a", a), ("b", b), ("va", var_a), ("vb", var_b), ("va2", var_a ** 2), ("vb2", var_b ** 2))}
+            (("a", a), ("b", b), ("va", var_a), ("vb", var_b),
+             ("va2", np.square(var_a, dtype=np.float64)), ("vb2", np.square(var_b, dtype=np.float64)))}
     count = _region_sums(valid[..., None].astype(np.float64), block)[..., 0]
     tested = count > 0
     n = np.maximum(count, 1.0)[..., None]
@@ -158,10 +159,17 @@ def _starts(length, block):
     return np.append(np.arange(0, length, block), length)
 
 
+def _real(x):
+    """float32 stays float32 (its sums and squares are taken in float64: at 1920x1080 converting the
+    four arrays first took 1.3 s of the job's 1.8 s check), anything else becomes float64."""
+    x = np.asarray(x)
+    return x if x.dtype == np.float32 else x.astype(np.float64)
+
+
 def _region_sums(image, block):
-    """(rows, cols, C) sums over regions of an (H, W, C) array; edge regions are partial."""
+    """(rows, cols, C) float64 sums over regions of an (H, W, C) array; edge regions are partial."""
     rows, cols = _starts(image.shape[0], block)[:-1], _starts(image.shape[1], block)[:-1]
-    return np.add.reduceat(np.add.reduceat(image, rows, axis=0), cols, axis=1)
+    return np.add.reduceat(np.add.reduceat(image, rows, axis=0, dtype=np.float64), cols, axis=1)
 
 
 def _region_test(sums, n, dof_a, dof_b, rel_floor):
