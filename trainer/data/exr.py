@@ -2,7 +2,8 @@
 
 Reading accepts single-part and multi-part files (Blender 5 writes one part per pass, with channels
 such as ``ViewLayer.Diffuse Direct.R``); channel names are returned as stored, every part merged into
-one dict.  Writing produces one single-part, ZIP-compressed, float32 file, atomically.  The channel
+one dict.  Writing produces one single-part, ZIPS-compressed (zlib, one scanline a block), float32 file,
+atomically.  The channel
 naming of the project is in ``addon/core/paths.py``; the file rules are in ``docs/exr.md``.
 """
 
@@ -108,7 +109,9 @@ def write_exr(path, channels, header=None):
     """
     path = pathlib.Path(path)
     pixels = _checked_channels(path, channels)
-    attributes = {"compression": OpenEXR.ZIP_COMPRESSION}
+    # ZIPS: the size of ZIP's 16-line blocks; a 1920x1080 Mitsuba render of 53 channels (440 MB raw,
+    # 66 MB) wrote in 1.1 s instead of 1.3 and read in 0.4 s instead of 0.9 on two threads.
+    attributes = {"compression": OpenEXR.ZIPS_COMPRESSION}
     attributes.update(_checked_header(path, header or {}))
     with atomic_path(path) as tmp:
         OpenEXR.File(attributes, pixels).write(str(tmp))
