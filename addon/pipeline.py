@@ -26,6 +26,7 @@ import json
 import pathlib
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import bpy
 import numpy as np
@@ -199,9 +200,12 @@ def render_and_blend_steps(scene, workdir, time_s, model_path, service, algorith
     yield Step(0.9, "predicting weights", False)
     a, b, weights, valid, variances = _predict(model, paths["features"])
     yield Step(0.95, "writing results", False)
-    blended = _write_images(scene, paths, a, b, weights)
-    agreement = _check_agreement(paths, a, b, variances, mitsuba["header"], blended) if check else \
-        {"checked": False, "reason": "turned off (scene.autoblend.check_agreement)"}
+    # The check's numpy work runs beside Blender's image writing (which lets other threads run).
+    with ThreadPoolExecutor(1) as pool:
+        compared = pool.submit(_compare, a, b, variances, mitsuba["header"]) if check else None
+        blended = _write_images(scene, paths, a, b, weights)
+        agreement = _agreement_outputs(paths, a, compared.result(), blended) if check else \
+            {"checked": False, "reason": "turned off (scene.autoblend.check_agreement)"}
     budgets = {"Cycles": budget.budget_record(time_s, cycles["render_s"], cycles["samples"], "samples", *cpu[:2]),
                "Mitsuba": _mitsuba_budget(mitsuba["header"], *cpu[1:],
                                           matched_to="Cycles" if mitsuba_s not in (None, time_s) else None)}
@@ -364,8 +368,9 @@ def _predict(model, features_path):
     return a, b, weights.reshape(valid.shape), valid, variances
 
 
-def _check_agreement(paths, a, b, variances, mitsuba_header, blended):
-    """Run the agreement check and write its map; the ``agreement`` entry of ``summary.json``.
+def _compare(a, b, variances, mitsuba_header):
+    """The agreement check of the two renders (numpy only: it runs on a second thread): ``(result,
+    its summary.json fields)``, or ``(None, why it was not run)``.
 
     Cycles' variance comes from its two halves (1 degree of freedom per pixel); Mitsuba's from its
     samples or SPPM iterations (their number less one); SPPM gets its bias allowance.
@@ -376,20 +381,30 @@ def _check_agreement(paths, a, b, variances, mitsuba_header, blended):
     if set(variances) != {"a", "b"} or b_dof < 1:
         reason = (f"no variance in {', '.join(sorted({'a', 'b'} - set(variances)))}" if set(variances) != {"a", "b"}
                   else f"Mitsuba rendered {b_dof + 1} sample(s): its variance is unknown")
-        return {"checked": False, "reason": reason}
-    rel_floor = agreement.SPPM_REL_FLOOR if mitsuba_header.get("algorithm") == "sppm" else agreement.REL_FLOOR
+        return None, {"checked": False, "reason": reason}
+    sppm = mitsuba_header.get("algorithm") == "sppm"
+    rel_floor = agreement.SPPM_REL_FLOOR if sppm else agreement.REL_FLOOR
     result = agreement.compare(a, variances["a"], 1, b, variances["b"], b_dof, rel_floor=rel_floor)
+    # SPPM's density estimate blurs over its radius, which only shrinks with iterations: at a few
+    # iterations edges and caustics can differ beyond its bias allowance (1080p, 11 iterations: 0.8x in 1%).
+    bias = f"SPPM's density-estimation bias after {b_dof + 1} iterations (it blurs edges and caustics)" if sppm else None
+    return result, dict(result.to_json(), checked=True, a_dof=1, b_dof=b_dof, rel_floor=rel_floor,
+                        message=result.message("Cycles", "Mitsuba", bias))
+
+
+def _agreement_outputs(paths, a, compared, blended):
+    """Write the check's map and preview; the ``agreement`` entry of ``summary.json``."""
+    from .core import agreement
+
+    result, entry = compared
+    if result is None:
+        return entry
     disagreement = result.map(a.shape)
     images.write_exr(paths["disagreement"], disagreement)
     # Preview: the blend in grey, the disagreeing regions in red.
     grey = np.nan_to_num(np.clip(blended @ agreement.LUMINANCE, 0.0, 1.0))[..., None] * 0.6
     images.write_png_preview(paths["disagreement_preview"], grey + disagreement[..., 2:3] * [0.4, 0.0, 0.0])
-    # SPPM's density estimate blurs over its radius, which only shrinks with iterations: at a few
-    # iterations edges and caustics can differ beyond its bias allowance (1080p, 11 iterations: 0.8x in 1%).
-    bias = (f"SPPM's density-estimation bias after {b_dof + 1} iterations (it blurs edges and caustics)"
-            if mitsuba_header.get("algorithm") == "sppm" else None)
-    return dict(result.to_json(), checked=True, a_dof=1, b_dof=b_dof, rel_floor=rel_floor,
-                message=result.message("Cycles", "Mitsuba", bias))
+    return entry
 
 
 def _mitsuba_budget(header, before, after, matched_to=None):
