@@ -46,6 +46,7 @@ _VIEW_LAYER_PASSES = (
 # brighter in Cycles with the default, 2.8 (within noise) with 0 (docs/conventions.md).
 _TERMINATOR = {"shadow_terminator_geometry_offset": 0.0, "shadow_terminator_normal_offset": 0.0,
                "shadow_terminator_shading_offset": 0.0}
+_TRANSPARENT_BOUNCES = 1024  # Blender's largest
 _SAMPLE_RE = re.compile(r"Sample (\d+)/(\d+)")
 # With a time budget the sample count only has to be out of reach; Cycles stops on the clock.
 _UNBOUNDED_SAMPLES = 1 << 24
@@ -60,7 +61,8 @@ def cycles_settings(max_path_length=DEFAULT_MAX_LENGTH, samples=None, time_s=Non
 
     Cycles counts *bounces* after the first hit: ``max_bounces = 0`` is direct lighting, a path of
     2 segments (``LDE``).  A path of length ``L`` segments (Mitsuba's ``max_depth``) therefore needs
-    ``max_bounces = L - 2``; every per-type limit gets the same value so that none truncates earlier.
+    ``max_bounces = L - 2``; every per-type limit gets the same value so that none truncates earlier,
+    and the transparent one (passes through lights) is unlimited.
     """
     if int(max_path_length) < 2:
         raise ValueError(f"Cycles cannot render paths shorter than 2 segments, got max_path_length={max_path_length}")
@@ -75,7 +77,11 @@ def cycles_settings(max_path_length=DEFAULT_MAX_LENGTH, samples=None, time_s=Non
         "caustics_reflective": True, "caustics_refractive": True,
         "pixel_filter_type": "BOX", "filter_width": 1.0, "film_exposure": 1.0,
         "max_bounces": bounces, "diffuse_bounces": bounces, "glossy_bounces": bounces,
-        "transmission_bounces": bounces, "volume_bounces": bounces, "transparent_max_bounces": bounces,
+        "transmission_bounces": bounces, "volume_bounces": bounces,
+        # Cycles counts a ray passing through a light as a transparent bounce, Mitsuba no step at all
+        # (the exporter refuses transparent materials): at path length 3 a spot's sphere cut Cycles'
+        # paths short, 0.99x with z = -13 (tests/test_spot_radius.py).  So this limit never truncates.
+        "transparent_max_bounces": _TRANSPARENT_BOUNCES,
         "min_light_bounces": 0, "min_transparent_bounces": 0,
         "use_guiding": bool(guiding), "use_layer_samples": "IGNORE",
     }
