@@ -99,13 +99,6 @@ def test_soft_falloff_is_a_sphere_only_far_from_geometry(tmp_path):
     assert [x.type for x in _export(scene, tmp_path).lights if x.name == "Bulb"] == ["sphere"]
 
 
-def test_spot_light_with_radius_is_refused(tmp_path):
-    scene = blender_scenes.build("cornell", 16, tmp_path)
-    parts.light(scene, "SPOT", "Spot", (0, 0, 1.5), 50.0, shadow_soft_size=0.1)
-    with pytest.raises(ExportError, match=r"light 'Spot': spot light radius is 0.1; it must be 0"):
-        _export(scene, tmp_path)
-
-
 def test_factory_startup_scene_exports(tmp_path):
     package = _export(parts.factory_startup(), tmp_path)
     assert package.materials["Material"].type == "principled"

@@ -22,13 +22,14 @@ import numpy as np
 from .atomic import atomic_path
 
 FORMAT = "autoblend-scene"
-VERSION = 6
+VERSION = 7
 # Versions this reader loads: 2 added the area lights' ``visible_camera`` (version 1: always true),
 # 3 the ``principled`` material and ``sphere`` lights, 4 ``multiscatter`` on ``conductor`` and
 # ``dielectric`` (before: always GGX) and the camera's ``aperture_radius`` / ``focus_distance``,
 # 5 the camera's ``crop`` (render border), the orthographic camera, ``sun`` lights, the
-# dielectric's ``reflection_color`` and the ``mix`` material, 6 the ``add`` material.
-READABLE_VERSIONS = (1, 2, 3, 4, 5, 6)
+# dielectric's ``reflection_color`` and the ``mix`` material, 6 the ``add`` material, 7
+# ``spot_sphere`` lights (a spot of radius > 0).
+READABLE_VERSIONS = (1, 2, 3, 4, 5, 6, 7)
 SCENE_FILE = "scene.json"
 MESH_DIR = "meshes"
 # A GGX lobe with alpha = roughness**2 below this is sampled as a delta lobe (an S vertex): a
@@ -40,7 +41,9 @@ MATERIAL_TYPES = ("diffuse", "conductor", "dielectric", "emission", "principled"
 # one another: a deeper tree is refused (a cycle cannot be written, a typo can).
 COMBINED_TYPES = ("mix", "add")
 MAX_MIX_DEPTH = 4
-LIGHT_TYPES = ("area", "point", "spot", "sphere", "sun")
+LIGHT_TYPES = ("area", "point", "spot", "sphere", "spot_sphere", "sun")
+# The light of radius 0 that a light with a radius becomes.
+_POINT_LIKE = {"sphere": "point", "spot_sphere": "spot"}
 AREA_SHAPES = ("rectangle", "disk")
 WORLD_TYPES = ("constant", "envmap")
 FOV_AXES = ("x", "y", "larger")
@@ -166,11 +169,11 @@ class Light:
     intensity: tuple = (1.0, 1.0, 1.0)
     cutoff_deg: float = 30.0
     beam_width_deg: float = 25.0
-    radius: float = 0.0            # sphere lights
+    radius: float = 0.0            # sphere and spot_sphere lights
     direction: tuple = (0.0, 0.0, -1.0)   # sun: the direction its light travels (unit vector)
     irradiance: tuple = (1.0, 1.0, 1.0)   # sun: W/m^2 on a surface facing it
     angle_deg: float = 0.0                # sun: the full angle of its disk (0: parallel light)
-    visible_camera: bool = True    # area and sphere lights: seen by camera rays (Blender's ray visibility)
+    visible_camera: bool = True    # area, sphere and spot_sphere lights: seen by camera rays (Blender's ray visibility)
 
     def area(self):
         """World-space area of an area light (its to_world may scale it)."""
@@ -187,6 +190,7 @@ LIGHT_KEYS = {
     "point": ("name", "position", "intensity"),
     "spot": ("name", "to_world", "intensity", "cutoff_deg", "beam_width_deg"),
     "sphere": ("name", "position", "radius", "radiance", "visible_camera"),
+    "spot_sphere": ("name", "to_world", "radius", "radiance", "cutoff_deg", "beam_width_deg", "visible_camera"),
     "sun": ("name", "direction", "irradiance", "angle_deg"),
 }
 
@@ -577,16 +581,18 @@ class _Reader:
             light.irradiance = self.rgb(d["irradiance"], f"{where}.irradiance")
             light.angle_deg = self.number(d["angle_deg"], f"{where}.angle_deg", 0.0, 179.0)
             return light
-        if ltype == "sphere":
+        if ltype in ("sphere", "spot_sphere"):
             light.radius = self.number(d["radius"], f"{where}.radius", 0.0)
             if not light.radius > 0.0:
-                self.fail(f"{where}.radius", "must be > 0 (a light of radius 0 is a point light)")
+                self.fail(f"{where}.radius", f"must be > 0 (a light of radius 0 is a {_POINT_LIKE[ltype]} light)")
             light.radiance = self.rgb(d["radiance"], f"{where}.radiance")
             light.visible_camera = self.boolean(d.get("visible_camera", True), f"{where}.visible_camera")
+        if ltype == "sphere":
             return light
         light.to_world = self.matrix(d["to_world"], f"{where}.to_world")
-        if ltype == "spot":
-            light.intensity = self.rgb(d["intensity"], f"{where}.intensity")
+        if ltype in ("spot", "spot_sphere"):
+            if ltype == "spot":
+                light.intensity = self.rgb(d["intensity"], f"{where}.intensity")
             light.cutoff_deg = self.number(d["cutoff_deg"], f"{where}.cutoff_deg", 0.0, 90.0)
             light.beam_width_deg = self.number(d["beam_width_deg"], f"{where}.beam_width_deg",
                                                0.0, light.cutoff_deg)

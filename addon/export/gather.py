@@ -149,8 +149,8 @@ def gather_light(obj, matrix, name):
 
     Of the object's ray visibility only ``visible_camera`` may be off (Cycles then skips the light
     on camera rays, the package's ``visible_camera``); a point or spot light of radius 0 is never
-    hit by a ray, so for them the switch changes nothing.  A point light of radius > 0 is a sphere
-    light (``soft_falloff_problem`` says when its Soft Falloff keeps it from being one).
+    hit by a ray, so for them the switch changes nothing.  A point or spot light of radius > 0 is a
+    sphere light (``soft_falloff_problem`` says when its Soft Falloff keeps it from being one).
     """
     light = obj.data
     hidden = [v for v in _RAY_VISIBILITY if v != "visible_camera" and not getattr(obj, v)]
@@ -166,30 +166,38 @@ def gather_light(obj, matrix, name):
         return entry
     if light.type == "SUN":
         return _sun_light(obj, matrix, name, color)
-    if light.type == "POINT" and light.shadow_soft_size > 0.0:
+    if light.type not in ("POINT", "SPOT"):
+        raise Unsupported(f"light type {light.type} is not supported (area, point, spot and sun are)")
+    if light.shadow_soft_size > 0.0:
         return _sphere_light(obj, matrix, name, color)
-    if light.type in ("POINT", "SPOT"):
-        if light.shadow_soft_size != 0.0:
-            raise Unsupported(f"spot light radius is {light.shadow_soft_size:g}; it must be 0 "
-                              "(a spot of radius > 0 has no package equivalent)")
-        intensity = tuple(color / (4.0 * math.pi))  # W/sr of an isotropic point: Power / 4 pi
-        if light.type == "POINT":
-            return Light("point", name, position=tuple(matrix[:3, 3]), intensity=intensity)
-        return _spot_light(light, matrix, name, intensity)
-    raise Unsupported(f"light type {light.type} is not supported (area, point, spot and sun are)")
+    intensity = tuple(color / (4.0 * math.pi))  # W/sr of an isotropic point: Power / 4 pi
+    if light.type == "POINT":
+        return Light("point", name, position=tuple(matrix[:3, 3]), intensity=intensity)
+    return Light("spot", name, intensity=intensity, **_spot_cone(light, matrix))
 
 
 def _sphere_light(obj, matrix, name, color):
-    """A point light of radius r > 0: Cycles' sphere light, radiance Power / (4 pi^2 r^2) x Color.
+    """A point or spot light of radius r > 0: Cycles' sphere light, radiance Power / (4 pi^2 r^2) x Color.
 
-    Cycles normalises a point light by its sphere's area, 4 pi r^2 (``Light::area``), and turns
-    flux into radiance with 1 / pi; Power = pi x area x radiance.  The object's scale does not
-    change the radius.
+    Cycles normalises a point or spot light by its sphere's area, 4 pi r^2 (``Light::area``; 1 with
+    Normalize off), and turns flux into radiance with 1 / pi; Power = pi x area x radiance.  A spot's
+    sphere sends each ray the spot's attenuation of that ray's direction (``spot_light_sample``: the
+    cone of the spot of radius 0, applied to every point of the sphere).  The object's scale does
+    not change the radius.  Cycles' BSDF rays see such a light only with Multiple Importance on.
     """
-    radius = float(obj.data.shadow_soft_size)
-    radiance = tuple(color / (4.0 * math.pi ** 2 * radius ** 2))
-    return Light("sphere", name, position=tuple(matrix[:3, 3]), radius=radius, radiance=radiance,
-                 visible_camera=bool(obj.visible_camera))
+    light = obj.data
+    if not light.cycles.use_multiple_importance_sampling:
+        raise Unsupported(f"{light.type.lower()} light {light.name!r} of radius {light.shadow_soft_size:g} has "
+                          "Multiple Importance off (Cycles' rays then never hit it, mirrors do not show it); "
+                          "turn it on")
+    radius = float(light.shadow_soft_size)
+    area = 4.0 * math.pi * radius ** 2 if light.normalize else 1.0
+    radiance = tuple(color / (math.pi * area))
+    if light.type == "POINT":
+        return Light("sphere", name, position=tuple(matrix[:3, 3]), radius=radius, radiance=radiance,
+                     visible_camera=bool(obj.visible_camera))
+    return Light("spot_sphere", name, radius=radius, radiance=radiance, visible_camera=bool(obj.visible_camera),
+                 **_spot_cone(light, matrix))
 
 
 def _sun_light(obj, matrix, name, color):
@@ -241,21 +249,23 @@ def _view_half_diagonal_deg(camera):
     return math.degrees(math.atan(half * math.hypot(width, height) / spanned))
 
 
-# A soft-falloff point light is exported as a sphere when no geometry is nearer than this many
-# radii: there both subtend a cone of radiance L (half-angle atan(r/d) for Cycles' disk facing the
-# shading point, asin(r/d) for the sphere), and their irradiance differs by at most (r/d)^2 < 0.1%.
+# A soft-falloff point or spot light is exported as a sphere when no geometry is nearer than this
+# many radii: there both subtend a cone of radiance L (half-angle atan(r/d) for Cycles' disk facing
+# the shading point, asin(r/d) for the sphere; a spot's attenuation of the ray direction applies to
+# both alike), and their irradiance differs by at most (r/d)^2 < 0.1% of the unattenuated one.
 SOFT_FALLOFF_DISTANCE = 32.0
 
 
 def soft_falloff_problem(light, entry, bounds):
-    """Why a soft-falloff point light cannot be exported as a sphere light (None when it can).
+    """Why a soft-falloff point or spot light cannot be exported as a sphere light (None when it can).
 
     ``bounds`` are the world-space boxes of the shapes: the distance to a box is a lower bound of the
     distance to its mesh, so the check never accepts a light that is too near.
     """
-    if entry.type != "sphere" or not light.use_soft_falloff:
+    if entry.type not in ("sphere", "spot_sphere") or not light.use_soft_falloff:
         return None
-    nearest = min((_box_distance(entry.position, box) for box in bounds), default=math.inf)
+    center = entry.position if entry.type == "sphere" else np.asarray(entry.to_world)[:3, 3]
+    nearest = min((_box_distance(center, box) for box in bounds), default=math.inf)
     if nearest >= SOFT_FALLOFF_DISTANCE * entry.radius:
         return None
     return (f"Soft Falloff is on and geometry lies {nearest:.3g} from it, nearer than {SOFT_FALLOFF_DISTANCE:g} "
@@ -301,8 +311,8 @@ def _area_light(light, matrix, name, color):
     return entry
 
 
-def _spot_light(light, matrix, name, intensity):
-    """A spot of radius 0: cutoff = half the Spot Size; Spot Blend b ends Cycles' smoothstep at
+def _spot_cone(light, matrix):
+    """A spot's frame and cone: cutoff = half the Spot Size; Spot Blend b ends Cycles' smoothstep at
     ``cos w = cos c + (1 - cos c) b``, the package's ``beam_width_deg`` w (trainer/render/mitsuba/spot.py)."""
     scale = np.linalg.norm(matrix[:3, :3], axis=0)
     if not np.allclose(scale, scale[0], rtol=1e-6):
@@ -310,8 +320,8 @@ def _spot_light(light, matrix, name, intensity):
     half = light.spot_size / 2.0
     cos_beam = math.cos(half) + (1.0 - math.cos(half)) * min(max(light.spot_blend, 0.0), 1.0)
     cutoff = math.degrees(half)
-    return Light("spot", name, to_world=tuple(map(tuple, _without_scale(matrix))), intensity=intensity,
-                 cutoff_deg=cutoff, beam_width_deg=min(math.degrees(math.acos(min(cos_beam, 1.0))), cutoff))
+    return {"to_world": tuple(map(tuple, _without_scale(matrix))), "cutoff_deg": cutoff,
+            "beam_width_deg": min(math.degrees(math.acos(min(cos_beam, 1.0))), cutoff)}
 
 
 # ---- meshes -----------------------------------------------------------------------------------

@@ -31,7 +31,7 @@ Cycles, and so the project's Mitsuba tracers, do neither: an emitter inside IOR-
 every path that enters and leaves, so open dielectric surfaces and emitters or the camera inside
 glass are refused (``_check_dielectrics``); image textures, rough conductors and rough dielectrics (LuxCore's
 ``metal2`` / ``roughglass`` use other Fresnel and microfacet terms), point lights (LuxCore's
-bidirectional engines are biased with them), area lights hidden from the camera, spot lights (another falloff curve), sun lights, orthographic cameras and the render border (crop; none verified), environment maps (orientation not verified), and shapes without a usable triangle.
+bidirectional engines are biased with them), area lights hidden from the camera, spot lights (another falloff curve; of radius > 0 a sphere with a cone, which LuxCore has not), sun lights, orthographic cameras and the render border (crop; none verified), environment maps (orientation not verified), and shapes without a usable triangle.
 """
 
 import dataclasses
@@ -245,6 +245,8 @@ def _add_light(props, meshes, name, light, unit):
     if light.type == "point":
         _fail(what, "point light: LuxCore's BIDIR engines came out 7-10% brighter than Mitsuba "
                     "with one (docs/luxcore.md)")
+    if light.type == "spot_sphere":
+        _fail(what, "spot light of radius > 0 (Cycles' sphere with the spot's cone; LuxCore has no such light)")
     if light.type != "area":
         _fail(what, f"{light.type} light")
     if not light.visible_camera:

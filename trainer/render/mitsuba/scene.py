@@ -4,7 +4,7 @@ Meshes are read, degenerate triangles dropped, and placed in world space by ``tr
 the scene's bounding box and the emitter offsets are world-space facts).  Conversions:
 opaque BSDFs inside ``twosided`` (the Principled BSDF, ``principled.py``, is two-sided itself); the Mix Shader
 as ``blendbsdf``, the Add Shader as ``autoblend_add`` (``add.py``: the sum of its two BSDFs); rough Glossy and
-Glass as Cycles' GGX closures (``microfacet.py``, alpha = roughness**2) and smooth below ``SMOOTH_ALPHA``; light objects (rectangles, disks, spheres) are one-sided emitters with a ``null`` BSDF (they do not block
+Glass as Cycles' GGX closures (``microfacet.py``, alpha = roughness**2) and smooth below ``SMOOTH_ALPHA``; light objects (rectangles, disks, spheres; a spot's sphere with ``autoblend_spot_sphere``, ``spot.py``) are one-sided emitters with a ``null`` BSDF (they do not block
 camera or BSDF rays; see the tracer for shadow rays); an emissive mesh emits from both sides as
 two copies, the second flipped and moved behind the first by a tiny world-space offset, because a
 Mitsuba ``area`` emitter emits from its front side only; a sun of angle 0 is a ``directional``
@@ -221,11 +221,16 @@ def _light(light, unit):
         return {"type": "sphere", "center": unit.points(light.position).tolist(),
                 "radius": light.radius * unit.scale, "bsdf": {"type": "null"},
                 "emitter": {"type": "area", "radiance": _rgb(light.radiance)}}
-    if light.type == "spot":
+    if light.type in ("spot", "spot_sphere"):
         origin, forward, up = m[:3, 3], -m[:3, 2], m[:3, 1]
-        return {"type": "autoblend_spot", "intensity": mi.ScalarColor3f(*unit.intensity(light.intensity)),
-                "cutoff_angle": light.cutoff_deg, "beam_width": light.beam_width_deg,
+        cone = {"cutoff_angle": light.cutoff_deg, "beam_width": light.beam_width_deg,
                 "to_world": mi.ScalarTransform4f().look_at(origin, origin + forward, up)}
+        if light.type == "spot":
+            return {"type": "autoblend_spot", "intensity": mi.ScalarColor3f(*unit.intensity(light.intensity)), **cone}
+        radius = light.radius * unit.scale
+        return {"type": "sphere", "center": origin.tolist(), "radius": radius, "bsdf": {"type": "null"},
+                "emitter": {"type": "autoblend_spot_sphere", "radius": radius,
+                            "radiance": mi.ScalarColor3f(*light.radiance), **cone}}
     half = np.array(light.size, dtype=np.float64) / 2.0
     sx, sy = (half[0], half[1]) if light.shape == "rectangle" else (half[0], half[0])
     to_world = m @ np.diag([sx, sy, 1.0, 1.0]) @ FLIP_Z
