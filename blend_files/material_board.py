@@ -39,6 +39,10 @@ BOARDS = {
     "glass_principled": {"Transmission Weight": 1.0, "Base Color": (0.9, 0.6, 0.35, 1.0), "Roughness": 0.45},
     "glass_principled_smooth": {"Transmission Weight": 1.0, "Base Color": (0.9, 0.6, 0.35, 1.0), "Roughness": 0.0,
                                 "IOR": 1.45},
+    # Emission beside the default layers: the block and the panel glow (both sides: the panel's
+    # back lights the wall behind it) and reflect the ceiling light and each other.
+    "emission": {"Base Color": (0.5, 0.6, 0.7, 1.0), "Emission Color": (1.0, 0.55, 0.25, 1.0),
+                 "Emission Strength": 0.8},
 }
 # Glossy and Glass nodes with the given inputs (rough: their Multiscatter GGX matters).
 NODE_BOARDS = {

@@ -22,13 +22,14 @@ import numpy as np
 from .atomic import atomic_path
 
 FORMAT = "autoblend-scene"
-VERSION = 6
+VERSION = 7
 # Versions this reader loads: 2 added the area lights' ``visible_camera`` (version 1: always true),
 # 3 the ``principled`` material and ``sphere`` lights, 4 ``multiscatter`` on ``conductor`` and
 # ``dielectric`` (before: always GGX) and the camera's ``aperture_radius`` / ``focus_distance``,
 # 5 the camera's ``crop`` (render border), the orthographic camera, ``sun`` lights, the
-# dielectric's ``reflection_color`` and the ``mix`` material, 6 the ``add`` material.
-READABLE_VERSIONS = (1, 2, 3, 4, 5, 6)
+# dielectric's ``reflection_color`` and the ``mix`` material, 6 the ``add`` material, 7 the
+# ``principled`` material's emission (``radiance``).
+READABLE_VERSIONS = (1, 2, 3, 4, 5, 6, 7)
 SCENE_FILE = "scene.json"
 MESH_DIR = "meshes"
 # A GGX lobe with alpha = roughness**2 below this is sampled as a delta lobe (an S vertex): a
@@ -99,7 +100,7 @@ class Material:
     color: object = (0.8, 0.8, 0.8)    # RGB triple or Texture
     roughness: float = 0.0
     ior: float = 1.5
-    radiance: tuple = (0.0, 0.0, 0.0)
+    radiance: tuple = (0.0, 0.0, 0.0)   # emission; a principled's: Emission Color x Strength, two-sided
     two_sided: bool = True
     # Principled BSDF (Cycles' closures; trainer/render/mitsuba/principled.py): ``color`` is the
     # Base Color, ``ior`` the IOR.
@@ -127,6 +128,10 @@ class Material:
             return all(layer.delta() for layer in self.layers)
         return self.type in ("conductor", "dielectric") and self.alpha() == 0.0
 
+    def emits(self):
+        """Whether the surface emits light (an ``emission``, or a principled with a radiance)."""
+        return self.type == "emission" or (self.type == "principled" and max(self.radiance) > 0.0)
+
     def textured(self):
         """Whether an image texture drives any of its inputs (the mesh then needs UVs)."""
         values = (self.color, self.factor, self.reflection_color)
@@ -140,7 +145,7 @@ MATERIAL_KEYS = {
     "dielectric": ("color", "ior", "roughness", "multiscatter", "reflection_color"),
     "emission": ("radiance", "two_sided"),
     "principled": ("color", "roughness", "ior", "metallic", "specular_ior_level", "specular_tint",
-                   "multiscatter", "diffuse_roughness"),
+                   "multiscatter", "diffuse_roughness", "radiance"),
     "mix": ("factor", "layers"),
     "add": ("layers",),
 }
@@ -521,7 +526,7 @@ class _Reader:
         m.layers = tuple(self.material(layer, f"{where}.layers[{i}]", depth + 1)
                          for i, layer in enumerate(self.array(d["layers"], f"{where}.layers", 2)))
         verb, noun = ("mixes", "a mix") if m.type == "mix" else ("adds", "an add")
-        if any(layer.type == "emission" for layer in m.layers):
+        if any(layer.emits() for layer in m.layers):
             self.fail(where, f"an emission inside {noun} is not supported")
         if m.layers[0].delta() != m.layers[1].delta():
             self.fail(where, f"{verb} a smooth (delta) lobe with a non-delta one: SPPM gathers at the first "

@@ -102,7 +102,7 @@ def _layers(node, sockets, kind, verb, textures):
             raise Unsupported(f"{kind} {node.name!r} has an empty Shader input (it adds nothing: "
                               "connect a BSDF, or use the other shader alone)")
         layers.append(_shader(_linked_node(socket), textures))
-    if any(layer.type == "emission" for layer in layers):
+    if any(layer.emits() for layer in layers):
         raise Unsupported(f"{kind} {node.name!r} {verb} an emission (not supported: emit from a separate material)")
     if layers[0].delta() != layers[1].delta():
         raise Unsupported(f"{kind} {node.name!r} {verb} a smooth (Roughness 0) mirror or glass with a rough or "
@@ -143,31 +143,41 @@ def _emission(node, textures):
 # Inputs of a Principled BSDF that must keep their default: the layers and effects the package
 # has no material for (their Cycles closures are not reproduced; trainer/render/mitsuba/principled.py).
 _PRINCIPLED_OFF = {"Coat Weight": 0.0, "Sheen Weight": 0.0,
-                   "Subsurface Weight": 0.0, "Emission Strength": 0.0, "Thin Film Thickness": 0.0,
+                   "Subsurface Weight": 0.0, "Thin Film Thickness": 0.0,
                    "Anisotropic": 0.0, "Alpha": 1.0}
 # Distribution -> Multiscatter GGX energy compensation (the same for the Glossy and Glass nodes).
 _PRINCIPLED_DISTRIBUTIONS = {"GGX": False, "MULTI_GGX": True}
 
 
 def _principled(node, textures):
-    """A Lambertian ``diffuse`` when the specular layer is off (Metallic 0, Specular IOR Level 0) and
-    Diffuse Roughness is 0, else a ``principled`` material (metal, dielectric specular and diffuse,
-    as Cycles layers them)."""
+    """A Lambertian ``diffuse`` when the specular layer is off (Metallic 0, Specular IOR Level 0),
+    Diffuse Roughness is 0 and nothing is emitted, else a ``principled`` material (metal, dielectric
+    specular and diffuse, as Cycles layers them, and its emission: a constant Emission Color x
+    Strength)."""
     wrong = [f"{name} = {_value(node, name):g}" for name, want in _PRINCIPLED_OFF.items()
              if _value(node, name) != want]
     if wrong:
         raise Unsupported(f"Principled BSDF {node.name!r} has {', '.join(wrong)}; supported are "
                           f"{', '.join(f'{k} {v:g}' for k, v in _PRINCIPLED_OFF.items())} (coat, "
-                          "sheen, subsurface, emission, thin film, anisotropy and alpha are not)")
+                          "sheen, subsurface, thin film, anisotropy and alpha are not)")
+    # Cycles adds the emission closure beside the BSDF's, attenuated only by sheen, coat and alpha.
+    radiance = (0.0, 0.0, 0.0) if _value(node, "Emission Strength") == 0.0 else \
+        _emitted(node, "Emission Color", "Emission Strength")
+    emits = max(radiance) > 0.0
     transmission = _value(node, "Transmission Weight")
     if transmission > 0.0:
+        if emits:
+            raise Unsupported(f"Principled BSDF {node.name!r} emits and has Transmission Weight "
+                              f"{transmission:g}; an emitting glass is not supported")
         return _principled_glass(node, transmission)
     base = _color(node.inputs["Base Color"], textures)
     metallic, level = _value(node, "Metallic"), _value(node, "Specular IOR Level")
     sigma = min(max(_value(node, "Diffuse Roughness"), 0.0), 1.0)
     if metallic == 0.0 and level == 0.0:
-        return Material("diffuse", color=base) if sigma == 0.0 else Material(
-            "principled", color=base, specular_ior_level=0.0, diffuse_roughness=sigma)
+        if sigma == 0.0 and not emits:
+            return Material("diffuse", color=base)
+        return Material("principled", color=base, specular_ior_level=0.0, diffuse_roughness=sigma,
+                        radiance=radiance)
     if node.distribution not in _PRINCIPLED_DISTRIBUTIONS:
         raise Unsupported(f"Principled BSDF {node.name!r} uses the {node.distribution} distribution; "
                           f"use {' or '.join(_PRINCIPLED_DISTRIBUTIONS)}")
@@ -183,7 +193,8 @@ def _principled(node, textures):
         raise Unsupported(f"node {node.name!r} has its Specular Tint input linked (only constants are supported)")
     return Material("principled", color=base, roughness=roughness, ior=ior, metallic=metallic,
                     specular_ior_level=level, specular_tint=tuple(float(c) for c in tint.default_value[:3]),
-                    multiscatter=_PRINCIPLED_DISTRIBUTIONS[node.distribution], diffuse_roughness=sigma)
+                    multiscatter=_PRINCIPLED_DISTRIBUTIONS[node.distribution], diffuse_roughness=sigma,
+                    radiance=radiance)
 
 
 def _principled_glass(node, transmission):

@@ -5,9 +5,10 @@ the scene's bounding box and the emitter offsets are world-space facts).  Conver
 opaque BSDFs inside ``twosided`` (the Principled BSDF, ``principled.py``, is two-sided itself); the Mix Shader
 as ``blendbsdf``, the Add Shader as ``autoblend_add`` (``add.py``: the sum of its two BSDFs); rough Glossy and
 Glass as Cycles' GGX closures (``microfacet.py``, alpha = roughness**2) and smooth below ``SMOOTH_ALPHA``; light objects (rectangles, disks, spheres) are one-sided emitters with a ``null`` BSDF (they do not block
-camera or BSDF rays; see the tracer for shadow rays); an emissive mesh emits from both sides as
-two copies, the second flipped and moved behind the first by a tiny world-space offset, because a
-Mitsuba ``area`` emitter emits from its front side only; a sun of angle 0 is a ``directional``
+camera or BSDF rays; see the tracer for shadow rays); an emissive mesh (an ``emission``, or a
+``principled`` with a ``radiance``) emits from both sides as two copies, the second flipped and
+moved behind the first by a tiny world-space offset, because a Mitsuba ``area`` emitter emits from
+its front side only; a sun of angle 0 is a ``directional``
 emitter, suns of angle > 0 and the world one ``autoblend_sky`` (``sky.py``: Mitsuba takes one
 environment emitter); an orthographic camera is ``autoblend_ortho`` (``ortho.py``), the render
 border the film's crop window (``LoadedScene.resolution`` is the crop's size).
@@ -149,15 +150,23 @@ def _mi_mesh(name, mesh, bsdf, emitter=None):
 
 
 def _shape_objects(shape, mesh, material, root):
-    """The Mitsuba meshes of one package shape (two for a two-sided emitter)."""
-    if material.type != "emission":
+    """The Mitsuba meshes of one package shape (two for a two-sided emitter).
+
+    An ``emission`` absorbs everything (a black BSDF); an emitting ``principled`` also reflects, and
+    both copies wear its two-sided BSDF, so a ray from either side meets the copy facing it, which
+    emits towards it and reflects it.
+    """
+    if not material.emits():
         return [_mi_mesh(shape.name, mesh, mi.load_dict(_bsdf(material, root)))]
-    black = mi.load_dict({"type": "twosided", "bsdf": {"type": "diffuse", "reflectance": 0.0}})
-    front = _mi_mesh(shape.name, mesh, black, _area(material.radiance))
+    if material.type == "emission":
+        bsdf = {"type": "twosided", "bsdf": {"type": "diffuse", "reflectance": 0.0}}
+    else:
+        bsdf = _bsdf(material, root)
+    front = _mi_mesh(shape.name, mesh, mi.load_dict(bsdf), _area(material.radiance))
     if not material.two_sided:
         return [front]
     back = flipped_behind(mesh, EMITTER_OFFSET)  # the mesh is at unit size
-    return [front, _mi_mesh(f"{shape.name}.back", back, black, _area(material.radiance))]
+    return [front, _mi_mesh(f"{shape.name}.back", back, mi.load_dict(bsdf), _area(material.radiance))]
 
 
 # ---------------------------------------------------------------------------------------------
