@@ -43,6 +43,10 @@ BOARDS = {
     # back lights the wall behind it) and reflect the ceiling light and each other.
     "emission": {"Base Color": (0.5, 0.6, 0.7, 1.0), "Emission Color": (1.0, 0.55, 0.25, 1.0),
                  "Emission Strength": 0.8},
+    # A tinted rough coat over a red base (the default specular layer under it): car paint; its
+    # panel glows as the emission board's does.
+    "coat": {"Base Color": (0.7, 0.15, 0.1, 1.0), "Coat Weight": 1.0, "Coat Roughness": 0.15,
+             "Coat Tint": (1.0, 0.85, 0.6, 1.0)},
 }
 # Glossy and Glass nodes with the given inputs (rough: their Multiscatter GGX matters).
 NODE_BOARDS = {
@@ -55,7 +59,8 @@ PANELS = {"oren_nayar": lambda: parts.bsdf_material("Felt", "ShaderNodeBsdfDiffu
           # One glass object, seen against a diffuse panel: light through two smooth glasses is
           # too noisy for a test-sized render.
           "glass_principled_smooth": lambda: parts.bsdf_material("Card", "ShaderNodeBsdfDiffuse",
-                                                                 Color=(0.7, 0.7, 0.7, 1.0))}
+                                                                 Color=(0.7, 0.7, 0.7, 1.0)),
+          "coat": lambda: parts.principled("Emission", **BOARDS["emission"])}
 
 
 def _border(scene):

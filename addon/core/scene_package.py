@@ -28,7 +28,7 @@ VERSION = 7
 # ``dielectric`` (before: always GGX) and the camera's ``aperture_radius`` / ``focus_distance``,
 # 5 the camera's ``crop`` (render border), the orthographic camera, ``sun`` lights, the
 # dielectric's ``reflection_color`` and the ``mix`` material, 6 the ``add`` material, 7 the
-# ``principled`` material's emission (``radiance``).
+# ``principled`` material's emission (``radiance``) and coat.
 READABLE_VERSIONS = (1, 2, 3, 4, 5, 6, 7)
 SCENE_FILE = "scene.json"
 MESH_DIR = "meshes"
@@ -109,6 +109,12 @@ class Material:
     specular_tint: tuple = (1.0, 1.0, 1.0)
     multiscatter: bool = True       # Multiscatter GGX (Blender's default distribution) or GGX
     diffuse_roughness: float = 0.0  # Oren-Nayar sigma of the diffuse base (0: Lambert)
+    # Principled coat: a dielectric GGX lobe of IOR ``coat_ior`` on top, the layers below
+    # attenuated by its albedo and by ``coat_tint`` (Cycles' closure; weight 0: no coat).
+    coat_weight: float = 0.0
+    coat_roughness: float = 0.03
+    coat_ior: float = 1.5
+    coat_tint: tuple = (1.0, 1.0, 1.0)
     # Dielectric: the tint of the reflection, when it is not ``color`` (the transmission's): a
     # Principled BSDF's glass reflects white and tints what it transmits (a Glass node tints both).
     reflection_color: object = None
@@ -145,7 +151,8 @@ MATERIAL_KEYS = {
     "dielectric": ("color", "ior", "roughness", "multiscatter", "reflection_color"),
     "emission": ("radiance", "two_sided"),
     "principled": ("color", "roughness", "ior", "metallic", "specular_ior_level", "specular_tint",
-                   "multiscatter", "diffuse_roughness", "radiance"),
+                   "multiscatter", "diffuse_roughness", "radiance", "coat_weight", "coat_roughness", "coat_ior",
+                   "coat_tint"),
     "mix": ("factor", "layers"),
     "add": ("layers",),
 }
@@ -540,6 +547,20 @@ class _Reader:
         m.specular_tint = self.rgb(d.get("specular_tint", [1.0, 1.0, 1.0]), f"{where}.specular_tint")
         m.multiscatter = self.boolean(d.get("multiscatter", True), f"{where}.multiscatter")
         m.diffuse_roughness = self.number(d.get("diffuse_roughness", 0.0), f"{where}.diffuse_roughness", 0.0, 1.0)
+        m.coat_weight = self.number(d.get("coat_weight", 0.0), f"{where}.coat_weight", 0.0, 1.0)
+        m.coat_roughness = self.number(d.get("coat_roughness", 0.03), f"{where}.coat_roughness", 0.0, 1.0)
+        m.coat_ior = self.number(d.get("coat_ior", 1.5), f"{where}.coat_ior", 0.0)
+        m.coat_tint = self.rgb(d.get("coat_tint", [1.0, 1.0, 1.0]), f"{where}.coat_tint")
+        if m.coat_weight > 0.0 and m.coat_ior <= 1.0:
+            self.fail(f"{where}.coat_ior", f"{m.coat_ior} must be > 1 for a coat")
+        if m.coat_weight > 0.0 and m.coat_roughness ** 2 < SMOOTH_ALPHA:
+            # A delta coat over the rough or diffuse layers below: the same mix of lobes as below.
+            self.fail(f"{where}.coat_roughness", f"{m.coat_roughness} is below {SMOOTH_ALPHA ** 0.5:.4f} "
+                                                 f"(alpha {SMOOTH_ALPHA}): a smooth coat is not supported")
+        if m.coat_weight > 0.0 and max(m.radiance) > 0.0:
+            # Cycles attenuates the emission by the coat's albedo and tint for the view direction:
+            # a view-dependent emitter, which Mitsuba's ``area`` emitter is not.
+            self.fail(where, "emission under a coat is not supported (Cycles makes it view-dependent)")
         if m.ior <= 1.0:
             self.fail(f"{where}.ior", f"{m.ior} must be > 1 for a principled material")
         specular = m.metallic > 0.0 or m.specular_ior_level > 0.0

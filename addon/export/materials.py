@@ -142,8 +142,7 @@ def _emission(node, textures):
 
 # Inputs of a Principled BSDF that must keep their default: the layers and effects the package
 # has no material for (their Cycles closures are not reproduced; trainer/render/mitsuba/principled.py).
-_PRINCIPLED_OFF = {"Coat Weight": 0.0, "Sheen Weight": 0.0,
-                   "Subsurface Weight": 0.0, "Thin Film Thickness": 0.0,
+_PRINCIPLED_OFF = {"Sheen Weight": 0.0, "Subsurface Weight": 0.0, "Thin Film Thickness": 0.0,
                    "Anisotropic": 0.0, "Alpha": 1.0}
 # Distribution -> Multiscatter GGX energy compensation (the same for the Glossy and Glass nodes).
 _PRINCIPLED_DISTRIBUTIONS = {"GGX": False, "MULTI_GGX": True}
@@ -151,33 +150,35 @@ _PRINCIPLED_DISTRIBUTIONS = {"GGX": False, "MULTI_GGX": True}
 
 def _principled(node, textures):
     """A Lambertian ``diffuse`` when the specular layer is off (Metallic 0, Specular IOR Level 0),
-    Diffuse Roughness is 0 and nothing is emitted, else a ``principled`` material (metal, dielectric
-    specular and diffuse, as Cycles layers them, and its emission: a constant Emission Color x
-    Strength)."""
+    Diffuse Roughness is 0, nothing is emitted and there is no coat, else a ``principled`` material
+    (coat, metal, dielectric specular and diffuse, as Cycles layers them, and its emission: a
+    constant Emission Color x Strength)."""
     wrong = [f"{name} = {_value(node, name):g}" for name, want in _PRINCIPLED_OFF.items()
              if _value(node, name) != want]
     if wrong:
         raise Unsupported(f"Principled BSDF {node.name!r} has {', '.join(wrong)}; supported are "
-                          f"{', '.join(f'{k} {v:g}' for k, v in _PRINCIPLED_OFF.items())} (coat, "
-                          "sheen, subsurface, thin film, anisotropy and alpha are not)")
+                          f"{', '.join(f'{k} {v:g}' for k, v in _PRINCIPLED_OFF.items())} (sheen, "
+                          "subsurface, thin film, anisotropy and alpha are not)")
     # Cycles adds the emission closure beside the BSDF's, attenuated only by sheen, coat and alpha.
     radiance = (0.0, 0.0, 0.0) if _value(node, "Emission Strength") == 0.0 else \
         _emitted(node, "Emission Color", "Emission Strength")
     emits = max(radiance) > 0.0
+    coat = _principled_coat(node, emits)
     transmission = _value(node, "Transmission Weight")
     if transmission > 0.0:
-        if emits:
-            raise Unsupported(f"Principled BSDF {node.name!r} emits and has Transmission Weight "
-                              f"{transmission:g}; an emitting glass is not supported")
+        if emits or coat:
+            what = "emits" if emits else "has a coat"
+            raise Unsupported(f"Principled BSDF {node.name!r} {what} and has Transmission Weight {transmission:g}; "
+                              f"{'an emitting' if emits else 'a coated'} glass is not supported")
         return _principled_glass(node, transmission)
     base = _color(node.inputs["Base Color"], textures)
     metallic, level = _value(node, "Metallic"), _value(node, "Specular IOR Level")
     sigma = min(max(_value(node, "Diffuse Roughness"), 0.0), 1.0)
     if metallic == 0.0 and level == 0.0:
-        if sigma == 0.0 and not emits:
+        if sigma == 0.0 and not emits and not coat:
             return Material("diffuse", color=base)
         return Material("principled", color=base, specular_ior_level=0.0, diffuse_roughness=sigma,
-                        radiance=radiance)
+                        radiance=radiance, **coat)
     if node.distribution not in _PRINCIPLED_DISTRIBUTIONS:
         raise Unsupported(f"Principled BSDF {node.name!r} uses the {node.distribution} distribution; "
                           f"use {' or '.join(_PRINCIPLED_DISTRIBUTIONS)}")
@@ -194,7 +195,36 @@ def _principled(node, textures):
     return Material("principled", color=base, roughness=roughness, ior=ior, metallic=metallic,
                     specular_ior_level=level, specular_tint=tuple(float(c) for c in tint.default_value[:3]),
                     multiscatter=_PRINCIPLED_DISTRIBUTIONS[node.distribution], diffuse_roughness=sigma,
-                    radiance=radiance)
+                    radiance=radiance, **coat)
+
+
+def _principled_coat(node, emits):
+    """The coat's package fields ({} for Coat Weight 0): Cycles' dielectric GGX lobe on top (always
+    energy-compensated) that attenuates every layer below by its albedo and its Coat Tint."""
+    weight = _value(node, "Coat Weight")
+    if weight <= 0.0:
+        return {}
+    name = f"Principled BSDF {node.name!r}"
+    if weight > 1.0:
+        raise Unsupported(f"{name} has Coat Weight {weight:g}; at most 1 is supported")
+    if emits:
+        raise Unsupported(f"{name} emits under a coat: Cycles attenuates the emission by the coat for each "
+                          "view direction, which a Mitsuba area emitter cannot do (emission under a coat is "
+                          "not supported)")
+    if node.inputs["Coat Normal"].is_linked:
+        raise Unsupported(f"{name} has its Coat Normal linked (normal maps are not supported)")
+    roughness, ior = _value(node, "Coat Roughness"), _value(node, "Coat IOR")
+    if roughness ** 2 < SMOOTH_ALPHA:
+        raise Unsupported(f"{name} has Coat Roughness {roughness:g} (Blender's default is 0.03); at least "
+                          f"{SMOOTH_ALPHA ** 0.5:.4f} is needed (a smooth coat over the layers below is a BSDF "
+                          "with delta and non-delta lobes, which SPPM cannot gather)")
+    if ior <= 1.0:
+        raise Unsupported(f"{name} has Coat IOR {ior:g}; it must be > 1")
+    tint = node.inputs["Coat Tint"]
+    if tint.is_linked:
+        raise Unsupported(f"node {node.name!r} has its Coat Tint input linked (only constants are supported)")
+    return {"coat_weight": weight, "coat_roughness": roughness, "coat_ior": ior,
+            "coat_tint": tuple(max(float(c), 0.0) for c in tint.default_value[:3])}
 
 
 def _principled_glass(node, transmission):

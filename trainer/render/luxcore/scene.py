@@ -142,8 +142,10 @@ def _camera(cam, unit):
 def _check_material(name, material, shape_name):
     what = f"material {name!r} (used by shape {shape_name!r})"
     if material.type == "principled":
-        _fail(what, "Principled BSDF (Cycles' layering of metal, specular and diffuse has no verified "
-                    "LuxCore material)")
+        extras = [label for label, on in (("a coat", material.coat_weight > 0.0), ("emission", material.emits())) if on]
+        with_extras = f" with {' and '.join(extras)}" if extras else ""
+        _fail(what, f"Principled BSDF{with_extras} (Cycles' layering of coat, metal, specular and diffuse "
+                    "has no verified LuxCore material)")
     if material.type == "mix":
         _fail(what, "Mix Shader (LuxCore's mix material was not verified against Cycles')")
     if material.type == "add":

@@ -1,9 +1,16 @@
 """Blender's Principled BSDF as Cycles evaluates it, as a Mitsuba 3 BSDF plugin (``autoblend_principled``).
 
 Cycles builds the node into closures top down (``src/kernel/svm/closure.h``) and sums them; this
-plugin sums the same three (sheen, coat, transmission, subsurface, emission and alpha are refused
-by the exporter, so they are absent):
+plugin sums the same four (sheen, transmission, subsurface and alpha are refused by the exporter,
+so they are absent; the emission is the shape's ``area`` emitter, ``scene.py``):
 
+0. *Coat*, weight ``coat_weight`` ``c``: a dielectric GGX reflection of its own roughness and IOR
+   (the real Fresnel), always energy-compensated like Multiscatter GGX
+   (``bsdf_microfacet_setup_fresnel_dielectric`` calls ``microfacet_ggx_preserve_energy`` whatever
+   the node's distribution).  Everything below is multiplied by
+   ``T = saturate(1 - c A_coat) x mix(1, tint^(1 / cos_t), c)``: ``A_coat`` the coat's estimated
+   albedo for the view (``bsdf_albedo``, as for the specular layer below), ``cos_t`` the view's
+   cosine refracted into the coat (Beer's law along the view only, Cycles' approximation).
 1. *Metal*, weight ``metallic``: GGX (alpha = roughness^2) with the F82-tint Fresnel
    ``saturate(mix(F0, 1, (1 - c)^5) - B c (1 - c)^6)``, F0 = the base colour clamped to [0, 1],
    ``B`` from the Specular Tint (0 when it is white).  The layers below keep ``1 - metallic``.
@@ -30,8 +37,9 @@ mode), whose ``eval`` is the adjoint ``f(wo, wi) |cos wo|``.  Two-sided like eve
 BSDF (the frame flips to the view's side).  All lobes are non-delta (``Smooth``): the scene
 package refuses roughness whose alpha is below ``SMOOTH_ALPHA``, so every vertex on it is a ``D``.
 
-Sampling: the glossy lobe (GGX visible normals) or a cosine-weighted diffuse direction, chosen by
-their estimated albedos at ``si.wi``; ``pdf`` is that one-sample mixture.
+Sampling: the coat lobe, the glossy lobe (GGX visible normals of their roughness) or a
+cosine-weighted diffuse direction, chosen by their estimated albedos at ``si.wi``; ``pdf`` is that
+one-sample mixture.
 
 The Diffuse BSDF node with a Roughness is the same plugin with the specular layer off
 (Specular IOR Level 0, Metallic 0).
@@ -125,6 +133,10 @@ class PrincipledBSDF(mi.BSDF):
     | ``specular_tint`` | RGB, >= 0 | Specular Tint | white |
     | ``multiscatter`` | bool | Multiscatter GGX (Blender's default) or GGX | true |
     | ``diffuse_roughness`` | float in [0, 1] | Diffuse Roughness (Oren-Nayar sigma; 0 is Lambert) | 0 |
+    | ``coat_weight`` | float in [0, 1] | Coat Weight (0: no coat) | 0 |
+    | ``coat_roughness`` | float in [0, 1] | Coat Roughness (alpha = roughness^2, at least ``SMOOTH_ALPHA``) | 0.03 |
+    | ``coat_ior`` | float > 1 | Coat IOR | 1.5 |
+    | ``coat_tint`` | RGB, >= 0 | Coat Tint (the absorption at normal incidence) | white |
 
     Limitations: isotropic; no normal map; Cycles' corrections for shading normals that differ
     from the geometric one (``ensure_valid_specular_reflection``, bump and shadow-terminator terms)
@@ -141,17 +153,27 @@ class PrincipledBSDF(mi.BSDF):
         self.specular_tint = np.clip(np.asarray(props.get("specular_tint", [1.0, 1.0, 1.0]), np.float64), 0.0, None)
         self.multiscatter = bool(props.get("multiscatter", True))
         self.sigma = min(max(float(props.get("diffuse_roughness", 0.0)), 0.0), 1.0)
+        self.coat_weight = min(max(float(props.get("coat_weight", 0.0)), 0.0), 1.0)
+        self.coat_roughness = min(max(float(props.get("coat_roughness", 0.03)), 0.0), 1.0)
+        self.coat_ior = float(props.get("coat_ior", 1.5))
+        self.coat_tint = np.clip(np.asarray(props.get("coat_tint", [1.0, 1.0, 1.0]), np.float64), 0.0, None)
         if self.ior <= 1.0:
             raise ValueError(f"autoblend_principled {self.id()!r}: ior {self.ior} must be > 1")
+        self.has_coat = self.coat_weight > 1e-5   # Cycles' CLOSURE_WEIGHT_CUTOFF
+        if self.has_coat and self.coat_ior <= 1.0:
+            raise ValueError(f"autoblend_principled {self.id()!r}: coat_ior {self.coat_ior} must be > 1")
         self.alpha = self.roughness ** 2
         self._setup_specular()
         self._setup_energy()
         self._setup_oren_nayar()
+        self._setup_coat()
         self.has_glossy = self.metallic > 0.0 or self.has_specular
         glossy = mi.BSDFFlags.GlossyReflection | mi.BSDFFlags.FrontSide | mi.BSDFFlags.BackSide
         diffuse = mi.BSDFFlags.DiffuseReflection | mi.BSDFFlags.FrontSide | mi.BSDFFlags.BackSide
-        self.m_components = [diffuse, glossy] if self.has_glossy else [diffuse]
-        self.m_flags = (diffuse | glossy if self.has_glossy else diffuse) | mi.BSDFFlags.NonSymmetric
+        # Components: diffuse, then the glossy layers' lobe and the coat's, when present.
+        self.m_components = [diffuse] + [glossy] * (int(self.has_glossy) + int(self.has_coat))
+        self.coat_component = len(self.m_components) - 1
+        self.m_flags = (diffuse | glossy if len(self.m_components) > 1 else diffuse) | mi.BSDFFlags.NonSymmetric
 
     # ---- constants of the material (Cycles' closure setup) -------------------------------------
     def _setup_specular(self):
@@ -176,6 +198,39 @@ class PrincipledBSDF(mi.BSDF):
         s = min(max((fresnel_dielectric_fss(self.eta) - self.f0_real) / (1.0 - self.f0_real), 0.0), 1.0)
         self.spec_fss = self.spec_f0 + (1.0 - self.spec_f0) * s
 
+    def _setup_coat(self):
+        """The coat's albedo curves over mu at its roughness and IOR (Cycles' ``bsdf_albedo`` and
+        ``microfacet_ggx_preserve_energy`` for a dielectric Fresnel) and the log of its tint."""
+        if not self.has_coat:
+            return
+        t = tables()
+        eta = self.coat_ior
+        self.coat_alpha = self.coat_roughness ** 2
+        self.coat_f0 = float(f0_from_ior(eta))
+        z = np.sqrt((eta - 1.0) / (eta + 1.0))
+        self.coat_s = mi.Float(along_mu(t["ggx_gen_schlick_ior_s"], self.coat_roughness, z))
+        self.coat_e = mi.Float(along_mu(t["ggx_E"], self.coat_roughness))
+        i0, i1, frac = table_axis(self.coat_roughness, 32)
+        self.coat_e_avg = float((1.0 - frac) * t["ggx_Eavg"][i0] + frac * t["ggx_Eavg"][i1])
+        self.coat_fss = float(fresnel_dielectric_fss(eta))
+        self.coat_tinted = not np.all(self.coat_tint == 1.0)
+        # tint^(1 / cos_t) as exp(log(tint) / cos_t); a black channel stays black.
+        self.coat_log_tint = _color(np.log(np.maximum(self.coat_tint, 1e-30)))
+
+    def _coat(self, mu):
+        """(coat closure weight with its energy factor, coat albedo estimate, T of the layers below)."""
+        e = lookup(self.coat_e, mu)
+        scale, darkening = energy_factors(e, self.coat_e_avg, self.coat_fss)
+        f0 = self.coat_f0
+        albedo = darkening * (f0 + (1.0 - f0) * lookup(self.coat_s, mu))
+        below = mi.Color3f(dr.clip(1.0 - self.coat_weight * albedo, 0.0, 1.0))
+        if self.coat_tinted:
+            # Cycles: the view refracted into the coat (no total reflection from outside).
+            cos_t = dr.sqrt(1.0 - (1.0 - dr.square(mu)) / (self.coat_ior * self.coat_ior))
+            absorbed = dr.exp(self.coat_log_tint / cos_t)
+            below = below * ((1.0 - self.coat_weight) + self.coat_weight * absorbed)
+        return self.coat_weight * scale, self.coat_weight * albedo, below
+
     def _setup_oren_nayar(self):
         """Fujii's A and B and OpenPBR's mean single-scattering albedo (``bsdf_oren_nayar_setup``)."""
         self.on_a = 1.0 / (np.pi + self.sigma * (np.pi / 2.0 - 2.0 / 3.0))
@@ -198,41 +253,45 @@ class PrincipledBSDF(mi.BSDF):
 
     # ---- the closures at a view direction ------------------------------------------------------
     def _layers(self, si, mu, active):
-        """Weights (eval factors included) of metal, specular and diffuse, and the metal's F0 and B."""
+        """Weights (eval factors included) of the coat, metal, specular and diffuse, the coat's
+        albedo estimate, the specular one (per unit weight), and the metal's F0 and B and the base colour."""
         base = mi.Color3f(dr.maximum(self.base_color.eval(si, active), 0.0))
+        w_coat, coat_albedo, below = mi.Float(0.0), mi.Float(0.0), mi.Color3f(1.0)
+        if self.has_coat:
+            w_coat, coat_albedo, below = self._coat(mu)
         metal_f0 = dr.minimum(base, 1.0)
         metal_b = f82_tint_b(metal_f0, self.metal_tint) if self.metal_tinted else mi.Color3f(0.0)
         e = lookup(self.e_mu, mu)
         w_metal = mi.Color3f(0.0)
         if self.metallic > 0.0:
             fss = metal_f0 + (1.0 - metal_f0) / 21.0 - metal_b / 126.0
-            w_metal = self.metallic * energy_factors(e, self.e_avg, fss)[0]
-        weight = 1.0 - self.metallic
-        w_spec, w_diffuse = mi.Color3f(0.0), base * weight
+            w_metal = below * self.metallic * energy_factors(e, self.e_avg, fss)[0]
+        weight = below * (1.0 - self.metallic)
+        w_spec, w_diffuse, spec_albedo = mi.Color3f(0.0), base * weight, mi.Color3f(0.0)
         if self.has_specular:
             scale, darkening = energy_factors(e, self.e_avg, self.spec_fss)
             f0 = self.spec_f0
-            albedo = darkening * (f0 + (1.0 - f0) * lookup(self.s_spec, mu))
+            spec_albedo = darkening * (f0 + (1.0 - f0) * lookup(self.s_spec, mu))
             w_spec = weight * scale
-            w_diffuse = w_diffuse * dr.clip(1.0 - dr.max(albedo), 0.0, 1.0)
-        return w_metal, w_spec, w_diffuse, metal_f0, metal_b, base
+            w_diffuse = w_diffuse * dr.clip(1.0 - dr.max(spec_albedo), 0.0, 1.0)
+        return w_coat, w_metal, w_spec, w_diffuse, coat_albedo, spec_albedo, metal_f0, metal_b, base
 
     def _f(self, si, view, light, active):
         """Cycles' BSDF value (no cosine) for directions in the view's hemisphere (z > 0)."""
-        w_metal, w_spec, w_diffuse, metal_f0, metal_b, base = self._layers(si, view.z, active)
+        w_coat, w_metal, w_spec, w_diffuse, _, _, metal_f0, metal_b, base = self._layers(si, view.z, active)
         value = w_diffuse * self._diffuse_lobe(base, view, light)
-        if self.has_glossy:
-            value += self._glossy(view, light, w_metal, w_spec, metal_f0, metal_b)
-        return dr.select(active & (view.z > 0.0) & (light.z > 0.0), value, 0.0)
-
-    def _glossy(self, view, light, w_metal, w_spec, metal_f0, metal_b):
-        """The metal and specular closures' value (no cosine): their GGX lobe times their Fresnel."""
         h = dr.normalize(view + light)
         c = dr.clip(dr.dot(h, view), 0.0, 1.0)
-        a2 = self.alpha * self.alpha
-        d = a2 / (dr.pi * dr.square(h.z * h.z * (a2 - 1.0) + 1.0))
-        g2 = 1.0 / (1.0 + smith_lambda(a2, view.z) + smith_lambda(a2, light.z))
-        ggx = d * g2 / (4.0 * view.z * light.z)
+        if self.has_glossy:
+            ggx = _ggx(self.alpha, h, view, light)
+            value += self._glossy(c, ggx, w_metal, w_spec, metal_f0, metal_b)
+        if self.has_coat:
+            value += w_coat * fresnel_dielectric(c, self.coat_ior) * _ggx(self.coat_alpha, h, view, light)
+        return dr.select(active & (view.z > 0.0) & (light.z > 0.0), value, 0.0)
+
+    def _glossy(self, c, ggx, w_metal, w_spec, metal_f0, metal_b):
+        """The metal and specular closures' value (no cosine): their GGX lobe ``ggx`` times their
+        Fresnel at ``c``, the cosine between the half vector and the view."""
         m = 1.0 - c
         m5 = dr.square(dr.square(m)) * m
         f_metal = dr.clip(metal_f0 + (1.0 - metal_f0) * m5 - metal_b * c * m5 * m, 0.0, 1.0)
@@ -250,24 +309,31 @@ class PrincipledBSDF(mi.BSDF):
                 dr.abs(mi.Frame3f.cos_theta(wo)))
 
     # ---- sampling ------------------------------------------------------------------------------
-    def _glossy_probability(self, si, mu, active):
-        if not self.has_glossy:
-            return mi.Float(0.0)
-        w_metal, w_spec, w_diffuse, _, _, _ = self._layers(si, mu, active)
-        f0 = self.spec_f0
-        glossy = dr.mean(w_metal) + dr.mean(w_spec * (f0 + (1.0 - f0) * lookup(self.s_spec, mu)))
-        total = glossy + dr.mean(w_diffuse)
-        return dr.select(total > 0.0, glossy / total, 0.5)
+    def _lobe_probabilities(self, si, mu, active):
+        """Probabilities of sampling the coat and the glossy lobe (the rest: diffuse), by their albedo estimates."""
+        if not (self.has_glossy or self.has_coat):
+            return mi.Float(0.0), mi.Float(0.0)
+        w_coat, w_metal, w_spec, w_diffuse, coat_albedo, _, _, _, _ = self._layers(si, mu, active)
+        glossy = mi.Float(0.0)
+        if self.has_glossy:
+            f0 = self.spec_f0
+            glossy = dr.mean(w_metal) + dr.mean(w_spec * (f0 + (1.0 - f0) * lookup(self.s_spec, mu)))
+        total = coat_albedo + glossy + dr.mean(w_diffuse)
+        ok = total > 0.0
+        return (dr.select(ok, coat_albedo / total, 0.0),
+                dr.select(ok, glossy / total, 0.5 if self.has_glossy else 0.0))
 
     def _pdf_up(self, si, wi, wo, active):
         """Mixture pdf for ``wi`` and ``wo`` flipped to the upper hemisphere."""
         pdf = mi.warp.square_to_cosine_hemisphere_pdf(wo)
-        if self.has_glossy:
-            p_glossy = self._glossy_probability(si, wi.z, active)
-            distr = mi.MicrofacetDistribution(mi.MicrofacetType.GGX, self.alpha, True)
+        if self.has_glossy or self.has_coat:
+            p_coat, p_glossy = self._lobe_probabilities(si, wi.z, active)
             h = dr.normalize(wi + wo)
-            glossy = distr.pdf(wi, h) / (4.0 * dr.abs(dr.dot(wo, h)))
-            pdf = p_glossy * glossy + (1.0 - p_glossy) * pdf
+            pdf = (1.0 - p_coat - p_glossy) * pdf
+            if self.has_glossy:
+                pdf += p_glossy * _visible_pdf(self.alpha, wi, wo, h)
+            if self.has_coat:
+                pdf += p_coat * _visible_pdf(self.coat_alpha, wi, wo, h)
         return dr.select(active & (wi.z > 0.0) & (wo.z > 0.0), pdf, 0.0)
 
     def _up(self, si):
@@ -277,20 +343,27 @@ class PrincipledBSDF(mi.BSDF):
         flip = self._up(si)
         wi = mi.Vector3f(si.wi.x, si.wi.y, si.wi.z * flip)
         wo = mi.warp.square_to_cosine_hemisphere(sample2)
-        glossy = mi.Bool(False)
+        glossy, coat = mi.Bool(False), mi.Bool(False)
+        if self.has_glossy or self.has_coat:
+            p_coat, p_glossy = self._lobe_probabilities(si, wi.z, active)
+            coat = sample1 < p_coat
+            glossy = ~coat & (sample1 < p_coat + p_glossy)
         if self.has_glossy:
-            glossy = sample1 < self._glossy_probability(si, wi.z, active)
             m, _ = mi.MicrofacetDistribution(mi.MicrofacetType.GGX, self.alpha, True).sample(wi, sample2)
             wo = dr.select(glossy, mi.reflect(wi, m), wo)
+        if self.has_coat:
+            m, _ = mi.MicrofacetDistribution(mi.MicrofacetType.GGX, self.coat_alpha, True).sample(wi, sample2)
+            wo = dr.select(coat, mi.reflect(wi, m), wo)
         pdf = self._pdf_up(si, wi, wo, active)
         wo_local = mi.Vector3f(wo.x, wo.y, wo.z * flip)
         bs = dr.zeros(mi.BSDFSample3f)
         bs.wo = wo_local
         bs.pdf = pdf
         bs.eta = 1.0
-        bs.sampled_type = mi.UInt32(dr.select(glossy, mi.UInt32(+mi.BSDFFlags.GlossyReflection),
+        bs.sampled_type = mi.UInt32(dr.select(glossy | coat, mi.UInt32(+mi.BSDFFlags.GlossyReflection),
                                               mi.UInt32(+mi.BSDFFlags.DiffuseReflection)))
-        bs.sampled_component = dr.select(glossy, mi.UInt32(1), mi.UInt32(0))
+        bs.sampled_component = dr.select(coat, mi.UInt32(self.coat_component),
+                                         dr.select(glossy, mi.UInt32(1), mi.UInt32(0)))
         value = self.eval(ctx, si, wo_local, active)
         ok = active & (pdf > 0.0)
         return bs, dr.select(ok, value / dr.select(ok, pdf, 1.0), 0.0)
@@ -313,7 +386,9 @@ class PrincipledBSDF(mi.BSDF):
     def to_string(self):
         return (f"PrincipledBSDF[metallic={self.metallic}, roughness={self.roughness}, ior={self.ior}, "
                 f"specular_ior_level={self.specular_ior_level}, specular_tint={self.specular_tint.tolist()}, "
-                f"multiscatter={self.multiscatter}, diffuse_roughness={self.sigma}, base_color={self.base_color}]")
+                f"multiscatter={self.multiscatter}, diffuse_roughness={self.sigma}, coat_weight={self.coat_weight}, "
+                f"coat_roughness={self.coat_roughness}, coat_ior={self.coat_ior}, "
+                f"coat_tint={self.coat_tint.tolist()}, base_color={self.base_color}]")
 
 
 def _color(values):
@@ -328,6 +403,20 @@ def _oren_nayar_g(cos_theta):
     exact = (sin_theta * (theta - 2.0 / 3.0 - sin_theta * cos_theta)
              + 2.0 / 3.0 * (sin_theta / dr.maximum(cos_theta, 1e-6)) * (1.0 - dr.square(sin_theta) * sin_theta))
     return dr.select(cos_theta < 1e-6, (dr.pi / 2.0 - 2.0 / 3.0) - cos_theta, exact)
+
+
+def _ggx(alpha, h, view, light):
+    """GGX with the height-correlated Smith term, D G2 / (4 cos_v cos_l), of roughness ``alpha``."""
+    a2 = alpha * alpha
+    d = a2 / (dr.pi * dr.square(h.z * h.z * (a2 - 1.0) + 1.0))
+    g2 = 1.0 / (1.0 + smith_lambda(a2, view.z) + smith_lambda(a2, light.z))
+    return d * g2 / (4.0 * view.z * light.z)
+
+
+def _visible_pdf(alpha, wi, wo, h):
+    """Density of ``wo`` reflected about a GGX visible normal ``h`` seen from ``wi``."""
+    distr = mi.MicrofacetDistribution(mi.MicrofacetType.GGX, alpha, True)
+    return distr.pdf(wi, h) / (4.0 * dr.abs(dr.dot(wo, h)))
 
 
 def smith_lambda(a2, cos_v):

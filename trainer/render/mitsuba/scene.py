@@ -201,7 +201,9 @@ def _bsdf(material, root):
                 "roughness": material.roughness, "ior": material.ior,
                 "specular_ior_level": material.specular_ior_level,
                 "specular_tint": mi.ScalarColor3f(*material.specular_tint),
-                "multiscatter": material.multiscatter, "diffuse_roughness": material.diffuse_roughness}
+                "multiscatter": material.multiscatter, "diffuse_roughness": material.diffuse_roughness,
+                "coat_weight": material.coat_weight, "coat_roughness": material.coat_roughness,
+                "coat_ior": material.coat_ior, "coat_tint": mi.ScalarColor3f(*material.coat_tint)}
     # A dielectric's reflection tint: a Glass node's Color, a Principled glass' white.
     reflection = None if material.reflection_color is None else _color(material.reflection_color, root)
     if alpha > 0.0:  # rough Glossy or Glass: Cycles' GGX closures (microfacet.py)
