@@ -4,7 +4,7 @@
 
 A board is the open Cornell box (``testing/blender_parts.py``) with a block and a tilted panel
 wearing one material: a Principled BSDF of ``BOARDS`` (the Oren-Nayar board's panel is a Diffuse
-BSDF with a Roughness) or a node of ``NODE_BOARDS`` as Blender creates it (its default
+BSDF with a Roughness, the coat board's glows with the emission board's material) or a node of ``NODE_BOARDS`` as Blender creates it (its default
 distribution, Multiscatter GGX, unless ``distribution`` says otherwise), lit by the ceiling area light or, with ``sphere_light``, by a point light of radius
 0.15 (Soft Falloff off); lights are hidden from the camera, as Blender creates area lights, so no
 light's edge dominates a region's noise.  Flat-shaded boxes only (smooth shading has its own

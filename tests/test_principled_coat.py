@@ -1,13 +1,15 @@
 """The Principled BSDF's emission and coat: what the exporter writes and refuses, the package, the
-Mitsuba side and Cycles against Mitsuba on the material boards ``emission`` and ``coat``.
+Mitsuba side and Cycles against Mitsuba on the material board ``coat``, whose panel glows with the
+``emission`` board's material (one board for both: the test suite's time is short; the emission
+board alone is measured by ``tests/measure_principled_coat.py``).
 
-Agreement: a board (``blend_files/material_board.py``) at 24x24 px, path length 6, Cycles 6 runs x
+Agreement: the board (``blend_files/material_board.py``) at 24x24 px, path length 6, Cycles 6 runs x
 384 spp against one tagged path tracer render of 6144 spp (``testing/agreement.py``: every 8x8
 region and the image, per channel, judged by z against Student-t limits; false failure at most
 1e-4), and every mean resolved to 0.2% relative standard error within 1% of the other renderer's
 (for a true ratio of 1 that fails with probability below 30 x 5.7e-7: 5 standard errors).
-Negative controls render Mitsuba again from an edited package and must disagree with the same
-Cycles runs.  Converged figures are in docs/conventions.md (``tests/measure_principled_coat.py``).
+Negative controls render Mitsuba again (1/8 the samples) from an edited package and must disagree
+with the same Cycles runs (converged, their worst |z| are 17 and 345 against limits near 4.7).  Converged figures are in docs/conventions.md (``tests/measure_principled_coat.py``).
 """
 
 import json
