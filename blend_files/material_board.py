@@ -4,7 +4,7 @@
 
 A board is the open Cornell box (``testing/blender_parts.py``) with a block and a tilted panel
 wearing one material: a Principled BSDF of ``BOARDS`` (the Oren-Nayar board's panel is a Diffuse
-BSDF with a Roughness) or a node of ``NODE_BOARDS`` as Blender creates it (its default
+BSDF with a Roughness, the coat board's glows with the emission board's material) or a node of ``NODE_BOARDS`` as Blender creates it (its default
 distribution, Multiscatter GGX, unless ``distribution`` says otherwise), lit by the ceiling area light or, with ``sphere_light``, by a point light of radius
 0.15 (Soft Falloff off); lights are hidden from the camera, as Blender creates area lights, so no
 light's edge dominates a region's noise.  Flat-shaded boxes only (smooth shading has its own
@@ -39,6 +39,14 @@ BOARDS = {
     "glass_principled": {"Transmission Weight": 1.0, "Base Color": (0.9, 0.6, 0.35, 1.0), "Roughness": 0.45},
     "glass_principled_smooth": {"Transmission Weight": 1.0, "Base Color": (0.9, 0.6, 0.35, 1.0), "Roughness": 0.0,
                                 "IOR": 1.45},
+    # Emission beside the default layers: the block and the panel glow (both sides: the panel's
+    # back lights the wall behind it) and reflect the ceiling light and each other.
+    "emission": {"Base Color": (0.5, 0.6, 0.7, 1.0), "Emission Color": (1.0, 0.55, 0.25, 1.0),
+                 "Emission Strength": 0.8},
+    # A tinted rough coat over a red base (the default specular layer under it): car paint; its
+    # panel glows as the emission board's does.
+    "coat": {"Base Color": (0.7, 0.15, 0.1, 1.0), "Coat Weight": 1.0, "Coat Roughness": 0.15,
+             "Coat Tint": (1.0, 0.85, 0.6, 1.0)},
 }
 # Glossy and Glass nodes with the given inputs (rough: their Multiscatter GGX matters).
 NODE_BOARDS = {
@@ -51,7 +59,8 @@ PANELS = {"oren_nayar": lambda: parts.bsdf_material("Felt", "ShaderNodeBsdfDiffu
           # One glass object, seen against a diffuse panel: light through two smooth glasses is
           # too noisy for a test-sized render.
           "glass_principled_smooth": lambda: parts.bsdf_material("Card", "ShaderNodeBsdfDiffuse",
-                                                                 Color=(0.7, 0.7, 0.7, 1.0))}
+                                                                 Color=(0.7, 0.7, 0.7, 1.0)),
+          "coat": lambda: parts.principled("Emission", **BOARDS["emission"])}
 
 
 def _border(scene):
