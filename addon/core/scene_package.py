@@ -30,7 +30,7 @@ VERSION = 8
 # dielectric's ``reflection_color`` and the ``mix`` material, 6 the ``add`` material, 7
 # ``spot_sphere`` lights (a spot of radius > 0), 8 the ``principled`` material's emission
 # (``radiance``) and coat.
-READABLE_VERSIONS = (1, 2, 3, 4, 5, 6, 7)
+READABLE_VERSIONS = tuple(range(1, VERSION + 1))
 SCENE_FILE = "scene.json"
 MESH_DIR = "meshes"
 # A GGX lobe with alpha = roughness**2 below this is sampled as a delta lobe (an S vertex): a
