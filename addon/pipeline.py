@@ -341,6 +341,7 @@ def _predict(model, features_path):
     """A, B (H, W, 3), weights (H, W) with 0.5 where a pixel has no feature information, valid mask,
     and ``{"a": var_a, "b": var_b}`` for the renders that have a variance."""
     from .core import codes
+    from .core.blend import firefly_weights
     from .core.infer import predict_pixels
 
     with np.load(features_path, allow_pickle=False) as data:
@@ -365,7 +366,7 @@ def _predict(model, features_path):
             weights[start:start + len(X)] = predict_pixels(reader, X, flat[start:start + len(X)])
         except ValueError as err:
             raise PipelineError(f"{features_path}: {err}") from None
-    return a, b, weights.reshape(valid.shape), valid, variances
+    return a, b, firefly_weights(weights.reshape(valid.shape), a, b, valid), valid, variances
 
 
 def _compare(a, b, variances, mitsuba_header):

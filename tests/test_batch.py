@@ -15,6 +15,7 @@ import pytest
 bpy = pytest.importorskip("bpy")
 
 from addon.core import codes  # noqa: E402
+from addon.core.blend import firefly_weights  # noqa: E402
 from addon.core.budget import tolerance_s  # noqa: E402
 from addon.core.model import Model, Tree, load_model, save_model  # noqa: E402
 from trainer.data.exr import read_exr, rgb  # noqa: E402
@@ -102,7 +103,10 @@ def test_blend_mode_writes_every_result(tiny_blend, tmp_path):
         # of the column's thresholds at or below its value, so code >= 1 is the split's x >= 0.5.
         valid = features["valid"]
         code = codes.code_matrix(load_model(model), features)[:, 0].reshape(16, 24)
-    expected_w = np.where(valid, np.where(code >= 1, 0.9, 0.2), 0.5).astype(np.float32)
+        raw_a, raw_b = features["a"], features["b"]
+    # The model's leaf values, then the firefly rule on the job's own renders.
+    expected_w = firefly_weights(np.where(valid, np.where(code >= 1, 0.9, 0.2), 0.5).astype(np.float32),
+                                 raw_a, raw_b, valid)
     np.testing.assert_array_equal(w, expected_w)
     np.testing.assert_allclose(blended, w[..., None] * a + (1 - w[..., None]) * b, rtol=1e-6, atol=1e-7)
     assert summary["pixels"]["with_features"] == int(valid.sum()) > 0

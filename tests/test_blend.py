@@ -2,8 +2,8 @@
 import numpy as np
 import pytest
 
-from addon.core.blend import (blend, inverse_variance_weights, masked_weights, optimal_weights,
-                              weight_defined)
+from addon.core.blend import (FIREFLY_FACTOR, blend, firefly_weights, inverse_variance_weights, masked_weights,
+                              optimal_weights, weight_defined)
 from addon.core.features import luminance
 
 W_GRID = np.linspace(0.0, 1.0, 41)
@@ -100,3 +100,52 @@ def test_masked_weights_fall_back_to_half():
     valid = np.array([[True, True, False], [True, True, True]])
     predicted = np.array([0.3, 1.4, 0.9, -0.2, np.nan, 0.0])
     np.testing.assert_allclose(masked_weights(predicted, valid), [[0.3, 1.0, 0.5], [0.0, 0.5, 0.0]], rtol=1e-6)
+
+
+def _noisy_pair(rng, shape=(20, 30)):
+    """Two smooth renders of one grey image with mild noise: no fireflies in either."""
+    base = 0.3 + 0.05 * rng.random(shape + (3,))
+    return base * (1 + 0.1 * rng.standard_normal(shape + (1,))), base * (1 + 0.1 * rng.standard_normal(shape + (1,)))
+
+
+def test_a_firefly_in_one_render_takes_the_other(rng):
+    a, b = _noisy_pair(rng)
+    w = np.full(a.shape[:2], 0.4, np.float32)
+    a[5, 7] *= 40.0                       # A alone: all B there
+    b[12, 20] *= 40.0                     # B alone: all A
+    a[3, 3] *= 40.0; b[3, 3] *= 40.0      # both (a small light seen by both): unchanged
+    a[0, 0] *= 40.0                       # at a corner, its edge repeated
+    a[9, 10] *= 40.0; a[9, 11] *= 40.0    # two side by side: the neighbours' median still sees it
+    ruled = firefly_weights(w, a, b)
+    expected = w.copy()
+    expected[5, 7] = expected[0, 0] = expected[9, 10] = expected[9, 11] = 0.0
+    expected[12, 20] = 1.0
+    np.testing.assert_array_equal(ruled, expected)
+    assert ruled.dtype == np.float32
+    # Nine times the neighbours is not a firefly; pixels without features keep their 0.5.
+    a2, b2 = _noisy_pair(rng)
+    a2[5, 7] = 0.9 * FIREFLY_FACTOR * a2[4:7, 6:9].reshape(-1, 3).min(axis=0)
+    valid = np.ones(w.shape, bool)
+    valid[12, 20] = False
+    b2[12, 20] *= 40.0
+    np.testing.assert_array_equal(firefly_weights(w, a2, b2, valid), w)
+
+
+def test_firefly_rule_on_stiff_values():
+    shape = (6, 6)
+    w = np.full(shape, 0.5, np.float32)
+    black = np.zeros(shape + (3,))
+    assert np.array_equal(firefly_weights(w, black, black), w)          # all black: none
+    a = np.full(shape + (3,), 1.0)
+    b = a.copy()
+    a[1, 1], a[2, 4], a[4, 1] = np.nan, np.inf, -50.0                   # non-finite, negative: not fireflies
+    a[4, 4] = 1e30                                                      # huge: one like any other
+    ruled = firefly_weights(w, a, b)
+    assert ruled[4, 4] == 0.0 and np.count_nonzero(ruled != 0.5) == 1
+    # On a black background a lone lit pixel is one (the floor is the smallest positive float32).
+    lone = black.copy()
+    lone[2, 2] = 0.01
+    assert firefly_weights(w, lone, black)[2, 2] == 0.0 and firefly_weights(w, black, lone)[2, 2] == 1.0
+    with pytest.raises(ValueError, match="same pixels"):
+        firefly_weights(w[:5], a, b)
+    assert firefly_weights(np.zeros((0, 4), np.float32), np.zeros((0, 4, 3)), np.zeros((0, 4, 3))).shape == (0, 4)

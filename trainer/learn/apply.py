@@ -3,7 +3,7 @@
 The one implementation behind ``python -m trainer blend`` and the service's blend and features jobs.
 """
 
-from addon.core.blend import blend
+from addon.core.blend import blend, firefly_weights
 from addon.core.infer import predict_renders
 from addon.core.model import load_model
 from trainer.data.exr import read_exr, rgb, write_exr
@@ -27,7 +27,8 @@ def blend_files(a, b, model, out, weights=None, labels=None, progress=None):
     the weight map into ``weights``; return ``(w, valid)``.
 
     The headers name the inputs (``labels``: {"a", "b", "model"} -> text, the paths by default);
-    pixels without feature information get 0.5.  ``progress(fraction, message)`` is called before
+    pixels without feature information get 0.5, and a firefly in one render takes the other
+    (``addon.core.blend.firefly_weights``).  ``progress(fraction, message)`` is called before
     the prediction and before writing.  Uses numba when the service has it (same numbers).
     """
     from trainer.learn import fastinfer
@@ -39,7 +40,9 @@ def blend_files(a, b, model, out, weights=None, labels=None, progress=None):
         w, valid = predict_renders(forest, (image_a.channels, image_b.channels), fastinfer.predict)
     except ValueError as err:   # a contribution lacking a component: which one is in the message
         raise ValueError(f"{a} / {b}: {err}") from None
-    mixed = blend(w, rgb(image_a), rgb(image_b))
+    a_rgb, b_rgb = rgb(image_a), rgb(image_b)
+    w = firefly_weights(w, a_rgb, b_rgb, valid)
+    mixed = blend(w, a_rgb, b_rgb)
     if progress is not None:
         progress(0.9, "writing the blend")
     header = {"algorithm": "autoblend", **{key: str(value) for key, value in

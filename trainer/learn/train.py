@@ -10,7 +10,7 @@ import pathlib
 import sys
 import time
 
-from addon.core.blend import masked_weights
+from addon.core.blend import firefly_weights, masked_weights
 from addon.core.features import feature_matrix
 from trainer.data.dataset import Dataset, DatasetError, training_set
 
@@ -140,7 +140,9 @@ def weight_log_line(forest):
 
 
 def forest_weights(forest, names, capture):
-    """Per-pixel weights the forest predicts for a capture, 0.5 where it has no features."""
+    """Per-pixel weights the forest predicts for a capture, 0.5 where it has no features, with the
+    firefly rule the add-on applies (``addon.core.blend.firefly_weights``)."""
     columns, valid = capture.features()
-    return masked_weights(forest.predict(feature_matrix(columns, names)), valid)
+    return firefly_weights(masked_weights(forest.predict(feature_matrix(columns, names)), valid),
+                           capture.rgb_a, capture.rgb_b, valid)
 
