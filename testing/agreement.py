@@ -61,19 +61,26 @@ def render_both(scene, tmp_path, runs, cycles_spp, mitsuba_spp, cycles_length, m
     it: ``runs`` Cycles images and one Mitsuba image, each as ``from_runs``' triple."""
     mitsuba_length = cycles_length if mitsuba_length is None else mitsuba_length
     quick_world_sampling(scene)
-    package = export_scene(scene, bpy.context.evaluated_depsgraph_get(), tmp_path / "pkg", mitsuba_length)
+    mitsuba = render_mitsuba(scene, tmp_path, mitsuba_spp, mitsuba_length)
     cycles = []
     for seed in range(runs):
         render_cycles(scene, tmp_path / f"c{seed}.exr", samples=cycles_spp, seed=seed,
                       max_path_length=cycles_length)
         cycles.append(rgb(read_exr(tmp_path / f"c{seed}.exr")))
+    return from_runs(cycles), mitsuba
+
+
+def render_mitsuba(scene, tmp_path, mitsuba_spp, length):
+    """Export ``scene`` (path length ``length``) and render it with the tagged path tracer alone:
+    ``from_runs``' triple (a negative control needs no Cycles render of its changed scene)."""
+    package = export_scene(scene, bpy.context.evaluated_depsgraph_get(), tmp_path / "pkg", length)
     mitsuba = TaggedPath(load_scene(package), MITSUBA_SEED, spp_per_pass=min(mitsuba_spp, MITSUBA_PASS))
     while mitsuba.samples < mitsuba_spp:
         mitsuba.step()
     channels = mitsuba.result()
     mean, variance = (np.stack([channels[prefix + c] for c in "RGB"], -1).astype(np.float64)
                       for prefix in ("", "variance."))
-    return from_runs(cycles), (mean, variance, mitsuba.samples - 1)
+    return mean, variance, mitsuba.samples - 1
 
 
 def judge(first, second, false_failure=FALSE_FAILURE):

@@ -17,7 +17,7 @@ import math
 import pytest
 
 from testing import blender_parts as parts
-from testing.agreement import judge, render_both, summary
+from testing.agreement import judge, render_both, render_mitsuba, summary
 from tests.test_principled_agreement import CYCLES_SPP, LENGTH, MITSUBA_SPP, RESOLUTION, RUNS, _check
 
 pytestmark = pytest.mark.slow
@@ -62,6 +62,11 @@ def _render(scene, tmp_path):
     return render_both(scene, tmp_path, RUNS, 4 * CYCLES_SPP, 4 * MITSUBA_SPP, LENGTH)
 
 
+def _mitsuba(scene, tmp_path):
+    """The Mitsuba side alone, for a control scene whose Cycles render the test never uses."""
+    return render_mitsuba(scene, tmp_path, 4 * MITSUBA_SPP, LENGTH)
+
+
 def test_spot_blend_agrees_and_a_hard_edge_does_not(tmp_path):
     soft = _render(spot_scene(0.6), tmp_path / "soft")
     _check(*soft)
@@ -74,16 +79,16 @@ def test_spot_blend_agrees_and_a_hard_edge_does_not(tmp_path):
 def test_elliptic_area_light_agrees_and_its_axes_matter(tmp_path):
     oval = _render(ellipse_scene(1.0, 0.3), tmp_path / "oval")
     _check(*oval)
-    swapped = _render(ellipse_scene(0.3, 1.0), tmp_path / "swapped")
-    crossed = judge(oval[0], swapped[1])
+    swapped = _mitsuba(ellipse_scene(0.3, 1.0), tmp_path / "swapped")
+    crossed = judge(oval[0], swapped)
     assert not crossed["agree"], summary(crossed)
 
 
 def test_depth_of_field_agrees_and_a_pinhole_does_not(tmp_path):
     blurred = _render(dof_scene(), tmp_path / "dof")
     _check(*blurred)
-    sharp = _render(dof_scene(use_dof=False), tmp_path / "pinhole")
-    crossed = judge(blurred[0], sharp[1])
+    sharp = _mitsuba(dof_scene(use_dof=False), tmp_path / "pinhole")
+    crossed = judge(blurred[0], sharp)
     assert not crossed["agree"], summary(crossed)
 
 
