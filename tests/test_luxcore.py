@@ -104,7 +104,14 @@ def lux_renders(packages):
         if (algorithm, name) not in cache:
             exr = packages[name].parent / f"{name}_{algorithm}.exr"
             spp, chunks = RUNS[algorithm]
-            header = render_any(packages[name], algorithm, None, 3, exr, chunks=chunks, spp=spp)
+            threads = lux.THREADS
+            # One thread for Metropolis: its chains share work in thread order, so only one thread
+            # gives the same image for the same seed and work (test_metropolis_bias_is_within_its_bound).
+            lux.THREADS = 1 if algorithm == "lux_mlt" else threads
+            try:
+                header = render_any(packages[name], algorithm, None, 3, exr, chunks=chunks, spp=spp)
+            finally:
+                lux.THREADS = threads
             image = read_exr(exr)
             cache[algorithm, name] = rgb(image), rgb(image, "variance."), header, set(image.channels)
         return cache[algorithm, name]
@@ -209,9 +216,12 @@ def test_metropolis_bias_is_within_its_bound(name, reference, lux_renders):
     path-traced one.  The bound is measured, not derived, so this test states no false-failure
     rate: 14 renders of these scenes at 16-4096 spp per chunk gave ratios 0.985-1.045, and the
     chunk spread understates how much a ratio varies (two seeds differed by 4.6% where the chunks
-    gave a standard error of 0.3%).  Fixed seed and work do not fix the ratio: LuxCore's render
-    threads share the Metropolis chains' work in whatever order they run, and a quiet stress run
-    of the suite gave 1.080 on the edge card.  The bound is about twice the largest ratio seen."""
+    gave a standard error of 0.3%).  Fixed seed and work did not fix the ratio on two threads:
+    LuxCore's render threads share the Metropolis chains' work in whatever order they run (a quiet
+    stress run gave 1.080 on the edge card, a clean-clone ``make test`` 1.182).  The renders here
+    use one thread (``lux_renders``): two runs of the edge card then differed by 0.08% in the image
+    mean (still not bit for bit).  The bound is about twice the largest ratio seen on two threads
+    before that."""
     image, _, header, _ = lux_renders("lux_mlt", name)
     assert header["sampler"] == "METROPOLIS"
     ratio = image.mean() / reference(name)[0].mean()

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 import bpy
+from addon.core.blend import blend, firefly_weights
 from addon.core.model import Model, Tree, save_model
 from addon.export import export_scene
 from bench import testsplit
@@ -142,29 +143,33 @@ def _constant_model(path, weight, dataset):
 
 @pytest.mark.slow
 def test_test_split_scores_the_given_model(split, tmp_path, capsys):
-    """A model predicting 0.5 everywhere is the average: ratio exactly 1 on every scene, so it never
-    beats it; a model predicting 1 is A alone at budget T, whose error the test recomputes."""
+    """A model predicting a constant c is the blend of c, after the firefly rule the product applies
+    (``firefly_weights``), whose error the test recomputes: c = 0.5 is the average but where one
+    render has a firefly, c = 1 is A alone but where A has one."""
     root, dataset, _, _ = split
-    half = {f["name"]: f["value"] for f in
-            testsplit.evaluate(_constant_model(tmp_path / "half.npz", 0.5, dataset), root, TINY, SPLIT_SEEDS)}
-    assert set(half) == {"test_scenes_blend_lt_average", "test_scenes_blend_le_worse",
-                         "test_scenes_blend_lt_better_fulltime", "test_median_blend_over_average",
-                         "test_median_blend_over_expected_optimal", "test_scenes"}
-    assert half["test_scenes"] == 2 and half["test_scenes_blend_lt_average"] == 0.0
-    assert half["test_median_blend_over_average"] == 1.0
+    for c in (0.5, 1.0):
+        figures = {f["name"]: f["value"] for f in
+                   testsplit.evaluate(_constant_model(tmp_path / f"c{c}.npz", c, dataset), root, TINY, SPLIT_SEEDS)}
+        assert set(figures) == {"test_scenes_blend_lt_average", "test_scenes_blend_le_worse",
+                                "test_scenes_blend_lt_better_fulltime", "test_median_blend_over_average",
+                                "test_median_blend_over_expected_optimal", "test_scenes"}
+        assert figures["test_scenes"] == 2
+        ratios = []
+        for scene in dataset.scenes:
+            logs = []
+            for budget in dataset.budgets(scene):
+                captures = [dataset.load(scene, budget, run) for run in dataset.runs(scene, budget)]
+                blended = []
+                for capture in captures:
+                    valid = capture.features()[1]
+                    w = firefly_weights(np.where(valid, c, 0.5).astype(np.float32), capture.rgb_a, capture.rgb_b, valid)
+                    blended.append(errors(blend(w, capture.rgb_a, capture.rgb_b), capture.reference)[1])
+                average = np.mean([errors(0.5 * (c_.rgb_a + c_.rgb_b), c_.reference)[1] for c_ in captures])
+                logs.append(np.log(np.mean(blended) / average))
+            ratios.append(np.exp(np.mean(logs)))
+        assert figures["test_median_blend_over_average"] == pytest.approx(np.median(ratios), rel=1e-6)
+        assert figures["test_scenes_blend_lt_average"] == np.mean(np.array(ratios) < 1)
     assert "== test split" in capsys.readouterr().out
-    ones = {f["name"]: f["value"] for f in
-            testsplit.evaluate(_constant_model(tmp_path / "ones.npz", 1.0, dataset), root, TINY, SPLIT_SEEDS)}
-    ratios = []
-    for scene in dataset.scenes:
-        logs = []
-        for budget in dataset.budgets(scene):
-            captures = [dataset.load(scene, budget, run) for run in dataset.runs(scene, budget)]
-            a = np.mean([errors(c.rgb_a, c.reference)[1] for c in captures])
-            average = np.mean([errors(0.5 * (c.rgb_a + c.rgb_b), c.reference)[1] for c in captures])
-            logs.append(np.log(a / average))
-        ratios.append(np.exp(np.mean(logs)))
-    assert ones["test_median_blend_over_average"] == pytest.approx(np.median(ratios), rel=1e-9)
 
 
 def test_a_model_of_another_pair_is_refused(tmp_path):

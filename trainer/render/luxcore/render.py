@@ -35,6 +35,10 @@ import sys
 import tempfile
 import time
 
+# Render threads (tests set 1: LuxCore's Metropolis chains share work in thread order, so only a
+# single thread gives the same image for the same seed and work).
+THREADS = os.cpu_count() or 1
+
 import numpy as np
 
 from trainer.render.seeds import derived_seed
@@ -99,7 +103,7 @@ def render_config(algorithm, resolution, max_path_length, halt_s, seed, spp=0):
         "path.russianroulette.depth": no_roulette, "light.russianroulette.depth": no_roulette,
         "path.russianroulette.cap": 1.0, "light.russianroulette.cap": 1.0,
         "path.clamping.variance.maxvalue": 0.0, "path.clamping.pdf.value": 0.0,
-        "native.threads.count": os.cpu_count() or 1,
+        "native.threads.count": THREADS,
     }
     for i, output in enumerate(("RGB",) + tuple(AOV_GROUPS)):
         config[f"film.outputs.{i}.type"] = output
