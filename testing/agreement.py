@@ -74,13 +74,34 @@ def render_mitsuba(scene, tmp_path, mitsuba_spp, length):
     """Export ``scene`` (path length ``length``) and render it with the tagged path tracer alone:
     ``from_runs``' triple (a negative control needs no Cycles render of its changed scene)."""
     package = export_scene(scene, bpy.context.evaluated_depsgraph_get(), tmp_path / "pkg", length)
-    mitsuba = TaggedPath(load_scene(package), MITSUBA_SEED, spp_per_pass=min(mitsuba_spp, MITSUBA_PASS))
-    while mitsuba.samples < mitsuba_spp:
+    return tagged_path(package, mitsuba_spp)
+
+
+def tagged_path(package, spp):
+    """``from_runs``' triple of one tagged path-traced render of a package, ``spp`` samples."""
+    mitsuba = TaggedPath(load_scene(package), MITSUBA_SEED, spp_per_pass=min(spp, MITSUBA_PASS))
+    while mitsuba.samples < spp:
         mitsuba.step()
     channels = mitsuba.result()
     mean, variance = (np.stack([channels[prefix + c] for c in "RGB"], -1).astype(np.float64)
                       for prefix in ("", "variance."))
     return mean, variance, mitsuba.samples - 1
+
+
+def sppm_mean(package, photons, iterations, seed=3):
+    """SPPM's image mean per channel after ``iterations`` of ``photons`` (the measure scripts' check
+    against the tagged path tracer)."""
+    from trainer.render.mitsuba.sppm import SPPM
+    sppm = SPPM(load_scene(package), seed=seed, photons_per_iter=photons)
+    for _ in range(iterations):
+        sppm.step()
+    return np.stack([sppm.result()[c] for c in "RGB"], -1).mean(axis=(0, 1))
+
+
+def worst(judged):
+    """(|z|, limit) of ``judge``'s comparison nearest its limit."""
+    k = np.argmax(np.abs(judged["z"]) / judged["limit"])
+    return float(np.abs(judged["z"]).flat[k]), float(judged["limit"].flat[k])
 
 
 def judge(first, second, false_failure=FALSE_FAILURE):

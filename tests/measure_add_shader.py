@@ -25,11 +25,8 @@ ROOT = pathlib.Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from testing import blender_parts as parts  # noqa: E402
-from testing.agreement import MITSUBA_SEED, judge, render_both  # noqa: E402
+from testing.agreement import judge, render_both, sppm_mean, tagged_path, worst  # noqa: E402
 from tests.test_add_shader import DIFFUSE, add_material, add_scene  # noqa: E402
-from trainer.render.mitsuba.scene import load_scene  # noqa: E402
-from trainer.render.mitsuba.sppm import SPPM  # noqa: E402
-from trainer.render.mitsuba.tagged_path import TaggedPath  # noqa: E402
 
 RESOLUTION, RUNS, CYCLES_SPP, MITSUBA_SPP, LENGTH = 24, 6, 2048, 32768, 6
 SPPM_ITERATIONS, SPPM_PHOTONS = 64, 20000
@@ -70,47 +67,31 @@ def nested_scene(resolution):
 SCENES = {"rough": (add_scene, "Sum"), "delta": (delta_scene, "Sum"), "nested": (nested_scene, "Layered")}
 
 
-def _mitsuba(package, spp):
-    tracer = TaggedPath(load_scene(package), MITSUBA_SEED, spp_per_pass=128)
-    while tracer.samples < spp:
-        tracer.step()
-    channels = tracer.result()
-    mean, variance = (np.stack([channels[p + c] for c in "RGB"], -1).astype(np.float64) for p in ("", "variance."))
-    return mean, variance, tracer.samples - 1
 
 
-def _worst(judged):
-    k = np.argmax(np.abs(judged["z"]) / judged["limit"])
-    return float(np.abs(judged["z"]).flat[k]), float(judged["limit"].flat[k])
 
 
 def measure(name, folder, scale):
     build, material = SCENES[name]
     cycles, mitsuba = render_both(build(RESOLUTION), folder, RUNS, CYCLES_SPP * scale, MITSUBA_SPP * scale, LENGTH)
     ratio = cycles[0].mean(axis=(0, 1)) / mitsuba[0].mean(axis=(0, 1))
-    z, limit = _worst(judge(cycles, mitsuba))
+    z, limit = worst(judge(cycles, mitsuba))
     package = folder / "pkg"
-    sppm_ratio = _sppm(package) / mitsuba[0].mean(axis=(0, 1))
+    sppm_ratio = sppm_mean(package, SPPM_PHOTONS, SPPM_ITERATIONS) / mitsuba[0].mean(axis=(0, 1))
     scene_json = package / "scene.json"
     data = json.loads(scene_json.read_text())
     added = data["materials"][material]
     data["materials"][material] = added["layers"][0]
     scene_json.write_text(json.dumps(data))
-    baseline = _sppm(package) / _mitsuba(package, MITSUBA_SPP * scale // 4)[0].mean(axis=(0, 1))
+    baseline = sppm_mean(package, SPPM_PHOTONS, SPPM_ITERATIONS) / tagged_path(package, MITSUBA_SPP * scale // 4)[0].mean(axis=(0, 1))
     data["materials"][material] = dict(added, type="mix", factor=0.5)
     scene_json.write_text(json.dumps(data))
-    control_z, control_limit = _worst(judge(cycles, _mitsuba(package, MITSUBA_SPP * scale // 8)))
+    control_z, control_limit = worst(judge(cycles, tagged_path(package, MITSUBA_SPP * scale // 8)))
     print(f"{name}: Cycles / Mitsuba image {np.round(ratio, 4).tolist()}, max |z| {z:.2f} (limit {limit:.2f}); "
           f"SPPM / path {np.round(sppm_ratio, 4).tolist()} (first layer alone: {np.round(baseline, 4).tolist()}); "
           f"Mix 0.5 instead: max |z| {control_z:.1f} (limit {control_limit:.2f})", flush=True)
 
 
-def _sppm(package):
-    """SPPM's image mean per channel."""
-    sppm = SPPM(load_scene(package), seed=3, photons_per_iter=SPPM_PHOTONS)
-    for _ in range(SPPM_ITERATIONS):
-        sppm.step()
-    return np.stack([sppm.result()[c] for c in "RGB"], -1).mean(axis=(0, 1))
 
 
 def main():

@@ -25,10 +25,8 @@ ROOT = pathlib.Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from blend_files.material_board import board  # noqa: E402
-from testing.agreement import judge, render_both  # noqa: E402
-from tests.test_principled_coat import BOARD_CONTROLS, _mitsuba, control_packages  # noqa: E402
-from trainer.render.mitsuba.scene import load_scene  # noqa: E402
-from trainer.render.mitsuba.sppm import SPPM  # noqa: E402
+from testing.agreement import judge, render_both, sppm_mean, tagged_path, worst  # noqa: E402
+from tests.test_principled_coat import BOARD_CONTROLS, control_packages  # noqa: E402
 
 RESOLUTION, RUNS, CYCLES_SPP, MITSUBA_SPP, LENGTH = 24, 6, 2048, 32768, 6
 SPPM_ITERATIONS, SPPM_PHOTONS = 64, 20000
@@ -40,17 +38,8 @@ VARIANTS = {
 }
 
 
-def _worst(judged):
-    k = np.argmax(np.abs(judged["z"]) / judged["limit"])
-    return float(np.abs(judged["z"]).flat[k]), float(judged["limit"].flat[k])
 
 
-def _sppm(package):
-    """SPPM's image mean per channel."""
-    sppm = SPPM(load_scene(package), seed=3, photons_per_iter=SPPM_PHOTONS)
-    for _ in range(SPPM_ITERATIONS):
-        sppm.step()
-    return np.stack([sppm.result()[c] for c in "RGB"], -1).mean(axis=(0, 1))
 
 
 def _board(name):
@@ -69,13 +58,13 @@ def measure(name, folder, scale):
     scene, kind = _board(name)
     cycles, mitsuba = render_both(scene, folder, RUNS, CYCLES_SPP * scale, MITSUBA_SPP * scale, LENGTH)
     ratio = cycles[0].mean(axis=(0, 1)) / mitsuba[0].mean(axis=(0, 1))
-    z, limit = _worst(judge(cycles, mitsuba))
+    z, limit = worst(judge(cycles, mitsuba))
     package = folder / "pkg"
-    sppm_ratio = _sppm(package) / mitsuba[0].mean(axis=(0, 1))
+    sppm_ratio = sppm_mean(package, SPPM_PHOTONS, SPPM_ITERATIONS) / mitsuba[0].mean(axis=(0, 1))
     controls = []
     for copy in control_packages(package, BOARD_CONTROLS[kind]):
-        control = _mitsuba(copy, MITSUBA_SPP * scale // 8)
-        control_z, control_limit = _worst(judge(cycles, control))
+        control = tagged_path(copy, MITSUBA_SPP * scale // 8)
+        control_z, control_limit = worst(judge(cycles, control))
         control_ratio = cycles[0].mean(axis=(0, 1)) / control[0].mean(axis=(0, 1))
         controls.append(f"{copy.name}: image {np.round(control_ratio, 4).tolist()}, max |z| {control_z:.1f} "
                         f"(limit {control_limit:.2f})")

@@ -27,51 +27,32 @@ import numpy as np
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from testing.agreement import MITSUBA_SEED, judge, render_both  # noqa: E402
+from testing.agreement import judge, render_both, sppm_mean, tagged_path, worst  # noqa: E402
 from tests.test_spot_radius import SPOT_LENGTH, as_point_spot, spot_scene  # noqa: E402
-from trainer.render.mitsuba.scene import load_scene  # noqa: E402
-from trainer.render.mitsuba.sppm import SPPM  # noqa: E402
-from trainer.render.mitsuba.tagged_path import TaggedPath  # noqa: E402
 
 RESOLUTION, RUNS, CYCLES_SPP, MITSUBA_SPP = 24, 6, 2048, 32768
 SPPM_ITERATIONS, SPPM_PHOTONS = 64, 20000
 SCENES = {"lit": {}, "seen": {"tilt_deg": (-54, 0, 0), "visible_camera": True}}
 
 
-def _mitsuba(package, spp):
-    tracer = TaggedPath(load_scene(package), MITSUBA_SEED, spp_per_pass=128)
-    while tracer.samples < spp:
-        tracer.step()
-    channels = tracer.result()
-    mean, variance = (np.stack([channels[p + c] for c in "RGB"], -1).astype(np.float64) for p in ("", "variance."))
-    return mean, variance, tracer.samples - 1
 
 
-def _worst(judged):
-    k = np.argmax(np.abs(judged["z"]) / judged["limit"])
-    return float(np.abs(judged["z"]).flat[k]), float(judged["limit"].flat[k])
 
 
-def _sppm(package):
-    """SPPM's image mean per channel."""
-    sppm = SPPM(load_scene(package), seed=3, photons_per_iter=SPPM_PHOTONS)
-    for _ in range(SPPM_ITERATIONS):
-        sppm.step()
-    return np.stack([sppm.result()[c] for c in "RGB"], -1).mean(axis=(0, 1))
 
 
 def measure(name, folder, scale, length):
     cycles, mitsuba = render_both(spot_scene(RESOLUTION, **SCENES[name]), folder, RUNS, CYCLES_SPP * scale,
                                   MITSUBA_SPP * scale, length)
     ratio = cycles[0].mean(axis=(0, 1)) / mitsuba[0].mean(axis=(0, 1))
-    z, limit = _worst(judge(cycles, mitsuba))
+    z, limit = worst(judge(cycles, mitsuba))
     package = folder / "pkg"
-    sppm_ratio = _sppm(package) / mitsuba[0].mean(axis=(0, 1))
+    sppm_ratio = sppm_mean(package, SPPM_PHOTONS, SPPM_ITERATIONS) / mitsuba[0].mean(axis=(0, 1))
     point = shutil.copytree(package, folder / "point")
     as_point_spot(point)
-    point_mitsuba = _mitsuba(point, MITSUBA_SPP * scale // 8)
-    control_z, control_limit = _worst(judge(cycles, point_mitsuba))
-    baseline = _sppm(point) / point_mitsuba[0].mean(axis=(0, 1))
+    point_mitsuba = tagged_path(point, MITSUBA_SPP * scale // 8)
+    control_z, control_limit = worst(judge(cycles, point_mitsuba))
+    baseline = sppm_mean(point, SPPM_PHOTONS, SPPM_ITERATIONS) / point_mitsuba[0].mean(axis=(0, 1))
     print(f"{name}, length {length}: Cycles / Mitsuba image {np.round(ratio, 4).tolist()}, max |z| {z:.2f} (limit {limit:.2f}); "
           f"SPPM / path {np.round(sppm_ratio, 4).tolist()} (radius-0 spot: {np.round(baseline, 4).tolist()}); "
           f"radius-0 spot in Mitsuba: max |z| {control_z:.1f} (limit {control_limit:.2f})", flush=True)

@@ -27,13 +27,12 @@ from addon.export.materials import Unsupported, gather_material  # noqa: E402
 from blend_files.material_board import board  # noqa: E402
 from testing import blender_parts as parts  # noqa: E402
 from testing import packages as scenes  # noqa: E402
-from testing.agreement import MITSUBA_SEED, judge, render_both, summary  # noqa: E402
+from testing.agreement import judge, render_both, summary, tagged_path  # noqa: E402
 from testing.bsdf_checks import check_sampling, interactions  # noqa: E402
 from tests.test_principled import _hemisphere  # noqa: E402
 from tests.test_principled_agreement import CYCLES_SPP, LENGTH, MITSUBA_SPP, RESOLUTION, RUNS, _check  # noqa: E402
 from trainer.render.luxcore.scene import convert as luxcore_convert  # noqa: E402
 from trainer.render.mitsuba.scene import CAMERA_PATH_MODE, LIGHT_PATH_MODE, load_scene  # noqa: E402
-from trainer.render.mitsuba.tagged_path import TaggedPath  # noqa: E402
 
 GLOW = {"Emission Color": (1.0, 0.5, 0.25, 1.0), "Emission Strength": 2.0}
 
@@ -55,16 +54,6 @@ def _mix_of(first, second):
         tree.links.new(node.outputs[0], mix.inputs[1 + i])
     tree.links.new(mix.outputs[0], tree.nodes.new("ShaderNodeOutputMaterial").inputs["Surface"])
     return material
-
-
-def _mitsuba(package_dir, spp):
-    """One tagged path tracer render of the package: ``from_runs``' (mean, variance, dof)."""
-    tracer = TaggedPath(load_scene(package_dir), MITSUBA_SEED, spp_per_pass=min(spp, 128))
-    while tracer.samples < spp:
-        tracer.step()
-    channels = tracer.result()
-    mean, variance = (np.stack([channels[p + c] for c in "RGB"], -1).astype(np.float64) for p in ("", "variance."))
-    return mean, variance, tracer.samples - 1
 
 
 def _replace(package_dir, name, edit):
@@ -307,5 +296,5 @@ def test_cycles_and_mitsuba_agree_on_a_tinted_coat_beside_an_emitting_panel(tmp_
     cycles, mitsuba = render_both(board("coat", RESOLUTION), tmp_path, RUNS, CYCLES_SPP, MITSUBA_SPP, LENGTH)
     _check(cycles, mitsuba)
     for control in control_packages(tmp_path / "pkg", BOARD_CONTROLS["coat"]):
-        crossed = judge(cycles, _mitsuba(control, MITSUBA_SPP // 8))
+        crossed = judge(cycles, tagged_path(control, MITSUBA_SPP // 8))
         assert not crossed["agree"], f"{control.name}: {summary(crossed)}"
