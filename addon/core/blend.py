@@ -13,12 +13,12 @@ float64 (a 1e30 pixel squared or subtracted stays finite).  Defined cases:
 | both non-finite                              | 0.5                       | w Ia + (1-w) Ib (IEEE: stays non-finite) |
 | reference I non-finite                       | 0.5                       |                           |
 
-Negative values (signed estimators) are ordinary numbers in the formula.
-
-``firefly_weights`` is the rule applied to every predicted weight map (issue 17, "robust blends"): a
-pixel that is a firefly in one render and not in the other takes the other render (see there).  With the default
+Negative values (signed estimators) are ordinary numbers in the formula.  With the default
 ``per_channel=False`` weights are computed on luminance and one weight per pixel blends R, G, B; the
 luminance of the blend is then exactly the blend of the luminances, so eq. 8 holds for luminance.
+
+``firefly_weights`` is the rule applied to every predicted weight map (issue 17, "robust blends"): a
+pixel that is a firefly in one render and not in the other takes the other render (see there).
 """
 
 import numpy as np
@@ -145,9 +145,8 @@ def firefly_weights(w, Ia, Ib, valid=None):
     the blend takes it (the forest's weights leak fireflies through small weights).  Luminance decides;
     NaN and +-Inf (and a luminance beyond float32's range) count as 0 (``blend`` already takes the
     other render there), negative values are never fireflies, 1e30 is a number like any other; an
-    all-black pair has none.  ``floor`` is
-    ``FIREFLY_FLOOR`` x the larger of the two images' median luminance (the smallest positive float32
-    when both are <= 0).
+    all-black pair has none.  ``floor`` is ``FIREFLY_FLOOR`` x the larger of the two images' median
+    luminance (the smallest positive float32 when both are <= 0).
     """
     w = np.asarray(w, dtype=np.float32)
     with np.errstate(over="ignore", invalid="ignore"):  # float32 (fast): beyond ~1e38 a sum is inf, counted as 0
