@@ -77,9 +77,9 @@ def render_mitsuba(scene, tmp_path, mitsuba_spp, length):
     return tagged_path(package, mitsuba_spp)
 
 
-def tagged_path(package, spp):
+def tagged_path(package, spp, seed=MITSUBA_SEED):
     """``from_runs``' triple of one tagged path-traced render of a package, ``spp`` samples."""
-    mitsuba = TaggedPath(load_scene(package), MITSUBA_SEED, spp_per_pass=min(spp, MITSUBA_PASS))
+    mitsuba = TaggedPath(load_scene(package), seed, spp_per_pass=min(spp, MITSUBA_PASS))
     while mitsuba.samples < spp:
         mitsuba.step()
     channels = mitsuba.result()

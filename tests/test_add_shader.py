@@ -23,7 +23,7 @@ from addon.core import scene_package as sp  # noqa: E402
 from addon.export.materials import Unsupported, gather_material  # noqa: E402
 from testing import blender_parts as parts  # noqa: E402
 from testing import packages as scenes  # noqa: E402
-from testing.agreement import MITSUBA_SEED, judge, render_both, summary  # noqa: E402
+from testing.agreement import judge, render_both, summary, tagged_path  # noqa: E402
 from testing.bsdf_checks import check_sampling, interactions, sampled  # noqa: E402
 from tests.test_principled_agreement import CYCLES_SPP, LENGTH, MITSUBA_SPP, RESOLUTION, RUNS, _check  # noqa: E402
 from trainer.render.luxcore.scene import convert as luxcore_convert  # noqa: E402
@@ -224,9 +224,5 @@ def test_cycles_and_mitsuba_agree_on_an_add_shader(tmp_path):
     data = json.loads(scene_json.read_text())
     data["materials"]["Sum"].update(type="mix", factor=0.5)
     scene_json.write_text(json.dumps(data))
-    tracer = TaggedPath(load_scene(tmp_path / "pkg"), MITSUBA_SEED, spp_per_pass=128)
-    tracer.step()
-    channels = tracer.result()
-    mixed = tuple(np.stack([channels[p + c] for c in "RGB"], -1).astype(np.float64) for p in ("", "variance."))
-    crossed = judge(cycles, (*mixed, tracer.samples - 1))
+    crossed = judge(cycles, tagged_path(tmp_path / "pkg", 128))
     assert not crossed["agree"], summary(crossed)

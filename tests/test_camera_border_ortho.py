@@ -24,7 +24,7 @@ import pytest
 
 from addon.core import scene_package as sp
 from testing import blender_parts as parts
-from testing.agreement import from_runs, judge, render_both, summary
+from testing.agreement import judge, render_both, summary, tagged_path
 from tests.test_principled_agreement import CYCLES_SPP, LENGTH, MITSUBA_SPP, RUNS, _check
 
 pytestmark = pytest.mark.slow
@@ -89,27 +89,18 @@ def test_cycles_crop_is_the_window_of_the_full_frame(tmp_path):
 
 
 def test_border_crop_agrees_between_cycles_and_mitsuba(tmp_path):
-    from trainer.render.mitsuba.scene import load_scene
-    from trainer.render.mitsuba.tagged_path import TaggedPath
     cycles, mitsuba = render_both(border_scene(), tmp_path / "crop", RUNS, CYCLES_SPP, MITSUBA_SPP, LENGTH)
     assert cycles[0].shape == mitsuba[0].shape == (CROP[3], CROP[2], 3)
     _check(cycles, mitsuba)
     # The Mitsuba crop against the same window of a full Mitsuba frame (independent samples).
     scene = border_scene()
     scene.render.use_border = False
-    full = TaggedPath(load_scene(_export(scene, tmp_path / "full")), 7, spp_per_pass=128)
-    while full.samples < MITSUBA_SPP // 4:
-        full.step()
-    channels = full.result()
-    mean, variance = (_window(np.stack([channels[p + c] for c in "RGB"], -1).astype(np.float64))
-                      for p in ("", "variance."))
-    judged = judge(mitsuba, (mean, variance, full.samples - 1))
+    *frame, dof = tagged_path(_export(scene, tmp_path / "full"), MITSUBA_SPP // 4, seed=7)
+    judged = judge(mitsuba, (*(_window(a) for a in frame), dof))
     assert judged["agree"], summary(judged)
     # Negative control: the window read with y from the bottom (Blender's own border convention).
     x, y, w, h = CROP
-    flipped = tuple(_window(a, (x, FRAME[1] - y - h, w, h)) for a in
-                    (np.stack([channels[p + c] for c in "RGB"], -1).astype(np.float64) for p in ("", "variance.")))
-    crossed = judge(mitsuba, (*flipped, full.samples - 1))
+    crossed = judge(mitsuba, (*(_window(a, (x, FRAME[1] - y - h, w, h)) for a in frame), dof))
     assert not crossed["agree"], summary(crossed)
 
 

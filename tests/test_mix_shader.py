@@ -5,7 +5,6 @@ Cycles, so that test can see a wrong factor."""
 
 import json
 
-import numpy as np
 import pytest
 
 bpy = pytest.importorskip("bpy")
@@ -13,9 +12,7 @@ bpy = pytest.importorskip("bpy")
 from addon.core.scene_package import ScenePackageError, load_package  # noqa: E402
 from addon.export.materials import Unsupported, gather_material  # noqa: E402
 from testing import blender_scenes  # noqa: E402
-from testing.agreement import MITSUBA_SEED, judge, render_both, summary  # noqa: E402
-from trainer.render.mitsuba.scene import load_scene  # noqa: E402
-from trainer.render.mitsuba.tagged_path import TaggedPath  # noqa: E402
+from testing.agreement import judge, render_both, summary, tagged_path  # noqa: E402
 
 
 def _mix_material(first, second, fac=0.3):
@@ -89,10 +86,5 @@ def test_swapped_layers_are_seen_by_the_agreement_check(tmp_path):
     package = tmp_path / "pkg"
     _edited(package, lambda materials: materials["HalfGlossy"].__setitem__(
         "layers", materials["HalfGlossy"]["layers"][::-1]))
-    tracer = TaggedPath(load_scene(package), MITSUBA_SEED, spp_per_pass=128)
-    while tracer.samples < 1536:
-        tracer.step()
-    channels = tracer.result()
-    swapped = tuple(np.stack([channels[p + c] for c in "RGB"], -1).astype(np.float64) for p in ("", "variance."))
-    judged = judge(cycles, (*swapped, tracer.samples - 1))
+    judged = judge(cycles, tagged_path(package, 1536))
     assert not judged["agree"], summary(judged)
