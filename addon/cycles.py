@@ -124,7 +124,7 @@ def render_cycles(scene, out_exr, time_s=None, samples=None, seed=0, max_path_le
         with _saved_settings(scene, layer):
             _apply(scene.render, _RENDER_SETTINGS)
             for owner in _terminator_owners(scene):
-                _apply(owner, {name: 0.0 for name in _TERMINATOR if hasattr(owner, name)})
+                _apply(owner, {name: value for name, value in _TERMINATOR.items() if hasattr(owner, name)})
             _enable_passes(scene, layer)
             render = _Renderer(scene, layer, tmp, _Progress(progress, time_s, samples))
             if variance:

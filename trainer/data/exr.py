@@ -17,7 +17,7 @@ import OpenEXR
 from addon.core.atomic import atomic_path
 from addon.core.scene_package import MAX_PIXELS
 
-# ZIP (de)compression on every core: reading a 1920x1080 Cycles + Mitsuba pair took 3.2 s on one
+# zlib (de)compression on every core: reading a 1920x1080 Cycles + Mitsuba pair took 3.2 s on one
 # thread of 2 cores, 1.7 s on two.
 OpenEXR.set_global_thread_count(os.cpu_count() or 1)
 # OpenEXR stores a Python int as a 32-bit attribute and silently wraps larger ones.
