@@ -48,6 +48,7 @@ fuzz-service: $(STAMP)
 bench: $(STAMP)
 	$(PY) -m trainer bench
 	$(PY) -m bench.blender
+	$(PY) -m addon.bench
 
 clean:
 	rm -rf $(VENV) .blender-user .pytest_cache build out bench-out

@@ -1,4 +1,5 @@
-"""A user's first try: ``addon/batch.py`` on Blender's factory startup scene, saved as it comes.
+"""A user's first try: ``addon/batch.py`` on Blender's factory startup scene, saved as it comes, and
+on one whose every material is a node as Blender creates it (Principled, Glass, Glossy).
 
 The scene has a cube with Blender's default Principled BSDF (Multiscatter GGX), a 1000 W point
 light of radius 0.1 with Soft Falloff, hidden from the camera, and a grey world.  Only the
@@ -29,8 +30,27 @@ OUTPUTS = ("A.exr", "B.exr", "weights.exr", "blended.exr", "blended.png", "summa
 pytestmark = pytest.mark.slow
 
 
-def test_batch_job_on_the_factory_startup_scene(tmp_path):
-    factory_startup(48, 27)
+def _default_nodes_scene():
+    """The factory scene whose cube keeps its default Principled BSDF, beside a ball and a ring whose
+    materials are a Glass and a Glossy BSDF node exactly as Blender creates them (Multiscatter GGX;
+    the glass smooth, Roughness 0; the glossy at Roughness 0.5)."""
+    scene = factory_startup(48, 27)
+    for kind, location, add in (("Glass", (-2.2, 0.5, 0.0), bpy.ops.mesh.primitive_uv_sphere_add),
+                                ("Glossy", (2.2, 0.5, 0.0), bpy.ops.mesh.primitive_torus_add)):
+        add(location=location)
+        material = bpy.data.materials.new(kind)
+        tree = material.node_tree
+        tree.nodes.remove(tree.nodes["Principled BSDF"])
+        node = tree.nodes.new(f"ShaderNodeBsdf{kind}")
+        tree.links.new(node.outputs[0], tree.nodes["Material Output"].inputs["Surface"])
+        bpy.context.active_object.data.materials.append(material)
+    return scene
+
+
+@pytest.mark.parametrize("build", [lambda: factory_startup(48, 27), _default_nodes_scene],
+                         ids=["factory_startup", "default_nodes"])
+def test_batch_job_on_blenders_defaults(tmp_path, build):
+    build()
     blend = tmp_path / "factory.blend"
     bpy.ops.wm.save_as_mainfile(filepath=str(blend))
     out = tmp_path / "out"
