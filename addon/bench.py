@@ -23,7 +23,9 @@ as ``stderr_<feature>`` (at the defaults, 4 runs of 2048 samples, 0.4% in the no
 coat's; about 20 minutes on two cores).
 
 The Mitsuba renders come from the service (started here on the work folder, as ``batch.py`` does),
-so this module imports only what the add-on does.
+so this module imports only what the add-on does.  It needs the repository (the board, the trainer),
+so the extension zip leaves it out (``blender_manifest.toml``, ``paths_exclude_pattern``); the other
+benches are in ``bench/``.
 """
 
 import argparse
@@ -74,20 +76,18 @@ VARIANTS = {"board": None, "dof": _dof, "ortho": _ortho, "border": _border}
 def feature_labels(scene, depsgraph):
     """(H, W) int labels of the pixel centres' first hits, and the feature name of each label
     (-1: no feature).  Blender's pinhole camera; row 0 is the top of the image."""
-    from mathutils import Vector
-
     render = scene.render
     scale = render.resolution_percentage / 100
     width, height = int(render.resolution_x * scale), int(render.resolution_y * scale)
     camera = scene.camera
-    top_right, _, bottom_left, top_left = camera.data.view_frame(scene=scene)
-    origin, rotation = camera.matrix_world.translation, camera.matrix_world.to_3x3()
+    top_right, _, bottom_left, top_left = (np.array(corner) for corner in camera.data.view_frame(scene=scene))
+    origin, rotation = tuple(camera.matrix_world.translation), np.array(camera.matrix_world.to_3x3())
     names, labels = [], np.full((height, width), -1, np.int32)
     for row in range(height):
         for column in range(width):
             u, v = (column + 0.5) / width, (row + 0.5) / height
-            local = top_left + (top_right - top_left) * u + (bottom_left - top_left) * v
-            hit, _, _, _, obj, _ = scene.ray_cast(depsgraph, origin, (rotation @ Vector(local)).normalized())
+            direction = rotation @ (top_left + (top_right - top_left) * u + (bottom_left - top_left) * v)
+            hit, _, _, _, obj, _ = scene.ray_cast(depsgraph, origin, tuple(direction / np.linalg.norm(direction)))
             name = (obj.original.get(FEATURE) if hit else WORLD)
             if name is not None:
                 if name not in names:
