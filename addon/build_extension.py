@@ -2,9 +2,9 @@
 
 The repository keeps the manifest at its root and the add-on in ``addon/``; an extension zip needs
 the manifest and the add-on's ``__init__.py`` side by side at its root.  This stages the two into a
-temporary folder (the manifest's ``paths_exclude_pattern`` then drops caches, this file and ``bench.py``, which
-needs the repository) and
-runs ``blender_ext.py build --source-dir`` and ``validate`` on it.
+temporary folder (the manifest's ``paths_exclude_pattern`` then drops caches, this file and
+``bench.py``, which needs the repository) and runs ``blender_ext.py build --source-dir`` and
+``validate`` on it.
 
     python addon/build_extension.py [--out build/<id>-<version>.zip] [--blender-ext PATH]
 
