@@ -47,6 +47,9 @@ BOARDS = {
     # panel glows as the emission board's does.
     "coat": {"Base Color": (0.7, 0.15, 0.1, 1.0), "Coat Weight": 1.0, "Coat Roughness": 0.15,
              "Coat Tint": (1.0, 0.85, 0.6, 1.0)},
+    # Partial transmission over a little metal: 0.2 metal + 0.8 x (0.5 rough glass + 0.5 default layers).
+    "transmission_partial": {"Transmission Weight": 0.5, "Metallic": 0.2, "Base Color": (0.9, 0.6, 0.35, 1.0),
+                             "Roughness": 0.45},
 }
 # Glossy and Glass nodes with the given inputs (rough: their Multiscatter GGX matters).
 NODE_BOARDS = {

@@ -59,7 +59,7 @@ def test_diffuse_roughness_becomes_oren_nayar(tmp_path):
 
 
 @pytest.mark.parametrize("inputs, needle", [
-    ({"Transmission Weight": 0.3}, "Transmission Weight 0.3; only 0 or 1"),
+    ({"Transmission Weight": 0.3, "Roughness": 0.0}, "its smooth glass lobe beside the diffuse and specular"),
     ({"Coat Weight": 0.5}, "Coat Roughness 0.03 (Blender's default is 0.03); at least 0.0316"),
     ({"Sheen Weight": 0.2}, "Sheen Weight = 0.2"),
     ({"Alpha": 0.5}, "Alpha = 0.5"),

@@ -42,8 +42,8 @@ def test_smooth_principled_glass_agrees_and_is_not_a_glass_node(tmp_path):
 
 
 @pytest.mark.parametrize("inputs, reason", [
-    ({"Transmission Weight": 0.5}, "Transmission Weight 0.5; only 0 or 1"),
-    ({"Transmission Weight": 1.0, "Metallic": 0.3}, "a metallic glass"),
+    ({"Transmission Weight": 0.5, "Roughness": 0.0}, "Transmission Weight 0.5 and Roughness 0: its smooth glass"),
+    ({"Transmission Weight": 1.0, "Metallic": 0.3, "Roughness": 0.0}, "smooth glass lobe beside the metal"),
     ({"Transmission Weight": 1.0, "Specular Tint": (1.0, 0.5, 0.5, 1.0)}, "only white is supported"),
     ({"Transmission Weight": 1.0, "IOR": 1.0}, "IOR 1; it must be > 1"),
 ])

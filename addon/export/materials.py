@@ -152,7 +152,8 @@ def _principled(node, textures):
     """A Lambertian ``diffuse`` when the specular layer is off (Metallic 0, Specular IOR Level 0),
     Diffuse Roughness is 0, nothing is emitted and there is no coat, else a ``principled`` material
     (coat, metal, dielectric specular and diffuse, as Cycles layers them, and its emission: a
-    constant Emission Color x Strength)."""
+    constant Emission Color x Strength); with a Transmission Weight, the glass (``dielectric``) or
+    mixes of it with those layers."""
     wrong = [f"{name} = {_value(node, name):g}" for name, want in _PRINCIPLED_OFF.items()
              if _value(node, name) != want]
     if wrong:
@@ -164,15 +165,23 @@ def _principled(node, textures):
         _emitted(node, "Emission Color", "Emission Strength")
     emits = max(radiance) > 0.0
     coat = _principled_coat(node, emits)
-    transmission = _value(node, "Transmission Weight")
+    transmission = min(max(_value(node, "Transmission Weight"), 0.0), 1.0)   # Cycles saturates it
     if transmission > 0.0:
         if emits or coat:
             what = "emits" if emits else "has a coat"
             raise Unsupported(f"Principled BSDF {node.name!r} {what} and has Transmission Weight {transmission:g}; "
                               f"{'an emitting' if emits else 'a coated'} glass is not supported")
-        return _principled_glass(node, transmission)
+        return _principled_transmissive(node, transmission, textures)
+    return _principled_layers(node, textures, _value(node, "Metallic"), radiance, coat)
+
+
+def _principled_layers(node, textures, metallic, radiance=(0.0, 0.0, 0.0), coat=None):
+    """The closures of Transmission Weight 0 at ``metallic``: a Lambertian ``diffuse`` when the
+    specular layer is off, nothing is emitted and there is no coat, else a ``principled``."""
+    coat = coat or {}
+    emits = max(radiance) > 0.0
     base = _color(node.inputs["Base Color"], textures)
-    metallic, level = _value(node, "Metallic"), _value(node, "Specular IOR Level")
+    level = _value(node, "Specular IOR Level")
     sigma = min(max(_value(node, "Diffuse Roughness"), 0.0), 1.0)
     if metallic == 0.0 and level == 0.0:
         if sigma == 0.0 and not emits and not coat:
@@ -196,6 +205,27 @@ def _principled(node, textures):
                     specular_ior_level=level, specular_tint=tuple(float(c) for c in tint.default_value[:3]),
                     multiscatter=_PRINCIPLED_DISTRIBUTIONS[node.distribution], diffuse_roughness=sigma,
                     radiance=radiance, **coat)
+
+
+def _principled_transmissive(node, transmission, textures):
+    """Transmission Weight t > 0 (Metallic m): Cycles' closures are m x metal + (1 - m) t x glass +
+    (1 - m)(1 - t) x (specular + diffuse), each closure set up as at t = 0 or t = 1 alone (the
+    weights only scale them), so the package's mixes reproduce the sum exactly: a mix of factor t
+    of the t = 0 layers and the glass, inside a mix of factor m with the metal (Metallic 1)."""
+    glass = _principled_glass(node)
+    metallic = min(max(_value(node, "Metallic"), 0.0), 1.0)
+    if (transmission < 1.0 or metallic > 0.0) and glass.delta():
+        beside = "the diffuse and specular layers" if transmission < 1.0 else "the metal"
+        raise Unsupported(f"Principled BSDF {node.name!r} has Transmission Weight {transmission:g} and Roughness "
+                          f"{glass.roughness:g}: its smooth glass lobe beside {beside} is a BSDF with delta and "
+                          f"non-delta lobes, which SPPM cannot gather (give it a Roughness of at least "
+                          f"{SMOOTH_ALPHA ** 0.5:.4f})")
+    surface = glass
+    if transmission < 1.0:
+        surface = Material("mix", factor=transmission, layers=(_principled_layers(node, textures, 0.0), glass))
+    if metallic > 0.0:
+        surface = Material("mix", factor=metallic, layers=(surface, _principled_layers(node, textures, 1.0)))
+    return surface
 
 
 def _principled_coat(node, emits):
@@ -227,14 +257,11 @@ def _principled_coat(node, emits):
             "coat_tint": tuple(max(float(c), 0.0) for c in tint.default_value[:3])}
 
 
-def _principled_glass(node, transmission):
-    """Transmission Weight 1: Cycles' Principled glass closure alone (its diffuse and specular
-    layers get weight 1 - 1 = 0): reflection with the dielectric Fresnel in white, refraction tinted
-    by sqrt(Base Color) at each crossing, GGX of Roughness^2 with the node's distribution."""
-    if transmission < 1.0:
-        raise Unsupported(f"Principled BSDF {node.name!r} has Transmission Weight {transmission:g}; only 0 or 1 "
-                          "(between them it mixes glass with the diffuse base: not supported)")
-    _require_value(node, "Metallic", 0.0, "a metallic glass mixes a metal with the glass")
+def _principled_glass(node):
+    """Cycles' Principled glass closure (Transmission Weight 1 alone: the layers below it get weight
+    1 - 1 = 0): reflection with the dielectric Fresnel of IOR (not Specular IOR Level's) in white,
+    refraction tinted by sqrt(Base Color) at each crossing, GGX of Roughness^2 with the node's
+    distribution."""
     tint = node.inputs["Specular Tint"]
     if tint.is_linked or tuple(tint.default_value[:3]) != (1.0, 1.0, 1.0):
         raise Unsupported(f"Principled BSDF {node.name!r} is a glass with a Specular Tint; only white is supported")
