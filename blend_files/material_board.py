@@ -50,6 +50,8 @@ BOARDS = {
     # Partial transmission over a little metal: 0.2 metal + 0.8 x (0.5 rough glass + 0.5 default layers).
     "transmission_partial": {"Transmission Weight": 0.5, "Metallic": 0.2, "Base Color": (0.9, 0.6, 0.35, 1.0),
                              "Roughness": 0.45},
+    # Alpha 0.5 over the default layers: half the light passes the block and the panel unscattered.
+    "alpha": {"Base Color": (0.3, 0.6, 0.8, 1.0), "Alpha": 0.5},
 }
 # Glossy and Glass nodes with the given inputs (rough: their Multiscatter GGX matters).
 NODE_BOARDS = {
@@ -63,7 +65,9 @@ PANELS = {"oren_nayar": lambda: parts.bsdf_material("Felt", "ShaderNodeBsdfDiffu
           # too noisy for a test-sized render.
           "glass_principled_smooth": lambda: parts.bsdf_material("Card", "ShaderNodeBsdfDiffuse",
                                                                  Color=(0.7, 0.7, 0.7, 1.0)),
-          "coat": lambda: parts.principled("Emission", **BOARDS["emission"])}
+          "coat": lambda: parts.principled("Emission", **BOARDS["emission"]),
+          # The partly transmissive block before the alpha board's panel (one board for both: the tests' time is short).
+          "transmission_partial": lambda: parts.principled("Alpha", **BOARDS["alpha"])}
 
 
 def _border(scene):

@@ -103,7 +103,7 @@ def test_emission_is_the_principled_material_with_its_radiance():
 
 @pytest.mark.parametrize("inputs, reason", [
     ({**GLOW, "Transmission Weight": 1.0}, "emits and has Transmission Weight 1; an emitting glass"),
-    ({"Emission Strength": 1.0, "Emission Color": (2.0, 1.0, 0.5, 1.0), "Alpha": 0.5}, "Alpha = 0.5"),
+    ({"Emission Strength": 1.0, "Emission Color": (2.0, 1.0, 0.5, 1.0), "Alpha": 0.5}, "emits and has Alpha 0.5"),
 ])
 def test_emission_it_cannot_reproduce_is_refused(inputs, reason):
     with pytest.raises(Unsupported, match=reason):

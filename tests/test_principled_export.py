@@ -62,7 +62,7 @@ def test_diffuse_roughness_becomes_oren_nayar(tmp_path):
     ({"Transmission Weight": 0.3, "Roughness": 0.0}, "its smooth glass lobe beside the diffuse and specular"),
     ({"Coat Weight": 0.5}, "Coat Roughness 0.03 (Blender's default is 0.03); at least 0.0316"),
     ({"Sheen Weight": 0.2}, "Sheen Weight = 0.2"),
-    ({"Alpha": 0.5}, "Alpha = 0.5"),
+    ({"Alpha": 0.5, "Emission Strength": 1.0}, "emits and has Alpha 0.5"),
     ({"Roughness": 0.0}, "Roughness 0; at least 0.0316"),
 ])
 def test_unsupported_principled_settings_are_named(tmp_path, inputs, needle):

@@ -22,14 +22,14 @@ import numpy as np
 from .atomic import atomic_path
 
 FORMAT = "autoblend-scene"
-VERSION = 8
+VERSION = 9
 # Versions this reader loads: 2 added the area lights' ``visible_camera`` (version 1: always true),
 # 3 the ``principled`` material and ``sphere`` lights, 4 ``multiscatter`` on ``conductor`` and
 # ``dielectric`` (before: always GGX) and the camera's ``aperture_radius`` / ``focus_distance``,
 # 5 the camera's ``crop`` (render border), the orthographic camera, ``sun`` lights, the
 # dielectric's ``reflection_color`` and the ``mix`` material, 6 the ``add`` material, 7
 # ``spot_sphere`` lights (a spot of radius > 0), 8 the ``principled`` material's emission
-# (``radiance``) and coat.
+# (``radiance``) and coat, 9 a material's ``opacity`` (the Principled BSDF's Alpha).
 READABLE_VERSIONS = tuple(range(1, VERSION + 1))
 SCENE_FILE = "scene.json"
 MESH_DIR = "meshes"
@@ -125,6 +125,10 @@ class Material:
     # (its luminance, as Cycles converts a colour to a float).  Add Shader: layers[0] + layers[1].
     factor: object = 0.5
     layers: tuple = ()
+    # The Principled BSDF's Alpha < 1: the surface is (1 - opacity) x transparent + opacity x the
+    # material (Cycles' transparent closure; a pass through it is no vertex).  None is opaque (1).
+    # Only on a whole material, not inside a mix or add, and not on one that emits.
+    opacity: object = None
 
     def alpha(self):
         """GGX alpha of the lobe, 0 for a smooth (delta) one (see SMOOTH_ALPHA)."""
@@ -147,17 +151,17 @@ class Material:
         return any(isinstance(v, Texture) for v in values) or any(layer.textured() for layer in self.layers)
 
 
-# The JSON keys each material type carries besides "type".
+# The JSON keys each material type carries besides "type" (``opacity`` only when it is not None).
 MATERIAL_KEYS = {
-    "diffuse": ("color",),
-    "conductor": ("color", "roughness", "multiscatter"),
-    "dielectric": ("color", "ior", "roughness", "multiscatter", "reflection_color"),
+    "diffuse": ("color", "opacity"),
+    "conductor": ("color", "roughness", "multiscatter", "opacity"),
+    "dielectric": ("color", "ior", "roughness", "multiscatter", "reflection_color", "opacity"),
     "emission": ("radiance", "two_sided"),
     "principled": ("color", "roughness", "ior", "metallic", "specular_ior_level", "specular_tint",
                    "multiscatter", "diffuse_roughness", "radiance", "coat_weight", "coat_roughness", "coat_ior",
-                   "coat_tint"),
-    "mix": ("factor", "layers"),
-    "add": ("layers",),
+                   "coat_tint", "opacity"),
+    "mix": ("factor", "layers", "opacity"),
+    "add": ("layers", "opacity"),
 }
 
 
@@ -498,6 +502,8 @@ class _Reader:
                              f"{', '.join(MATERIAL_TYPES)})")
         self.obj(d, where, ("type",), MATERIAL_KEYS[mtype])
         m = Material(mtype)
+        if "opacity" in d:
+            m.opacity = self.number(d["opacity"], f"{where}.opacity", 0.0, 1.0)
         if mtype in COMBINED_TYPES:
             return self.combined(d, where, m, depth)
         if "color" in d:
@@ -521,13 +527,17 @@ class _Reader:
             m.reflection_color = self.color(d["reflection_color"], f"{where}.reflection_color")
         if mtype == "principled":
             self.principled(d, where, m)
+        if m.opacity is not None and m.emits():
+            # An emitter is two flipped copies (trainer/render/mitsuba/scene.py): a ray would pass
+            # both, each with probability 1 - opacity.
+            self.fail(f"{where}.opacity", "a partly transparent emitting material is not supported")
         return m
 
     def combined(self, d, where, m, depth):
         """A Mix Shader (with its ``factor``) or an Add Shader of two materials; SPPM gathers at the
         first vertex with a non-delta lobe, so both sides must be delta or both not
         (trainer/render/mitsuba/sppm.py)."""
-        self.obj(d, where, ("type",) + MATERIAL_KEYS[m.type], ())
+        self.obj(d, where, ("type",) + tuple(k for k in MATERIAL_KEYS[m.type] if k != "opacity"), ("opacity",))
         if depth >= MAX_MIX_DEPTH:
             self.fail(where, f"mixes and adds nested deeper than {MAX_MIX_DEPTH}")
         if m.type == "mix":
@@ -539,6 +549,10 @@ class _Reader:
         verb, noun = ("mixes", "a mix") if m.type == "mix" else ("adds", "an add")
         if any(layer.emits() for layer in m.layers):
             self.fail(where, f"an emission inside {noun} is not supported")
+        if any(layer.opacity is not None for layer in m.layers):
+            # The tracers choose the transparent part before the lobes (trainer/render/mitsuba/scene.py,
+            # ``transparent_choice``): only a whole material's opacity is a part they can choose.
+            self.fail(where, f"an opacity (Alpha < 1) inside {noun} is not supported: only on the whole material")
         if m.layers[0].delta() != m.layers[1].delta():
             self.fail(where, f"{verb} a smooth (delta) lobe with a non-delta one: SPPM gathers at the first "
                              "non-delta vertex and would lose the delta lobe")

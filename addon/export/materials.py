@@ -5,6 +5,7 @@ Only node setups whose Cycles rendering has an exact Mitsuba counterpart are acc
 collects the reasons of every object / material and reports them together.
 """
 
+import dataclasses
 import math
 import os
 
@@ -104,6 +105,9 @@ def _layers(node, sockets, kind, verb, textures):
         layers.append(_shader(_linked_node(socket), textures))
     if any(layer.emits() for layer in layers):
         raise Unsupported(f"{kind} {node.name!r} {verb} an emission (not supported: emit from a separate material)")
+    if any(layer.opacity is not None for layer in layers):
+        raise Unsupported(f"{kind} {node.name!r} {verb} a Principled BSDF with Alpha < 1 (not supported: only a "
+                          "material's own Principled BSDF may be partly transparent)")
     if layers[0].delta() != layers[1].delta():
         raise Unsupported(f"{kind} {node.name!r} {verb} a smooth (Roughness 0) mirror or glass with a rough or "
                           "diffuse BSDF; SPPM cannot gather such a surface (give the smooth one a Roughness)")
@@ -143,7 +147,7 @@ def _emission(node, textures):
 # Inputs of a Principled BSDF that must keep their default: the layers and effects the package
 # has no material for (their Cycles closures are not reproduced; trainer/render/mitsuba/principled.py).
 _PRINCIPLED_OFF = {"Sheen Weight": 0.0, "Subsurface Weight": 0.0, "Thin Film Thickness": 0.0,
-                   "Anisotropic": 0.0, "Alpha": 1.0}
+                   "Anisotropic": 0.0}
 # Distribution -> Multiscatter GGX energy compensation (the same for the Glossy and Glass nodes).
 _PRINCIPLED_DISTRIBUTIONS = {"GGX": False, "MULTI_GGX": True}
 
@@ -159,12 +163,32 @@ def _principled(node, textures):
     if wrong:
         raise Unsupported(f"Principled BSDF {node.name!r} has {', '.join(wrong)}; supported are "
                           f"{', '.join(f'{k} {v:g}' for k, v in _PRINCIPLED_OFF.items())} (sheen, "
-                          "subsurface, thin film, anisotropy and alpha are not)")
+                          "subsurface, thin film and anisotropy are not)")
     # Cycles adds the emission closure beside the BSDF's, attenuated only by sheen, coat and alpha.
     radiance = (0.0, 0.0, 0.0) if _value(node, "Emission Strength") == 0.0 else \
         _emitted(node, "Emission Color", "Emission Strength")
     emits = max(radiance) > 0.0
+    opacity = _principled_alpha(node, emits)
     coat = _principled_coat(node, emits)
+    surface = _principled_surface(node, textures, radiance, coat)
+    return surface if opacity is None else dataclasses.replace(surface, opacity=opacity)
+
+
+def _principled_alpha(node, emits):
+    """The package's ``opacity`` (None: opaque): Cycles makes the surface (1 - Alpha) x a
+    transparent closure + Alpha x the rest, Alpha clamped to [0, 1]."""
+    alpha = min(max(_value(node, "Alpha"), 0.0), 1.0)
+    if alpha >= 1.0:
+        return None
+    if emits:
+        raise Unsupported(f"Principled BSDF {node.name!r} emits and has Alpha {alpha:g}; a partly transparent "
+                          "emitter is not supported (a two-sided emitter is two surfaces, and light would pass both)")
+    return alpha
+
+
+def _principled_surface(node, textures, radiance, coat):
+    """Everything but the Alpha: the layers, or the glass and its mixes with them."""
+    emits = max(radiance) > 0.0
     transmission = min(max(_value(node, "Transmission Weight"), 0.0), 1.0)   # Cycles saturates it
     if transmission > 0.0:
         if emits or coat:

@@ -15,7 +15,7 @@ import mitsuba as mi
 import numpy as np
 
 from trainer.render import mitsuba as _variant  # noqa: F401  (selects llvm_ad_rgb)
-from trainer.render.mitsuba.scene import LIGHT_PATH_MODE
+from trainer.render.mitsuba.scene import LIGHT_PATH_MODE, partly_transparent, transparent_choice
 
 RR_DEPTH = 5
 RR_MAX = 0.95
@@ -77,23 +77,31 @@ class PhotonTracer:
         nulls = mi.UInt32(0)
         active = dr.any(power != 0.0)
         ctx = mi.BSDFContext(LIGHT_PATH_MODE)
+        transparent = partly_transparent(scene)   # a Python-level branch: other scenes trace as before
         while active:
             si = scene.ray_intersect(ray, active)
             active &= si.is_valid()
             bsdf = si.bsdf(ray)
+            passing, pass_weight, rest = mi.Bool(False), mi.Spectrum(1.0), mi.Float(1.0)
+            if dr.hint(transparent, mode="scalar"):  # a mask's transparent part (scene.transparent_choice)
+                passing, pass_weight, rest = transparent_choice(bsdf, si, sampler.next_1d(active), active)
             # --- store at non-delta vertices that leave room for at least one eye segment
-            keep = active & mi.has_flag(bsdf.flags(), mi.BSDFFlags.Smooth)
+            # (a mask's vertex: power / rest, gathered with the mask's eval, which is rest x the nested one)
+            keep = active & ~passing & mi.has_flag(bsdf.flags(), mi.BSDFFlags.Smooth)
             slot = lane * slots + segments - 1
             scatter3(store["position"], si.p, slot, keep)
-            scatter3(store["power"], power * beta, slot, keep)
+            scatter3(store["power"], power * beta / dr.select(keep, rest, 1.0), slot, keep)
             scatter3(store["wi"], -ray.d, slot, keep)
             dr.scatter(store["code"], code, slot, keep)
             dr.scatter(store["letters"], letters, slot, keep)
             dr.scatter(store["segments"], segments, slot, keep)
             dr.scatter(store["kept"], True, slot, keep)
             # --- BSDF sampling, the adjoint of the eye paths' transport
-            bs, bsdf_weight = bsdf.sample(ctx, si, sampler.next_1d(active), sampler.next_2d(active),
+            bs, bsdf_weight = bsdf.sample(ctx, si, sampler.next_1d(active) * rest, sampler.next_2d(active),
                                           active)
+            bs.wo[passing] = -si.wi
+            bs.sampled_type[passing] = mi.UInt32(+mi.BSDFFlags.Null)
+            bsdf_weight[passing] = pass_weight
             crossed = mi.has_flag(bs.sampled_type, mi.BSDFFlags.Null)
             beta *= bsdf_weight
             bit = dr.select(mi.has_flag(bs.sampled_type, mi.BSDFFlags.Delta), 1, 0)

@@ -27,6 +27,7 @@ import dataclasses
 import itertools
 import pathlib
 
+import drjit as dr
 import mitsuba as mi
 import numpy as np
 
@@ -128,6 +129,31 @@ def hidden_from_camera(scene, si):
     return hidden
 
 
+def partly_transparent(scene):
+    """Whether a shape of the scene has a ``mask`` BSDF (a material's ``opacity``): a Null lobe
+    beside others, which the tracers choose with ``transparent_choice``."""
+    others = int(mi.BSDFFlags.Smooth | mi.BSDFFlags.DeltaReflection | mi.BSDFFlags.DeltaTransmission)
+    flags = [int(shape.bsdf().flags()) for shape in scene.shapes()]
+    return any(f & int(mi.BSDFFlags.Null) and f & others for f in flags)
+
+
+def transparent_choice(bsdf, si, u, active):
+    """Cycles' transparent part of a surface, chosen before its lobes: ``(passing, weight, rest)``.
+
+    A surface of null transmission ``N`` (1 for a ``null`` light object, 1 - opacity for a ``mask``,
+    0 otherwise) is passed with probability ``P = mean(N)`` (``u < P``), with weight ``N / P``; in
+    the other lanes it is a vertex of the mask's nested BSDF, whose ``eval`` and ``pdf`` are
+    ``rest = 1 - P`` times the nested ones (divide them by it; its ``sample``, given
+    ``sample1 x rest``, samples the nested BSDF and returns the nested pdf and weight).  A pass is
+    no scattering vertex: it adds no Heckbert letter and no path length, as Cycles' transparent
+    bounces do not (they have their own limit, ``transparent_max_bounces``).
+    """
+    null = bsdf.eval_null_transmission(si, active)
+    p = dr.mean(null)
+    passing = active & (u < p)
+    return passing, null / dr.select(p > 0.0, p, 1.0), 1.0 - p
+
+
 # ---------------------------------------------------------------------------------------------
 # Meshes
 # ---------------------------------------------------------------------------------------------
@@ -184,6 +210,9 @@ def _color(value, root):
 
 
 def _bsdf(material, root):
+    if material.opacity is not None:  # Principled Alpha: Mitsuba's mask (the tracers: transparent_choice)
+        return {"type": "mask", "opacity": float(material.opacity),
+                "bsdf": _bsdf(dataclasses.replace(material, opacity=None), root)}
     if material.type == "mix":  # Cycles' Mix Shader: the same weighted sum, one side sampled by weight
         factor = material.factor
         weight = _color(factor, root) if isinstance(factor, sp.Texture) else float(factor)

@@ -60,7 +60,7 @@ from trainer.render import mitsuba as _variant  # noqa: F401  (selects llvm_ad_r
 from trainer.render.columns import class_sums
 from trainer.render.mitsuba.hash_grid import HashGrid
 from trainer.render.mitsuba.photons import MAX_NULL_CROSSINGS, PhotonTracer, gather3, scatter_add3, to_numpy3
-from trainer.render.mitsuba.scene import CAMERA_PATH_MODE, hidden_from_camera
+from trainer.render.mitsuba.scene import CAMERA_PATH_MODE, hidden_from_camera, partly_transparent, transparent_choice
 
 # Initial radius as a fraction of the scene's bounding-box diagonal: scale-free, so mm and km
 # scenes get the same number of photons per visible point.
@@ -255,6 +255,7 @@ class SPPM:
         vp_d = mi.Vector3f(ray.d)
         active = mi.Bool(True)
         ctx = mi.BSDFContext(CAMERA_PATH_MODE)
+        transparent = partly_transparent(scene)   # a Python-level branch: other scenes trace as before
         while active:
             si = scene.ray_intersect(ray, active)
             # --- emission seen along the eye path (the world when the ray escapes): L S^n E
@@ -264,15 +265,22 @@ class SPPM:
             valid = active & si.is_valid()
             bsdf = si.bsdf(ray)
             flags = bsdf.flags()
-            smooth = valid & mi.has_flag(flags, mi.BSDFFlags.Smooth)
+            passing, pass_weight, rest = mi.Bool(False), mi.Spectrum(1.0), mi.Float(1.0)
+            if dr.hint(transparent, mode="scalar"):  # a mask's transparent part (scene.transparent_choice)
+                passing, pass_weight, rest = transparent_choice(bsdf, si, sampler.next_1d(valid), valid)
+            smooth = valid & ~passing & mi.has_flag(flags, mi.BSDFFlags.Smooth)
             # --- visible point: the first vertex with any non-delta lobe
             found |= smooth
             vp_o = dr.select(smooth, ray.o, vp_o)
             vp_d = dr.select(smooth, ray.d, vp_d)
+            beta = dr.select(smooth, beta / dr.select(smooth, rest, 1.0), beta)  # gathered with the mask's eval
             # --- delta vertex (or null interface): follow the sampled direction
             follow = valid & ~smooth
-            bs, bsdf_weight = bsdf.sample(ctx, si, sampler.next_1d(follow), sampler.next_2d(follow),
+            bs, bsdf_weight = bsdf.sample(ctx, si, sampler.next_1d(follow) * rest, sampler.next_2d(follow),
                                           follow)
+            bs.wo[passing] = -si.wi
+            bs.sampled_type[passing] = mi.UInt32(+mi.BSDFFlags.Null)
+            bsdf_weight[passing] = pass_weight
             crossed = mi.has_flag(bs.sampled_type, mi.BSDFFlags.Null)
             beta = dr.select(follow, beta * bsdf_weight, beta)
             prefix = dr.select(follow & ~crossed, prefix + 1, prefix)

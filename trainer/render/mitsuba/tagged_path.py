@@ -16,7 +16,7 @@ from mitsuba.ad.integrators.common import mis_weight
 
 from trainer.render import mitsuba as _variant  # noqa: F401  (selects llvm_ad_rgb)
 from trainer.render.mitsuba.accumulate import Accumulator, PassBuffers
-from trainer.render.mitsuba.scene import CAMERA_PATH_MODE, hidden_from_camera
+from trainer.render.mitsuba.scene import CAMERA_PATH_MODE, hidden_from_camera, partly_transparent, transparent_choice
 from trainer.render.seeds import derived_seed
 
 SITES = 3  # buffers.add call sites in one trace (each needs its own overflow counter)
@@ -51,7 +51,11 @@ class TaggedPathIntegrator(mi.SamplingIntegrator):
     emit, they are not vertices and do not count towards ``max_depth`` (a Cycles light is not
     geometry).  Shadow rays stop at them, and the segment behind one then carries the full
     (non-MIS) weight, which keeps the estimate unbiased.  Mitsuba's own ``path`` counts such a
-    pass-through as a bounce, the only difference between the two.
+    pass-through as a bounce, the only difference between the two.  A partly transparent surface
+    (a ``mask``: the Principled BSDF's Alpha) is passed in the same way with probability 1 - opacity
+    (``scene.transparent_choice``) and is otherwise a vertex of its nested BSDF.  Cycles instead
+    lets shadow rays through it with weight 1 - opacity; blocked shadow rays with full-weight BSDF
+    samples beyond have the same expectation.
 
     Limitations: RGB variants only, pinhole sensors with a 1 px box filter (each sample lands
     in the pixel that contains it), no media, non-finite samples are dropped (counted as 0).
@@ -110,10 +114,15 @@ class TaggedPathIntegrator(mi.SamplingIntegrator):
         pend_class = mi.UInt32(0)
         active = mi.Bool(True)
         max_depth = mi.UInt32(self.max_depth)
+        transparent = partly_transparent(scene)   # a Python-level branch: other scenes trace as before
         while dr.hint(active, max_iterations=-1, label="autoblend_path"):
             si = scene.ray_intersect(ray, ray_flags=mi.RayFlags.All, coherent=depth == 0)
             bsdf = si.bsdf(ray)
-            passing = si.is_valid() & mi.has_flag(bsdf.flags(), mi.BSDFFlags.Null)
+            if dr.hint(transparent, mode="scalar"):
+                passing, pass_weight, rest = transparent_choice(bsdf, si, sampler.next_1d(), si.is_valid())
+                beta[passing] = beta * pass_weight
+            else:
+                passing, rest = si.is_valid() & mi.has_flag(bsdf.flags(), mi.BSDFFlags.Null), mi.Float(1.0)
 
             # ---- Emission found by the previous BSDF sample (class of the path so far) ----
             ds = mi.DirectionSample3f(scene, si, prev_si)
@@ -142,7 +151,10 @@ class TaggedPathIntegrator(mi.SamplingIntegrator):
             active_em &= ds.pdf != 0.0
             wo = si.to_local(ds.d)
             bsdf_val, bsdf_pdf, bs, bsdf_weight = bsdf.eval_pdf_sample(
-                ctx, si, wo, sampler.next_1d(), sampler.next_2d(), vertex)
+                ctx, si, wo, sampler.next_1d() * rest, sampler.next_2d(), vertex)
+            if dr.hint(transparent, mode="scalar"):  # the vertex of a mask's nested BSDF (scene.transparent_choice)
+                rest = dr.select(vertex, rest, 1.0)
+                bsdf_val, bsdf_pdf = bsdf_val / rest, bsdf_pdf / rest
             mis_em = dr.select(ds.delta, 1.0, mis_weight(ds.pdf, bsdf_pdf))
             Ld = dr.select(active_em, _finite(beta * bsdf_val * em_weight * mis_em), 0.0)
             buffers.add(pixel, pend_class, pend, vertex, site=1)

@@ -1,0 +1,129 @@
+"""The Principled BSDF's partial transmission and Alpha: what the exporter writes and refuses, the
+package, LuxCore's refusal and Cycles against Mitsuba on the material board ``transmission_partial``,
+whose panel wears the ``alpha`` board's material (one board for both: the test suite's time is
+short; each board alone is measured by ``tests/measure_principled_alpha.py``).
+
+Agreement: the board (``blend_files/material_board.py``) at 24x24 px, path length 6, Cycles 6 runs x
+768 spp against one tagged path tracer render of 12288 spp (2x the other boards': the panel's light
+passes it half the time, and the image mean needs them to be resolved to 0.2%;
+``testing/agreement.py``: every 8x8 region and the image, per channel, judged by z against
+Student-t limits; false failure at most 1e-4), and every mean resolved to 0.2% relative standard
+error within 1% of the other renderer's (for a true ratio of 1 that fails with probability below
+30 x 5.7e-7: 5 standard errors).  Negative controls render Mitsuba again (1/8 the samples) from an
+edited package and must disagree with the same Cycles runs: the panel opaque (Alpha exported as 1)
+and the block without its glass lobe (Transmission Weight exported as 0).  Converged figures are
+in docs/conventions.md (``tests/measure_principled_alpha.py``).
+"""
+
+import json
+
+import pytest
+
+bpy = pytest.importorskip("bpy")
+
+from addon.core import scene_package as sp  # noqa: E402
+from addon.export.materials import Unsupported, gather_material  # noqa: E402
+from blend_files.material_board import board  # noqa: E402
+from testing import blender_parts as parts  # noqa: E402
+from testing import packages as scenes  # noqa: E402
+from testing.agreement import judge, render_both, summary, tagged_path  # noqa: E402
+from tests.test_principled_agreement import CYCLES_SPP, LENGTH, MITSUBA_SPP, RESOLUTION, RUNS, _check  # noqa: E402
+from tests.test_principled_coat import _mix_of, control_packages  # noqa: E402
+from tests import test_principled_coat as coat_tests  # noqa: E402
+from trainer.render.luxcore.scene import convert as luxcore_convert  # noqa: E402
+
+GLASS = {"Base Color": (0.81, 0.36, 0.25, 1.0), "Roughness": 0.4, "IOR": 1.45}
+
+
+def _gather(**inputs):
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    return gather_material(parts.principled("Part", **inputs), {})
+
+
+# Negative controls: a board material as Mitsuba gets it instead (material name -> edit of its JSON).
+CONTROLS = {
+    # Alpha exported as 1: the panel opaque.
+    "Alpha": lambda m: {k: v for k, v in m.items() if k != "opacity"},
+    # The glass lobe left out: the metal mix over the t = 0 layers alone.
+    "Transmission_Partial": lambda m: {**m, "layers": [m["layers"][0]["layers"][0], m["layers"][1]]},
+}
+coat_tests.CONTROLS.update(CONTROLS)   # control_packages looks its edits up there
+
+
+# ---- partial transmission ------------------------------------------------------------------------
+def test_partial_transmission_is_a_mix_of_the_layers_and_the_glass():
+    """Cycles: (1 - t) x the layers + t x the glass, each set up as alone."""
+    part = _gather(**GLASS, **{"Transmission Weight": 0.3})
+    assert (part.type, part.factor) == ("mix", pytest.approx(0.3))
+    layers, glass = part.layers
+    assert (layers.type, layers.metallic, layers.roughness) == ("principled", 0.0, pytest.approx(0.4))
+    assert glass == _gather(**GLASS, **{"Transmission Weight": 1.0})
+    assert glass.type == "dielectric" and glass.color == pytest.approx((0.9, 0.6, 0.5))
+
+
+def test_metallic_transmission_mixes_the_metal_outside():
+    """Cycles: m x metal + (1 - m) x (t x glass + (1 - t) x layers); at t = 1 the glass alone inside."""
+    part = _gather(**GLASS, **{"Transmission Weight": 0.5, "Metallic": 0.25})
+    assert (part.type, part.factor) == ("mix", pytest.approx(0.25))
+    inner, metal = part.layers
+    assert (inner.type, inner.factor, metal.type, metal.metallic) == ("mix", pytest.approx(0.5), "principled", 1.0)
+    full = _gather(**GLASS, **{"Transmission Weight": 1.0, "Metallic": 0.25})
+    assert (full.type, full.layers[0].type) == ("mix", "dielectric")
+
+
+@pytest.mark.parametrize("inputs, reason", [
+    ({"Transmission Weight": 0.5, "Roughness": 0.0}, "its smooth glass lobe beside the diffuse and specular layers"),
+    ({"Transmission Weight": 0.5, "Specular Tint": (1.0, 0.5, 0.5, 1.0)}, "only white is supported"),
+    ({"Transmission Weight": 0.5, "Emission Strength": 1.0}, "an emitting glass"),
+])
+def test_partial_transmission_it_cannot_reproduce_is_refused(inputs, reason):
+    with pytest.raises(Unsupported, match=reason):
+        _gather(**inputs)
+
+
+# ---- alpha -----------------------------------------------------------------------------------------
+def test_alpha_is_the_whole_materials_opacity():
+    assert _gather(**{"Alpha": 0.4}).opacity == pytest.approx(0.4)
+    assert _gather(**{"Alpha": 1.0}).opacity is None
+    plain = _gather(**{"Alpha": -0.5, "Specular IOR Level": 0.0})
+    assert (plain.type, plain.opacity) == ("diffuse", 0.0)   # Cycles clamps Alpha to [0, 1]
+    part = _gather(**GLASS, **{"Transmission Weight": 0.5, "Alpha": 0.5})
+    assert part.type == "mix" and part.opacity == 0.5 and all(layer.opacity is None for layer in part.layers)
+
+
+def test_alpha_it_cannot_reproduce_is_refused():
+    with pytest.raises(Unsupported, match="emits and has Alpha 0.5"):
+        _gather(**{"Alpha": 0.5, "Emission Strength": 1.0})
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    with pytest.raises(Unsupported, match="mixes a Principled BSDF with Alpha < 1"):
+        gather_material(_mix_of({"Alpha": 0.5}, {}), {})
+
+
+def test_opacity_round_trips_and_the_package_refuses_it_where_it_cannot_be_rendered(tmp_path):
+    package, meshes = scenes.cornell(res=16)
+    package.materials["White"] = sp.Material("diffuse", opacity=0.25)
+    sp.write_package(tmp_path / "p", package, meshes)
+    assert json.loads((tmp_path / "p" / "scene.json").read_text())["version"] == 9
+    assert sp.load_package(tmp_path / "p").materials["White"].opacity == 0.25
+    with pytest.raises(sp.ScenePackageError, match=r"Principled BSDF Alpha 0.25 .*not supported by the LuxCore"):
+        luxcore_convert(tmp_path / "p")
+    for material, message in [
+            (sp.Material("mix", layers=(sp.Material("diffuse", opacity=0.5), sp.Material("diffuse"))),
+             "an opacity .* inside a mix"),
+            (sp.Material("principled", roughness=0.5, radiance=(1.0, 1.0, 1.0), opacity=0.5),
+             "partly transparent emitting"),
+            (sp.Material("diffuse", opacity=1.5), r"\.opacity: 1.5 is outside")]:
+        package.materials["White"] = material
+        with pytest.raises(sp.ScenePackageError, match=message):
+            sp.write_package(tmp_path / "q", package, meshes)
+
+
+# ---- Cycles against Mitsuba ------------------------------------------------------------------------
+@pytest.mark.slow
+def test_cycles_and_mitsuba_agree_on_partial_transmission_before_a_partly_transparent_panel(tmp_path):
+    spp = (2 * CYCLES_SPP, 2 * MITSUBA_SPP)
+    cycles, mitsuba = render_both(board("transmission_partial", RESOLUTION), tmp_path, RUNS, *spp, LENGTH)
+    _check(cycles, mitsuba)
+    for control in control_packages(tmp_path / "pkg", CONTROLS):
+        crossed = judge(cycles, tagged_path(control, spp[1] // 8))
+        assert not crossed["agree"], f"{control.name}: {summary(crossed)}"
