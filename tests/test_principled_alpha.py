@@ -4,9 +4,7 @@ whose panel wears the ``alpha`` board's material (one board for both: the test s
 short; each board alone is measured by ``tests/measure_principled_alpha.py``).
 
 Agreement: the board (``blend_files/material_board.py``) at 24x24 px, path length 6, Cycles 6 runs x
-768 spp against one tagged path tracer render of 12288 spp (2x the other boards': the panel's light
-passes it half the time, and the image mean needs them to be resolved to 0.2%;
-``testing/agreement.py``: every 8x8 region and the image, per channel, judged by z against
+384 spp against one tagged path tracer render of 6144 spp (``testing/agreement.py``: every 8x8 region and the image, per channel, judged by z against
 Student-t limits; false failure at most 1e-4), and every mean resolved to 0.2% relative standard
 error within 1% of the other renderer's (for a true ratio of 1 that fails with probability below
 30 x 5.7e-7: 5 standard errors).  Negative controls render Mitsuba again (1/8 the samples) from an
@@ -121,9 +119,9 @@ def test_opacity_round_trips_and_the_package_refuses_it_where_it_cannot_be_rende
 # ---- Cycles against Mitsuba ------------------------------------------------------------------------
 @pytest.mark.slow
 def test_cycles_and_mitsuba_agree_on_partial_transmission_before_a_partly_transparent_panel(tmp_path):
-    spp = (2 * CYCLES_SPP, 2 * MITSUBA_SPP)
-    cycles, mitsuba = render_both(board("transmission_partial", RESOLUTION), tmp_path, RUNS, *spp, LENGTH)
+    cycles, mitsuba = render_both(board("transmission_partial", RESOLUTION), tmp_path, RUNS, CYCLES_SPP,
+                                  MITSUBA_SPP, LENGTH)
     _check(cycles, mitsuba)
     for control in control_packages(tmp_path / "pkg", CONTROLS):
-        crossed = judge(cycles, tagged_path(control, spp[1] // 8))
+        crossed = judge(cycles, tagged_path(control, MITSUBA_SPP // 8))
         assert not crossed["agree"], f"{control.name}: {summary(crossed)}"

@@ -16,6 +16,7 @@ from mitsuba.ad.integrators.common import mis_weight
 
 from trainer.render import mitsuba as _variant  # noqa: F401  (selects llvm_ad_rgb)
 from trainer.render.mitsuba.accumulate import Accumulator, PassBuffers
+from trainer.render.mitsuba.photons import MAX_NULL_CROSSINGS
 from trainer.render.mitsuba.scene import CAMERA_PATH_MODE, hidden_from_camera, partly_transparent, transparent_choice
 from trainer.render.seeds import derived_seed
 
@@ -53,9 +54,11 @@ class TaggedPathIntegrator(mi.SamplingIntegrator):
     (non-MIS) weight, which keeps the estimate unbiased.  Mitsuba's own ``path`` counts such a
     pass-through as a bounce, the only difference between the two.  A partly transparent surface
     (a ``mask``: the Principled BSDF's Alpha) is passed in the same way with probability 1 - opacity
-    (``scene.transparent_choice``) and is otherwise a vertex of its nested BSDF.  Cycles instead
-    lets shadow rays through it with weight 1 - opacity; blocked shadow rays with full-weight BSDF
-    samples beyond have the same expectation.
+    (``scene.transparent_choice``) and is otherwise a vertex of its nested BSDF.  In a scene with
+    one, shadow rays instead pass every such surface and light object with weight its null
+    transmission (``shadow_transmission``: Cycles' transparent shadows), and MIS holds across
+    passes: blocked shadow rays left the light behind a panel of Alpha 0.5 to BSDF samples alone,
+    4x the variance of the board's blue channel.
 
     Limitations: RGB variants only, pinhole sensors with a 1 px box filter (each sample lands
     in the pixel that contains it), no media, non-finite samples are dropped (counted as 0).
@@ -139,16 +142,19 @@ class TaggedPathIntegrator(mi.SamplingIntegrator):
 
             # ---- Pass through null surfaces: not a vertex, full weight beyond ----
             ray[passing] = si.spawn_ray(ray.d)
-            prev_delta |= passing
+            if dr.hint(not transparent, mode="scalar"):  # else shadow rays pass too: MIS stays
+                prev_delta |= passing
             active &= si.is_valid()
             vertex = active & ~passing
             vertex &= depth + 1 < max_depth
 
             # ---- Emitter sampling (next-event estimation: this vertex is D) ----
             active_em = vertex & mi.has_flag(bsdf.flags(), mi.BSDFFlags.Smooth)
-            ds, em_weight = scene.sample_emitter_direction(si, sampler.next_2d(), True,
+            ds, em_weight = scene.sample_emitter_direction(si, sampler.next_2d(), not transparent,
                                                            active_em)
             active_em &= ds.pdf != 0.0
+            if dr.hint(transparent, mode="scalar"):
+                em_weight *= shadow_transmission(scene, si, ds, active_em)
             wo = si.to_local(ds.d)
             bsdf_val, bsdf_pdf, bs, bsdf_weight = bsdf.eval_pdf_sample(
                 ctx, si, wo, sampler.next_1d() * rest, sampler.next_2d(), vertex)
@@ -191,6 +197,27 @@ class TaggedPathIntegrator(mi.SamplingIntegrator):
         accumulator.run_pass(lambda buffers: self.trace(scene, sensor, seed, spp, buffers),
                              width * height * spp, SITES, spp)
         return mi.TensorXf(accumulator.total.ravel() / spp, shape=(height, width, 3))
+
+
+@dr.syntax
+def shadow_transmission(scene, si, ds, active):
+    """Null transmission along the shadow ray from ``si`` to the emitter sample ``ds``: the product
+    over the surfaces it crosses (1 for a light object, 1 - opacity for a ``mask``, 0 for an opaque
+    surface, which ends it), at most ``MAX_NULL_CROSSINGS`` of them."""
+    ray = si.spawn_ray_to(ds.p)
+    transmission = mi.Spectrum(1.0)
+    crossings = mi.UInt32(0)
+    active = mi.Bool(active)
+    while active:
+        hit = scene.ray_intersect(ray, mi.RayFlags.All, False, active)
+        crossed = active & hit.is_valid()
+        transmission[crossed] = transmission * hit.bsdf(ray).eval_null_transmission(hit, crossed)
+        ray[crossed] = hit.spawn_ray_to(ds.p)
+        crossings += 1
+        active = crossed & dr.any(transmission != 0.0)
+        transmission[active & (crossings > MAX_NULL_CROSSINGS)] = 0.0
+        active &= crossings <= MAX_NULL_CROSSINGS
+    return transmission
 
 
 def _finite(value):
