@@ -1,8 +1,9 @@
 """Blender's Principled BSDF as Cycles evaluates it, as a Mitsuba 3 BSDF plugin (``autoblend_principled``).
 
 Cycles builds the node into closures top down (``src/kernel/svm/closure.h``) and sums them; this
-plugin sums the same four (sheen, transmission, subsurface and alpha are refused by the exporter,
-so they are absent; the emission is the shape's ``area`` emitter, ``scene.py``):
+plugin sums the same four (sheen and subsurface are refused by the exporter, so they are absent;
+the emission is the shape's ``area`` emitter, ``scene.py``; a Transmission Weight and the Alpha
+are the package's mixes with the glass and its ``opacity``, a ``mask``, outside this plugin):
 
 0. *Coat*, weight ``coat_weight`` ``c``: a dielectric GGX reflection of its own roughness and IOR
    (the real Fresnel), always energy-compensated like Multiscatter GGX

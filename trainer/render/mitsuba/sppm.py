@@ -26,7 +26,9 @@ hidden from the camera are left out of the emission met before the first S verte
 
 Classes: the photon's letters from the light (``code = 2 code + bit`` per vertex, ``S`` = the
 sampled lobe was delta), then the gather vertex ``D``, then the eye prefix of ``n`` S vertices.
-Null interfaces (lights that do not block rays) add no letter and no path length.  Paths longer than
+Null interfaces (lights that do not block rays) add no letter and no path length, nor does the
+transparent part of a ``mask`` (a material's ``opacity``), which eye paths and photons pass with
+probability 1 - opacity (``scene.transparent_choice``).  Paths longer than
 ``max_depth`` segments (photon segments + eye segments) are not counted.
 
 Materials with both delta and non-delta lobes (not produced by our scene package, whose materials
