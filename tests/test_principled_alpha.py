@@ -15,6 +15,7 @@ in docs/conventions.md (``tests/measure_principled_alpha.py``).
 
 import json
 
+import numpy as np
 import pytest
 
 bpy = pytest.importorskip("bpy")
@@ -29,6 +30,7 @@ from tests.test_principled_agreement import CYCLES_SPP, LENGTH, MITSUBA_SPP, RES
 from tests.test_principled_coat import _mix_of, control_packages  # noqa: E402
 from tests import test_principled_coat as coat_tests  # noqa: E402
 from trainer.render.luxcore.scene import convert as luxcore_convert  # noqa: E402
+from trainer.render.mitsuba.tagged_path import TaggedPath  # noqa: E402
 
 GLASS = {"Base Color": (0.81, 0.36, 0.25, 1.0), "Roughness": 0.4, "IOR": 1.45}
 
@@ -125,3 +127,34 @@ def test_cycles_and_mitsuba_agree_on_partial_transmission_before_a_partly_transp
     for control in control_packages(tmp_path / "pkg", CONTROLS):
         crossed = judge(cycles, tagged_path(control, MITSUBA_SPP // 8))
         assert not crossed["agree"], f"{control.name}: {summary(crossed)}"
+
+
+def test_a_transparent_pass_adds_no_letter_and_no_path_length(tmp_path):
+    """A Cornell box of diffuse walls whose left wall has opacity 0.5: both tracers see only D
+    vertices (a pass tagged S, or counted as a vertex, would make L...S...E classes or shorten the
+    paths), the light passing the wall leaves the box, so the image is less red than the opaque box's,
+    and SPPM (8 iterations of 4000 photons) stays within 15% of the tagged path tracer: a check
+    against gross errors only, since SPPM's own bias there is +6% on the opaque box and +8-9% with
+    the wall at 0.5 (at 64 iterations of 20k photons: 0.975-0.980 opaque, 0.972-0.979 at opacity
+    0.5, 0.977-0.980 at 0; measured against 2048 spp)."""
+    from trainer.render.mitsuba.scene import load_scene
+    from trainer.render.mitsuba.sppm import SPPM
+    package, meshes = scenes.cornell(res=16, max_path_length=4)
+    images = {}
+    for opacity in (None, 0.5):
+        package.materials["Red"] = sp.Material("diffuse", (0.6, 0.1, 0.1), opacity=opacity)
+        folder = tmp_path / str(opacity)
+        sp.write_package(folder, package, meshes)
+        images[opacity] = tagged_path(folder, 128)[0].mean(axis=(0, 1))
+    loaded = load_scene(folder)
+    path = TaggedPath(loaded, 7, spp_per_pass=64)
+    path.step()
+    sppm = SPPM(loaded, seed=3, photons_per_iter=4000)
+    for _ in range(8):
+        sppm.step()
+    for result in (path.result(), sppm.result()):
+        names = {key.split(".")[1] for key in result if key.startswith("class.")}
+        assert names and all(set(name) <= set("LDE") and len(name) <= 5 for name in names), names
+    assert images[0.5][0] < 0.95 * images[None][0]   # red: the left wall's light (0.92x measured)
+    sppm_mean = np.stack([sppm.result()[c] for c in "RGB"], -1).mean(axis=(0, 1))
+    np.testing.assert_allclose(sppm_mean, images[0.5], rtol=0.15)
