@@ -142,9 +142,11 @@ def transparent_choice(bsdf, si, u, active):
 
     A surface of null transmission ``N`` (1 for a ``null`` light object, 1 - opacity for a ``mask``,
     0 otherwise) is passed with probability ``P = mean(N)`` (``u < P``), with weight ``N / P``; in
-    the other lanes it is a vertex of the mask's nested BSDF, whose ``eval`` and ``pdf`` are
-    ``rest = 1 - P`` times the nested ones (divide them by it; its ``sample``, given
-    ``sample1 x rest``, samples the nested BSDF and returns the nested pdf and weight).  A pass is
+    the other lanes it is a vertex of the mask's nested BSDF: the mask's ``eval`` is ``rest = 1 - P``
+    times the nested one (divide it by ``rest``), its ``sample``, given ``sample1 x rest``, samples
+    the nested BSDF with the nested weight, and its ``pdf`` and the sample's ``pdf`` are both
+    ``rest`` x the nested pdf (Mitsuba 3.9's ``mask``): leave them so, since MIS needs the same
+    density on both sides (dividing only one lost 10% of a panel's light beside a lamp).  A pass is
     no scattering vertex: it adds no Heckbert letter and no path length, as Cycles' transparent
     bounces do not (they have their own limit, ``transparent_max_bounces``).
     """

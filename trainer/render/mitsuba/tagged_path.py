@@ -159,8 +159,7 @@ class TaggedPathIntegrator(mi.SamplingIntegrator):
             bsdf_val, bsdf_pdf, bs, bsdf_weight = bsdf.eval_pdf_sample(
                 ctx, si, wo, sampler.next_1d() * rest, sampler.next_2d(), vertex)
             if dr.hint(transparent, mode="scalar"):  # the vertex of a mask's nested BSDF (scene.transparent_choice)
-                rest = dr.select(vertex, rest, 1.0)
-                bsdf_val, bsdf_pdf = bsdf_val / rest, bsdf_pdf / rest
+                bsdf_val = bsdf_val / dr.select(vertex, rest, 1.0)   # its pdf stays: MIS with bs.pdf
             mis_em = dr.select(ds.delta, 1.0, mis_weight(ds.pdf, bsdf_pdf))
             Ld = dr.select(active_em, _finite(beta * bsdf_val * em_weight * mis_em), 0.0)
             buffers.add(pixel, pend_class, pend, vertex, site=1)
