@@ -10,7 +10,9 @@ error within 1% of the other renderer's (for a true ratio of 1 that fails with p
 30 x 5.7e-7: 5 standard errors).  Negative controls render Mitsuba again (1/8 the samples) from an
 edited package and must disagree with the same Cycles runs: the panel opaque (Alpha exported as 1)
 and the block without its glass lobe (Transmission Weight exported as 0).  Converged figures are
-in docs/conventions.md (``tests/measure_principled_alpha.py``).
+in docs/conventions.md (``tests/measure_principled_alpha.py``).  Besides: a transparent pass adds no
+Heckbert letter in either tracer, and next-event MIS at a mask vertex is checked where it matters,
+beside a lamp, against a checkerboard of opaque cells (an error only this scene showed).
 """
 
 import json
@@ -158,3 +160,32 @@ def test_a_transparent_pass_adds_no_letter_and_no_path_length(tmp_path):
     assert images[0.5][0] < 0.95 * images[None][0]   # red: the left wall's light (0.92x measured)
     sppm_mean = np.stack([sppm.result()[c] for c in "RGB"], -1).mean(axis=(0, 1))
     np.testing.assert_allclose(sppm_mean, images[0.5], rtol=0.15)
+
+
+def _panel_beside_a_lamp(tmp_path, checker):
+    """A grey panel 0.4 m in front of a lamp facing it, against a far wall: Alpha 0.5, or opaque
+    cells of a 48x48 checkerboard (half its area, so the same light in the mean)."""
+    scene = parts.new_scene(16)
+    parts.camera(scene, (0, -4, 1.5), (90, 0, 0))
+    parts.box(scene, "Wall", (4, 0.1, 4), (0, 2, 1.5), parts.diffuse("Wall", (0.8, 0.8, 0.8)))
+    parts.area_light(scene, "Lamp", (0, -1.5, 1.5), 30.0, 0.6, rotation_deg=(90, 0, 0)).visible_camera = False
+    inputs = {"Base Color": (0.8, 0.8, 0.8, 1.0), "Specular IOR Level": 0.0, "Alpha": 1.0 if checker else 0.5}
+    n, half = (48, 0.6) if checker else (1, 0.6)
+    side = 2 * half / n
+    cells = [(i, j) for i in range(n) for j in range(n) if not checker or (i + j) % 2 == 0]
+    vertices = [(-half + (i + di) * side, 0.0, -half + (j + dj) * side)
+                for i, j in cells for di, dj in ((0, 0), (1, 0), (1, 1), (0, 1))]
+    faces = [tuple(range(4 * k, 4 * k + 4)) for k in range(len(cells))]
+    parts.mesh_object(scene, "Panel", vertices, faces, parts.principled("Panel", **inputs), (0, -1.1, 1.5))
+    from addon.export import export_scene
+    return export_scene(scene, bpy.context.evaluated_depsgraph_get(), tmp_path / ("checker" if checker else "alpha"), 4)
+
+
+def test_next_event_mis_at_a_mask_keeps_a_panels_light_beside_a_lamp(tmp_path):
+    """Where MIS matters (a lamp 0.4 m from the panel), the Alpha-0.5 panel reflects what a
+    checkerboard of opaque cells of half its area does (z-test of the regions and the image,
+    false failure 1e-4; dividing only the next-event pdf by 1 - P made the panel 10% dark: z -9.2 here)."""
+    alpha = tagged_path(_panel_beside_a_lamp(tmp_path, False), 1024)
+    checker = tagged_path(_panel_beside_a_lamp(tmp_path, True), 1024)
+    judged = judge(alpha, checker)
+    assert judged["agree"], summary(judged)
