@@ -5,6 +5,7 @@ Only node setups whose Cycles rendering has an exact Mitsuba counterpart are acc
 collects the reasons of every object / material and reports them together.
 """
 
+import dataclasses
 import math
 import os
 
@@ -104,6 +105,9 @@ def _layers(node, sockets, kind, verb, textures):
         layers.append(_shader(_linked_node(socket), textures))
     if any(layer.emits() for layer in layers):
         raise Unsupported(f"{kind} {node.name!r} {verb} an emission (not supported: emit from a separate material)")
+    if any(layer.opacity is not None for layer in layers):
+        raise Unsupported(f"{kind} {node.name!r} {verb} a Principled BSDF with Alpha < 1 (not supported: only a "
+                          "material's own Principled BSDF may be partly transparent)")
     if layers[0].delta() != layers[1].delta():
         raise Unsupported(f"{kind} {node.name!r} {verb} a smooth (Roughness 0) mirror or glass with a rough or "
                           "diffuse BSDF; SPPM cannot gather such a surface (give the smooth one a Roughness)")
@@ -143,7 +147,7 @@ def _emission(node, textures):
 # Inputs of a Principled BSDF that must keep their default: the layers and effects the package
 # has no material for (their Cycles closures are not reproduced; trainer/render/mitsuba/principled.py).
 _PRINCIPLED_OFF = {"Sheen Weight": 0.0, "Subsurface Weight": 0.0, "Thin Film Thickness": 0.0,
-                   "Anisotropic": 0.0, "Alpha": 1.0}
+                   "Anisotropic": 0.0}
 # Distribution -> Multiscatter GGX energy compensation (the same for the Glossy and Glass nodes).
 _PRINCIPLED_DISTRIBUTIONS = {"GGX": False, "MULTI_GGX": True}
 
@@ -152,27 +156,56 @@ def _principled(node, textures):
     """A Lambertian ``diffuse`` when the specular layer is off (Metallic 0, Specular IOR Level 0),
     Diffuse Roughness is 0, nothing is emitted and there is no coat, else a ``principled`` material
     (coat, metal, dielectric specular and diffuse, as Cycles layers them, and its emission: a
-    constant Emission Color x Strength)."""
+    constant Emission Color x Strength); with a Transmission Weight, the glass (``dielectric``) or
+    mixes of it with those layers."""
     wrong = [f"{name} = {_value(node, name):g}" for name, want in _PRINCIPLED_OFF.items()
              if _value(node, name) != want]
     if wrong:
         raise Unsupported(f"Principled BSDF {node.name!r} has {', '.join(wrong)}; supported are "
                           f"{', '.join(f'{k} {v:g}' for k, v in _PRINCIPLED_OFF.items())} (sheen, "
-                          "subsurface, thin film, anisotropy and alpha are not)")
+                          "subsurface, thin film and anisotropy are not)")
     # Cycles adds the emission closure beside the BSDF's, attenuated only by sheen, coat and alpha.
     radiance = (0.0, 0.0, 0.0) if _value(node, "Emission Strength") == 0.0 else \
         _emitted(node, "Emission Color", "Emission Strength")
     emits = max(radiance) > 0.0
+    opacity = _principled_alpha(node, emits)
     coat = _principled_coat(node, emits)
-    transmission = _value(node, "Transmission Weight")
+    surface = _principled_surface(node, textures, radiance, coat)
+    return surface if opacity is None else dataclasses.replace(surface, opacity=opacity)
+
+
+def _principled_alpha(node, emits):
+    """The package's ``opacity`` (None: opaque): Cycles makes the surface (1 - Alpha) x a
+    transparent closure + Alpha x the rest, Alpha clamped to [0, 1]."""
+    alpha = min(max(_value(node, "Alpha"), 0.0), 1.0)
+    if alpha >= 1.0:
+        return None
+    if emits:
+        raise Unsupported(f"Principled BSDF {node.name!r} emits and has Alpha {alpha:g}; a partly transparent "
+                          "emitter is not supported (a two-sided emitter is two surfaces, and light would pass both)")
+    return alpha
+
+
+def _principled_surface(node, textures, radiance, coat):
+    """Everything but the Alpha: the layers, or the glass and its mixes with them."""
+    emits = max(radiance) > 0.0
+    transmission = min(max(_value(node, "Transmission Weight"), 0.0), 1.0)   # Cycles saturates it
     if transmission > 0.0:
         if emits or coat:
             what = "emits" if emits else "has a coat"
             raise Unsupported(f"Principled BSDF {node.name!r} {what} and has Transmission Weight {transmission:g}; "
                               f"{'an emitting' if emits else 'a coated'} glass is not supported")
-        return _principled_glass(node, transmission)
+        return _principled_transmissive(node, transmission, textures)
+    return _principled_layers(node, textures, _value(node, "Metallic"), radiance, coat)
+
+
+def _principled_layers(node, textures, metallic, radiance=(0.0, 0.0, 0.0), coat=None):
+    """The closures of Transmission Weight 0 at ``metallic``: a Lambertian ``diffuse`` when the
+    specular layer is off, nothing is emitted and there is no coat, else a ``principled``."""
+    coat = coat or {}
+    emits = max(radiance) > 0.0
     base = _color(node.inputs["Base Color"], textures)
-    metallic, level = _value(node, "Metallic"), _value(node, "Specular IOR Level")
+    level = _value(node, "Specular IOR Level")
     sigma = min(max(_value(node, "Diffuse Roughness"), 0.0), 1.0)
     if metallic == 0.0 and level == 0.0:
         if sigma == 0.0 and not emits and not coat:
@@ -196,6 +229,27 @@ def _principled(node, textures):
                     specular_ior_level=level, specular_tint=tuple(float(c) for c in tint.default_value[:3]),
                     multiscatter=_PRINCIPLED_DISTRIBUTIONS[node.distribution], diffuse_roughness=sigma,
                     radiance=radiance, **coat)
+
+
+def _principled_transmissive(node, transmission, textures):
+    """Transmission Weight t > 0 (Metallic m): Cycles' closures are m x metal + (1 - m) t x glass +
+    (1 - m)(1 - t) x (specular + diffuse), each closure set up as at t = 0 or t = 1 alone (the
+    weights only scale them), so the package's mixes reproduce the sum exactly: a mix of factor t
+    of the t = 0 layers and the glass, inside a mix of factor m with the metal (Metallic 1)."""
+    glass = _principled_glass(node)
+    metallic = min(max(_value(node, "Metallic"), 0.0), 1.0)
+    if (transmission < 1.0 or metallic > 0.0) and glass.delta():
+        beside = "the diffuse and specular layers" if transmission < 1.0 else "the metal"
+        raise Unsupported(f"Principled BSDF {node.name!r} has Transmission Weight {transmission:g} and Roughness "
+                          f"{glass.roughness:g}: its smooth glass lobe beside {beside} is a BSDF with delta and "
+                          f"non-delta lobes, which SPPM cannot gather (give it a Roughness of at least "
+                          f"{SMOOTH_ALPHA ** 0.5:.4f})")
+    surface = glass
+    if transmission < 1.0:
+        surface = Material("mix", factor=transmission, layers=(_principled_layers(node, textures, 0.0), glass))
+    if metallic > 0.0:
+        surface = Material("mix", factor=metallic, layers=(surface, _principled_layers(node, textures, 1.0)))
+    return surface
 
 
 def _principled_coat(node, emits):
@@ -227,14 +281,11 @@ def _principled_coat(node, emits):
             "coat_tint": tuple(max(float(c), 0.0) for c in tint.default_value[:3])}
 
 
-def _principled_glass(node, transmission):
-    """Transmission Weight 1: Cycles' Principled glass closure alone (its diffuse and specular
-    layers get weight 1 - 1 = 0): reflection with the dielectric Fresnel in white, refraction tinted
-    by sqrt(Base Color) at each crossing, GGX of Roughness^2 with the node's distribution."""
-    if transmission < 1.0:
-        raise Unsupported(f"Principled BSDF {node.name!r} has Transmission Weight {transmission:g}; only 0 or 1 "
-                          "(between them it mixes glass with the diffuse base: not supported)")
-    _require_value(node, "Metallic", 0.0, "a metallic glass mixes a metal with the glass")
+def _principled_glass(node):
+    """Cycles' Principled glass closure (Transmission Weight 1 alone: the layers below it get weight
+    1 - 1 = 0): reflection with the dielectric Fresnel of IOR (not Specular IOR Level's) in white,
+    refraction tinted by sqrt(Base Color) at each crossing, GGX of Roughness^2 with the node's
+    distribution."""
     tint = node.inputs["Specular Tint"]
     if tint.is_linked or tuple(tint.default_value[:3]) != (1.0, 1.0, 1.0):
         raise Unsupported(f"Principled BSDF {node.name!r} is a glass with a Specular Tint; only white is supported")

@@ -16,7 +16,8 @@ from mitsuba.ad.integrators.common import mis_weight
 
 from trainer.render import mitsuba as _variant  # noqa: F401  (selects llvm_ad_rgb)
 from trainer.render.mitsuba.accumulate import Accumulator, PassBuffers
-from trainer.render.mitsuba.scene import CAMERA_PATH_MODE, hidden_from_camera
+from trainer.render.mitsuba.photons import MAX_NULL_CROSSINGS
+from trainer.render.mitsuba.scene import CAMERA_PATH_MODE, hidden_from_camera, partly_transparent, transparent_choice
 from trainer.render.seeds import derived_seed
 
 SITES = 3  # buffers.add call sites in one trace (each needs its own overflow counter)
@@ -51,7 +52,13 @@ class TaggedPathIntegrator(mi.SamplingIntegrator):
     emit, they are not vertices and do not count towards ``max_depth`` (a Cycles light is not
     geometry).  Shadow rays stop at them, and the segment behind one then carries the full
     (non-MIS) weight, which keeps the estimate unbiased.  Mitsuba's own ``path`` counts such a
-    pass-through as a bounce, the only difference between the two.
+    pass-through as a bounce, the only difference between the two.  A partly transparent surface
+    (a ``mask``: the Principled BSDF's Alpha) is passed in the same way with probability 1 - opacity
+    (``scene.transparent_choice``) and is otherwise a vertex of its nested BSDF.  In a scene with
+    one, shadow rays instead pass every such surface and light object with weight its null
+    transmission (``shadow_transmission``: Cycles' transparent shadows), and MIS holds across
+    passes: blocked shadow rays left the light behind a panel of Alpha 0.5 to BSDF samples alone,
+    4x the variance of the board's blue channel.
 
     Limitations: RGB variants only, pinhole sensors with a 1 px box filter (each sample lands
     in the pixel that contains it), no media, non-finite samples are dropped (counted as 0).
@@ -110,10 +117,15 @@ class TaggedPathIntegrator(mi.SamplingIntegrator):
         pend_class = mi.UInt32(0)
         active = mi.Bool(True)
         max_depth = mi.UInt32(self.max_depth)
+        transparent = partly_transparent(scene)   # a Python-level branch: other scenes trace as before
         while dr.hint(active, max_iterations=-1, label="autoblend_path"):
             si = scene.ray_intersect(ray, ray_flags=mi.RayFlags.All, coherent=depth == 0)
             bsdf = si.bsdf(ray)
-            passing = si.is_valid() & mi.has_flag(bsdf.flags(), mi.BSDFFlags.Null)
+            if dr.hint(transparent, mode="scalar"):
+                passing, pass_weight, rest = transparent_choice(bsdf, si, sampler.next_1d(), si.is_valid())
+                beta[passing] = beta * pass_weight
+            else:
+                passing, rest = si.is_valid() & mi.has_flag(bsdf.flags(), mi.BSDFFlags.Null), mi.Float(1.0)
 
             # ---- Emission found by the previous BSDF sample (class of the path so far) ----
             ds = mi.DirectionSample3f(scene, si, prev_si)
@@ -130,19 +142,24 @@ class TaggedPathIntegrator(mi.SamplingIntegrator):
 
             # ---- Pass through null surfaces: not a vertex, full weight beyond ----
             ray[passing] = si.spawn_ray(ray.d)
-            prev_delta |= passing
+            if dr.hint(not transparent, mode="scalar"):  # else shadow rays pass too: MIS stays
+                prev_delta |= passing
             active &= si.is_valid()
             vertex = active & ~passing
             vertex &= depth + 1 < max_depth
 
             # ---- Emitter sampling (next-event estimation: this vertex is D) ----
             active_em = vertex & mi.has_flag(bsdf.flags(), mi.BSDFFlags.Smooth)
-            ds, em_weight = scene.sample_emitter_direction(si, sampler.next_2d(), True,
+            ds, em_weight = scene.sample_emitter_direction(si, sampler.next_2d(), not transparent,
                                                            active_em)
             active_em &= ds.pdf != 0.0
+            if dr.hint(transparent, mode="scalar"):
+                em_weight *= shadow_transmission(scene, si, ds, active_em)
             wo = si.to_local(ds.d)
             bsdf_val, bsdf_pdf, bs, bsdf_weight = bsdf.eval_pdf_sample(
-                ctx, si, wo, sampler.next_1d(), sampler.next_2d(), vertex)
+                ctx, si, wo, sampler.next_1d() * rest, sampler.next_2d(), vertex)
+            if dr.hint(transparent, mode="scalar"):  # the vertex of a mask's nested BSDF (scene.transparent_choice)
+                bsdf_val = bsdf_val / dr.select(vertex, rest, 1.0)   # its pdf stays: MIS with bs.pdf
             mis_em = dr.select(ds.delta, 1.0, mis_weight(ds.pdf, bsdf_pdf))
             Ld = dr.select(active_em, _finite(beta * bsdf_val * em_weight * mis_em), 0.0)
             buffers.add(pixel, pend_class, pend, vertex, site=1)
@@ -179,6 +196,27 @@ class TaggedPathIntegrator(mi.SamplingIntegrator):
         accumulator.run_pass(lambda buffers: self.trace(scene, sensor, seed, spp, buffers),
                              width * height * spp, SITES, spp)
         return mi.TensorXf(accumulator.total.ravel() / spp, shape=(height, width, 3))
+
+
+@dr.syntax
+def shadow_transmission(scene, si, ds, active):
+    """Null transmission along the shadow ray from ``si`` to the emitter sample ``ds``: the product
+    over the surfaces it crosses (1 for a light object, 1 - opacity for a ``mask``, 0 for an opaque
+    surface, which ends it), at most ``MAX_NULL_CROSSINGS`` of them."""
+    ray = si.spawn_ray_to(ds.p)
+    transmission = mi.Spectrum(1.0)
+    crossings = mi.UInt32(0)
+    active = mi.Bool(active)
+    while active:
+        hit = scene.ray_intersect(ray, mi.RayFlags.All, False, active)
+        crossed = active & hit.is_valid()
+        transmission[crossed] = transmission * hit.bsdf(ray).eval_null_transmission(hit, crossed)
+        ray[crossed] = hit.spawn_ray_to(ds.p)
+        crossings += 1
+        active = crossed & dr.any(transmission != 0.0)
+        transmission[active & (crossings > MAX_NULL_CROSSINGS)] = 0.0
+        active &= crossings <= MAX_NULL_CROSSINGS
+    return transmission
 
 
 def _finite(value):
