@@ -3,7 +3,8 @@
 Meshes are read, degenerate triangles dropped, and placed in world space by ``trainer/render/geometry.py`` (so
 the scene's bounding box and the emitter offsets are world-space facts).  Conversions:
 opaque BSDFs inside ``twosided`` (the Principled BSDF, ``principled.py``, is two-sided itself); the Mix Shader
-as ``blendbsdf``, the Add Shader as ``autoblend_add`` (``add.py``: the sum of its two BSDFs); rough Glossy and
+as ``blendbsdf``, the Add Shader as ``autoblend_add`` (``add.py``: the sum of its two BSDFs); image textures as
+``autoblend_image`` (``image_texture.py``: sRGB decoded after the bilinear lookup, as Cycles); rough Glossy and
 Glass as Cycles' GGX closures (``microfacet.py``, alpha = roughness**2) and smooth below ``SMOOTH_ALPHA``; light objects (rectangles, disks, spheres; a spot's sphere with ``autoblend_spot_sphere``, ``spot.py``) are one-sided emitters with a ``null`` BSDF (they do not block
 camera or BSDF rays; see the tracer for shadow rays); an emissive mesh (an ``emission``, or a
 ``principled`` with a ``radiance``) emits from both sides as two copies, the second flipped and
@@ -34,6 +35,7 @@ from addon.core import scene_package as sp
 from trainer.render.geometry import EMITTER_OFFSET, UnitSize, flipped_behind, world_mesh
 from trainer.render import mitsuba as _variant  # noqa: F401  (selects llvm_ad_rgb)
 from trainer.render.mitsuba import add as _add  # noqa: F401  (registers autoblend_add)
+from trainer.render.mitsuba import image_texture as _image  # noqa: F401  (registers autoblend_image)
 from trainer.render.mitsuba import microfacet as _microfacet  # noqa: F401  (registers autoblend_microfacet)
 from trainer.render.mitsuba import ortho as _ortho  # noqa: F401  (registers autoblend_ortho)
 from trainer.render.mitsuba import principled as _principled  # noqa: F401  (registers autoblend_principled)
@@ -178,8 +180,7 @@ def _rgb(value):
 
 def _color(value, root):
     if isinstance(value, sp.Texture):
-        return {"type": "bitmap", "filename": str(root / value.path),
-                "raw": value.colorspace == "linear"}
+        return {"type": "autoblend_image", "filename": str(root / value.path), "colorspace": value.colorspace}
     return _rgb(value)
 
 

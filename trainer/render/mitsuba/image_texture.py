@@ -1,0 +1,149 @@
+"""Blender's Image Texture as Cycles looks it up, as a Mitsuba 3 texture plugin (``autoblend_image``).
+
+Cycles keeps an image whose colour space is sRGB as the file's encoded values (8-bit, 16-bit or
+float alike: ``ImageMetaData::detect_colorspace`` sets ``compress_as_srgb`` for every sRGB image) and
+decodes after the bilinear lookup (``svm_image_texture``: ``kernel_tex_image_interp``, then
+``color_srgb_to_linear_v4``).  Mitsuba's ``bitmap`` decodes every texel first and interpolates the
+linear values, which differs at texel-scale edges (an 8x8 checker magnified: red -4.5%).  This
+plugin interpolates the encoded texels and then applies Cycles' sRGB curve
+(``color_srgb_to_linear``: c / 12.92 below 0.04045, clamped at 0; else ((c + 0.055) / 1.055)^2.4);
+a linear image (Linear Rec.709, Non-Color) is interpolated as stored.
+
+Lookup as Cycles' ``interp_linear`` with Repeat: texel centres at (i + 0.5) / W, the four
+neighbours wrapped around.  Mitsuba's ``uv`` has ``v`` from the top (the loader flips Blender's),
+the bitmap's row 0 is the top row, so row ``v H - 0.5`` is Cycles' row ``(1 - v) H - 0.5`` counted
+from the bottom.  The texels are kept as a plain ``mi.Float`` and gathered by hand: Dr.Jit textures
+and Mitsuba's own ``bitmap`` state need not be visible to the tagged path tracer's frozen
+(``dr.freeze``) kernels, a Python attribute is (as the Principled plugin's tables).
+
+An alpha channel is dropped (Cycles' Color output premultiplies by it unless the image's Alpha is
+None or Channel Packed, or the colour space is Non-Color: the exporter refuses the other cases
+when a texel is transparent).
+"""
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+from trainer.render import mitsuba as _variant  # noqa: F401  (selects llvm_ad_rgb)
+
+COLORSPACES = ("srgb", "linear")
+# Gauss-Legendre points per texel cell along each axis for ``mean``.
+_MEAN_POINTS = 4
+
+
+def srgb_to_linear(c):
+    """Cycles' ``color_srgb_to_linear`` of encoded values (numpy or Dr.Jit arrays)."""
+    if isinstance(c, np.ndarray):
+        return np.where(c < 0.04045, np.maximum(c, 0.0) / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+    return dr.select(c < 0.04045, dr.maximum(c, 0.0) / 12.92, dr.power((c + 0.055) / 1.055, 2.4))
+
+
+def encoded_texels(path):
+    """The image file's texels as stored, (H, W, 3) float64 with row 0 at the top: 8- and 16-bit
+    integers over 255 / 65535 (no decoding), floats as they are; grey replicated, alpha dropped."""
+    pixels = np.asarray(mi.Bitmap(str(path)))
+    if pixels.ndim == 2:
+        pixels = pixels[..., None]
+    scale = {np.dtype(np.uint8): 255.0, np.dtype(np.uint16): 65535.0}.get(pixels.dtype, 1.0)
+    pixels = pixels.astype(np.float64) / scale
+    channels = pixels.shape[-1]
+    return np.repeat(pixels[..., :1], 3, axis=-1) if channels <= 2 else pixels[..., :3]
+
+
+def bilinear(texels, u, v):
+    """Cycles' Repeat bilinear lookup of (H, W, C) top-down ``texels`` at Mitsuba (u, v) arrays."""
+    height, width = texels.shape[:2]
+    x, y = np.asarray(u) * width - 0.5, np.asarray(v) * height - 0.5
+    x0, y0 = np.floor(x), np.floor(y)
+    tx, ty = (x - x0)[..., None], (y - y0)[..., None]
+    i0, j0 = x0.astype(np.int64) % width, y0.astype(np.int64) % height
+    i1, j1 = (i0 + 1) % width, (j0 + 1) % height
+    return ((1 - ty) * ((1 - tx) * texels[j0, i0] + tx * texels[j0, i1])
+            + ty * ((1 - tx) * texels[j1, i0] + tx * texels[j1, i1]))
+
+
+class ImageTexture(mi.Texture):
+    """Plugin ``autoblend_image``.
+
+    | parameter | type | meaning | default |
+    |---|---|---|---|
+    | ``filename`` | string | image file (PNG, JPEG, EXR, ...; what ``mi.Bitmap`` reads) | required |
+    | ``colorspace`` | string | ``srgb``: decoded after the lookup; ``linear``: used as stored | ``srgb`` |
+
+    ``eval`` / ``eval_3`` give the RGB colour, ``eval_1`` its luminance (Mitsuba's Rec.709
+    ``luminance``, Cycles' ``rgb_to_gray`` for a Mix Shader's Fac), ``mean`` the mean of ``eval``
+    over the unit square.  Limitations: Linear interpolation and Repeat only (the exporter refuses
+    the others); no mip-mapping (Cycles has none either).
+    """
+
+    def __init__(self, props):
+        mi.Texture.__init__(self, props)
+        self.filename = str(props.get("filename"))
+        self.colorspace = str(props.get("colorspace", "srgb"))
+        if self.colorspace not in COLORSPACES:
+            raise ValueError(f"autoblend_image {self.id()!r}: colorspace {self.colorspace!r} is not one of "
+                             f"{', '.join(COLORSPACES)}")
+        texels = encoded_texels(self.filename)
+        self.height, self.width = texels.shape[:2]
+        self.texels = mi.Float(texels.astype(np.float32).ravel())
+        # Mitsuba's ``mean`` of an RGB texture is the luminance of its mean colour (as ``bitmap``'s).
+        self.mean_value = dr.slice(mi.luminance(mi.Color3f(*map(float, self._mean(texels)))))
+
+    def _mean(self, texels):
+        """Mean RGB over the unit square of the decoded lookup: Gauss-Legendre points in each
+        cell between four texel centres (the decoded bilinear is smooth there), a few rows at a time."""
+        nodes, weights = np.polynomial.legendre.leggauss(_MEAN_POINTS)
+        nodes, weights = 0.5 * (nodes + 1.0), 0.5 * weights
+        u = ((np.arange(self.width)[:, None] + 0.5 + nodes) / self.width).ravel()
+        wu = np.tile(weights, self.width)
+        total, rows = np.zeros(3), max(1, (1 << 20) // (self.width * _MEAN_POINTS ** 2))
+        for top in range(0, self.height, rows):
+            j = np.arange(top, min(top + rows, self.height))
+            v = ((j[:, None] + 0.5 + nodes) / self.height).ravel()
+            wv = np.tile(weights, len(j))
+            values = bilinear(texels, u[None, :], v[:, None])
+            values = srgb_to_linear(values) if self.colorspace == "srgb" else values
+            total += np.einsum("i,j,ijc->c", wv, wu, values)
+        return total / (self.width * self.height)
+
+    def eval_3(self, si, active=True):
+        x = si.uv.x * self.width - 0.5
+        y = si.uv.y * self.height - 0.5
+        x0, y0 = dr.floor(x), dr.floor(y)
+        tx, ty = x - x0, y - y0
+        i0 = mi.UInt32(x0 - self.width * dr.floor(x0 / self.width))
+        j0 = mi.UInt32(y0 - self.height * dr.floor(y0 / self.height))
+        # Rounding can put a wrapped index on the size itself; the neighbours wrap by one step.
+        i0 = dr.select(i0 >= self.width, i0 - self.width, i0)
+        j0 = dr.select(j0 >= self.height, j0 - self.height, j0)
+        i1 = dr.select(i0 + 1 == self.width, 0, i0 + 1)
+        j1 = dr.select(j0 + 1 == self.height, 0, j0 + 1)
+
+        def texel(i, j):
+            return dr.gather(mi.Color3f, self.texels, j * self.width + i, active)
+
+        value = dr.lerp(dr.lerp(texel(i0, j0), texel(i1, j0), tx), dr.lerp(texel(i0, j1), texel(i1, j1), tx), ty)
+        return mi.Color3f(srgb_to_linear(value)) if self.colorspace == "srgb" else value
+
+    def eval(self, si, active=True):
+        return self.eval_3(si, active)
+
+    def eval_1(self, si, active=True):
+        return mi.luminance(self.eval_3(si, active))
+
+    def mean(self):
+        return self.mean_value
+
+    def is_spatially_varying(self):
+        return True
+
+    def resolution(self):
+        return mi.ScalarVector2i(self.width, self.height)
+
+    def to_string(self):
+        return (f"ImageTexture[filename={self.filename!r}, colorspace={self.colorspace}, "
+                f"size={self.width}x{self.height}]")
+
+
+mi.register_texture("autoblend_image", lambda props: ImageTexture(props))
