@@ -10,6 +10,8 @@ fewer samples).
    Cycles image against the pixel-area average of the lookup of the file's stored texels:
    interpolated as stored, interpolated then decoded, decoded then interpolated.  The largest
    per-pixel difference to each: the model Cycles follows is at the noise (~1e-4), the others ~0.2.
+   Then an RGBA PNG with half-transparent texels under each Alpha mode against its RGB texels
+   with alpha dropped (what the loader does): the exporter refuses the modes that differ.
 2. The test's checker scene (``tests/test_srgb_texture.py``, 24x24 px, path length 6): Cycles 6 runs
    x 2048 K spp against the tagged path tracer at 32768 K spp (image mean ratio per channel, the
    largest |z| against its limit, ``testing/agreement.py``), the same against Mitsuba's ``bitmap``
@@ -122,7 +124,28 @@ def measure_cycles_decoding(folder):
                       "decoded, then interpolated": lambda u, v: bilinear(srgb_to_linear(texels), u, v)}
             errors = ", ".join(f"{model} {np.abs(cycles - pixel_averages(lookup)).max():.1e}"
                                for model, lookup in models.items())
-            print(f"{name}, {space}: max |Cycles - stored texels {{model}}|: {errors}", flush=True)
+            print(f"{name}, {space}: max |Cycles - lookup| of the stored texels {errors}", flush=True)
+
+
+def measure_alpha(folder):
+    """An 8-bit sRGB RGBA PNG, alpha 0.5 on every other texel, under each Alpha mode."""
+    import mitsuba as mi
+    n = PROBE_TEXELS
+    parity = np.add.outer(np.arange(n), np.arange(n)) % 2
+    rgba = np.full((n, n, 4), 255, np.uint8)
+    rgba[..., 0], rgba[..., 1], rgba[..., 2] = np.where(parity == 0, 230, 26), 160, 77
+    rgba[..., 3] = np.where(np.arange(n)[None, :] % 2 == 0, 128, 255)
+    path = folder / "alpha.png"
+    mi.Bitmap(rgba, pixel_format=mi.Bitmap.PixelFormat.RGBA).write(str(path))
+    texels = encoded_texels(path)
+    for mode in ("STRAIGHT", "PREMUL", "CHANNEL_PACKED", "NONE"):
+        scene, texture = probe_scene()
+        texture.image = bpy.data.images.load(str(path))
+        texture.image.colorspace_settings.name, texture.image.alpha_mode = "sRGB", mode
+        cycles = render_probe(scene, folder / "probe_render.exr")
+        error = np.abs(cycles - pixel_averages(lambda u, v: srgb_to_linear(bilinear(texels, u, v)))).max()
+        print(f"RGBA 8-bit PNG, sRGB, Alpha {mode}: max |Cycles - lookup of the RGB texels, alpha dropped| "
+              f"{error:.1e}", flush=True)
 
 
 def measure_checker(folder, scale):
@@ -151,6 +174,7 @@ def main():
     with tempfile.TemporaryDirectory() as tmp:
         if not args.skip_probe:
             measure_cycles_decoding(pathlib.Path(tmp))
+            measure_alpha(pathlib.Path(tmp))
         folder = pathlib.Path(tmp) / "checker"
         folder.mkdir()
         measure_checker(folder, args.scale)

@@ -15,6 +15,7 @@ bpy = pytest.importorskip("bpy")
 import drjit as dr  # noqa: E402
 import mitsuba as mi  # noqa: E402
 from addon.cycles import render_cycles  # noqa: E402
+from addon.export.materials import Unsupported, gather_material  # noqa: E402
 from testing.agreement import from_runs, judge, render_mitsuba, summary, tagged_path  # noqa: E402
 from testing.blender_parts import cornell_box, mesh_object, new_scene, write_image  # noqa: E402
 from trainer.data.exr import read_exr, rgb  # noqa: E402
@@ -94,6 +95,39 @@ def test_grey_and_alpha_channels(tmp_path):
         texture = mi.load_dict({"type": "autoblend_image", "filename": str(tmp_path / name)})
         np.testing.assert_allclose(np.array(texture.eval(_interaction(u, v))).T,
                                    _cycles_lookup(stored / 255.0, u, 1.0 - v, True), rtol=2e-5, atol=2e-6)
+
+
+# ---- The exporter -----------------------------------------------------------------------------
+def _image_material(path, colorspace="sRGB", alpha_mode="STRAIGHT"):
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    material = bpy.data.materials.new("Textured")
+    tree = material.node_tree
+    tree.nodes.clear()
+    texture = tree.nodes.new("ShaderNodeTexImage")
+    texture.image = bpy.data.images.load(str(path))
+    texture.image.colorspace_settings.name, texture.image.alpha_mode = colorspace, alpha_mode
+    bsdf = tree.nodes.new("ShaderNodeBsdfDiffuse")
+    tree.links.new(texture.outputs["Color"], bsdf.inputs["Color"])
+    tree.links.new(bsdf.outputs[0], tree.nodes.new("ShaderNodeOutputMaterial").inputs["Surface"])
+    return material
+
+
+def test_exported_colour_spaces_and_refusals(tmp_path):
+    opaque, clear = (tmp_path / "opaque.png", tmp_path / "clear.png")
+    rgba = np.concatenate([TEXELS, np.full(TEXELS.shape[:2] + (1,), 255)], -1).astype(np.uint8)
+    mi.Bitmap(rgba, pixel_format=mi.Bitmap.PixelFormat.RGBA).write(str(opaque))
+    rgba[0, 0, 3] = 254
+    mi.Bitmap(rgba, pixel_format=mi.Bitmap.PixelFormat.RGBA).write(str(clear))
+    for space, want in (("sRGB", "srgb"), ("Linear Rec.709", "linear"), ("Non-Color", "linear")):
+        assert gather_material(_image_material(opaque, space), {}).color.colorspace == want
+    # Transparent texels: Cycles premultiplies their colour unless Alpha is None / Channel Packed or data.
+    for mode, space in (("NONE", "sRGB"), ("CHANNEL_PACKED", "sRGB"), ("STRAIGHT", "Non-Color")):
+        assert gather_material(_image_material(clear, space, mode), {}).color.colorspace
+    for mode in ("STRAIGHT", "PREMUL"):
+        with pytest.raises(Unsupported, match="transparent texels"):
+            gather_material(_image_material(clear, "sRGB", mode), {})
+    with pytest.raises(Unsupported, match="'ACEScg', which Cycles converts through OpenColorIO"):
+        gather_material(_image_material(opaque, "ACEScg"), {})
 
 
 # ---- Cycles against Mitsuba ------------------------------------------------------------------

@@ -300,8 +300,9 @@ def _color(socket, textures):
         raise Unsupported(f"socket {socket.name!r} is driven by {node.name!r} ({node.bl_idname}); "
                           "only an Image Texture's Color output is supported")
     _check_image_node(node)
-    path = _texture_file(node.image, textures)
-    return Texture(path, _colorspace(node.image))
+    colorspace = _colorspace(node.image)
+    _check_alpha(node.image)
+    return Texture(_texture_file(node.image, textures), colorspace)
 
 
 def _check_image_node(node):
@@ -321,11 +322,36 @@ def _check_image_node(node):
 
 
 def _colorspace(image):
+    """The package's colour space of an image: Cycles keeps an sRGB image's stored values and decodes
+    them after its lookup (any bit depth), and interpolates a Linear Rec.709 or Non-Color one as
+    stored; the loader's ``autoblend_image`` does the same.  Every other space Cycles converts texel
+    by texel to scene linear through OpenColorIO before interpolating, which the package cannot say."""
     name = image.colorspace_settings.name
     if name not in _COLORSPACES:
-        raise Unsupported(f"image {image.name!r} has colour space {name!r}; "
-                          f"supported: {', '.join(_COLORSPACES)}")
+        raise Unsupported(f"image {image.name!r} has colour space {name!r}, which Cycles converts through "
+                          f"OpenColorIO; supported: {', '.join(_COLORSPACES)} (convert the file to one of them)")
     return _COLORSPACES[name]
+
+
+# Bits per pixel of Blender images without an alpha channel (grey, RGB at 8, 16, 32 bits).
+_OPAQUE_DEPTHS = (8, 24, 48, 96)
+
+
+def _check_alpha(image):
+    """Refuse transparent texels whose colour Cycles premultiplies by their alpha.
+
+    Cycles' Color output is the texels' colour times alpha (its image loader associates alpha) unless
+    the image's Alpha is None or Channel Packed or its colour space is data (Non-Color); the loader
+    drops alpha.  An alpha channel that is 1 everywhere changes nothing."""
+    if image.depth in _OPAQUE_DEPTHS or image.alpha_mode in ("NONE", "CHANNEL_PACKED") \
+            or image.colorspace_settings.name == "Non-Color":
+        return
+    pixels = np.empty(len(image.pixels), np.float32)
+    image.pixels.foreach_get(pixels)
+    if image.channels == 4 and (pixels[3::4] < 1.0).any():
+        raise Unsupported(f"image {image.name!r} has transparent texels, whose colour Cycles multiplies by "
+                          "their alpha; set its Alpha to None or Channel Packed (colour as stored), or use an "
+                          "opaque image")
 
 
 def _texture_file(image, textures):
