@@ -87,10 +87,9 @@ class ImageTexture(mi.Texture):
         texels = encoded_texels(self.filename)
         self.height, self.width = texels.shape[:2]
         self.texels = mi.Float(texels.astype(np.float32).ravel())
-        # Mitsuba's ``mean`` of an RGB texture is the luminance of its mean colour (as ``bitmap``'s).
-        self.mean_value = dr.slice(mi.luminance(mi.Color3f(*map(float, self._mean(texels)))))
+        self.mean_value = None   # computed on the first call: seconds for a 4k image, rarely asked for
 
-    def _mean(self, texels):
+    def _mean_color(self, texels):
         """Mean RGB over the unit square of the decoded lookup: Gauss-Legendre points in each
         cell between four texel centres (the decoded bilinear is smooth there), a few rows at a time."""
         nodes, weights = np.polynomial.legendre.leggauss(_MEAN_POINTS)
@@ -133,6 +132,10 @@ class ImageTexture(mi.Texture):
         return mi.luminance(self.eval_3(si, active))
 
     def mean(self):
+        # Mitsuba's ``mean`` of an RGB texture is the luminance of its mean colour (as ``bitmap``'s).
+        if self.mean_value is None:
+            texels = np.asarray(self.texels, np.float64).reshape(self.height, self.width, 3)
+            self.mean_value = dr.slice(mi.luminance(mi.Color3f(*map(float, self._mean_color(texels)))))
         return self.mean_value
 
     def is_spatially_varying(self):
