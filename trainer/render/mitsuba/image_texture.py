@@ -113,9 +113,10 @@ class ImageTexture(mi.Texture):
         tx, ty = x - x0, y - y0
         i0 = mi.UInt32(x0 - self.width * dr.floor(x0 / self.width))
         j0 = mi.UInt32(y0 - self.height * dr.floor(y0 / self.height))
-        # Rounding can put a wrapped index on the size itself; the neighbours wrap by one step.
-        i0 = dr.select(i0 >= self.width, i0 - self.width, i0)
-        j0 = dr.select(j0 >= self.height, j0 - self.height, j0)
+        # Rounding can put a wrapped index on the size itself (huge coordinates); a non-finite uv
+        # gives any index: keep every gather inside the texels.  The neighbours wrap by one step.
+        i0 = dr.minimum(dr.select(i0 == self.width, 0, i0), self.width - 1)
+        j0 = dr.minimum(dr.select(j0 == self.height, 0, j0), self.height - 1)
         i1 = dr.select(i0 + 1 == self.width, 0, i0 + 1)
         j1 = dr.select(j0 + 1 == self.height, 0, j0 + 1)
 
