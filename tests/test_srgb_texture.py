@@ -126,8 +126,9 @@ def test_exported_colour_spaces_and_refusals(tmp_path):
     for mode in ("STRAIGHT", "PREMUL"):
         with pytest.raises(Unsupported, match="transparent texels"):
             gather_material(_image_material(clear, "sRGB", mode), {})
-    with pytest.raises(Unsupported, match="'ACEScg', which Cycles converts through OpenColorIO"):
-        gather_material(_image_material(opaque, "ACEScg"), {})
+    # The other colour spaces: tests/test_colorspace.py.
+    with pytest.raises(Unsupported, match="'Rec.2100-PQ': Cycles renders it 2.03x brighter"):
+        gather_material(_image_material(opaque, "Rec.2100-PQ"), {})
 
 
 # ---- Cycles against Mitsuba ------------------------------------------------------------------

@@ -22,14 +22,15 @@ import numpy as np
 from .atomic import atomic_path
 
 FORMAT = "autoblend-scene"
-VERSION = 8
+VERSION = 10
 # Versions this reader loads: 2 added the area lights' ``visible_camera`` (version 1: always true),
 # 3 the ``principled`` material and ``sphere`` lights, 4 ``multiscatter`` on ``conductor`` and
 # ``dielectric`` (before: always GGX) and the camera's ``aperture_radius`` / ``focus_distance``,
 # 5 the camera's ``crop`` (render border), the orthographic camera, ``sun`` lights, the
 # dielectric's ``reflection_color`` and the ``mix`` material, 6 the ``add`` material, 7
 # ``spot_sphere`` lights (a spot of radius > 0), 8 the ``principled`` material's emission
-# (``radiance``) and coat.
+# (``radiance``) and coat, 9 (branch s9-alpha's change, merged separately), 10 the texture's
+# ``matrix`` (linear colour spaces of other primaries) and ``interpolation``.
 READABLE_VERSIONS = tuple(range(1, VERSION + 1))
 SCENE_FILE = "scene.json"
 MESH_DIR = "meshes"
@@ -50,6 +51,7 @@ WORLD_TYPES = ("constant", "envmap")
 FOV_AXES = ("x", "y", "larger")
 CAMERA_TYPES = ("perspective", "orthographic")
 COLORSPACES = ("srgb", "linear")
+INTERPOLATIONS = ("linear", "closest")
 # Film size limit: 2**27 pixels (e.g. 16384 x 8192) is 1.5 GB per float32 RGB buffer, and a
 # renderer keeps several; larger films fail in the allocator mid-render instead of here.
 MAX_PIXELS = 2 ** 27
@@ -69,7 +71,16 @@ class ScenePackageError(ValueError):
 @dataclass
 class Texture:
     path: str                      # relative to the package folder
-    colorspace: str = "srgb"       # "srgb" (8-bit colour images) or "linear" (EXR, data)
+    colorspace: str = "srgb"       # "srgb" (decoded after the lookup) or "linear" (used as stored)
+    # 3x3 (rows) to scene linear Rec.709, applied to the looked-up (decoded) RGB: an image in a linear
+    # colour space of other primaries (ACEScg, Linear Rec.2020...); None: the identity.
+    matrix: object = None
+    interpolation: str = "linear"  # Blender's Linear (bilinear) or Closest (one texel)
+
+    def to_dict(self):
+        return {"texture": self.path, "colorspace": self.colorspace,
+                **({} if self.matrix is None else {"matrix": [[float(x) for x in row] for row in self.matrix]}),
+                **({} if self.interpolation == "linear" else {"interpolation": self.interpolation})}
 
 
 @dataclass
@@ -282,7 +293,7 @@ def _entry_dict(obj, keys):
         elif key == "layers":
             value = [_entry_dict(layer, MATERIAL_KEYS[layer.type]) for layer in value]
         elif isinstance(value, Texture):
-            value = {"texture": value.path, "colorspace": value.colorspace}
+            value = value.to_dict()
         elif isinstance(value, (tuple, list, np.ndarray)):
             value = [float(v) for v in value]
         out[key] = value
@@ -696,10 +707,15 @@ class _Reader:
 
     def color(self, v, where):
         if isinstance(v, dict):
-            self.obj(v, where, ("texture",), ("colorspace",))
+            self.obj(v, where, ("texture",), ("colorspace", "matrix", "interpolation"))
             self.file_exists(v["texture"], f"{where}.texture")
-            return Texture(v["texture"], self.choice(v.get("colorspace", "srgb"), COLORSPACES,
-                                                     f"{where}.colorspace"))
+            matrix = v.get("matrix")
+            if matrix is not None:
+                matrix = tuple(tuple(self.number(x, f"{where}.matrix") for x in self.array(row, f"{where}.matrix", 3))
+                               for row in self.array(matrix, f"{where}.matrix", 3))
+            return Texture(v["texture"], self.choice(v.get("colorspace", "srgb"), COLORSPACES, f"{where}.colorspace"),
+                           matrix, self.choice(v.get("interpolation", "linear"), INTERPOLATIONS,
+                                               f"{where}.interpolation"))
         return self.rgb(v, where)
 
     def matrix(self, v, where):

@@ -7,7 +7,12 @@ decodes after the bilinear lookup (``svm_image_texture``: ``kernel_tex_image_int
 linear values, which differs at texel-scale edges (an 8x8 checker magnified: red -4.5%).  This
 plugin interpolates the encoded texels and then applies Cycles' sRGB curve
 (``color_srgb_to_linear``: c / 12.92 below 0.04045, clamped at 0; else ((c + 0.055) / 1.055)^2.4);
-a linear image (Linear Rec.709, Non-Color) is interpolated as stored.
+a linear image (Linear Rec.709, Non-Color) is interpolated as stored.  A linear colour space of
+other primaries (ACEScg, Linear Rec.2020, CIE-XYZ...), which Cycles converts texel by texel to
+scene linear with OpenColorIO before interpolating, is a ``matrix`` applied after the lookup: the
+same result, the conversion being linear (the exporter derives the matrix from Blender's own
+colour management; the display and log spaces it bakes into a linear file).  ``interpolation``
+``closest`` looks up the one texel under the point (Cycles' ``interp_closest``: texel floor(u W)).
 
 Lookup as Cycles' ``interp_linear`` with Repeat: texel centres at (i + 0.5) / W, the four
 neighbours wrapped around.  Mitsuba's ``uv`` has ``v`` from the top (the loader flips Blender's),
@@ -28,6 +33,7 @@ import numpy as np
 from trainer.render import mitsuba as _variant  # noqa: F401  (selects llvm_ad_rgb)
 
 COLORSPACES = ("srgb", "linear")
+INTERPOLATIONS = ("linear", "closest")
 # Gauss-Legendre points per texel cell along each axis for ``mean``.
 _MEAN_POINTS = 4
 
@@ -51,6 +57,14 @@ def encoded_texels(path):
     return np.repeat(pixels[..., :1], 3, axis=-1) if channels <= 2 else pixels[..., :3]
 
 
+def nearest(texels, u, v):
+    """Cycles' Repeat closest lookup of (H, W, C) top-down ``texels`` at Mitsuba (u, v) arrays."""
+    height, width = texels.shape[:2]
+    i = np.floor(np.asarray(u) * width).astype(np.int64) % width
+    j = np.floor(np.asarray(v) * height).astype(np.int64) % height
+    return texels[j, i]
+
+
 def bilinear(texels, u, v):
     """Cycles' Repeat bilinear lookup of (H, W, C) top-down ``texels`` at Mitsuba (u, v) arrays."""
     height, width = texels.shape[:2]
@@ -70,11 +84,13 @@ class ImageTexture(mi.Texture):
     |---|---|---|---|
     | ``filename`` | string | image file (PNG, JPEG, EXR, ...; what ``mi.Bitmap`` reads) | required |
     | ``colorspace`` | string | ``srgb``: decoded after the lookup; ``linear``: used as stored | ``srgb`` |
+    | ``matrix`` | transform | its upper-left 3x3 multiplies the (decoded) RGB after the lookup | identity |
+    | ``interpolation`` | string | ``linear`` (bilinear) or ``closest`` (one texel) | ``linear`` |
 
     ``eval`` / ``eval_3`` give the RGB colour, ``eval_1`` its luminance (Mitsuba's Rec.709
     ``luminance``, Cycles' ``rgb_to_gray`` for a Mix Shader's Fac), ``mean`` the mean of ``eval``
-    over the unit square.  Limitations: Linear interpolation and Repeat only (the exporter refuses
-    the others); no mip-mapping (Cycles has none either).
+    over the unit square.  Limitations: Linear and Closest interpolation, Repeat only (the exporter
+    refuses the others); no mip-mapping (Cycles has none either).
     """
 
     def __init__(self, props):
@@ -84,6 +100,12 @@ class ImageTexture(mi.Texture):
         if self.colorspace not in COLORSPACES:
             raise ValueError(f"autoblend_image {self.id()!r}: colorspace {self.colorspace!r} is not one of "
                              f"{', '.join(COLORSPACES)}")
+        self.interpolation = str(props.get("interpolation", "linear"))
+        if self.interpolation not in INTERPOLATIONS:
+            raise ValueError(f"autoblend_image {self.id()!r}: interpolation {self.interpolation!r} is not one of "
+                             f"{', '.join(INTERPOLATIONS)}")
+        matrix = np.array(props.get("matrix").matrix, np.float64)[:3, :3] if props.has_property("matrix") else None
+        self.matrix = None if matrix is None or (matrix == np.eye(3)).all() else matrix
         texels = encoded_texels(self.filename)
         self.height, self.width = texels.shape[:2]
         self.texels = mi.Float(texels.astype(np.float32).ravel())
@@ -106,25 +128,43 @@ class ImageTexture(mi.Texture):
             total += np.einsum("i,j,ijc->c", wv, wu, values)
         return total / (self.width * self.height)
 
+    def _mean_closest(self, texels):
+        values = srgb_to_linear(texels) if self.colorspace == "srgb" else texels
+        return values.mean(axis=(0, 1))
+
     def eval_3(self, si, active=True):
+        value = self._closest(si, active) if self.interpolation == "closest" else self._bilinear(si, active)
+        value = mi.Color3f(srgb_to_linear(value)) if self.colorspace == "srgb" else value
+        if self.matrix is None:
+            return value
+        m = self.matrix.tolist()
+        return mi.Color3f(*(m[r][0] * value.x + m[r][1] * value.y + m[r][2] * value.z for r in range(3)))
+
+    def _texel(self, i, j, active):
+        return dr.gather(mi.Color3f, self.texels, j * self.width + i, active)
+
+    def _wrapped(self, x, size):
+        """floor(x) wrapped into [0, size): rounding can put it on the size itself (huge coordinates),
+        a non-finite coordinate gives any index: keep every gather inside the texels."""
+        x0 = dr.floor(x)
+        i = mi.UInt32(x0 - size * dr.floor(x0 / size))
+        return dr.minimum(dr.select(i == size, 0, i), size - 1)
+
+    def _closest(self, si, active):
+        return self._texel(self._wrapped(si.uv.x * self.width, self.width),
+                           self._wrapped(si.uv.y * self.height, self.height), active)
+
+    def _bilinear(self, si, active):
         x = si.uv.x * self.width - 0.5
         y = si.uv.y * self.height - 0.5
-        x0, y0 = dr.floor(x), dr.floor(y)
-        tx, ty = x - x0, y - y0
-        i0 = mi.UInt32(x0 - self.width * dr.floor(x0 / self.width))
-        j0 = mi.UInt32(y0 - self.height * dr.floor(y0 / self.height))
-        # Rounding can put a wrapped index on the size itself (huge coordinates); a non-finite uv
-        # gives any index: keep every gather inside the texels.  The neighbours wrap by one step.
-        i0 = dr.minimum(dr.select(i0 == self.width, 0, i0), self.width - 1)
-        j0 = dr.minimum(dr.select(j0 == self.height, 0, j0), self.height - 1)
+        tx, ty = x - dr.floor(x), y - dr.floor(y)
+        i0, j0 = self._wrapped(x, self.width), self._wrapped(y, self.height)
+        # The neighbours wrap by one step.
         i1 = dr.select(i0 + 1 == self.width, 0, i0 + 1)
         j1 = dr.select(j0 + 1 == self.height, 0, j0 + 1)
-
-        def texel(i, j):
-            return dr.gather(mi.Color3f, self.texels, j * self.width + i, active)
-
-        value = dr.lerp(dr.lerp(texel(i0, j0), texel(i1, j0), tx), dr.lerp(texel(i0, j1), texel(i1, j1), tx), ty)
-        return mi.Color3f(srgb_to_linear(value)) if self.colorspace == "srgb" else value
+        texel = self._texel
+        return dr.lerp(dr.lerp(texel(i0, j0, active), texel(i1, j0, active), tx),
+                       dr.lerp(texel(i0, j1, active), texel(i1, j1, active), tx), ty)
 
     def eval(self, si, active=True):
         return self.eval_3(si, active)
@@ -136,7 +176,9 @@ class ImageTexture(mi.Texture):
         # Mitsuba's ``mean`` of an RGB texture is the luminance of its mean colour (as ``bitmap``'s).
         if self.mean_value is None:
             texels = np.asarray(self.texels, np.float64).reshape(self.height, self.width, 3)
-            self.mean_value = dr.slice(mi.luminance(mi.Color3f(*map(float, self._mean_color(texels)))))
+            mean = self._mean_closest(texels) if self.interpolation == "closest" else self._mean_color(texels)
+            mean = mean if self.matrix is None else self.matrix @ mean
+            self.mean_value = dr.slice(mi.luminance(mi.Color3f(*map(float, mean))))
         return self.mean_value
 
     def is_spatially_varying(self):
@@ -146,8 +188,9 @@ class ImageTexture(mi.Texture):
         return mi.ScalarVector2i(self.width, self.height)
 
     def to_string(self):
-        return (f"ImageTexture[filename={self.filename!r}, colorspace={self.colorspace}, "
-                f"size={self.width}x{self.height}]")
+        matrix = "" if self.matrix is None else f", matrix={np.round(self.matrix, 6).tolist()}"
+        return (f"ImageTexture[filename={self.filename!r}, colorspace={self.colorspace}{matrix}, "
+                f"interpolation={self.interpolation}, size={self.width}x{self.height}]")
 
 
 mi.register_texture("autoblend_image", lambda props: ImageTexture(props))

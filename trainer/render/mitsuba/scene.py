@@ -4,7 +4,8 @@ Meshes are read, degenerate triangles dropped, and placed in world space by ``tr
 the scene's bounding box and the emitter offsets are world-space facts).  Conversions:
 opaque BSDFs inside ``twosided`` (the Principled BSDF, ``principled.py``, is two-sided itself); the Mix Shader
 as ``blendbsdf``, the Add Shader as ``autoblend_add`` (``add.py``: the sum of its two BSDFs); image textures as
-``autoblend_image`` (``image_texture.py``: sRGB decoded after the bilinear lookup, as Cycles); rough Glossy and
+``autoblend_image`` (``image_texture.py``: sRGB decoded after the lookup and other primaries' matrix
+applied, as Cycles); rough Glossy and
 Glass as Cycles' GGX closures (``microfacet.py``, alpha = roughness**2) and smooth below ``SMOOTH_ALPHA``; light objects (rectangles, disks, spheres; a spot's sphere with ``autoblend_spot_sphere``, ``spot.py``) are one-sided emitters with a ``null`` BSDF (they do not block
 camera or BSDF rays; see the tracer for shadow rays); an emissive mesh (an ``emission``, or a
 ``principled`` with a ``radiance``) emits from both sides as two copies, the second flipped and
@@ -180,7 +181,12 @@ def _rgb(value):
 
 def _color(value, root):
     if isinstance(value, sp.Texture):
-        return {"type": "autoblend_image", "filename": str(root / value.path), "colorspace": value.colorspace}
+        texture = {"type": "autoblend_image", "filename": str(root / value.path), "colorspace": value.colorspace,
+                   "interpolation": value.interpolation}
+        if value.matrix is not None:
+            rows = [[float(x) for x in row] + [0.0] for row in value.matrix]
+            texture["matrix"] = mi.ScalarTransform4f(rows + [[0.0, 0.0, 0.0, 1.0]])
+        return texture
     return _rgb(value)
 
 
