@@ -104,7 +104,7 @@ class ImageTexture(mi.Texture):
         if self.interpolation not in INTERPOLATIONS:
             raise ValueError(f"autoblend_image {self.id()!r}: interpolation {self.interpolation!r} is not one of "
                              f"{', '.join(INTERPOLATIONS)}")
-        matrix = np.array(props.get("matrix").matrix, np.float64)[:3, :3] if props.has_property("matrix") else None
+        matrix = np.array(props.get("matrix").matrix, np.float64)[:3, :3] if "matrix" in props else None
         self.matrix = None if matrix is None or (matrix == np.eye(3)).all() else matrix
         texels = encoded_texels(self.filename)
         self.height, self.width = texels.shape[:2]
