@@ -44,7 +44,7 @@ def write_probe(scene, path, file_format, depth, texels):
     height, width = texels.shape[:2]
     rgba = np.ones((height, width, 4), np.float32)
     rgba[..., :3] = texels[::-1]
-    image = bpy.data.images.new("Probe", width, height, alpha=False, float_buffer=file_format == "OPEN_EXR")
+    image = bpy.data.images.new("Probe", width, height, alpha=False, float_buffer=file_format == "OPEN_EXR" or depth == "16")
     image.colorspace_settings.name = "Non-Color"
     image.pixels.foreach_set(rgba.ravel())
     settings = scene.render.image_settings
