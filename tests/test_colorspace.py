@@ -5,7 +5,7 @@
 A linear space of other primaries is a 3x3 matrix after the lookup: the matrix is checked against
 Blender's own conversion of known colours (``mathutils.Color`` where it has one).  A display or log
 space is baked to a linear EXR.  One small render of both, with Closest interpolation on one of
-them, agrees between Cycles and Mitsuba, and with the matrix left out it does not.  How closely
+them, agrees between Cycles and Mitsuba, and with the matrix, the bake or Closest left out it does not.  How closely
 each space matches Cycles' own texels (half floats included) is ``tests/measure_colorspace.py``'s.
 """
 
@@ -179,17 +179,24 @@ def colour_space_scene(tmp_dir):
     return scene
 
 
-def matrix_left_out(value, root):
-    """The loader's texture with the package's matrix dropped (a Rec.709 reading of ACEScg)."""
-    if isinstance(value, sp.Texture):
-        value = sp.Texture(value.path, value.colorspace, None, value.interpolation)
-    return colour(value, root)
+def _loader_changed(change):
+    """The loader's ``_color`` with ``change(texture)`` applied to every package texture first."""
+    def color(value, root):
+        return COLOR(change(value) if isinstance(value, sp.Texture) else value, root)
+    return color
 
 
-colour = mitsuba_scene._color
+COLOR = mitsuba_scene._color
+# Negative controls: the matrix left out (ACEScg read as Rec.709), Closest read as Linear, the
+# Filmic sRGB file read as an sRGB image instead of its baked texels.
+CONTROLS = {
+    "matrix left out": lambda t, tmp: sp.Texture(t.path, t.colorspace, None, t.interpolation),
+    "closest as linear": lambda t, tmp: sp.Texture(t.path, t.colorspace, t.matrix, "linear"),
+    "not baked": lambda t, tmp: sp.Texture(str(tmp / "filmic.png"), "srgb") if t.path.endswith(".linear.exr") else t,
+}
 
 
-def test_colour_spaces_agree_and_the_matrix_is_needed(tmp_path, monkeypatch):
+def test_colour_spaces_agree_and_each_step_is_needed(tmp_path, monkeypatch):
     scene = colour_space_scene(tmp_path)
     mitsuba = render_mitsuba(scene, tmp_path, MITSUBA_SPP, LENGTH)
     runs = []
@@ -199,6 +206,7 @@ def test_colour_spaces_agree_and_the_matrix_is_needed(tmp_path, monkeypatch):
     cycles = from_runs(runs)
     judged = judge(cycles, mitsuba)
     assert judged["agree"], summary(judged)
-    monkeypatch.setattr(mitsuba_scene, "_color", matrix_left_out)
-    judged = judge(cycles, tagged_path(tmp_path / "pkg", MITSUBA_SPP))
-    assert not judged["agree"], summary(judged)
+    for name, change in CONTROLS.items():
+        monkeypatch.setattr(mitsuba_scene, "_color", _loader_changed(lambda t: change(t, tmp_path)))
+        judged = judge(cycles, tagged_path(tmp_path / "pkg", MITSUBA_SPP))
+        assert not judged["agree"], f"{name}: {summary(judged)}"
