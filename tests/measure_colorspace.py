@@ -9,9 +9,13 @@ orthographic camera at one pixel per texel with Closest interpolation (each pixe
 noise), written as 8-bit PNG, 16-bit PNG, float and half EXR in every colour space Blender 5.0.1
 offers besides sRGB / Linear Rec.709 / Non-Color.  Each Cycles image against the exporter's texels:
 for a linear space its matrix (``scene_linear_matrix``) times the stored texels (and that in
-Cycles' half floats, to show what the difference is), for the others the baked texels
-(``_baked_texels``), and also the bake without Cycles' half floats (to show they matter).  Then the same image magnified (4x4 texels over 64x64 px, Linear
-interpolation) in ACEScg: Cycles against the matrix applied after the bilinear lookup.
+Cycles' half floats, to show what the difference is), for the others, and for a linear space in a
+file that is not float32, the baked texels (``_baked_texels``), and also the bake without Cycles'
+half floats (to show they matter).  Then the same image magnified (4x4 texels over 64x64 px, Linear
+interpolation) in ACEScg: Cycles against the matrix applied after the bilinear lookup.  Last, the
+test's scene (``tests/test_colorspace.py``: an ACEScg image with Closest and a Filmic sRGB one, 16x16
+px) converged: Cycles 6 x 8192 spp against the tagged path tracer at 131072 spp, each quad's mean
+ratio per channel and the largest |z| against its limit (``testing/agreement.py``).
 """
 
 import pathlib
@@ -25,10 +29,13 @@ sys.path.insert(0, str(ROOT))
 
 import bpy  # noqa: E402
 from addon.export import materials  # noqa: E402
+from testing.agreement import judge, render_both, worst  # noqa: E402
+from tests.test_colorspace import LENGTH, RUNS, colour_space_scene  # noqa: E402
 from tests.measure_srgb_texture import pixel_averages, probe_scene  # noqa: E402
 from trainer.render.mitsuba.image_texture import bilinear, encoded_texels  # noqa: E402
 
 TEXELS, SPP, MAGNIFIED_SPP = 6, 4, 1024
+SCENE_CYCLES_SPP, SCENE_MITSUBA_SPP = 8192, 131072
 FILES = {"8-bit PNG": ("PNG", "8", "png"), "16-bit PNG": ("PNG", "16", "png"),
          "float EXR": ("OPEN_EXR", "32", "exr"), "half EXR": ("OPEN_EXR", "16", "exr")}
 BUILTIN = ("sRGB", "Linear Rec.709", "Non-Color", "scene_linear")
@@ -93,7 +100,8 @@ def measure_per_texel(folder, texels):
                 print(f"{kind}, {space}: matrix; max relative |Cycles - M x stored| {relative(cycles, model):.1e}, "
                       f"with Cycles' half floats {relative(cycles, halves):.1e}; mean (Cycles - M x stored) / "
                       f"M x stored {np.mean((cycles - model) / np.maximum(np.abs(model), 0.01)):.1e}", flush=True)
-                continue
+                if kind == "float EXR":
+                    continue
             baked = materials._baked_texels(node.image)[::-1]
             plain = materials.to_scene_linear(encoded_texels(path)[::-1].astype(np.float32), space)[::-1]
             print(f"{kind}, {space}: baked; max relative |Cycles - baked| {relative(cycles, baked):.1e}, "
@@ -117,6 +125,17 @@ def measure_magnified(folder, texels):
               f"{relative(cycles, before):.1e}", flush=True)
 
 
+def measure_scene(folder):
+    cycles, mitsuba = render_both(colour_space_scene(folder), folder, RUNS, SCENE_CYCLES_SPP, SCENE_MITSUBA_SPP,
+                                  LENGTH)
+    z, limit = worst(judge(cycles, mitsuba))
+    half = cycles[0].shape[1] // 2
+    for name, columns in (("ACEScg, Closest", slice(0, half)), ("Filmic sRGB, Linear", slice(half, None))):
+        ratio = cycles[0][:, columns].mean(axis=(0, 1)) / mitsuba[0][:, columns].mean(axis=(0, 1))
+        print(f"test scene, {name} quad: Cycles / Mitsuba {np.round(ratio, 4).tolist()}", flush=True)
+    print(f"test scene: max |z| {z:.2f} (limit {limit:.2f})", flush=True)
+
+
 def main():
     rng = np.random.default_rng(7)
     texels = rng.uniform(0.0, 1.0, (TEXELS, TEXELS, 3))
@@ -125,6 +144,7 @@ def main():
     with tempfile.TemporaryDirectory() as tmp:
         measure_per_texel(pathlib.Path(tmp), texels)
         measure_magnified(pathlib.Path(tmp), texels)
+        measure_scene(pathlib.Path(tmp))
 
 
 if __name__ == "__main__":

@@ -2,9 +2,10 @@
 (``addon/export/materials.py``: ``scene_linear_matrix``, ``_baked_texels``; the ``matrix`` and
 ``interpolation`` of ``autoblend_image``).
 
-A linear space of other primaries is a 3x3 matrix after the lookup: the matrix is checked against
-Blender's own conversion of known colours (``mathutils.Color`` where it has one).  A display or log
-space is baked to a linear EXR.  One small render of both, with Closest interpolation on one of
+A linear space of other primaries in a float32 file is a 3x3 matrix after the lookup: the matrix is
+checked against Blender's own conversion of known colours (``mathutils.Color`` where it has one).
+A display or log space, and a matrix space in any other file (Cycles' half floats), is baked to a
+linear EXR.  One small render of both, with Closest interpolation on one of
 them, agrees between Cycles and Mitsuba, and with the matrix, the bake or Closest left out it does not.  How closely
 each space matches Cycles' own texels (half floats included) is ``tests/measure_colorspace.py``'s.
 """
@@ -84,20 +85,34 @@ def _png(path, texels):
     return path
 
 
+def _exr(path, texels):
+    """A float32 EXR of (H, W, 3) ``texels``, top row first."""
+    mi.Bitmap(np.asarray(texels, np.float32), pixel_format=mi.Bitmap.PixelFormat.RGB).write(str(path))
+    return path
+
+
 def test_export_of_each_kind_of_colour_space(tmp_path):
     bpy.ops.wm.read_factory_settings(use_empty=True)
-    path = _png(tmp_path / "t.png", RNG.integers(0, 256, (3, 4, 3)))
+    stored = RNG.integers(0, 256, (3, 4, 3))
+    path, exr = _png(tmp_path / "t.png", stored), _exr(tmp_path / "t.exr", stored / 255.0)
+    # A linear space of other primaries in a float32 file: the file and its matrix.
     textures = {}
-    texture = gather_material(_textured(path, "ACEScg", "Closest"), textures).color
+    texture = gather_material(_textured(exr, "ACEScg", "Closest"), textures).color
     assert (texture.colorspace, texture.interpolation) == ("linear", "closest")
-    assert texture.matrix == scene_linear_matrix("ACEScg") and textures == {texture.path: str(path)}
-    material = _textured(path, "AgX Base sRGB")
-    baked = gather_material(material, textures).color
-    assert (baked.colorspace, baked.matrix) == ("linear", None) and baked.path.endswith(".linear.exr")
-    # The baked file holds Cycles' texels, top row first; a second material using it bakes nothing new.
-    want = materials._baked_texels(material.node_tree.nodes["Image Texture"].image)[::-1]
-    np.testing.assert_array_equal(encoded_texels(textures[baked.path]), want)
-    assert gather_material(material, textures).color == baked and len(textures) == 2
+    assert texture.matrix == scene_linear_matrix("ACEScg") and textures == {texture.path: str(exr)}
+    # A display space, and a matrix space in an 8-bit file (Cycles' half floats): baked.
+    for space in ("AgX Base sRGB", "ACEScg"):
+        textures = {}
+        material = _textured(path, space)
+        baked = gather_material(material, textures).color
+        assert (baked.colorspace, baked.matrix) == ("linear", None) and baked.path.endswith(".linear.exr")
+        # The baked file holds Cycles' texels, top row first; a second material using it bakes nothing new.
+        want = materials._baked_texels(material.node_tree.nodes["Image Texture"].image)[::-1]
+        np.testing.assert_array_equal(encoded_texels(textures[baked.path]), want)
+        assert gather_material(material, textures).color == baked and len(textures) == 1
+    # The 8-bit ACEScg bake: the matrix times the texels, within Cycles' half floats (a rounded input
+    # through a matrix of row sums ~2.4, a truncated output).
+    np.testing.assert_allclose(want, stored / 255.0 @ np.array(scene_linear_matrix("ACEScg")).T, atol=1.5e-3)
     for space, interpolation, match in (("Rec.2100-PQ", "Linear", "2.03x brighter"),
                                         ("ACEScg", "Cubic", "interpolation Cubic; Linear or Closest")):
         with pytest.raises(Unsupported, match=match):
@@ -155,19 +170,21 @@ def test_closest_lookup_and_matrix(tmp_path, colorspace):
 # regions, the image and the channels).  Little work: every pixel is a texel's albedo under a white
 # world, whose noise is that of Cycles' world sampling alone.
 RESOLUTION, RUNS, CYCLES_SPP, MITSUBA_SPP, LENGTH = 16, 6, 8, 64, 3
-# ACEScg and Filmic sRGB texels (8-bit) whose Rec.709 albedo is positive and below 1.
+# ACEScg and Filmic sRGB texels (in 255ths) whose Rec.709 albedo is positive and below 1.
 ACESCG = np.array([[[128, 77, 26], [64, 89, 140]], [[90, 140, 40], [150, 150, 150]]])
 FILMIC = np.array([[[170, 90, 40], [60, 120, 170]], [[120, 160, 60], [140, 140, 140]]])
 
 
 def colour_space_scene(tmp_dir):
-    """Two quads filling an orthographic view under a white world: a 2x2 ACEScg image with Closest
-    interpolation and a 2x2 Filmic sRGB one with Linear interpolation, each magnified to 8x16 px."""
+    """Two quads filling an orthographic view under a white world: a 2x2 ACEScg float EXR (its
+    matrix) with Closest interpolation and a 2x2 Filmic sRGB 8-bit PNG (baked) with Linear
+    interpolation, each magnified to 8x16 px."""
     scene = new_scene(RESOLUTION)
     world_color(scene, (1.0, 1.0, 1.0))
-    for x, name, texels, space, interpolation in ((0.0, "acescg", ACESCG, "ACEScg", "Closest"),
-                                                  (1.0, "filmic", FILMIC, "Filmic sRGB", "Linear")):
-        material = _textured(_png(tmp_dir / f"{name}.png", texels), space, interpolation)
+    files = {"acescg": _exr(tmp_dir / "acescg.exr", ACESCG / 255.0), "filmic": _png(tmp_dir / "filmic.png", FILMIC)}
+    for x, name, space, interpolation in ((0.0, "acescg", "ACEScg", "Closest"),
+                                          (1.0, "filmic", "Filmic sRGB", "Linear")):
+        material = _textured(files[name], space, interpolation)
         quad = mesh_object(scene, name, [(x, 0, 0), (x + 1, 0, 0), (x + 1, 2, 0), (x, 2, 0)], [(0, 1, 2, 3)],
                            material)
         quad.data.uv_layers.new(name="UVMap").data.foreach_set("uv", [0, 0, 1, 0, 1, 1, 0, 1])

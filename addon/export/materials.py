@@ -9,6 +9,7 @@ import functools
 import hashlib
 import math
 import os
+import tempfile
 import uuid
 
 import bpy
@@ -351,8 +352,10 @@ def _colorspace(image):
     interpolates a Linear Rec.709 or Non-Color one as stored: the package's ``srgb`` and ``linear``.
     Every other space it converts texel by texel to scene linear through OpenColorIO before
     interpolating.  Of those, a linear space (other primaries: ACEScg, Linear Rec.2020, CIE-XYZ...)
-    is a 3x3 matrix, the same applied after the lookup: ``("matrix", rows)``.  A display or log space
-    (Filmic, AgX, Display P3, ACEScc...) is ``("bake", None)``: its texels converted at export.
+    is a 3x3 matrix, the same applied after the lookup: ``("matrix", rows)``, for a float32 file.
+    Any other file Cycles keeps converted in half floats, which a matrix after the lookup misses by
+    -2e-4 on average (resolved by a converged render), so it is baked as a display or log space is
+    (Filmic, AgX, Display P3, ACEScc...): ``("bake", None)``, its texels converted at export.
     """
     name = image.colorspace_settings.name
     if name in _COLORSPACES:
@@ -360,7 +363,9 @@ def _colorspace(image):
     if name in _UNREPRODUCED:
         raise Unsupported(f"image {image.name!r} has colour space {name!r}: {_UNREPRODUCED[name]} (not supported)")
     matrix = scene_linear_matrix(name)
-    return ("matrix", matrix) if matrix is not None else ("bake", None)
+    if matrix is not None and _float32_file(image, _image_source(image)):
+        return "matrix", matrix
+    return "bake", None
 
 
 @functools.lru_cache(maxsize=None)
@@ -398,7 +403,7 @@ def to_scene_linear(rgb, colorspace):
 
 def _temporary_folder():
     """Blender's session temporary folder (removed when Blender exits)."""
-    return bpy.app.tempdir or bpy.utils.user_resource("SCRIPTS")
+    return bpy.app.tempdir or tempfile.gettempdir()
 
 
 def _write_exr(rgb, path):
@@ -428,13 +433,15 @@ def cycles_half(values):
 
 
 def _baked_texels(image):
-    """(H, W, 3) texels of an image in a display or log colour space as Cycles keeps them: converted
-    to scene linear by OpenColorIO, Blender's row order.
+    """(H, W, 3) texels of an image in a colour space ``_colorspace`` bakes, as Cycles keeps them:
+    converted to scene linear by OpenColorIO, Blender's row order.
 
     A float32 file (EXR, HDR) Cycles converts in float32: what Blender's own conversion on load gives.
     Any other (8- and 16-bit files, half EXR) it reads as half floats (rounded), converts and stores
-    as half floats again (``cycles_half``): measured exact to a few 1e-8 relative on every colour space
-    (``tests/measure_colorspace.py``), 1e-3 without the half floats."""
+    as half floats again (``cycles_half``).  Measured (``tests/measure_colorspace.py``): float32 files
+    bit-exact; the others within 1e-7 to 4e-4 per texel for Filmic, AgX Log, ACEScc / ACEScct and
+    Khronos PBR Neutral (1e-3 to 6e-3 without the half floats), but up to 3e-3 to 2.5e-2 for AgX Base
+    sRGB, ACES 2.0 sRGB, Display P3 and others, where Cycles' own conversion differs from Blender's."""
     source = _image_source(image)
     stored = bpy.data.images.load(source, check_existing=False)
     try:
@@ -463,6 +470,13 @@ def _float32_file(image, source):
         return False
     with open(source, "rb") as file:
         header = file.read(1 << 16)
+    try:
+        return _exr_has_float_channel(header)
+    except (IndexError, ValueError):   # a header beyond 64 kB, or a broken file: Blender's job to report
+        return False
+
+
+def _exr_has_float_channel(header):
     if int.from_bytes(header[:4], "little") != _EXR_MAGIC:
         return False
     at = 8
