@@ -353,9 +353,10 @@ def _colorspace(image):
     Every other space it converts texel by texel to scene linear through OpenColorIO before
     interpolating.  Of those, a linear space (other primaries: ACEScg, Linear Rec.2020, CIE-XYZ...)
     is a 3x3 matrix, the same applied after the lookup: ``("matrix", rows)``, for a float32 file.
-    Any other file Cycles keeps converted in half floats, which a matrix after the lookup misses by
-    -2e-4 on average (resolved by a converged render), so it is baked as a display or log space is
-    (Filmic, AgX, Display P3, ACEScc...): ``("bake", None)``, its texels converted at export.
+    Any other file Cycles keeps converted in half floats (rounded toward zero), which a matrix after
+    the lookup overestimates by 2e-4 on average (resolved by a converged render): it is baked, as a
+    display or log space (Filmic, AgX, Display P3, ACEScc...) is: ``("bake", None)``, its texels
+    converted at export.
     """
     name = image.colorspace_settings.name
     if name in _COLORSPACES:
