@@ -120,9 +120,8 @@ def scene_mix(scene, tmp_dir):
 def checker_png(path):
     """A 64x64 sRGB PNG of smooth, asymmetric ramps: red grows along u, blue along v.
 
-    Smooth at the texel scale on purpose: Cycles interpolates 8-bit sRGB texels before decoding
-    them, Mitsuba after, so sharp texel-scale edges differ (an 8x8 checker: -4.5%); a flipped u or
-    v still reverses a ramp.
+    Smooth at the texel scale (before ``autoblend_image`` decoded sRGB after the lookup as Cycles
+    does, sharp texel-scale edges differed: an 8x8 checker -4.5%); a flipped u or v reverses a ramp.
     """
     size = 64
     ramp = (np.arange(size) + 0.5) / size

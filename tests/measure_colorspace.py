@@ -28,7 +28,7 @@ ROOT = pathlib.Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 import bpy  # noqa: E402
-from addon.export import materials  # noqa: E402
+from addon.export import textures  # noqa: E402
 from testing.agreement import judge, render_both, worst  # noqa: E402
 from tests.test_colorspace import LENGTH, RUNS, colour_space_scene  # noqa: E402
 from tests.measure_srgb_texture import pixel_averages, probe_scene  # noqa: E402
@@ -92,18 +92,18 @@ def measure_per_texel(folder, texels):
             node.image = bpy.data.images.load(str(path))
             node.image.colorspace_settings.name = space
             cycles = render(scene, folder / "render.exr", TEXELS)
-            matrix = materials.scene_linear_matrix(space)
+            matrix = textures.scene_linear_matrix(space)
             if matrix is not None:
                 stored = encoded_texels(path).astype(np.float32)
                 model = stored @ np.array(matrix).T
-                halves = materials.cycles_half(stored.astype(np.float16).astype(np.float32) @ np.array(matrix).T)
+                halves = textures.cycles_half(stored.astype(np.float16).astype(np.float32) @ np.array(matrix).T)
                 print(f"{kind}, {space}: matrix; max relative |Cycles - M x stored| {relative(cycles, model):.1e}, "
                       f"with Cycles' half floats {relative(cycles, halves):.1e}; mean (Cycles - M x stored) / "
                       f"M x stored {np.mean((cycles - model) / np.maximum(np.abs(model), 0.01)):.1e}", flush=True)
                 if kind == "float EXR":
                     continue
-            baked = materials._baked_texels(node.image)[::-1]
-            plain = materials.to_scene_linear(encoded_texels(path)[::-1].astype(np.float32), space)[::-1]
+            baked = textures._baked_texels(node.image)[::-1]
+            plain = textures.to_scene_linear(encoded_texels(path)[::-1].astype(np.float32), space)[::-1]
             print(f"{kind}, {space}: baked; max relative |Cycles - baked| {relative(cycles, baked):.1e}, "
                   f"without the half floats {relative(cycles, plain):.1e}", flush=True)
 
@@ -117,7 +117,7 @@ def measure_magnified(folder, texels):
         node.image = bpy.data.images.load(str(path))
         node.image.colorspace_settings.name = "ACEScg"
         cycles = render(scene, folder / "render.exr", 64, MAGNIFIED_SPP)
-        stored, matrix = encoded_texels(path), np.array(materials.scene_linear_matrix("ACEScg"))
+        stored, matrix = encoded_texels(path), np.array(textures.scene_linear_matrix("ACEScg"))
         after = pixel_averages(lambda u, v: bilinear(stored, u, v)) @ matrix.T
         before = pixel_averages(lambda u, v: bilinear(stored @ matrix.T, u, v))
         print(f"{kind}, ACEScg, 4x4 texels over 64x64 px, Linear, {MAGNIFIED_SPP} spp: max relative |Cycles - "
