@@ -1,8 +1,8 @@
 """Exporter: Blender scene -> scene package (``addon/core/SCENE_PACKAGE.md``).
 
 Stages, as in glTF-Blender-IO: ``gather`` (bpy: depsgraph -> plain data classes and numpy mesh
-arrays; ``materials`` for node trees, ``textures`` for their images), then the data/write stage of ``addon/core/scene_package.py``
-(no bpy), which validates the package and writes it atomically.
+arrays; ``materials`` for node trees, ``textures`` for their images), then the data/write stage of
+``addon/core/scene_package.py`` (no bpy), which validates the package and writes it atomically.
 """
 
 import pathlib
