@@ -21,7 +21,7 @@ import drjit as dr  # noqa: E402
 import mitsuba as mi  # noqa: E402
 from addon.core import scene_package as sp  # noqa: E402
 from addon.cycles import render_cycles  # noqa: E402
-from addon.export import textures  # noqa: E402
+from addon.export import textures as texture_export  # noqa: E402
 from addon.export.materials import Unsupported, gather_material  # noqa: E402
 from addon.export.textures import scene_linear_matrix  # noqa: E402
 from testing.agreement import from_runs, judge, render_mitsuba, summary, tagged_path  # noqa: E402
@@ -47,7 +47,7 @@ def test_matrix_is_blenders_conversion(space):
     # Within float32 rounding of the inputs' size (up to 3): mathutils composes its matrices in its own
     # order (2e-6 relative to the input seen).
     tolerance = {"rtol": 1e-6, "atol": 1e-5}
-    np.testing.assert_allclose(colours @ matrix.T, textures.to_scene_linear(colours[None], space)[0], **tolerance)
+    np.testing.assert_allclose(colours @ matrix.T, texture_export.to_scene_linear(colours[None], space)[0], **tolerance)
     if space in MATHUTILS:
         blender = [tuple(getattr(mathutils.Color(c), MATHUTILS[space])()) for c in colours]
         np.testing.assert_allclose(colours @ matrix.T, blender, **tolerance)
@@ -61,7 +61,7 @@ def test_display_and_log_spaces_are_not_matrices():
 
 def test_cycles_half_rounds_toward_zero():
     values = np.array([1.0, 1.0 + 2 ** -11, -(1.0 + 3 * 2 ** -11), 3e-6, 1e6, -1e6, 0.0], np.float32)
-    np.testing.assert_array_equal(textures.cycles_half(values),
+    np.testing.assert_array_equal(texture_export.cycles_half(values),
                                   [1.0, 1.0, -(1.0 + 2 ** -10), 50 * 2 ** -24, 65504.0, -65504.0, 0.0])
 
 
@@ -108,7 +108,7 @@ def test_export_of_each_kind_of_colour_space(tmp_path):
         baked = gather_material(material, textures).color
         assert (baked.colorspace, baked.matrix) == ("linear", None) and baked.path.endswith(".linear.exr")
         # The baked file holds Cycles' texels, top row first; a second material using it bakes nothing new.
-        want = textures._baked_texels(material.node_tree.nodes["Image Texture"].image)[::-1]
+        want = texture_export._baked_texels(material.node_tree.nodes["Image Texture"].image)[::-1]
         np.testing.assert_array_equal(encoded_texels(textures[baked.path]), want)
         assert gather_material(material, textures).color == baked and len(textures) == 1
     # The 8-bit ACEScg bake: the matrix times the texels, within Cycles' half floats (a rounded input

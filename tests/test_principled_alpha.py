@@ -105,7 +105,7 @@ def test_opacity_round_trips_and_the_package_refuses_it_where_it_cannot_be_rende
     package, meshes = scenes.cornell(res=16)
     package.materials["White"] = sp.Material("diffuse", opacity=0.25)
     sp.write_package(tmp_path / "p", package, meshes)
-    assert json.loads((tmp_path / "p" / "scene.json").read_text())["version"] == 9
+    assert json.loads((tmp_path / "p" / "scene.json").read_text())["version"] == sp.VERSION
     assert sp.load_package(tmp_path / "p").materials["White"].opacity == 0.25
     with pytest.raises(sp.ScenePackageError, match=r"Principled BSDF Alpha 0.25 .*not supported by the LuxCore"):
         luxcore_convert(tmp_path / "p")
