@@ -58,7 +58,7 @@ def build(width=256, height=144, out=DEFAULT_OUT):
                            [(0, 1, 2, 3)], grey), "sun")
     parts.mesh_object(scene, "Wall", [(-4.5, 2.6, 0), (4.5, 2.6, 0), (4.5, 2.6, 1.4), (-4.5, 2.6, 1.4)],
                       [(0, 1, 2, 3)], parts.diffuse("Wall", (0.6, 0.6, 0.6)))
-    parts.camera(scene, (0.0, -6.0, 2.0), (76.5, 0, 0), lens=35.0)
+    parts.camera(scene, (0.0, -6.0, 2.5), (72.5, 0, 0), lens=35.0)
     parts.light(scene, "SUN", "Sun", (0.0, 0.0, 5.0), 1.5, rotation_deg=(50, 0, -30), visible_camera=False,
                 angle=math.radians(5.0))
     _world(scene, HERE / "sky.exr", rotation_deg=40.0, strength=0.3)
