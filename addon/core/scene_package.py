@@ -22,7 +22,7 @@ import numpy as np
 from .atomic import atomic_path
 
 FORMAT = "autoblend-scene"
-VERSION = 10
+VERSION = 11
 # Versions this reader loads: 2 added the area lights' ``visible_camera`` (version 1: always true),
 # 3 the ``principled`` material and ``sphere`` lights, 4 ``multiscatter`` on ``conductor`` and
 # ``dielectric`` (before: always GGX) and the camera's ``aperture_radius`` / ``focus_distance``,
@@ -30,7 +30,8 @@ VERSION = 10
 # dielectric's ``reflection_color`` and the ``mix`` material, 6 the ``add`` material, 7
 # ``spot_sphere`` lights (a spot of radius > 0), 8 the ``principled`` material's emission
 # (``radiance``) and coat, 9 a material's ``opacity`` (the Principled BSDF's Alpha), 10 the texture's
-# ``matrix`` (linear colour spaces of other primaries) and ``interpolation``.
+# ``matrix`` (linear colour spaces of other primaries) and ``interpolation``, 11 an ``opacity`` that
+# is a texture's ``channel`` ``alpha`` (a Principled Alpha linked to an Image Texture's Alpha).
 READABLE_VERSIONS = tuple(range(1, VERSION + 1))
 SCENE_FILE = "scene.json"
 MESH_DIR = "meshes"
@@ -76,11 +77,15 @@ class Texture:
     # colour space of other primaries (ACEScg, Linear Rec.2020...); None: the identity.
     matrix: object = None
     interpolation: str = "linear"  # Blender's Linear (bilinear) or Closest (one texel)
+    # "color": the node's Color output; "alpha": its Alpha output (the stored alpha, ``linear``, no
+    # matrix), only as a material's ``opacity``.
+    channel: str = "color"
 
     def to_dict(self):
         return {"texture": self.path, "colorspace": self.colorspace,
                 **({} if self.matrix is None else {"matrix": [[float(x) for x in row] for row in self.matrix]}),
-                **({} if self.interpolation == "linear" else {"interpolation": self.interpolation})}
+                **({} if self.interpolation == "linear" else {"interpolation": self.interpolation}),
+                **({} if self.channel == "color" else {"channel": self.channel})}
 
 
 @dataclass
@@ -137,7 +142,8 @@ class Material:
     factor: object = 0.5
     layers: tuple = ()
     # The Principled BSDF's Alpha < 1: the surface is (1 - opacity) x transparent + opacity x the
-    # material (Cycles' transparent closure; a pass through it is no vertex).  None is opaque (1).
+    # material (Cycles' transparent closure; a pass through it is no vertex).  None is opaque (1); a
+    # Texture of ``channel`` "alpha" is an Image Texture's Alpha output.
     # Only on a whole material, not inside a mix or add, and not on one that emits.
     opacity: object = None
 
@@ -158,7 +164,7 @@ class Material:
 
     def textured(self):
         """Whether an image texture drives any of its inputs (the mesh then needs UVs)."""
-        values = (self.color, self.factor, self.reflection_color)
+        values = (self.color, self.factor, self.reflection_color, self.opacity)
         return any(isinstance(v, Texture) for v in values) or any(layer.textured() for layer in self.layers)
 
 
@@ -514,7 +520,7 @@ class _Reader:
         self.obj(d, where, ("type",), MATERIAL_KEYS[mtype])
         m = Material(mtype)
         if "opacity" in d:
-            m.opacity = self.number(d["opacity"], f"{where}.opacity", 0.0, 1.0)
+            m.opacity = self.opacity(d["opacity"], f"{where}.opacity")
         if mtype in COMBINED_TYPES:
             return self.combined(d, where, m, depth)
         if "color" in d:
@@ -719,9 +725,21 @@ class _Reader:
     def rgb(self, v, where):
         return tuple(self.number(c, where, 0.0) for c in self.array(v, where, 3))
 
-    def color(self, v, where):
+    def opacity(self, v, where):
+        """A number in [0, 1], or a texture's alpha channel (used as stored: ``linear``, no matrix)."""
+        if not isinstance(v, dict):
+            return self.number(v, where, 0.0, 1.0)
+        texture = self.color(v, where, "alpha")
+        if texture.colorspace != "linear" or texture.matrix is not None:
+            self.fail(where, "an alpha channel is used as stored: colorspace must be linear, with no matrix")
+        return texture
+
+    def color(self, v, where, channel="color"):
+        """An RGB triple or a texture; ``channel`` is the one texture channel allowed there."""
         if isinstance(v, dict):
-            self.obj(v, where, ("texture",), ("colorspace", "matrix", "interpolation"))
+            self.obj(v, where, ("texture",), ("colorspace", "matrix", "interpolation", "channel"))
+            if v.get("channel", "color") != channel:
+                self.fail(f"{where}.channel", f"{v.get('channel')!r} is not supported here (only {channel!r})")
             self.file_exists(v["texture"], f"{where}.texture")
             matrix = v.get("matrix")
             if matrix is not None:
@@ -729,7 +747,7 @@ class _Reader:
                                for row in self.array(matrix, f"{where}.matrix", 3))
             return Texture(v["texture"], self.choice(v.get("colorspace", "srgb"), COLORSPACES, f"{where}.colorspace"),
                            matrix, self.choice(v.get("interpolation", "linear"), INTERPOLATIONS,
-                                               f"{where}.interpolation"))
+                                               f"{where}.interpolation"), channel)
         return self.rgb(v, where)
 
     def matrix(self, v, where):

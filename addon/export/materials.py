@@ -11,7 +11,7 @@ import math
 import numpy as np
 
 from ..core.scene_package import IDENTITY, SMOOTH_ALPHA, Material, World
-from .textures import Unsupported, image_texture, read_colorspace, texture_file
+from .textures import Unsupported, image_alpha, image_texture, read_colorspace, texture_file
 
 _OUTPUT_TARGETS = ("ALL", "CYCLES")
 # Equirectangular lookup: Blender maps a world direction (x, y, z) to u = 0.5 - atan2(y, x) / 2pi,
@@ -164,20 +164,32 @@ def _principled(node, textures):
     radiance = (0.0, 0.0, 0.0) if _value(node, "Emission Strength") == 0.0 else \
         _emitted(node, "Emission Color", "Emission Strength")
     emits = max(radiance) > 0.0
-    opacity = _principled_alpha(node, emits)
+    opacity = _principled_alpha(node, emits, textures)
     coat = _principled_coat(node, emits)
     surface = _principled_surface(node, textures, radiance, coat)
     return surface if opacity is None else dataclasses.replace(surface, opacity=opacity)
 
 
-def _principled_alpha(node, emits):
+def _principled_alpha(node, emits, textures):
     """The package's ``opacity`` (None: opaque): Cycles makes the surface (1 - Alpha) x a
-    transparent closure + Alpha x the rest, Alpha clamped to [0, 1]."""
-    alpha = min(max(_value(node, "Alpha"), 0.0), 1.0)
-    if alpha >= 1.0:
+    transparent closure + Alpha x the rest, Alpha clamped to [0, 1]; a linked Alpha is an Image
+    Texture's Alpha output (its stored alpha, in [0, 1])."""
+    socket = node.inputs["Alpha"]
+    if socket.is_linked:
+        source, link = _linked_node(socket), socket.links[0]
+        if source.bl_idname != "ShaderNodeTexImage" or link.from_socket.name != "Alpha":
+            raise Unsupported(f"Principled BSDF {node.name!r} has its Alpha driven by {source.name!r} "
+                              f"({source.bl_idname} {link.from_socket.name}); only an Image Texture's Alpha "
+                              "output is supported")
+        alpha = image_alpha(source, textures)
+        what = f"its Alpha from image {source.image.name!r}"
+    else:
+        alpha = min(max(_value(node, "Alpha"), 0.0), 1.0)
+        alpha, what = (None if alpha >= 1.0 else alpha), f"Alpha {alpha:g}"
+    if alpha is None:
         return None
     if emits:
-        raise Unsupported(f"Principled BSDF {node.name!r} emits and has Alpha {alpha:g}; a partly transparent "
+        raise Unsupported(f"Principled BSDF {node.name!r} emits and has {what}; a partly transparent "
                           "emitter is not supported (a two-sided emitter is two surfaces, and light would pass both)")
     return alpha
 

@@ -47,6 +47,26 @@ def image_texture(node, textures):
                    matrix=matrix, interpolation=interpolation)
 
 
+def image_alpha(node, textures):
+    """The ``Texture`` (``channel`` alpha) of an Image Texture's Alpha output, or None where it is 1.
+
+    Cycles' Alpha output is the stored alpha interpolated like the colour, whatever the Alpha mode
+    (Straight, Premultiplied, Channel Packed: the loader multiplies only the colour by it, and
+    ``svm_image_texture`` neither decodes nor unassociates ``w``); Alpha None sets it to 1 at load
+    (``IMAGE_ALPHA_IGNORE``), as does an image without an alpha channel.  In a colour space converted
+    through OpenColorIO Cycles keeps most files in half floats, which would round the alpha: refused."""
+    _check_image_node(node)
+    image = node.image
+    if image.colorspace_settings.name not in _COLORSPACES:
+        raise Unsupported(f"image {image.name!r} drives an Alpha in colour space {image.colorspace_settings.name!r}, "
+                          "which Cycles converts through OpenColorIO (not supported for its alpha); use sRGB, "
+                          "Linear Rec.709 or Non-Color")
+    if image.alpha_mode == "NONE" or not _has_transparent_texels(image):
+        return None
+    return Texture(texture_file(image, textures), "linear", interpolation=_INTERPOLATIONS[node.interpolation],
+                   channel="alpha")
+
+
 def _check_image_node(node):
     if node.image is None:
         raise Unsupported(f"Image Texture {node.name!r} has no image")
@@ -240,12 +260,9 @@ def _check_alpha(image):
     through OpenColorIO, Cycles divides the alpha out before converting and multiplies it back after,
     by alpha modes in ways not reproduced here: any transparent texel is refused there."""
     converted = image.colorspace_settings.name not in _COLORSPACES
-    if image.depth in _OPAQUE_DEPTHS or not converted and (
-            image.alpha_mode in ("NONE", "CHANNEL_PACKED") or image.colorspace_settings.name == "Non-Color"):
+    if not converted and (image.alpha_mode in ("NONE", "CHANNEL_PACKED") or image.colorspace_settings.name == "Non-Color"):
         return
-    pixels = np.empty(len(image.pixels), np.float32)
-    image.pixels.foreach_get(pixels)
-    if image.channels == 4 and (pixels[3::4] < 1.0).any():
+    if _has_transparent_texels(image):
         if converted:
             raise Unsupported(f"image {image.name!r} has transparent texels in colour space "
                               f"{image.colorspace_settings.name!r}, which Cycles converts through OpenColorIO with "
@@ -253,6 +270,15 @@ def _check_alpha(image):
         raise Unsupported(f"image {image.name!r} has transparent texels, whose colour Cycles multiplies by "
                           "their alpha; set its Alpha to None or Channel Packed (colour as stored), or use an "
                           "opaque image")
+
+
+def _has_transparent_texels(image):
+    """Whether a texel's stored alpha is below 1 (Blender's pixels keep the file's alpha)."""
+    if image.depth in _OPAQUE_DEPTHS or image.channels != 4:
+        return False
+    pixels = np.empty(len(image.pixels), np.float32)
+    image.pixels.foreach_get(pixels)
+    return bool((pixels[3::4] < 1.0).any())
 
 
 def texture_file(image, textures):

@@ -142,7 +142,9 @@ def _camera(cam, unit):
 def _check_material(name, material, shape_name):
     what = f"material {name!r} (used by shape {shape_name!r})"
     if material.opacity is not None:
-        _fail(what, f"Principled BSDF Alpha {material.opacity:g} (opacity; LuxCore's transparency was not "
+        alpha = (f"linked to image {material.opacity.path!r}'s alpha" if isinstance(material.opacity, sp.Texture)
+                 else f"{material.opacity:g}")
+        _fail(what, f"Principled BSDF Alpha {alpha} (opacity; LuxCore's transparency was not "
                     "verified against Cycles' transparent closure)")
     if material.type == "principled":
         extras = [label for label, on in (("a coat", material.coat_weight > 0.0), ("emission", material.emits())) if on]

@@ -21,9 +21,11 @@ from the bottom.  The texels are kept as a plain ``mi.Float`` and gathered by ha
 and Mitsuba's own ``bitmap`` state need not be visible to the tagged path tracer's frozen
 (``dr.freeze``) kernels, a Python attribute is (as the Principled plugin's tables).
 
-An alpha channel is dropped (Cycles' Color output premultiplies by it unless the image's Alpha is
-None or Channel Packed, or the colour space is Non-Color: the exporter refuses the other cases
-when a texel is transparent).
+The colour drops the alpha channel (Cycles' Color output premultiplies by it unless the image's
+Alpha is None or Channel Packed, or the colour space is Non-Color: the exporter refuses the other
+cases when a texel is transparent).  ``channel`` ``alpha`` is the node's Alpha output instead: the
+stored alpha interpolated as the colour is (``svm_image_texture`` leaves ``w`` undecoded; 1 for an
+image without alpha), a Principled BSDF's Alpha as the ``mask``'s opacity.
 """
 
 import drjit as dr
@@ -33,6 +35,7 @@ import numpy as np
 from trainer.render import mitsuba as _variant  # noqa: F401  (selects llvm_ad_rgb)
 
 COLORSPACES = ("srgb", "linear")
+CHANNELS = ("color", "alpha")
 INTERPOLATIONS = ("linear", "closest")
 # Gauss-Legendre points per texel cell along each axis for ``mean``.
 _MEAN_POINTS = 4
@@ -45,15 +48,19 @@ def srgb_to_linear(c):
     return dr.select(c < 0.04045, dr.maximum(c, 0.0) / 12.92, dr.power((c + 0.055) / 1.055, 2.4))
 
 
-def encoded_texels(path):
+def encoded_texels(path, channel="color"):
     """The image file's texels as stored, (H, W, 3) float64 with row 0 at the top: 8- and 16-bit
-    integers over 255 / 65535 (no decoding), floats as they are; grey replicated, alpha dropped."""
+    integers over 255 / 65535 (no decoding), floats as they are; grey replicated, alpha dropped.
+    ``channel`` ``alpha``: the alpha channel replicated instead (1 where the file has none)."""
     pixels = np.asarray(mi.Bitmap(str(path)))
     if pixels.ndim == 2:
         pixels = pixels[..., None]
     scale = {np.dtype(np.uint8): 255.0, np.dtype(np.uint16): 65535.0}.get(pixels.dtype, 1.0)
     pixels = pixels.astype(np.float64) / scale
     channels = pixels.shape[-1]
+    if channel == "alpha":
+        alpha = pixels[..., -1:] if channels in (2, 4) else np.ones_like(pixels[..., :1])
+        return np.repeat(alpha, 3, axis=-1)
     return np.repeat(pixels[..., :1], 3, axis=-1) if channels <= 2 else pixels[..., :3]
 
 
@@ -86,8 +93,10 @@ class ImageTexture(mi.Texture):
     | ``colorspace`` | string | ``srgb``: decoded after the lookup; ``linear``: used as stored | ``srgb`` |
     | ``matrix`` | transform | its upper-left 3x3 multiplies the (decoded) RGB after the lookup | identity |
     | ``interpolation`` | string | ``linear`` (bilinear) or ``closest`` (one texel) | ``linear`` |
+    | ``channel`` | string | ``color`` (the Color output) or ``alpha`` (the Alpha output, grey) | ``color`` |
 
-    ``eval`` / ``eval_3`` give the RGB colour, ``eval_1`` its luminance (Mitsuba's Rec.709
+    ``eval`` / ``eval_3`` give the RGB colour (``alpha``: the alpha in each channel), ``eval_1`` its
+    luminance (``alpha``: the alpha itself) (Mitsuba's Rec.709
     ``luminance``, Cycles' ``rgb_to_gray`` for a Mix Shader's Fac), ``mean`` the mean of ``eval``
     over the unit square.  Limitations: Linear and Closest interpolation, Repeat only (the exporter
     refuses the others); no mip-mapping (Cycles has none either).
@@ -104,9 +113,16 @@ class ImageTexture(mi.Texture):
         if self.interpolation not in INTERPOLATIONS:
             raise ValueError(f"autoblend_image {self.id()!r}: interpolation {self.interpolation!r} is not one of "
                              f"{', '.join(INTERPOLATIONS)}")
+        self.channel = str(props.get("channel", "color"))
+        if self.channel not in CHANNELS:
+            raise ValueError(f"autoblend_image {self.id()!r}: channel {self.channel!r} is not one of "
+                             f"{', '.join(CHANNELS)}")
+        if self.channel == "alpha" and (self.colorspace != "linear" or "matrix" in props):
+            raise ValueError(f"autoblend_image {self.id()!r}: the alpha channel is used as stored "
+                             "(colorspace linear, no matrix)")
         matrix = np.array(props.get("matrix").matrix, np.float64)[:3, :3] if "matrix" in props else None
         self.matrix = None if matrix is None or (matrix == np.eye(3)).all() else matrix
-        texels = encoded_texels(self.filename)
+        texels = encoded_texels(self.filename, self.channel)
         self.height, self.width = texels.shape[:2]
         self.texels = mi.Float(texels.astype(np.float32).ravel())
         self.mean_value = None   # computed on the first call: seconds for a 4k image, rarely asked for
@@ -170,7 +186,8 @@ class ImageTexture(mi.Texture):
         return self.eval_3(si, active)
 
     def eval_1(self, si, active=True):
-        return mi.luminance(self.eval_3(si, active))
+        value = self.eval_3(si, active)
+        return value.x if self.channel == "alpha" else mi.luminance(value)
 
     def mean(self):
         # Mitsuba's ``mean`` of an RGB texture is the luminance of its mean colour (as ``bitmap``'s).
@@ -178,7 +195,8 @@ class ImageTexture(mi.Texture):
             texels = np.asarray(self.texels, np.float64).reshape(self.height, self.width, 3)
             mean = self._mean_closest(texels) if self.interpolation == "closest" else self._mean_color(texels)
             mean = mean if self.matrix is None else self.matrix @ mean
-            self.mean_value = dr.slice(mi.luminance(mi.Color3f(*map(float, mean))))
+            mean = mi.Color3f(*map(float, mean))
+            self.mean_value = dr.slice(mean.x if self.channel == "alpha" else mi.luminance(mean))
         return self.mean_value
 
     def is_spatially_varying(self):
@@ -190,7 +208,7 @@ class ImageTexture(mi.Texture):
     def to_string(self):
         matrix = "" if self.matrix is None else f", matrix={np.round(self.matrix, 6).tolist()}"
         return (f"ImageTexture[filename={self.filename!r}, colorspace={self.colorspace}{matrix}, "
-                f"interpolation={self.interpolation}, size={self.width}x{self.height}]")
+                f"interpolation={self.interpolation}, channel={self.channel}, size={self.width}x{self.height}]")
 
 
 mi.register_texture("autoblend_image", lambda props: ImageTexture(props))

@@ -211,6 +211,8 @@ def _color(value, root):
     if isinstance(value, sp.Texture):
         texture = {"type": "autoblend_image", "filename": str(root / value.path), "colorspace": value.colorspace,
                    "interpolation": value.interpolation}
+        if value.channel != "color":  # an Image Texture's Alpha output (a mask's opacity)
+            texture["channel"] = value.channel
         if value.matrix is not None:
             rows = [[float(x) for x in row] + [0.0] for row in value.matrix]
             texture["matrix"] = mi.ScalarTransform4f(rows + [[0.0, 0.0, 0.0, 1.0]])
@@ -220,7 +222,10 @@ def _color(value, root):
 
 def _bsdf(material, root):
     if material.opacity is not None:  # Principled Alpha: Mitsuba's mask (the tracers: transparent_choice)
-        return {"type": "mask", "opacity": float(material.opacity),
+        opacity = material.opacity
+        # A textured opacity varies over the surface: transparent_choice and the shadow transmission
+        # read it at each hit (``eval_null_transmission``), so passes and shadows follow the texels.
+        return {"type": "mask", "opacity": _color(opacity, root) if isinstance(opacity, sp.Texture) else float(opacity),
                 "bsdf": _bsdf(dataclasses.replace(material, opacity=None), root)}
     if material.type == "mix":  # Cycles' Mix Shader: the same weighted sum, one side sampled by weight
         factor = material.factor
