@@ -22,7 +22,7 @@ import numpy as np
 from .atomic import atomic_path
 
 FORMAT = "autoblend-scene"
-VERSION = 10
+VERSION = 12
 # Versions this reader loads: 2 added the area lights' ``visible_camera`` (version 1: always true),
 # 3 the ``principled`` material and ``sphere`` lights, 4 ``multiscatter`` on ``conductor`` and
 # ``dielectric`` (before: always GGX) and the camera's ``aperture_radius`` / ``focus_distance``,
@@ -30,7 +30,8 @@ VERSION = 10
 # dielectric's ``reflection_color`` and the ``mix`` material, 6 the ``add`` material, 7
 # ``spot_sphere`` lights (a spot of radius > 0), 8 the ``principled`` material's emission
 # (``radiance``) and coat, 9 a material's ``opacity`` (the Principled BSDF's Alpha), 10 the texture's
-# ``matrix`` (linear colour spaces of other primaries) and ``interpolation``.
+# ``matrix`` (linear colour spaces of other primaries) and ``interpolation``, 12 a texture as a
+# ``conductor`` / ``dielectric`` ``roughness`` (11 is taken by another change).
 READABLE_VERSIONS = tuple(range(1, VERSION + 1))
 SCENE_FILE = "scene.json"
 MESH_DIR = "meshes"
@@ -112,7 +113,9 @@ class Camera:
 class Material:
     type: str
     color: object = (0.8, 0.8, 0.8)    # RGB triple or Texture
-    roughness: float = 0.0
+    # A float, or (conductor, dielectric) a Texture whose luminance is the roughness per lookup, every
+    # texel of which the exporter checked is at least sqrt(SMOOTH_ALPHA): a rough (non-delta) lobe.
+    roughness: object = 0.0
     ior: float = 1.5
     radiance: tuple = (0.0, 0.0, 0.0)   # emission; a principled's: Emission Color x Strength, two-sided
     two_sided: bool = True
@@ -142,15 +145,19 @@ class Material:
     opacity: object = None
 
     def alpha(self):
-        """GGX alpha of the lobe, 0 for a smooth (delta) one (see SMOOTH_ALPHA)."""
+        """GGX alpha of a constant roughness' lobe, 0 for a smooth (delta) one (see SMOOTH_ALPHA)."""
         a = float(self.roughness) ** 2
         return 0.0 if a < SMOOTH_ALPHA else a
+
+    def rough(self):
+        """Whether the conductor / dielectric lobe is a GGX lobe (non-delta): a textured roughness is."""
+        return isinstance(self.roughness, Texture) or self.alpha() > 0.0
 
     def delta(self):
         """Whether every lobe is delta (a smooth mirror or glass, or a mix or sum of such)."""
         if self.type in COMBINED_TYPES:
             return all(layer.delta() for layer in self.layers)
-        return self.type in ("conductor", "dielectric") and self.alpha() == 0.0
+        return self.type in ("conductor", "dielectric") and not self.rough()
 
     def emits(self):
         """Whether the surface emits light (an ``emission``, or a principled with a radiance)."""
@@ -158,7 +165,7 @@ class Material:
 
     def textured(self):
         """Whether an image texture drives any of its inputs (the mesh then needs UVs)."""
-        values = (self.color, self.factor, self.reflection_color)
+        values = (self.color, self.factor, self.reflection_color, self.roughness)
         return any(isinstance(v, Texture) for v in values) or any(layer.textured() for layer in self.layers)
 
 
@@ -520,7 +527,9 @@ class _Reader:
         if "color" in d:
             m.color = self.color(d["color"], f"{where}.color")
         if "roughness" in d:
-            m.roughness = self.number(d["roughness"], f"{where}.roughness", 0.0, 1.0)
+            textured = isinstance(d["roughness"], dict) and mtype in ("conductor", "dielectric")
+            m.roughness = self.texture(d["roughness"], f"{where}.roughness") if textured else \
+                self.number(d["roughness"], f"{where}.roughness", 0.0, 1.0)
         if "ior" in d:
             m.ior = self.number(d["ior"], f"{where}.ior", 0.0)
             if m.ior <= 0.0 or m.ior == 1.0:
@@ -720,17 +729,17 @@ class _Reader:
         return tuple(self.number(c, where, 0.0) for c in self.array(v, where, 3))
 
     def color(self, v, where):
-        if isinstance(v, dict):
-            self.obj(v, where, ("texture",), ("colorspace", "matrix", "interpolation"))
-            self.file_exists(v["texture"], f"{where}.texture")
-            matrix = v.get("matrix")
-            if matrix is not None:
-                matrix = tuple(tuple(self.number(x, f"{where}.matrix") for x in self.array(row, f"{where}.matrix", 3))
-                               for row in self.array(matrix, f"{where}.matrix", 3))
-            return Texture(v["texture"], self.choice(v.get("colorspace", "srgb"), COLORSPACES, f"{where}.colorspace"),
-                           matrix, self.choice(v.get("interpolation", "linear"), INTERPOLATIONS,
-                                               f"{where}.interpolation"))
-        return self.rgb(v, where)
+        return self.texture(v, where) if isinstance(v, dict) else self.rgb(v, where)
+
+    def texture(self, v, where):
+        self.obj(v, where, ("texture",), ("colorspace", "matrix", "interpolation"))
+        self.file_exists(v["texture"], f"{where}.texture")
+        matrix = v.get("matrix")
+        if matrix is not None:
+            matrix = tuple(tuple(self.number(x, f"{where}.matrix") for x in self.array(row, f"{where}.matrix", 3))
+                           for row in self.array(matrix, f"{where}.matrix", 3))
+        return Texture(v["texture"], self.choice(v.get("colorspace", "srgb"), COLORSPACES, f"{where}.colorspace"),
+                       matrix, self.choice(v.get("interpolation", "linear"), INTERPOLATIONS, f"{where}.interpolation"))
 
     def matrix(self, v, where):
         rows = self.array(v, where, 4)

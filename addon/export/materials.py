@@ -10,8 +10,8 @@ import math
 
 import numpy as np
 
-from ..core.scene_package import IDENTITY, SMOOTH_ALPHA, Material, World
-from .textures import Unsupported, image_texture, read_colorspace, texture_file
+from ..core.scene_package import IDENTITY, SMOOTH_ALPHA, Material, Texture, World
+from .textures import Unsupported, float_texture, image_texture, read_colorspace, texture_file
 
 _OUTPUT_TARGETS = ("ALL", "CYCLES")
 # Equirectangular lookup: Blender maps a world direction (x, y, z) to u = 0.5 - atan2(y, x) / 2pi,
@@ -120,14 +120,14 @@ def _diffuse(node, textures):
 
 
 def _glossy(node, textures):
-    roughness = _value(node, "Roughness")
+    roughness = _roughness(node, textures)
     _require_value(node, "Anisotropy", 0.0, "anisotropic lobes are not supported")
     return Material("conductor", color=_color(node.inputs["Color"], textures), roughness=roughness,
                     multiscatter=_multiscatter(node, roughness))
 
 
 def _glass(node, textures):
-    roughness = _value(node, "Roughness")
+    roughness = _roughness(node, textures)
     _require_value(node, "Thin Film Thickness", 0.0, "thin film is not supported")
     ior = _value(node, "IOR")
     if ior <= 1.0:
@@ -311,10 +311,24 @@ _BSDFS = {
 def _multiscatter(node, roughness):
     """Whether a Glossy / Glass node's lobe is Multiscatter GGX; a zero roughness is a delta lobe
     whatever the distribution, otherwise only GGX and Multiscatter GGX are reproduced."""
-    if roughness > 0.0 and node.distribution not in _PRINCIPLED_DISTRIBUTIONS:
+    if (isinstance(roughness, Texture) or roughness > 0.0) and node.distribution not in _PRINCIPLED_DISTRIBUTIONS:
         raise Unsupported(f"node {node.name!r} uses the {node.distribution} distribution; "
                           f"use {' or '.join(_PRINCIPLED_DISTRIBUTIONS)}")
     return _PRINCIPLED_DISTRIBUTIONS.get(node.distribution, False)
+
+
+def _roughness(node, textures):
+    """A Glossy / Glass node's Roughness: a constant, or an Image Texture's Color (its luminance per
+    lookup) whose every texel is rough (alpha >= SMOOTH_ALPHA: the lobe is decided per material)
+    and at most 1."""
+    socket = node.inputs["Roughness"]
+    if not socket.is_linked:
+        return float(socket.default_value)
+    texture = _linked_node(socket)
+    if texture.bl_idname != "ShaderNodeTexImage" or socket.links[0].from_socket.name != "Color":
+        raise Unsupported(f"node {node.name!r} has its Roughness driven by {texture.name!r} "
+                          f"({texture.bl_idname}); only a constant or an Image Texture's Color is supported")
+    return float_texture(texture, textures, SMOOTH_ALPHA ** 0.5, 1.0, f"the Roughness of {node.name!r}")
 
 
 def _value(node, name):

@@ -47,6 +47,40 @@ def image_texture(node, textures):
                    matrix=matrix, interpolation=interpolation)
 
 
+# Cycles' colour -> float conversion (``svm_node_convert``, NODE_CONVERT_CF: ``linear_rgb_to_gray``)
+# with the scene's luminance coefficients, Rec.709's in Blender's colour configuration.
+_LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
+
+
+def float_texture(node, textures, lo, hi, what):
+    """The ``Texture`` of an Image Texture node wired into a float socket, whose value per lookup
+    is the colour's luminance (as Cycles converts it), refused unless every texel's luminance lies
+    in ``[lo, hi]`` (bilinear and closest lookups stay inside the texels' range: luminance is linear).
+
+    Only Non-Color and Linear Rec.709 images: their texels are what Cycles interpolates, and what
+    ``image.pixels`` holds (8-bit ones as byte / 255, as Cycles reads them)."""
+    texture = image_texture(node, textures)
+    if node.image.colorspace_settings.name not in ("Non-Color", "Linear Rec.709"):
+        raise Unsupported(f"Image Texture {node.name!r} drives {what} with colour space "
+                          f"{node.image.colorspace_settings.name!r}; set it to Non-Color (or Linear Rec.709)")
+    low, high = texel_luminance_range(node.image)
+    if low < lo or high > hi:
+        raise Unsupported(f"Image Texture {node.name!r} drives {what} with texels from {low:.4g} to {high:.4g}; "
+                          f"every texel must lie in [{lo:.4g}, {hi:.4g}]")
+    return texture
+
+
+def texel_luminance_range(image):
+    """(min, max) over an image's stored texels of their luminance (``_LUMINANCE``)."""
+    pixels = np.empty(len(image.pixels), np.float32)
+    image.pixels.foreach_get(pixels)
+    rgb = pixels.reshape(-1, image.channels)[:, :3].astype(np.float64)
+    if image.channels < 3:   # a grey image: its one channel is every colour's
+        rgb = np.repeat(rgb[:, :1], 3, axis=1)
+    luminance = rgb @ _LUMINANCE
+    return float(luminance.min()), float(luminance.max())
+
+
 def _check_image_node(node):
     if node.image is None:
         raise Unsupported(f"Image Texture {node.name!r} has no image")

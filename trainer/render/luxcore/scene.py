@@ -155,7 +155,9 @@ def _check_material(name, material, shape_name):
         _fail(what, "Add Shader (LuxCore has no additive material verified against Cycles')")
     if material.type != "emission" and isinstance(material.color, sp.Texture):
         _fail(what, f"image texture {material.color.path!r}")
-    if material.type in ("conductor", "dielectric") and material.alpha() > 0.0:
+    if material.type in ("conductor", "dielectric") and isinstance(material.roughness, sp.Texture):
+        _fail(what, f"{material.type} with a textured roughness")
+    elif material.type in ("conductor", "dielectric") and material.alpha() > 0.0:
         _fail(what, f"rough {material.type} (roughness {material.roughness:g})")
 
 

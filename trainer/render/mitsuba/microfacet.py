@@ -38,8 +38,8 @@ import mitsuba as mi
 import numpy as np
 
 from trainer.render import mitsuba as _variant  # noqa: F401  (selects llvm_ad_rgb)
-from trainer.render.mitsuba.principled import (CAMERA_MODE, along_mu, energy_factors, fresnel_dielectric,
-                                               lookup, smith_lambda, table_axis, tables)
+from trainer.render.mitsuba.principled import (CAMERA_MODE, energy_factors, fresnel_dielectric, smith_lambda,
+                                               table_axis, tables)
 
 
 class MicrofacetBSDF(mi.BSDF):
@@ -48,7 +48,7 @@ class MicrofacetBSDF(mi.BSDF):
     | parameter | type | meaning | default |
     |---|---|---|---|
     | ``color`` | texture | Color | white |
-    | ``roughness`` | float in (0, 1] | Roughness (alpha = roughness^2) | 0.5 |
+    | ``roughness`` | float or texture in (0, 1] | Roughness (alpha = roughness^2 per lookup; a texture: its luminance) | 0.5 |
     | ``ior`` | float > 0, != 1, or 0 | IOR of the glass (inside over outside); 0 is the Glossy BSDF | 0 |
     | ``multiscatter`` | bool | Multiscatter GGX (Blender's default) or GGX | true |
     | ``reflection_color`` | texture | glass: the reflection's tint instead of Color (the energy compensation keeps Color's) | Color |
@@ -59,14 +59,13 @@ class MicrofacetBSDF(mi.BSDF):
         self.color = props.get_texture("color", 1.0)
         self.reflection_color = props.get_texture("reflection_color") if props.has_property("reflection_color") \
             else self.color
-        self.roughness = min(max(float(props.get("roughness", 0.5)), 0.0), 1.0)
+        self.roughness = props.get_texture("roughness", 0.5)
         self.ior = float(props.get("ior", 0.0))
         self.multiscatter = bool(props.get("multiscatter", True))
         self.glass = self.ior != 0.0
         if self.glass and (self.ior < 0.0 or self.ior == 1.0):
             raise ValueError(f"autoblend_microfacet {self.id()!r}: ior {self.ior} must be > 0 and != 1 "
                              "(or 0 for glossy)")
-        self.alpha = self.roughness ** 2
         self._setup_energy()
         both = mi.BSDFFlags.FrontSide | mi.BSDFFlags.BackSide
         reflection = mi.BSDFFlags.GlossyReflection | both
@@ -78,33 +77,38 @@ class MicrofacetBSDF(mi.BSDF):
             self.m_flags = self.m_flags | transmission
 
     def _setup_energy(self):
-        """The albedo curves over mu (front and back for glass) and their means, at this roughness."""
+        """The albedo tables over (mu, roughness) (front and back for glass; the glass' IOR axis
+        interpolated here, a constant of the material) and their means over roughness."""
         t = tables()
         if not self.glass:
-            e, avg = along_mu(t["ggx_E"], self.roughness), _interpolate(t["ggx_Eavg"], self.roughness)
-            self.e_front = self.e_back = mi.Float(e if self.multiscatter else np.ones(32))
-            self.avg_front = self.avg_back = avg
+            self.e_front = self.e_back = _Table(t["ggx_E"])
+            self.avg_front = self.avg_back = _Table(t["ggx_Eavg"][None, :])
             return
-        sides = [_glass_tables(t, eta, self.roughness) for eta in (self.ior, 1.0 / self.ior)]
-        (e_front, self.avg_front), (e_back, self.avg_back) = sides
-        if not self.multiscatter:
-            e_front = e_back = np.ones(16)
-        self.e_front, self.e_back = mi.Float(e_front), mi.Float(e_back)
+        (self.e_front, self.avg_front), (self.e_back, self.avg_back) = (
+            _glass_tables(t, eta) for eta in (self.ior, 1.0 / self.ior))
+
+    def _rough(self, si, active):
+        """Roughness and GGX alpha^2 at ``si`` (Cycles: alpha = roughness^2 per shading point)."""
+        roughness = dr.clip(self.roughness.eval_1(si, active), 0.0, 1.0)
+        return roughness, dr.square(dr.square(roughness))
 
     # ---- Cycles' closure for a view in the upper hemisphere ------------------------------------
-    def _energy(self, color, mu, front):
+    def _energy(self, color, roughness, mu, front):
         """The Multiscatter factor of the closure seen from ``mu`` on the front (or back) side."""
         if not self.multiscatter:
             return mi.Color3f(1.0)
+        zero = mi.Float(0.0)
         if self.e_front is self.e_back:
-            return energy_factors(lookup(self.e_front, mu), self.avg_front, color)[0]
-        e = dr.select(front, lookup(self.e_front, mu), lookup(self.e_back, mu))
-        return energy_factors(e, dr.select(front, mi.Float(self.avg_front), mi.Float(self.avg_back)), color)[0]
+            return energy_factors(self.e_front.lookup(mu, roughness), self.avg_front.lookup(zero, roughness),
+                                  color)[0]
+        e = dr.select(front, self.e_front.lookup(mu, roughness), self.e_back.lookup(mu, roughness))
+        avg = dr.select(front, self.avg_front.lookup(zero, roughness), self.avg_back.lookup(zero, roughness))
+        return energy_factors(e, avg, color)[0]
 
     def _f_cos(self, si, view, light, front, active):
         """Cycles' eval (BSDF x |cos light|) for ``view.z > 0``; ``front``: the view is outside."""
         color = mi.Color3f(dr.maximum(self.color.eval(si, active), 0.0))
-        a2 = self.alpha * self.alpha
+        roughness, a2 = self._rough(si, active)
         lambda_v, lambda_l = smith_lambda(a2, view.z), smith_lambda(a2, light.z)
         g2 = 1.0 / (1.0 + lambda_v + lambda_l)
         reflect = light.z > 0.0
@@ -122,17 +126,17 @@ class MicrofacetBSDF(mi.BSDF):
             value = d * g2 / (4.0 * view.z)
         if self.reflection_color is not self.color:
             color_r = mi.Color3f(dr.maximum(self.reflection_color.eval(si, active), 0.0))
-            value = dr.select(reflect, color_r, color) * self._energy(color, view.z, front) * value
+            value = dr.select(reflect, color_r, color) * self._energy(color, roughness, view.z, front) * value
         else:
-            value = color * self._energy(color, view.z, front) * value
+            value = color * self._energy(color, roughness, view.z, front) * value
         return dr.select(active & valid & (view.z > 0.0), value, 0.0)
 
     def _eta(self, front):
         return dr.select(front, self.ior, 1.0 / self.ior) if self.glass else mi.Float(1.0)
 
-    def _pdf_up(self, wi, wo, front, active):
+    def _pdf_up(self, si, wi, wo, front, active):
         """Cycles' sampling density of ``wo`` from ``wi`` (``wi.z > 0``): visible normal, then F."""
-        a2 = self.alpha * self.alpha
+        a2 = self._rough(si, active)[1]
         reflect = wo.z > 0.0
         eta = self._eta(front)
         h, inv_len = _half_vector(wi, wo, reflect, eta)
@@ -161,7 +165,7 @@ class MicrofacetBSDF(mi.BSDF):
 
     def pdf(self, ctx, si, wo, active=True):
         flip = dr.select(si.wi.z < 0.0, -1.0, 1.0)
-        return self._pdf_up(_flipped(si.wi, flip), _flipped(wo, flip), flip > 0.0, active)
+        return self._pdf_up(si, _flipped(si.wi, flip), _flipped(wo, flip), flip > 0.0, active)
 
     def eval_pdf(self, ctx, si, wo, active=True):
         return self.eval(ctx, si, wo, active), self.pdf(ctx, si, wo, active)
@@ -170,7 +174,8 @@ class MicrofacetBSDF(mi.BSDF):
         flip = dr.select(si.wi.z < 0.0, -1.0, 1.0)
         front = flip > 0.0
         wi = _flipped(si.wi, flip)
-        m, _ = mi.MicrofacetDistribution(mi.MicrofacetType.GGX, self.alpha, True).sample(wi, sample2)
+        alpha = dr.sqrt(self._rough(si, active)[1])
+        m, _ = mi.MicrofacetDistribution(mi.MicrofacetType.GGX, alpha, True).sample(wi, sample2)
         wo = mi.reflect(wi, m)
         refract = mi.Bool(False)
         eta = self._eta(front)
@@ -186,7 +191,7 @@ class MicrofacetBSDF(mi.BSDF):
         active = active & ((wo.z < 0.0) == refract)
         bs = dr.zeros(mi.BSDFSample3f)
         bs.wo = wo_local
-        bs.pdf = self._pdf_up(wi, wo, front, active)
+        bs.pdf = self._pdf_up(si, wi, wo, front, active)
         bs.eta = dr.select(refract, eta, 1.0)
         bs.sampled_type = mi.UInt32(dr.select(refract, mi.UInt32(+mi.BSDFFlags.GlossyTransmission),
                                               mi.UInt32(+mi.BSDFFlags.GlossyReflection)))
@@ -197,6 +202,7 @@ class MicrofacetBSDF(mi.BSDF):
 
     def traverse(self, callback):
         callback.put("color", self.color, mi.ParamFlags.NonDifferentiable)
+        callback.put("roughness", self.roughness, mi.ParamFlags.NonDifferentiable)
         if self.reflection_color is not self.color:
             callback.put("reflection_color", self.reflection_color, mi.ParamFlags.NonDifferentiable)
 
@@ -226,17 +232,38 @@ def _ggx_d(a2, cos_h):
     return a2 / (dr.pi * dr.square(1.0 - cos2 + a2 * cos2))
 
 
-def _interpolate(curve, x):
-    i0, i1, t = table_axis(x, len(curve))
-    return float((1.0 - t) * curve[i0] + t * curve[i1])
+class _Table:
+    """A ``[mu, rough]`` albedo table looked up per lane as Cycles does: linear along each axis
+    (``lookup_table_read_2D``), roughness first, the order ``along_mu`` used for a constant."""
+
+    def __init__(self, table):
+        self.rows, self.columns = table.shape
+        self.values = mi.Float(np.ravel(table))
+
+    def lookup(self, mu, rough):
+        i0, i1, t = _axis(rough, self.columns)
+        k0, k1, s = _axis(mu, self.rows)
+
+        def row(k):
+            base = k * self.columns
+            return (dr.gather(mi.Float, self.values, base + i0) * (1.0 - t)
+                    + dr.gather(mi.Float, self.values, base + i1) * t)
+        return row(k0) * (1.0 - s) + row(k1) * s
 
 
-def _glass_tables(t, eta, rough):
-    """(E over mu, E_avg) of glass at relative IOR ``eta``: Cycles reads the inverse tables at 1 / eta below 1."""
+def _axis(x, n):
+    """``table_axis`` per lane: (index, next index, fraction) of ``x`` in [0, 1] on ``n`` points."""
+    x = dr.clip(x, 0.0, 1.0) * (n - 1)
+    i = dr.minimum(mi.UInt32(x), n - 1)
+    return i, dr.minimum(i + 1, n - 1), x - mi.Float(i)
+
+
+def _glass_tables(t, eta):
+    """(E over [mu, rough], E_avg over rough) of glass at relative IOR ``eta``: Cycles reads the
+    inverse tables at 1 / eta below 1."""
     suffix, ior = ("", eta) if eta > 1.0 else ("_inv", 1.0 / eta)
     z = np.sqrt(abs((ior - 1.0) / (ior + 1.0)))
-    return (along_mu(t[f"ggx_glass{suffix}_E"], rough, z),
-            _interpolate(_at(t[f"ggx_glass{suffix}_Eavg"], z), rough))
+    return _Table(_at(t[f"ggx_glass{suffix}_E"], z)), _Table(_at(t[f"ggx_glass{suffix}_Eavg"], z)[None, :])
 
 
 def _at(table, z):

@@ -231,7 +231,6 @@ def _bsdf(material, root):
         return {"type": "autoblend_add", "bsdf_0": _bsdf(material.layers[0], root),
                 "bsdf_1": _bsdf(material.layers[1], root)}
     color = _color(material.color, root)
-    alpha = material.alpha()
     if material.type == "diffuse":
         return {"type": "twosided", "bsdf": {"type": "diffuse", "reflectance": color}}
     if material.type == "principled":
@@ -244,8 +243,10 @@ def _bsdf(material, root):
                 "coat_ior": material.coat_ior, "coat_tint": mi.ScalarColor3f(*material.coat_tint)}
     # A dielectric's reflection tint: a Glass node's Color, a Principled glass' white.
     reflection = None if material.reflection_color is None else _color(material.reflection_color, root)
-    if alpha > 0.0:  # rough Glossy or Glass: Cycles' GGX closures (microfacet.py)
-        return {"type": "autoblend_microfacet", "color": color, "roughness": material.roughness,
+    if material.rough():  # rough Glossy or Glass: Cycles' GGX closures (microfacet.py)
+        roughness = material.roughness
+        return {"type": "autoblend_microfacet", "color": color,
+                "roughness": _color(roughness, root) if isinstance(roughness, sp.Texture) else roughness,
                 "ior": material.ior if material.type == "dielectric" else 0.0,
                 "multiscatter": material.multiscatter, **({"reflection_color": reflection} if reflection else {})}
     if material.type == "conductor":
