@@ -27,8 +27,12 @@ camera, as in ``principled.py``: ``si.wi`` for camera paths (``CAMERA_MODE``), `
 whose ``eval`` is the adjoint ``f(wo, si.wi) |cos wo|``.  Sampling is from ``si.wi`` in both modes:
 a visible normal of GGX, then reflection with probability F (always, for the glossy).
 
+Roughness may be a texture (an Image Texture on the node's Roughness; its ``eval_1``, the
+luminance, as Cycles converts a colour into a float): alpha = roughness^2 and the albedo tables are
+then read per lookup (``_Table``: linear in roughness, then in mu), the same code as a constant.
+
 Lobes are glossy (``D`` vertices, never delta): the loader uses this plugin only for alpha >=
-``SMOOTH_ALPHA``; smooth glass and mirrors stay Mitsuba's delta ``dielectric`` / ``conductor``.
+``SMOOTH_ALPHA`` (a texture: the exporter checked every texel); smooth glass and mirrors stay Mitsuba's delta ``dielectric`` / ``conductor``.
 Limitations: isotropic; a refraction that no microfacet of the upper hemisphere produces evaluates
 to 0 (Cycles' eval does not check it).
 """

@@ -1,0 +1,149 @@
+"""An Image Texture on a Glossy / Glass node's Roughness: what the exporter writes and refuses, the
+plugin's per-lookup roughness against the constant plugin, and a Cycles vs Mitsuba agreement render
+of a rough metal panel whose roughness ramps 0.2 -> 0.8 across its UVs, with a negative control."""
+
+import json
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+import pytest
+
+bpy = pytest.importorskip("bpy")
+
+from addon.core.scene_package import Texture  # noqa: E402
+from addon.export.materials import Unsupported, gather_material  # noqa: E402
+from testing.agreement import judge, render_both, summary, tagged_path  # noqa: E402
+from testing.blender_parts import cornell_box, mesh_object, new_scene  # noqa: E402
+from trainer.render.mitsuba import microfacet  # noqa: E402, F401  (registers autoblend_microfacet)
+from trainer.render.mitsuba import image_texture  # noqa: E402, F401  (registers autoblend_image)
+
+SIZE = 16
+
+
+def ramp_texels(low=0.2, high=0.8):
+    """(H, W, 4) texels whose luminance ramps ``low`` -> ``high`` along u, coloured so that the
+    first channel is 0.1 above it (a reader of one channel would be 0.1 off)."""
+    lum = low + (high - low) * (np.arange(SIZE) + 0.5) / SIZE
+    rgba = np.ones((SIZE, SIZE, 4), np.float32)
+    rgba[..., 0] = lum + 0.1
+    rgba[..., 1] = lum - 0.1 * 0.2126 / 0.7152
+    rgba[..., 2] = lum
+    return rgba
+
+
+def write_data_exr(path, rgba):
+    """A float EXR of ``rgba`` as stored (``write_image`` would encode a float image as sRGB)."""
+    image = bpy.data.images.new(path.stem, SIZE, SIZE, alpha=False, float_buffer=True)
+    image.colorspace_settings.name = "Non-Color"
+    image.pixels.foreach_set(np.asarray(rgba, np.float32).ravel())
+    image.filepath_raw, image.file_format = str(path), "OPEN_EXR"
+    image.save()
+    bpy.data.images.remove(image)
+    return path
+
+
+def rough_material(tmp_path, node="ShaderNodeBsdfGlossy", texels=None, colorspace="Non-Color"):
+    path = write_data_exr(tmp_path / "rough.exr", ramp_texels() if texels is None else texels)
+    material = bpy.data.materials.new("RampMetal")
+    tree = material.node_tree
+    tree.nodes.clear()
+    texture = tree.nodes.new("ShaderNodeTexImage")
+    texture.image = bpy.data.images.load(str(path))
+    texture.image.colorspace_settings.name = colorspace
+    bsdf = tree.nodes.new(node)
+    bsdf.inputs["Color"].default_value = (0.9, 0.7, 0.4, 1.0)
+    tree.links.new(texture.outputs["Color"], bsdf.inputs["Roughness"])
+    tree.links.new(bsdf.outputs[0], tree.nodes.new("ShaderNodeOutputMaterial").inputs["Surface"])
+    return material
+
+
+# ---- the exporter ------------------------------------------------------------------------------
+@pytest.mark.parametrize("node, kind", [("ShaderNodeBsdfGlossy", "conductor"), ("ShaderNodeBsdfGlass", "dielectric")])
+def test_a_roughness_texture_is_exported_as_a_linear_texture(tmp_path, node, kind):
+    new_scene(8)
+    textures = {}
+    material = gather_material(rough_material(tmp_path, node), textures)
+    assert material.type == kind and isinstance(material.roughness, Texture) and material.multiscatter
+    assert material.roughness.colorspace == "linear" and material.roughness.path in textures
+    assert material.rough() and not material.delta() and material.textured()
+
+
+@pytest.mark.parametrize("low, high, colorspace, reason", [
+    (0.0, 0.8, "Non-Color", r"texels from 0\.025 to 0\.775; every texel must lie in \[0\.03162, 1\]"),
+    (0.2, 1.3, "Non-Color", r"texels from 0\.2344 to 1\.266"),
+    (0.2, 0.8, "sRGB", "colour space 'sRGB'; set it to Non-Color"),
+])
+def test_roughness_textures_it_cannot_reproduce_are_refused(tmp_path, low, high, colorspace, reason):
+    new_scene(8)
+    texels = ramp_texels(low, high)
+    texels[..., :3] = texels[..., 2:3]   # grey: the message's range is the ramp's
+    with pytest.raises(Unsupported, match=reason):
+        gather_material(rough_material(tmp_path, texels=texels, colorspace=colorspace), {})
+
+
+def test_a_roughness_driven_by_another_node_is_refused():
+    new_scene(8)
+    material = bpy.data.materials.new("Noisy")
+    tree = material.node_tree
+    glossy = tree.nodes.new("ShaderNodeBsdfGlossy")
+    tree.links.new(tree.nodes.new("ShaderNodeTexNoise").outputs["Fac"], glossy.inputs["Roughness"])
+    tree.links.new(glossy.outputs[0], tree.nodes["Material Output"].inputs["Surface"])
+    with pytest.raises(Unsupported, match="Roughness driven by 'Noise Texture'"):
+        gather_material(material, {})
+
+
+# ---- the plugin: per lookup, the constant plugin at the looked-up value ---------------------------
+@pytest.mark.parametrize("ior", [0.0, 1.5])
+def test_per_lookup_roughness_is_the_constant_plugin_at_that_value(tmp_path, ior):
+    path = write_data_exr(tmp_path / "rough.exr", ramp_texels())
+    texture = {"type": "autoblend_image", "filename": str(path), "colorspace": "linear"}
+    textured = mi.load_dict({"type": "autoblend_microfacet", "roughness": texture, "ior": ior})
+    lookup = mi.load_dict(texture)
+    rng = np.random.default_rng(7)
+    n = 64
+    wo = rng.normal(size=(n, 3))
+    wo /= np.linalg.norm(wo, axis=1, keepdims=True)
+    wo[: n // 2, 2] = np.abs(wo[: n // 2, 2])   # half above (reflection), the rest any side
+    ctx = mi.BSDFContext()
+    for u in (0.03, 0.41, 0.77):
+        si = dr.zeros(mi.SurfaceInteraction3f, n)
+        si.uv = mi.Point2f(u, 0.5)
+        si.wi = dr.normalize(mi.Vector3f(0.3, -0.2, 0.93))
+        roughness = float(lookup.eval_1(si)[0])
+        constant = mi.load_dict({"type": "autoblend_microfacet", "roughness": roughness, "ior": ior})
+        direction = mi.Vector3f(wo.T)
+        sample1, sample2 = mi.Float(rng.random(n)), mi.Point2f(rng.random((2, n)))
+        for query in (lambda p: p.eval(ctx, si, direction), lambda p: p.pdf(ctx, si, direction),
+                      lambda p: p.sample(ctx, si, sample1, sample2)[0].wo,
+                      lambda p: p.sample(ctx, si, sample1, sample2)[1]):
+            assert np.array_equal(np.array(query(textured)), np.array(query(constant)))
+
+
+# ---- Cycles against Mitsuba --------------------------------------------------------------------
+def ramp_panel_scene(tmp_path, resolution=24):
+    """The Cornell box with a rough metal panel tilted to mirror the ceiling light to the camera,
+    its roughness an image ramping 0.2 -> 0.8 along u (left to right)."""
+    scene = new_scene(resolution)
+    cornell_box(scene, 40.0, light_size=0.6)
+    centre, across, up = np.array([0.0, 0.6, 0.6]), np.array([0.7, 0.0, 0.0]), np.array([0.0, 0.587, 0.809]) * 0.5
+    corners = [centre - across - up, centre + across - up, centre + across + up, centre - across + up]
+    panel = mesh_object(scene, "Panel", corners, [(0, 1, 2, 3)], rough_material(tmp_path))
+    panel.data.uv_layers.new(name="UVMap").data.foreach_set("uv", [0, 0, 1, 0, 1, 1, 0, 1])
+    return scene
+
+
+def test_a_roughness_ramp_agrees_with_cycles_and_its_mean_does_not(tmp_path):
+    # judge's FALSE_FAILURE (1e-4, testing/agreement.py) for the agreement.  Negative control: the
+    # ramp's mean as a constant roughness, seen at |z| 7.1 against a limit of 4.65 at these fixed
+    # samples and seeds (converged figures: tests/measure_texture_roughness.py, docs/conventions.md).
+    scene = ramp_panel_scene(tmp_path)
+    cycles, mitsuba = render_both(scene, tmp_path, 6, 32, 256, 4)
+    judged = judge(cycles, mitsuba)
+    assert judged["agree"], summary(judged)
+    scene_json = tmp_path / "pkg" / "scene.json"
+    data = json.loads(scene_json.read_text())
+    data["materials"]["RampMetal"]["roughness"] = 0.5
+    scene_json.write_text(json.dumps(data))
+    judged = judge(cycles, tagged_path(tmp_path / "pkg", 256))
+    assert not judged["agree"], summary(judged)
