@@ -1,6 +1,7 @@
 """Converged Cycles vs Mitsuba on the roughness-ramp panel of tests/test_texture_roughness.py (the
-figures of docs/conventions.md's textured-roughness row): per-channel image mean ratio, worst |z|
-and its limit, for the ramp and for the negative control (the ramp's mean, 0.5, as a constant).
+figures of docs/conventions.md's textured-roughness row), a Glossy node's and a Principled BSDF's
+(Metallic 1): per-channel image mean ratio, worst |z| and its limit, for the ramp and for the
+negative control (the ramp's mean, 0.5, as a constant).
 
     PYTHONPATH=. .venv/bin/python tests/measure_texture_roughness.py [cycles_spp] [mitsuba_spp]
 """
@@ -23,14 +24,19 @@ def report(name, cycles, mitsuba):
 
 
 def main(cycles_spp=1024, mitsuba_spp=8192):
+    for node in ("ShaderNodeBsdfGlossy", "ShaderNodeBsdfPrincipled"):
+        measure(node, cycles_spp, mitsuba_spp)
+
+
+def measure(node, cycles_spp, mitsuba_spp):
     folder = pathlib.Path(tempfile.mkdtemp())
-    cycles, mitsuba = render_both(ramp_panel_scene(folder), folder, 6, cycles_spp, mitsuba_spp, 4)
-    report("ramp 0.2 -> 0.8", cycles, mitsuba)
+    cycles, mitsuba = render_both(ramp_panel_scene(folder, node), folder, 6, cycles_spp, mitsuba_spp, 4)
+    report(f"{node} ramp 0.2 -> 0.8", cycles, mitsuba)
     scene_json = folder / "pkg" / "scene.json"
     data = json.loads(scene_json.read_text())
     data["materials"]["RampMetal"]["roughness"] = 0.5
     scene_json.write_text(json.dumps(data))
-    report("constant 0.5 (negative control)", cycles, tagged_path(folder / "pkg", mitsuba_spp))
+    report(f"{node} constant 0.5 (negative control)", cycles, tagged_path(folder / "pkg", mitsuba_spp))
 
 
 if __name__ == "__main__":

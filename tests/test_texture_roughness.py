@@ -15,7 +15,7 @@ from addon.core.scene_package import Texture  # noqa: E402
 from addon.export.materials import Unsupported, gather_material  # noqa: E402
 from testing.agreement import judge, render_both, summary, tagged_path  # noqa: E402
 from testing.blender_parts import cornell_box, mesh_object, new_scene  # noqa: E402
-from trainer.render.mitsuba import microfacet  # noqa: E402, F401  (registers autoblend_microfacet)
+from trainer.render.mitsuba import microfacet, principled  # noqa: E402, F401  (register their plugins)
 from trainer.render.mitsuba import image_texture  # noqa: E402, F401  (registers autoblend_image)
 
 SIZE = 16
@@ -52,14 +52,17 @@ def rough_material(tmp_path, node="ShaderNodeBsdfGlossy", texels=None, colorspac
     texture.image = bpy.data.images.load(str(path))
     texture.image.colorspace_settings.name = colorspace
     bsdf = tree.nodes.new(node)
-    bsdf.inputs["Color"].default_value = (0.9, 0.7, 0.4, 1.0)
+    if node == "ShaderNodeBsdfPrincipled":   # a rough metal, as the Glossy node's
+        bsdf.inputs["Metallic"].default_value = 1.0
+    bsdf.inputs["Base Color" if node == "ShaderNodeBsdfPrincipled" else "Color"].default_value = (0.9, 0.7, 0.4, 1.0)
     tree.links.new(texture.outputs["Color"], bsdf.inputs["Roughness"])
     tree.links.new(bsdf.outputs[0], tree.nodes.new("ShaderNodeOutputMaterial").inputs["Surface"])
     return material
 
 
 # ---- the exporter ------------------------------------------------------------------------------
-@pytest.mark.parametrize("node, kind", [("ShaderNodeBsdfGlossy", "conductor"), ("ShaderNodeBsdfGlass", "dielectric")])
+@pytest.mark.parametrize("node, kind", [("ShaderNodeBsdfGlossy", "conductor"), ("ShaderNodeBsdfGlass", "dielectric"),
+                                        ("ShaderNodeBsdfPrincipled", "principled")])
 def test_a_roughness_texture_is_exported_as_a_linear_texture(tmp_path, node, kind):
     new_scene(8)
     textures = {}
@@ -82,6 +85,14 @@ def test_roughness_textures_it_cannot_reproduce_are_refused(tmp_path, low, high,
         gather_material(rough_material(tmp_path, texels=texels, colorspace=colorspace), {})
 
 
+def test_a_textured_roughness_under_principled_transmission_is_refused(tmp_path):
+    new_scene(8)
+    material = rough_material(tmp_path, "ShaderNodeBsdfPrincipled")
+    material.node_tree.nodes["Principled BSDF"].inputs["Transmission Weight"].default_value = 0.5
+    with pytest.raises(Unsupported, match="Roughness input linked"):
+        gather_material(material, {})
+
+
 def test_a_roughness_driven_by_another_node_is_refused():
     new_scene(8)
     material = bpy.data.materials.new("Noisy")
@@ -94,11 +105,15 @@ def test_a_roughness_driven_by_another_node_is_refused():
 
 
 # ---- the plugin: per lookup, the constant plugin at the looked-up value ---------------------------
-@pytest.mark.parametrize("ior", [0.0, 1.5])
-def test_per_lookup_roughness_is_the_constant_plugin_at_that_value(tmp_path, ior):
+PLUGINS = {"glossy": {"type": "autoblend_microfacet"}, "glass": {"type": "autoblend_microfacet", "ior": 1.5},
+           "principled": {"type": "autoblend_principled", "metallic": 0.4, "specular_tint": mi.ScalarColor3f(1, 0.8, 0.6)}}
+
+
+@pytest.mark.parametrize("plugin", PLUGINS)
+def test_per_lookup_roughness_is_the_constant_plugin_at_that_value(tmp_path, plugin):
     path = write_data_exr(tmp_path / "rough.exr", ramp_texels())
     texture = {"type": "autoblend_image", "filename": str(path), "colorspace": "linear"}
-    textured = mi.load_dict({"type": "autoblend_microfacet", "roughness": texture, "ior": ior})
+    textured = mi.load_dict({**PLUGINS[plugin], "roughness": texture})
     lookup = mi.load_dict(texture)
     rng = np.random.default_rng(7)
     n = 64
@@ -111,7 +126,7 @@ def test_per_lookup_roughness_is_the_constant_plugin_at_that_value(tmp_path, ior
         si.uv = mi.Point2f(u, 0.5)
         si.wi = dr.normalize(mi.Vector3f(0.3, -0.2, 0.93))
         roughness = float(lookup.eval_1(si)[0])
-        constant = mi.load_dict({"type": "autoblend_microfacet", "roughness": roughness, "ior": ior})
+        constant = mi.load_dict({**PLUGINS[plugin], "roughness": roughness})
         direction = mi.Vector3f(wo.T)
         sample1, sample2 = mi.Float(rng.random(n)), mi.Point2f(rng.random((2, n)))
         for query in (lambda p: p.eval(ctx, si, direction), lambda p: p.pdf(ctx, si, direction),
@@ -121,23 +136,24 @@ def test_per_lookup_roughness_is_the_constant_plugin_at_that_value(tmp_path, ior
 
 
 # ---- Cycles against Mitsuba --------------------------------------------------------------------
-def ramp_panel_scene(tmp_path, resolution=24):
+def ramp_panel_scene(tmp_path, node="ShaderNodeBsdfGlossy", resolution=24):
     """The Cornell box with a rough metal panel tilted to mirror the ceiling light to the camera,
     its roughness an image ramping 0.2 -> 0.8 along u (left to right)."""
     scene = new_scene(resolution)
     cornell_box(scene, 40.0, light_size=0.6)
     centre, across, up = np.array([0.0, 0.6, 0.6]), np.array([0.7, 0.0, 0.0]), np.array([0.0, 0.587, 0.809]) * 0.5
     corners = [centre - across - up, centre + across - up, centre + across + up, centre - across + up]
-    panel = mesh_object(scene, "Panel", corners, [(0, 1, 2, 3)], rough_material(tmp_path))
+    panel = mesh_object(scene, "Panel", corners, [(0, 1, 2, 3)], rough_material(tmp_path, node))
     panel.data.uv_layers.new(name="UVMap").data.foreach_set("uv", [0, 0, 1, 0, 1, 1, 0, 1])
     return scene
 
 
-def test_a_roughness_ramp_agrees_with_cycles_and_its_mean_does_not(tmp_path):
+@pytest.mark.parametrize("node", ["ShaderNodeBsdfGlossy", "ShaderNodeBsdfPrincipled"])
+def test_a_roughness_ramp_agrees_with_cycles_and_its_mean_does_not(tmp_path, node):
     # judge's FALSE_FAILURE (1e-4, testing/agreement.py) for the agreement.  Negative control: the
     # ramp's mean as a constant roughness, seen at |z| 7.1 against a limit of 4.65 at these fixed
     # samples and seeds (converged figures: tests/measure_texture_roughness.py, docs/conventions.md).
-    scene = ramp_panel_scene(tmp_path)
+    scene = ramp_panel_scene(tmp_path, node)
     cycles, mitsuba = render_both(scene, tmp_path, 6, 32, 256, 4)
     judged = judge(cycles, mitsuba)
     assert judged["agree"], summary(judged)

@@ -31,7 +31,7 @@ VERSION = 12
 # ``spot_sphere`` lights (a spot of radius > 0), 8 the ``principled`` material's emission
 # (``radiance``) and coat, 9 a material's ``opacity`` (the Principled BSDF's Alpha), 10 the texture's
 # ``matrix`` (linear colour spaces of other primaries) and ``interpolation``, 12 a texture as a
-# ``conductor`` / ``dielectric`` ``roughness`` (11 is taken by another change).
+# ``conductor`` / ``dielectric`` / ``principled`` ``roughness`` (11 is taken by another change).
 READABLE_VERSIONS = tuple(range(1, VERSION + 1))
 SCENE_FILE = "scene.json"
 MESH_DIR = "meshes"
@@ -113,7 +113,7 @@ class Camera:
 class Material:
     type: str
     color: object = (0.8, 0.8, 0.8)    # RGB triple or Texture
-    # A float, or (conductor, dielectric) a Texture whose luminance is the roughness per lookup, every
+    # A float, or (conductor, dielectric, principled) a Texture whose luminance is the roughness per lookup, every
     # texel of which the exporter checked is at least sqrt(SMOOTH_ALPHA): a rough (non-delta) lobe.
     roughness: object = 0.0
     ior: float = 1.5
@@ -527,7 +527,7 @@ class _Reader:
         if "color" in d:
             m.color = self.color(d["color"], f"{where}.color")
         if "roughness" in d:
-            textured = isinstance(d["roughness"], dict) and mtype in ("conductor", "dielectric")
+            textured = isinstance(d["roughness"], dict) and mtype in ("conductor", "dielectric", "principled")
             m.roughness = self.texture(d["roughness"], f"{where}.roughness") if textured else \
                 self.number(d["roughness"], f"{where}.roughness", 0.0, 1.0)
         if "ior" in d:
@@ -602,7 +602,7 @@ class _Reader:
         if m.ior <= 1.0:
             self.fail(f"{where}.ior", f"{m.ior} must be > 1 for a principled material")
         specular = m.metallic > 0.0 or m.specular_ior_level > 0.0
-        if specular and float(m.roughness) ** 2 < SMOOTH_ALPHA:
+        if specular and not isinstance(m.roughness, Texture) and float(m.roughness) ** 2 < SMOOTH_ALPHA:
             # A delta specular layer over a diffuse base is a BSDF with delta and non-delta lobes,
             # which SPPM's visible points cannot gather (trainer/render/mitsuba/sppm.py).
             self.fail(f"{where}.roughness", f"{m.roughness} is below {SMOOTH_ALPHA ** 0.5:.4f} "

@@ -211,8 +211,8 @@ def _principled_layers(node, textures, metallic, radiance=(0.0, 0.0, 0.0), coat=
     if node.distribution not in _PRINCIPLED_DISTRIBUTIONS:
         raise Unsupported(f"Principled BSDF {node.name!r} uses the {node.distribution} distribution; "
                           f"use {' or '.join(_PRINCIPLED_DISTRIBUTIONS)}")
-    roughness, ior = _value(node, "Roughness"), _value(node, "IOR")
-    if roughness ** 2 < SMOOTH_ALPHA:
+    roughness, ior = _roughness(node, textures), _value(node, "IOR")
+    if not isinstance(roughness, Texture) and roughness ** 2 < SMOOTH_ALPHA:
         raise Unsupported(f"Principled BSDF {node.name!r} has Roughness {roughness:g}; at least "
                           f"{SMOOTH_ALPHA ** 0.5:.4f} is needed (a smooth specular layer over the diffuse base is "
                           "a BSDF with delta and non-delta lobes, which SPPM cannot gather)")
@@ -318,7 +318,7 @@ def _multiscatter(node, roughness):
 
 
 def _roughness(node, textures):
-    """A Glossy / Glass node's Roughness: a constant, or an Image Texture's Color (its luminance per
+    """A Glossy / Glass / Principled BSDF node's Roughness: a constant, or an Image Texture's Color (its luminance per
     lookup) whose every texel is rough (alpha >= SMOOTH_ALPHA: the lobe is decided per material)
     and at most 1."""
     socket = node.inputs["Roughness"]

@@ -29,7 +29,7 @@ a visible normal of GGX, then reflection with probability F (always, for the glo
 
 Roughness may be a texture (an Image Texture on the node's Roughness; its ``eval_1``, the
 luminance, as Cycles converts a colour into a float): alpha = roughness^2 and the albedo tables are
-then read per lookup (``_Table``: linear in roughness, then in mu), the same code as a constant.
+then read per lookup (``principled.Table``: linear in roughness, then in mu), the same code as a constant.
 
 Lobes are glossy (``D`` vertices, never delta): the loader uses this plugin only for alpha >=
 ``SMOOTH_ALPHA`` (a texture: the exporter checked every texel); smooth glass and mirrors stay Mitsuba's delta ``dielectric`` / ``conductor``.
@@ -42,8 +42,8 @@ import mitsuba as mi
 import numpy as np
 
 from trainer.render import mitsuba as _variant  # noqa: F401  (selects llvm_ad_rgb)
-from trainer.render.mitsuba.principled import (CAMERA_MODE, energy_factors, fresnel_dielectric, smith_lambda,
-                                               table_axis, tables)
+from trainer.render.mitsuba.principled import (CAMERA_MODE, Table, energy_factors, fresnel_dielectric,
+                                               smith_lambda, table_axis, tables)
 
 
 class MicrofacetBSDF(mi.BSDF):
@@ -85,8 +85,8 @@ class MicrofacetBSDF(mi.BSDF):
         interpolated here, a constant of the material) and their means over roughness."""
         t = tables()
         if not self.glass:
-            self.e_front = self.e_back = _Table(t["ggx_E"])
-            self.avg_front = self.avg_back = _Table(t["ggx_Eavg"][None, :])
+            self.e_front = self.e_back = Table(t["ggx_E"])
+            self.avg_front = self.avg_back = Table(t["ggx_Eavg"][None, :])
             return
         (self.e_front, self.avg_front), (self.e_back, self.avg_back) = (
             _glass_tables(t, eta) for eta in (self.ior, 1.0 / self.ior))
@@ -236,38 +236,12 @@ def _ggx_d(a2, cos_h):
     return a2 / (dr.pi * dr.square(1.0 - cos2 + a2 * cos2))
 
 
-class _Table:
-    """A ``[mu, rough]`` albedo table looked up per lane as Cycles does: linear along each axis
-    (``lookup_table_read_2D``), roughness first, the order ``along_mu`` used for a constant."""
-
-    def __init__(self, table):
-        self.rows, self.columns = table.shape
-        self.values = mi.Float(np.ravel(table))
-
-    def lookup(self, mu, rough):
-        i0, i1, t = _axis(rough, self.columns)
-        k0, k1, s = _axis(mu, self.rows)
-
-        def row(k):
-            base = k * self.columns
-            return (dr.gather(mi.Float, self.values, base + i0) * (1.0 - t)
-                    + dr.gather(mi.Float, self.values, base + i1) * t)
-        return row(k0) * (1.0 - s) + row(k1) * s
-
-
-def _axis(x, n):
-    """``table_axis`` per lane: (index, next index, fraction) of ``x`` in [0, 1] on ``n`` points."""
-    x = dr.clip(x, 0.0, 1.0) * (n - 1)
-    i = dr.minimum(mi.UInt32(x), n - 1)
-    return i, dr.minimum(i + 1, n - 1), x - mi.Float(i)
-
-
 def _glass_tables(t, eta):
     """(E over [mu, rough], E_avg over rough) of glass at relative IOR ``eta``: Cycles reads the
     inverse tables at 1 / eta below 1."""
     suffix, ior = ("", eta) if eta > 1.0 else ("_inv", 1.0 / eta)
     z = np.sqrt(abs((ior - 1.0) / (ior + 1.0)))
-    return _Table(_at(t[f"ggx_glass{suffix}_E"], z)), _Table(_at(t[f"ggx_glass{suffix}_Eavg"], z)[None, :])
+    return Table(_at(t[f"ggx_glass{suffix}_E"], z)), Table(_at(t[f"ggx_glass{suffix}_Eavg"], z)[None, :])
 
 
 def _at(table, z):

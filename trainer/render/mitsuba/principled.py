@@ -76,8 +76,9 @@ def table_axis(x, n):
 def along_mu(table, rough, z=None):
     """The 1-D curve over mu of a ``[mu, rough]`` (or ``[z, mu, rough]`` at ``z``) table at ``rough``.
 
-    Rough and z are constants of a material: interpolating them here, on the CPU, and mu in the
-    kernel gives Cycles' multilinear lookup exactly (each step is linear in its own axis).
+    For a constant roughness (the coat's) and z: interpolating them here, on the CPU, and mu in the
+    kernel gives Cycles' multilinear lookup exactly (each step is linear in its own axis); a
+    roughness that may vary per lookup uses ``Table``.
     """
     if z is not None:
         k0, k1, t = table_axis(z, table.shape[0])
@@ -93,6 +94,32 @@ def lookup(curve, mu):
     j = dr.minimum(i + 1, n - 1)
     t = x - mi.Float(i)
     return dr.gather(mi.Float, curve, i) * (1.0 - t) + dr.gather(mi.Float, curve, j) * t
+
+
+class Table:
+    """A ``[mu, rough]`` albedo table looked up per lane as Cycles does: linear along each axis
+    (``lookup_table_read_2D``), roughness first, then mu (``along_mu``'s order)."""
+
+    def __init__(self, table):
+        self.rows, self.columns = table.shape
+        self.values = mi.Float(np.ravel(table))
+
+    def lookup(self, mu, rough):
+        i0, i1, t = _axis(rough, self.columns)
+        k0, k1, s = _axis(mu, self.rows)
+
+        def row(k):
+            base = k * self.columns
+            return (dr.gather(mi.Float, self.values, base + i0) * (1.0 - t)
+                    + dr.gather(mi.Float, self.values, base + i1) * t)
+        return row(k0) * (1.0 - s) + row(k1) * s
+
+
+def _axis(x, n):
+    """``table_axis`` per lane: (index, next index, fraction) of ``x`` in [0, 1] on ``n`` points."""
+    x = dr.clip(x, 0.0, 1.0) * (n - 1)
+    i = dr.minimum(mi.UInt32(x), n - 1)
+    return i, dr.minimum(i + 1, n - 1), x - mi.Float(i)
 
 
 def fresnel_dielectric_fss(eta):
@@ -128,7 +155,7 @@ class PrincipledBSDF(mi.BSDF):
     |---|---|---|---|
     | ``base_color`` | texture | Base Color | 0.8 grey |
     | ``metallic`` | float in [0, 1] | Metallic | 0 |
-    | ``roughness`` | float in [0, 1] | Roughness (alpha = roughness^2, at least ``SMOOTH_ALPHA``) | 0.5 |
+    | ``roughness`` | float or texture in [0, 1] | Roughness (alpha = roughness^2 per lookup, at least ``SMOOTH_ALPHA``; a texture: its luminance) | 0.5 |
     | ``ior`` | float > 1 | IOR | 1.5 |
     | ``specular_ior_level`` | float >= 0 | Specular IOR Level | 0.5 |
     | ``specular_tint`` | RGB, >= 0 | Specular Tint | white |
@@ -148,7 +175,7 @@ class PrincipledBSDF(mi.BSDF):
         mi.BSDF.__init__(self, props)
         self.base_color = props.get_texture("base_color", 0.8)
         self.metallic = min(max(float(props.get("metallic", 0.0)), 0.0), 1.0)
-        self.roughness = min(max(float(props.get("roughness", 0.5)), 0.0), 1.0)
+        self.roughness = props.get_texture("roughness", 0.5)
         self.ior = float(props.get("ior", 1.5))
         self.specular_ior_level = max(float(props.get("specular_ior_level", 0.5)), 0.0)
         self.specular_tint = np.clip(np.asarray(props.get("specular_tint", [1.0, 1.0, 1.0]), np.float64), 0.0, None)
@@ -163,7 +190,6 @@ class PrincipledBSDF(mi.BSDF):
         self.has_coat = self.coat_weight > 1e-5   # Cycles' CLOSURE_WEIGHT_CUTOFF
         if self.has_coat and self.coat_ior <= 1.0:
             raise ValueError(f"autoblend_principled {self.id()!r}: coat_ior {self.coat_ior} must be > 1")
-        self.alpha = self.roughness ** 2
         self._setup_specular()
         self._setup_energy()
         self._setup_oren_nayar()
@@ -192,10 +218,10 @@ class PrincipledBSDF(mi.BSDF):
     def _setup_energy(self):
         t = tables()
         z = np.sqrt(abs((self.eta - 1.0) / (self.eta + 1.0)))
-        self.s_spec = mi.Float(along_mu(t["ggx_gen_schlick_ior_s"], self.roughness, z))
-        self.e_mu = mi.Float(along_mu(t["ggx_E"], self.roughness) if self.multiscatter else np.ones(32))
-        i0, i1, frac = table_axis(self.roughness, 32)
-        self.e_avg = float((1.0 - frac) * t["ggx_Eavg"][i0] + frac * t["ggx_Eavg"][i1])
+        k0, k1, frac = table_axis(z, t["ggx_gen_schlick_ior_s"].shape[0])
+        self.s_spec = Table((1.0 - frac) * t["ggx_gen_schlick_ior_s"][k0] + frac * t["ggx_gen_schlick_ior_s"][k1])
+        self.e_mu = Table(t["ggx_E"] if self.multiscatter else np.ones((32, 32)))
+        self.e_avg = Table(t["ggx_Eavg"][None, :])
         s = min(max((fresnel_dielectric_fss(self.eta) - self.f0_real) / (1.0 - self.f0_real), 0.0), 1.0)
         self.spec_fss = self.spec_f0 + (1.0 - self.spec_f0) * s
 
@@ -253,26 +279,33 @@ class PrincipledBSDF(mi.BSDF):
         return (self.on_a + self.on_b * t) + e_ms * (1.0 - e_view) * (1.0 - e_light)
 
     # ---- the closures at a view direction ------------------------------------------------------
+    def _alpha(self, si, active):
+        """(roughness, GGX alpha) at ``si``: Cycles takes alpha = roughness^2 per shading point."""
+        roughness = dr.clip(self.roughness.eval_1(si, active), 0.0, 1.0)
+        return roughness, dr.square(roughness)
+
     def _layers(self, si, mu, active):
         """Weights (eval factors included) of the coat, metal, specular and diffuse, the coat's
         albedo estimate, the specular one (per unit weight), and the metal's F0 and B and the base colour."""
         base = mi.Color3f(dr.maximum(self.base_color.eval(si, active), 0.0))
+        roughness = self._alpha(si, active)[0]
+        e_avg = self.e_avg.lookup(mi.Float(0.0), roughness)
         w_coat, coat_albedo, below = mi.Float(0.0), mi.Float(0.0), mi.Color3f(1.0)
         if self.has_coat:
             w_coat, coat_albedo, below = self._coat(mu)
         metal_f0 = dr.minimum(base, 1.0)
         metal_b = f82_tint_b(metal_f0, self.metal_tint) if self.metal_tinted else mi.Color3f(0.0)
-        e = lookup(self.e_mu, mu)
+        e = self.e_mu.lookup(mu, roughness)
         w_metal = mi.Color3f(0.0)
         if self.metallic > 0.0:
             fss = metal_f0 + (1.0 - metal_f0) / 21.0 - metal_b / 126.0
-            w_metal = below * self.metallic * energy_factors(e, self.e_avg, fss)[0]
+            w_metal = below * self.metallic * energy_factors(e, e_avg, fss)[0]
         weight = below * (1.0 - self.metallic)
         w_spec, w_diffuse, spec_albedo = mi.Color3f(0.0), base * weight, mi.Color3f(0.0)
         if self.has_specular:
-            scale, darkening = energy_factors(e, self.e_avg, self.spec_fss)
+            scale, darkening = energy_factors(e, e_avg, self.spec_fss)
             f0 = self.spec_f0
-            spec_albedo = darkening * (f0 + (1.0 - f0) * lookup(self.s_spec, mu))
+            spec_albedo = darkening * (f0 + (1.0 - f0) * self.s_spec.lookup(mu, roughness))
             w_spec = weight * scale
             w_diffuse = w_diffuse * dr.clip(1.0 - dr.max(spec_albedo), 0.0, 1.0)
         return w_coat, w_metal, w_spec, w_diffuse, coat_albedo, spec_albedo, metal_f0, metal_b, base
@@ -284,7 +317,7 @@ class PrincipledBSDF(mi.BSDF):
         h = dr.normalize(view + light)
         c = dr.clip(dr.dot(h, view), 0.0, 1.0)
         if self.has_glossy:
-            ggx = _ggx(self.alpha, h, view, light)
+            ggx = _ggx(self._alpha(si, active)[1], h, view, light)
             value += self._glossy(c, ggx, w_metal, w_spec, metal_f0, metal_b)
         if self.has_coat:
             value += w_coat * fresnel_dielectric(c, self.coat_ior) * _ggx(self.coat_alpha, h, view, light)
@@ -318,7 +351,8 @@ class PrincipledBSDF(mi.BSDF):
         glossy = mi.Float(0.0)
         if self.has_glossy:
             f0 = self.spec_f0
-            glossy = dr.mean(w_metal) + dr.mean(w_spec * (f0 + (1.0 - f0) * lookup(self.s_spec, mu)))
+            s_spec = self.s_spec.lookup(mu, self._alpha(si, active)[0])
+            glossy = dr.mean(w_metal) + dr.mean(w_spec * (f0 + (1.0 - f0) * s_spec))
         total = coat_albedo + glossy + dr.mean(w_diffuse)
         ok = total > 0.0
         return (dr.select(ok, coat_albedo / total, 0.0),
@@ -332,7 +366,7 @@ class PrincipledBSDF(mi.BSDF):
             h = dr.normalize(wi + wo)
             pdf = (1.0 - p_coat - p_glossy) * pdf
             if self.has_glossy:
-                pdf += p_glossy * _visible_pdf(self.alpha, wi, wo, h)
+                pdf += p_glossy * _visible_pdf(self._alpha(si, active)[1], wi, wo, h)
             if self.has_coat:
                 pdf += p_coat * _visible_pdf(self.coat_alpha, wi, wo, h)
         return dr.select(active & (wi.z > 0.0) & (wo.z > 0.0), pdf, 0.0)
@@ -350,7 +384,8 @@ class PrincipledBSDF(mi.BSDF):
             coat = sample1 < p_coat
             glossy = ~coat & (sample1 < p_coat + p_glossy)
         if self.has_glossy:
-            m, _ = mi.MicrofacetDistribution(mi.MicrofacetType.GGX, self.alpha, True).sample(wi, sample2)
+            alpha = self._alpha(si, active)[1]
+            m, _ = mi.MicrofacetDistribution(mi.MicrofacetType.GGX, alpha, True).sample(wi, sample2)
             wo = dr.select(glossy, mi.reflect(wi, m), wo)
         if self.has_coat:
             m, _ = mi.MicrofacetDistribution(mi.MicrofacetType.GGX, self.coat_alpha, True).sample(wi, sample2)
@@ -383,6 +418,7 @@ class PrincipledBSDF(mi.BSDF):
 
     def traverse(self, callback):
         callback.put("base_color", self.base_color, mi.ParamFlags.NonDifferentiable)
+        callback.put("roughness", self.roughness, mi.ParamFlags.NonDifferentiable)
 
     def to_string(self):
         return (f"PrincipledBSDF[metallic={self.metallic}, roughness={self.roughness}, ior={self.ior}, "

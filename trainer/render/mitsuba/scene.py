@@ -207,6 +207,11 @@ def _rgb(value):
     return {"type": "rgb", "value": [float(c) for c in value]}
 
 
+def _roughness(value, root):
+    """A roughness: a float, or an ``autoblend_image`` whose luminance (``eval_1``) is the roughness."""
+    return _color(value, root) if isinstance(value, sp.Texture) else value
+
+
 def _color(value, root):
     if isinstance(value, sp.Texture):
         texture = {"type": "autoblend_image", "filename": str(root / value.path), "colorspace": value.colorspace,
@@ -235,7 +240,7 @@ def _bsdf(material, root):
         return {"type": "twosided", "bsdf": {"type": "diffuse", "reflectance": color}}
     if material.type == "principled":
         return {"type": "autoblend_principled", "base_color": color, "metallic": material.metallic,
-                "roughness": material.roughness, "ior": material.ior,
+                "roughness": _roughness(material.roughness, root), "ior": material.ior,
                 "specular_ior_level": material.specular_ior_level,
                 "specular_tint": mi.ScalarColor3f(*material.specular_tint),
                 "multiscatter": material.multiscatter, "diffuse_roughness": material.diffuse_roughness,
@@ -244,9 +249,7 @@ def _bsdf(material, root):
     # A dielectric's reflection tint: a Glass node's Color, a Principled glass' white.
     reflection = None if material.reflection_color is None else _color(material.reflection_color, root)
     if material.rough():  # rough Glossy or Glass: Cycles' GGX closures (microfacet.py)
-        roughness = material.roughness
-        return {"type": "autoblend_microfacet", "color": color,
-                "roughness": _color(roughness, root) if isinstance(roughness, sp.Texture) else roughness,
+        return {"type": "autoblend_microfacet", "color": color, "roughness": _roughness(material.roughness, root),
                 "ior": material.ior if material.type == "dielectric" else 0.0,
                 "multiscatter": material.multiscatter, **({"reflection_color": reflection} if reflection else {})}
     if material.type == "conductor":
