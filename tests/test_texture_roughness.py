@@ -1,6 +1,8 @@
-"""An Image Texture on a Glossy / Glass node's Roughness: what the exporter writes and refuses, the
-plugin's per-lookup roughness against the constant plugin, and a Cycles vs Mitsuba agreement render
-of a rough metal panel whose roughness ramps 0.2 -> 0.8 across its UVs, with a negative control."""
+"""An Image Texture on the Roughness of a Glossy, Glass or Principled BSDF node, and on a Principled
+BSDF's Metallic: what the exporter writes and refuses, the plugins' per-lookup roughness against the
+constant plugins (and the Metallic mix against the Metallic plugin), and Cycles vs Mitsuba agreement
+renders of a panel whose roughness ramps 0.2 -> 0.8 (or Metallic 0 -> 1) across its UVs, each with
+a negative control."""
 
 import json
 
@@ -32,6 +34,9 @@ def ramp_texels(low=0.2, high=0.8):
     return rgba
 
 
+METALLIC_RAMP = ramp_texels(0.0, 1.0)
+
+
 def write_data_exr(path, rgba):
     """A float EXR of ``rgba`` as stored (``write_image`` would encode a float image as sRGB)."""
     image = bpy.data.images.new(path.stem, SIZE, SIZE, alpha=False, float_buffer=True)
@@ -43,7 +48,7 @@ def write_data_exr(path, rgba):
     return path
 
 
-def rough_material(tmp_path, node="ShaderNodeBsdfGlossy", texels=None, colorspace="Non-Color"):
+def rough_material(tmp_path, node="ShaderNodeBsdfGlossy", texels=None, colorspace="Non-Color", socket="Roughness"):
     path = write_data_exr(tmp_path / "rough.exr", ramp_texels() if texels is None else texels)
     material = bpy.data.materials.new("RampMetal")
     tree = material.node_tree
@@ -53,9 +58,9 @@ def rough_material(tmp_path, node="ShaderNodeBsdfGlossy", texels=None, colorspac
     texture.image.colorspace_settings.name = colorspace
     bsdf = tree.nodes.new(node)
     if node == "ShaderNodeBsdfPrincipled":   # a rough metal, as the Glossy node's
-        bsdf.inputs["Metallic"].default_value = 1.0
+        bsdf.inputs["Metallic"].default_value, bsdf.inputs["Roughness"].default_value = 1.0, 0.4
     bsdf.inputs["Base Color" if node == "ShaderNodeBsdfPrincipled" else "Color"].default_value = (0.9, 0.7, 0.4, 1.0)
-    tree.links.new(texture.outputs["Color"], bsdf.inputs["Roughness"])
+    tree.links.new(texture.outputs["Color"], bsdf.inputs[socket])
     tree.links.new(bsdf.outputs[0], tree.nodes.new("ShaderNodeOutputMaterial").inputs["Surface"])
     return material
 
@@ -91,6 +96,38 @@ def test_a_textured_roughness_under_principled_transmission_is_refused(tmp_path)
     material.node_tree.nodes["Principled BSDF"].inputs["Transmission Weight"].default_value = 0.5
     with pytest.raises(Unsupported, match="Roughness input linked"):
         gather_material(material, {})
+
+
+def test_a_metallic_texture_is_a_mix_of_metallic_0_and_1(tmp_path):
+    new_scene(8)
+    material = rough_material(tmp_path, "ShaderNodeBsdfPrincipled", METALLIC_RAMP, socket="Metallic")
+    bsdf = material.node_tree.nodes["Principled BSDF"]
+    bsdf.inputs["Coat Weight"].default_value, bsdf.inputs["Coat Roughness"].default_value = 0.5, 0.2
+    mix = gather_material(material, {})
+    assert mix.type == "mix" and isinstance(mix.factor, Texture) and mix.factor.colorspace == "linear"
+    assert [layer.metallic for layer in mix.layers] == [0.0, 1.0]
+    assert all(layer.coat_weight == 0.5 and layer.roughness == pytest.approx(0.4) for layer in mix.layers)
+    bsdf.inputs["Coat Weight"].default_value, bsdf.inputs["Emission Strength"].default_value = 0.0, 1.0
+    with pytest.raises(Unsupported, match="emits and has a textured Metallic"):
+        gather_material(material, {})
+
+
+def test_the_metallic_mix_is_the_principled_plugin_at_that_metallic():
+    common = {"type": "autoblend_principled", "roughness": 0.45, "coat_weight": 0.3, "coat_roughness": 0.2,
+              "specular_tint": mi.ScalarColor3f(1, 0.8, 0.6), "base_color": {"type": "rgb", "value": [0.8, 0.5, 0.2]}}
+    metallic = 0.35
+    mixed = mi.load_dict({"type": "blendbsdf", "weight": metallic, "bsdf_0": {**common, "metallic": 0.0},
+                          "bsdf_1": {**common, "metallic": 1.0}})
+    single = mi.load_dict({**common, "metallic": metallic})
+    rng = np.random.default_rng(3)
+    wo = rng.normal(size=(256, 3))
+    wo[:, 2] = np.abs(wo[:, 2])
+    wo /= np.linalg.norm(wo, axis=1, keepdims=True)
+    si = dr.zeros(mi.SurfaceInteraction3f, 256)
+    si.wi = dr.normalize(mi.Vector3f(0.3, -0.2, 0.93))
+    ctx = mi.BSDFContext()
+    values = [np.array(p.eval(ctx, si, mi.Vector3f(wo.T))) for p in (mixed, single)]
+    np.testing.assert_allclose(values[0], values[1], rtol=2e-5, atol=1e-7)
 
 
 def test_a_roughness_driven_by_another_node_is_refused():
@@ -136,30 +173,42 @@ def test_per_lookup_roughness_is_the_constant_plugin_at_that_value(tmp_path, plu
 
 
 # ---- Cycles against Mitsuba --------------------------------------------------------------------
-def ramp_panel_scene(tmp_path, node="ShaderNodeBsdfGlossy", resolution=24):
+def ramp_panel_scene(tmp_path, node="ShaderNodeBsdfGlossy", socket="Roughness", resolution=24):
     """The Cornell box with a rough metal panel tilted to mirror the ceiling light to the camera,
-    its roughness an image ramping 0.2 -> 0.8 along u (left to right)."""
+    its roughness an image ramping 0.2 -> 0.8 along u (left to right); or (``socket`` Metallic) a
+    Principled BSDF of Roughness 0.4 whose Metallic ramps 0 -> 1."""
     scene = new_scene(resolution)
     cornell_box(scene, 40.0, light_size=0.6)
     centre, across, up = np.array([0.0, 0.6, 0.6]), np.array([0.7, 0.0, 0.0]), np.array([0.0, 0.587, 0.809]) * 0.5
     corners = [centre - across - up, centre + across - up, centre + across + up, centre - across + up]
-    panel = mesh_object(scene, "Panel", corners, [(0, 1, 2, 3)], rough_material(tmp_path, node))
+    texels = METALLIC_RAMP if socket == "Metallic" else None
+    panel = mesh_object(scene, "Panel", corners, [(0, 1, 2, 3)], rough_material(tmp_path, node, texels, socket=socket))
     panel.data.uv_layers.new(name="UVMap").data.foreach_set("uv", [0, 0, 1, 0, 1, 1, 0, 1])
     return scene
 
 
+def mean_roughness(material):
+    material["roughness"] = 0.5
+
+
 @pytest.mark.parametrize("node", ["ShaderNodeBsdfGlossy", "ShaderNodeBsdfPrincipled"])
 def test_a_roughness_ramp_agrees_with_cycles_and_its_mean_does_not(tmp_path, node):
-    # judge's FALSE_FAILURE (1e-4, testing/agreement.py) for the agreement.  Negative control: the
-    # ramp's mean as a constant roughness, seen at |z| 7.1 against a limit of 4.65 at these fixed
-    # samples and seeds (converged figures: tests/measure_texture_roughness.py, docs/conventions.md).
-    scene = ramp_panel_scene(tmp_path, node)
-    cycles, mitsuba = render_both(scene, tmp_path, 6, 32, 256, 4)
-    judged = judge(cycles, mitsuba)
+    # judge's FALSE_FAILURE (1e-4, testing/agreement.py) for each agreement.  Negative control: the
+    # ramp's mean 0.5 as a constant, |z| 7.0 against a limit of 4.65 at these fixed samples and seeds
+    # (converged figures: tests/measure_texture_roughness.py, docs/conventions.md).  A Metallic ramp
+    # is checked by the plugin test above and converged in the measure script: here neither its
+    # mean nor its reverse was seen (|z| 2.7, 3.3 against 4.66), so a render would test nothing.
+    judged, wrong = ramp_judgements(tmp_path, node, "Roughness", mean_roughness, 32, 256)
     assert judged["agree"], summary(judged)
+    assert not wrong["agree"], summary(wrong)
+
+
+def ramp_judgements(tmp_path, node, socket, wrong, cycles_spp, mitsuba_spp):
+    """``judge`` of Cycles against Mitsuba on ``ramp_panel_scene``, and against Mitsuba on the
+    package with its panel material changed by ``wrong`` (a negative control)."""
+    cycles, mitsuba = render_both(ramp_panel_scene(tmp_path, node, socket), tmp_path, 6, cycles_spp, mitsuba_spp, 4)
     scene_json = tmp_path / "pkg" / "scene.json"
     data = json.loads(scene_json.read_text())
-    data["materials"]["RampMetal"]["roughness"] = 0.5
+    wrong(data["materials"]["RampMetal"])
     scene_json.write_text(json.dumps(data))
-    judged = judge(cycles, tagged_path(tmp_path / "pkg", 256))
-    assert not judged["agree"], summary(judged)
+    return judge(cycles, mitsuba), judge(cycles, tagged_path(tmp_path / "pkg", mitsuba_spp))

@@ -192,7 +192,27 @@ def _principled_surface(node, textures, radiance, coat):
             raise Unsupported(f"Principled BSDF {node.name!r} {what} and has Transmission Weight {transmission:g}; "
                               f"{'an emitting' if emits else 'a coated'} glass is not supported")
         return _principled_transmissive(node, transmission, textures)
+    if node.inputs["Metallic"].is_linked:
+        return _textured_metallic(node, textures, radiance, coat)
     return _principled_layers(node, textures, _value(node, "Metallic"), radiance, coat)
+
+
+def _textured_metallic(node, textures, radiance, coat):
+    """An Image Texture's Color on Metallic (its luminance m per lookup, saturated): Cycles' closures
+    are m x metal + (1 - m) x (specular + diffuse) under the same coat, whose own weight and
+    attenuation do not depend on m, so a ``mix`` of factor m of the Metallic 0 and Metallic 1
+    materials is the same sum (each side carrying the coat once, weighted 1 - m and m)."""
+    socket = node.inputs["Metallic"]
+    texture = _linked_node(socket)
+    if texture.bl_idname != "ShaderNodeTexImage" or socket.links[0].from_socket.name != "Color":
+        raise Unsupported(f"node {node.name!r} has its Metallic driven by {texture.name!r} "
+                          f"({texture.bl_idname}); only a constant or an Image Texture's Color is supported")
+    if max(radiance) > 0.0:
+        raise Unsupported(f"Principled BSDF {node.name!r} emits and has a textured Metallic (not supported: "
+                          "an emission inside a mix)")
+    factor = float_texture(texture, textures, -math.inf, math.inf, f"the Metallic of {node.name!r}")
+    return Material("mix", factor=factor, layers=(_principled_layers(node, textures, 0.0, coat=coat),
+                                                  _principled_layers(node, textures, 1.0, coat=coat)))
 
 
 def _principled_layers(node, textures, metallic, radiance=(0.0, 0.0, 0.0), coat=None):
