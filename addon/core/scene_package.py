@@ -22,7 +22,7 @@ import numpy as np
 from .atomic import atomic_path
 
 FORMAT = "autoblend-scene"
-VERSION = 11
+VERSION = 12
 # Versions this reader loads: 2 added the area lights' ``visible_camera`` (version 1: always true),
 # 3 the ``principled`` material and ``sphere`` lights, 4 ``multiscatter`` on ``conductor`` and
 # ``dielectric`` (before: always GGX) and the camera's ``aperture_radius`` / ``focus_distance``,
@@ -31,7 +31,8 @@ VERSION = 11
 # ``spot_sphere`` lights (a spot of radius > 0), 8 the ``principled`` material's emission
 # (``radiance``) and coat, 9 a material's ``opacity`` (the Principled BSDF's Alpha), 10 the texture's
 # ``matrix`` (linear colour spaces of other primaries) and ``interpolation``, 11 an ``opacity`` that
-# is a texture's ``channel`` ``alpha`` (a Principled Alpha linked to an Image Texture's Alpha).
+# is a texture's ``channel`` ``alpha`` (a Principled Alpha linked to an Image Texture's Alpha), 12
+# a texture as a ``conductor`` / ``dielectric`` / ``principled`` ``roughness``.
 READABLE_VERSIONS = tuple(range(1, VERSION + 1))
 SCENE_FILE = "scene.json"
 MESH_DIR = "meshes"
@@ -117,7 +118,9 @@ class Camera:
 class Material:
     type: str
     color: object = (0.8, 0.8, 0.8)    # RGB triple or Texture
-    roughness: float = 0.0
+    # A float, or (conductor, dielectric, principled) a Texture whose luminance is the roughness per lookup, every
+    # texel of which the exporter checked is at least sqrt(SMOOTH_ALPHA): a rough (non-delta) lobe.
+    roughness: object = 0.0
     ior: float = 1.5
     radiance: tuple = (0.0, 0.0, 0.0)   # emission; a principled's: Emission Color x Strength, two-sided
     two_sided: bool = True
@@ -148,15 +151,19 @@ class Material:
     opacity: object = None
 
     def alpha(self):
-        """GGX alpha of the lobe, 0 for a smooth (delta) one (see SMOOTH_ALPHA)."""
+        """GGX alpha of a constant roughness' lobe, 0 for a smooth (delta) one (see SMOOTH_ALPHA)."""
         a = float(self.roughness) ** 2
         return 0.0 if a < SMOOTH_ALPHA else a
+
+    def rough(self):
+        """Whether the conductor / dielectric lobe is a GGX lobe (non-delta): a textured roughness is."""
+        return isinstance(self.roughness, Texture) or self.alpha() > 0.0
 
     def delta(self):
         """Whether every lobe is delta (a smooth mirror or glass, or a mix or sum of such)."""
         if self.type in COMBINED_TYPES:
             return all(layer.delta() for layer in self.layers)
-        return self.type in ("conductor", "dielectric") and self.alpha() == 0.0
+        return self.type in ("conductor", "dielectric") and not self.rough()
 
     def emits(self):
         """Whether the surface emits light (an ``emission``, or a principled with a radiance)."""
@@ -164,7 +171,7 @@ class Material:
 
     def textured(self):
         """Whether an image texture drives any of its inputs (the mesh then needs UVs)."""
-        values = (self.color, self.factor, self.reflection_color, self.opacity)
+        values = (self.color, self.factor, self.reflection_color, self.opacity, self.roughness)
         return any(isinstance(v, Texture) for v in values) or any(layer.textured() for layer in self.layers)
 
 
@@ -526,7 +533,9 @@ class _Reader:
         if "color" in d:
             m.color = self.color(d["color"], f"{where}.color")
         if "roughness" in d:
-            m.roughness = self.number(d["roughness"], f"{where}.roughness", 0.0, 1.0)
+            textured = isinstance(d["roughness"], dict) and mtype in ("conductor", "dielectric", "principled")
+            m.roughness = self.texture(d["roughness"], f"{where}.roughness") if textured else \
+                self.number(d["roughness"], f"{where}.roughness", 0.0, 1.0)
         if "ior" in d:
             m.ior = self.number(d["ior"], f"{where}.ior", 0.0)
             if m.ior <= 0.0 or m.ior == 1.0:
@@ -599,7 +608,7 @@ class _Reader:
         if m.ior <= 1.0:
             self.fail(f"{where}.ior", f"{m.ior} must be > 1 for a principled material")
         specular = m.metallic > 0.0 or m.specular_ior_level > 0.0
-        if specular and float(m.roughness) ** 2 < SMOOTH_ALPHA:
+        if specular and not isinstance(m.roughness, Texture) and float(m.roughness) ** 2 < SMOOTH_ALPHA:
             # A delta specular layer over a diffuse base is a BSDF with delta and non-delta lobes,
             # which SPPM's visible points cannot gather (trainer/render/mitsuba/sppm.py).
             self.fail(f"{where}.roughness", f"{m.roughness} is below {SMOOTH_ALPHA ** 0.5:.4f} "
@@ -729,26 +738,27 @@ class _Reader:
         """A number in [0, 1], or a texture's alpha channel (used as stored: ``linear``, no matrix)."""
         if not isinstance(v, dict):
             return self.number(v, where, 0.0, 1.0)
-        texture = self.color(v, where, "alpha")
+        texture = self.texture(v, where, "alpha")
         if texture.colorspace != "linear" or texture.matrix is not None:
             self.fail(where, "an alpha channel is used as stored: colorspace must be linear, with no matrix")
         return texture
 
-    def color(self, v, where, channel="color"):
-        """An RGB triple or a texture; ``channel`` is the one texture channel allowed there."""
-        if isinstance(v, dict):
-            self.obj(v, where, ("texture",), ("colorspace", "matrix", "interpolation", "channel"))
-            if v.get("channel", "color") != channel:
-                self.fail(f"{where}.channel", f"{v.get('channel')!r} is not supported here (only {channel!r})")
-            self.file_exists(v["texture"], f"{where}.texture")
-            matrix = v.get("matrix")
-            if matrix is not None:
-                matrix = tuple(tuple(self.number(x, f"{where}.matrix") for x in self.array(row, f"{where}.matrix", 3))
-                               for row in self.array(matrix, f"{where}.matrix", 3))
-            return Texture(v["texture"], self.choice(v.get("colorspace", "srgb"), COLORSPACES, f"{where}.colorspace"),
-                           matrix, self.choice(v.get("interpolation", "linear"), INTERPOLATIONS,
-                                               f"{where}.interpolation"), channel)
-        return self.rgb(v, where)
+    def color(self, v, where):
+        return self.texture(v, where) if isinstance(v, dict) else self.rgb(v, where)
+
+    def texture(self, v, where, channel="color"):
+        """A texture; ``channel`` is the one texture channel allowed there."""
+        self.obj(v, where, ("texture",), ("colorspace", "matrix", "interpolation", "channel"))
+        if v.get("channel", "color") != channel:
+            self.fail(f"{where}.channel", f"{v.get('channel')!r} is not supported here (only {channel!r})")
+        self.file_exists(v["texture"], f"{where}.texture")
+        matrix = v.get("matrix")
+        if matrix is not None:
+            matrix = tuple(tuple(self.number(x, f"{where}.matrix") for x in self.array(row, f"{where}.matrix", 3))
+                           for row in self.array(matrix, f"{where}.matrix", 3))
+        return Texture(v["texture"], self.choice(v.get("colorspace", "srgb"), COLORSPACES, f"{where}.colorspace"),
+                       matrix, self.choice(v.get("interpolation", "linear"), INTERPOLATIONS, f"{where}.interpolation"),
+                       channel)
 
     def matrix(self, v, where):
         rows = self.array(v, where, 4)

@@ -10,8 +10,8 @@ import math
 
 import numpy as np
 
-from ..core.scene_package import IDENTITY, SMOOTH_ALPHA, Material, World
-from .textures import Unsupported, image_alpha, image_texture, read_colorspace, texture_file
+from ..core.scene_package import IDENTITY, SMOOTH_ALPHA, Material, Texture, World
+from .textures import Unsupported, float_texture, image_alpha, image_texture, read_colorspace, texture_file
 
 _OUTPUT_TARGETS = ("ALL", "CYCLES")
 # Equirectangular lookup: Blender maps a world direction (x, y, z) to u = 0.5 - atan2(y, x) / 2pi,
@@ -120,14 +120,14 @@ def _diffuse(node, textures):
 
 
 def _glossy(node, textures):
-    roughness = _value(node, "Roughness")
+    roughness = _roughness(node, textures)
     _require_value(node, "Anisotropy", 0.0, "anisotropic lobes are not supported")
     return Material("conductor", color=_color(node.inputs["Color"], textures), roughness=roughness,
                     multiscatter=_multiscatter(node, roughness))
 
 
 def _glass(node, textures):
-    roughness = _value(node, "Roughness")
+    roughness = _roughness(node, textures)
     _require_value(node, "Thin Film Thickness", 0.0, "thin film is not supported")
     ior = _value(node, "IOR")
     if ior <= 1.0:
@@ -204,7 +204,27 @@ def _principled_surface(node, textures, radiance, coat):
             raise Unsupported(f"Principled BSDF {node.name!r} {what} and has Transmission Weight {transmission:g}; "
                               f"{'an emitting' if emits else 'a coated'} glass is not supported")
         return _principled_transmissive(node, transmission, textures)
+    if node.inputs["Metallic"].is_linked:
+        return _textured_metallic(node, textures, radiance, coat)
     return _principled_layers(node, textures, _value(node, "Metallic"), radiance, coat)
+
+
+def _textured_metallic(node, textures, radiance, coat):
+    """An Image Texture's Color on Metallic (its luminance m per lookup, saturated): Cycles' closures
+    are m x metal + (1 - m) x (specular + diffuse) under the same coat, whose own weight and
+    attenuation do not depend on m, so a ``mix`` of factor m of the Metallic 0 and Metallic 1
+    materials is the same sum (each side carrying the coat once, weighted 1 - m and m)."""
+    socket = node.inputs["Metallic"]
+    texture = _linked_node(socket)
+    if texture.bl_idname != "ShaderNodeTexImage" or socket.links[0].from_socket.name != "Color":
+        raise Unsupported(f"node {node.name!r} has its Metallic driven by {texture.name!r} "
+                          f"({texture.bl_idname}); only a constant or an Image Texture's Color is supported")
+    if max(radiance) > 0.0:
+        raise Unsupported(f"Principled BSDF {node.name!r} emits and has a textured Metallic (not supported: "
+                          "an emission inside a mix)")
+    factor = float_texture(texture, textures, -math.inf, math.inf, f"the Metallic of {node.name!r}")
+    return Material("mix", factor=factor, layers=(_principled_layers(node, textures, 0.0, coat=coat),
+                                                  _principled_layers(node, textures, 1.0, coat=coat)))
 
 
 def _principled_layers(node, textures, metallic, radiance=(0.0, 0.0, 0.0), coat=None):
@@ -223,8 +243,8 @@ def _principled_layers(node, textures, metallic, radiance=(0.0, 0.0, 0.0), coat=
     if node.distribution not in _PRINCIPLED_DISTRIBUTIONS:
         raise Unsupported(f"Principled BSDF {node.name!r} uses the {node.distribution} distribution; "
                           f"use {' or '.join(_PRINCIPLED_DISTRIBUTIONS)}")
-    roughness, ior = _value(node, "Roughness"), _value(node, "IOR")
-    if roughness ** 2 < SMOOTH_ALPHA:
+    roughness, ior = _roughness(node, textures), _value(node, "IOR")
+    if not isinstance(roughness, Texture) and roughness ** 2 < SMOOTH_ALPHA:
         raise Unsupported(f"Principled BSDF {node.name!r} has Roughness {roughness:g}; at least "
                           f"{SMOOTH_ALPHA ** 0.5:.4f} is needed (a smooth specular layer over the diffuse base is "
                           "a BSDF with delta and non-delta lobes, which SPPM cannot gather)")
@@ -323,10 +343,24 @@ _BSDFS = {
 def _multiscatter(node, roughness):
     """Whether a Glossy / Glass node's lobe is Multiscatter GGX; a zero roughness is a delta lobe
     whatever the distribution, otherwise only GGX and Multiscatter GGX are reproduced."""
-    if roughness > 0.0 and node.distribution not in _PRINCIPLED_DISTRIBUTIONS:
+    if (isinstance(roughness, Texture) or roughness > 0.0) and node.distribution not in _PRINCIPLED_DISTRIBUTIONS:
         raise Unsupported(f"node {node.name!r} uses the {node.distribution} distribution; "
                           f"use {' or '.join(_PRINCIPLED_DISTRIBUTIONS)}")
     return _PRINCIPLED_DISTRIBUTIONS.get(node.distribution, False)
+
+
+def _roughness(node, textures):
+    """A Glossy / Glass / Principled BSDF node's Roughness: a constant, or an Image Texture's Color (its luminance per
+    lookup) whose every texel is rough (alpha >= SMOOTH_ALPHA: the lobe is decided per material)
+    and at most 1."""
+    socket = node.inputs["Roughness"]
+    if not socket.is_linked:
+        return float(socket.default_value)
+    texture = _linked_node(socket)
+    if texture.bl_idname != "ShaderNodeTexImage" or socket.links[0].from_socket.name != "Color":
+        raise Unsupported(f"node {node.name!r} has its Roughness driven by {texture.name!r} "
+                          f"({texture.bl_idname}); only a constant or an Image Texture's Color is supported")
+    return float_texture(texture, textures, SMOOTH_ALPHA ** 0.5, 1.0, f"the Roughness of {node.name!r}")
 
 
 def _value(node, name):

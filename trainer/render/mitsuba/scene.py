@@ -207,6 +207,11 @@ def _rgb(value):
     return {"type": "rgb", "value": [float(c) for c in value]}
 
 
+def _roughness(value, root):
+    """A roughness: a float, or an ``autoblend_image`` whose luminance (``eval_1``) is the roughness."""
+    return _color(value, root) if isinstance(value, sp.Texture) else value
+
+
 def _color(value, root):
     if isinstance(value, sp.Texture):
         texture = {"type": "autoblend_image", "filename": str(root / value.path), "colorspace": value.colorspace,
@@ -236,12 +241,11 @@ def _bsdf(material, root):
         return {"type": "autoblend_add", "bsdf_0": _bsdf(material.layers[0], root),
                 "bsdf_1": _bsdf(material.layers[1], root)}
     color = _color(material.color, root)
-    alpha = material.alpha()
     if material.type == "diffuse":
         return {"type": "twosided", "bsdf": {"type": "diffuse", "reflectance": color}}
     if material.type == "principled":
         return {"type": "autoblend_principled", "base_color": color, "metallic": material.metallic,
-                "roughness": material.roughness, "ior": material.ior,
+                "roughness": _roughness(material.roughness, root), "ior": material.ior,
                 "specular_ior_level": material.specular_ior_level,
                 "specular_tint": mi.ScalarColor3f(*material.specular_tint),
                 "multiscatter": material.multiscatter, "diffuse_roughness": material.diffuse_roughness,
@@ -249,8 +253,8 @@ def _bsdf(material, root):
                 "coat_ior": material.coat_ior, "coat_tint": mi.ScalarColor3f(*material.coat_tint)}
     # A dielectric's reflection tint: a Glass node's Color, a Principled glass' white.
     reflection = None if material.reflection_color is None else _color(material.reflection_color, root)
-    if alpha > 0.0:  # rough Glossy or Glass: Cycles' GGX closures (microfacet.py)
-        return {"type": "autoblend_microfacet", "color": color, "roughness": material.roughness,
+    if material.rough():  # rough Glossy or Glass: Cycles' GGX closures (microfacet.py)
+        return {"type": "autoblend_microfacet", "color": color, "roughness": _roughness(material.roughness, root),
                 "ior": material.ior if material.type == "dielectric" else 0.0,
                 "multiscatter": material.multiscatter, **({"reflection_color": reflection} if reflection else {})}
     if material.type == "conductor":
