@@ -162,7 +162,7 @@ def test_package_round_trip_and_refusals(tmp_path):
     package.materials["White"] = sp.Material("diffuse", opacity=opacity)
     sp.write_package(tmp_path / "p", package, meshes, {"textures/card.png": str(image)})
     written = json.loads((tmp_path / "p" / sp.SCENE_FILE).read_text())
-    assert written["version"] == sp.VERSION == 11
+    assert written["version"] == sp.VERSION
     assert written["materials"]["White"]["opacity"] == {"texture": "textures/card.png", "colorspace": "linear",
                                                         "channel": "alpha"}
     assert sp.load_package(tmp_path / "p").materials["White"].opacity == opacity
