@@ -119,6 +119,13 @@ def test_service_render_of_fixed_samples_reports_its_time_left(tmp_path):
     threading.Thread(target=service.serve_forever, daemon=True).start()
     client = ServiceClient(service.url, service.token, workdir)
     try:
+        # A first, untimed render compiles the kernels into Dr.Jit's disk cache: on a fresh machine the
+        # compilation of the first iterations made the half-way estimate 3.7x the time really left (a
+        # clean clone with an empty ~/.drjit, session 9); the estimate is of the steady rate.
+        warm_up = client.submit("render", {"package": "pkg", "algorithm": "sppm", "samples": 3, "seed": 0,
+                                           "out": "warm.exr"})
+        while client.job(warm_up)["status"] not in ("done", "failed", "cancelled"):
+            time.sleep(0.05)
         job_id = client.submit("render", {"package": "pkg", "algorithm": "sppm", "samples": 24, "seed": 1,
                                           "out": "b.exr"})
         points = []
