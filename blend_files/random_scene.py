@@ -195,7 +195,7 @@ def _floor_spot(rng, room):
 
 
 def add_hard_features(scene, rng, room):
-    """One to three ``HARD_FEATURES``, lights' camera visibility, and a scale of 1e-3, 1 or 1e3."""
+    """One to three ``HARD_FEATURES``, lights' camera visibility, and a scale of 1e-3, 1 or 1e3 (returned)."""
     names = rng.choice(list(HARD_FEATURES), size=int(rng.integers(1, 4)), replace=False)
     for name in names:
         HARD_FEATURES[name](scene, rng, room)
@@ -203,14 +203,17 @@ def add_hard_features(scene, rng, room):
         if obj.type == "LIGHT":
             obj.visible_camera = bool(rng.integers(2))
     scale = float(rng.choice([1e-3, 1.0, 1.0, 1e3]))
-    if scale != 1.0:
-        rescale(scene, scale)
+    rescale(scene, scale)
     scene["autoblend_hard"] = ",".join(names) + ("" if scale == 1.0 else f",scale {scale:g}")
+    return scale
 
 
-def rescale(scene, s):
-    """Scale every length by ``s`` and every light's power by ``s**2``: the same image."""
-    for obj in scene.objects:
+def rescale(scene, s, objects=None):
+    """Scale every length of ``objects`` (default: the scene's) by ``s`` and every light's power by
+    ``s**2``: the same image."""
+    if s == 1.0:
+        return
+    for obj in scene.objects if objects is None else objects:
         obj.location = obj.location * s
         if obj.type == "CAMERA":
             obj.data.clip_start *= s
@@ -219,6 +222,8 @@ def rescale(scene, s):
             obj.scale = obj.scale * s
         if obj.type == "LIGHT":
             obj.data.energy *= s * s
+            if obj.data.type in ("POINT", "SPOT"):  # their radius ignores the object's scale
+                obj.data.shadow_soft_size *= s
 
 
 def build(seed, resolution=blocks.DEFAULT_RESOLUTION, hard=False, varied=False):
@@ -249,10 +254,14 @@ def build(seed, resolution=blocks.DEFAULT_RESOLUTION, hard=False, varied=False):
     distance = depth / 2 + rng.uniform(1.2, 2.0)
     blocks.camera(scene, (rng.uniform(-0.2, 0.2) * width, -distance, rng.uniform(0.6, 0.9) * height),
                   (90 - rng.uniform(0, 12), 0, 0), lens=rng.uniform(24, 40))
-    if hard:
-        add_hard_features(scene, rng, (width, depth, height))
+    scale = add_hard_features(scene, rng, (width, depth, height)) if hard else 1.0
+    plain = set(scene.objects)
     for name in chosen:
         VARIED_FEATURES[name](scene, extra, (width, depth, height), walls["back"])
+    # The varied features are drawn after the hard ones (so the hard draws stay as they were) but in
+    # the room's size before its scale: scale them too.  Unscaled, a 13 cm sphere light engulfed a 2 mm
+    # room (seed 5153: Cycles 0.33x Mitsuba in 21% of the image).
+    rescale(scene, scale, [obj for obj in scene.objects if obj not in plain])
     if varied:
         scene["autoblend_varied"] = ",".join(chosen)
     return scene
