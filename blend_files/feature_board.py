@@ -92,7 +92,7 @@ def _balls(scene):
     for i, name in enumerate(names):
         row, column = divmod(i, per_row)
         x = (column - (per_row - 1) / 2) * 0.85 + 0.42 * row
-        material = boards._material(name, "MULTI_GGX")
+        material = boards.board_material(name)
         # 2 mm above the floor (coplanar faces, docs/conventions.md); flat-shaded.
         _tag(parts.sphere(scene, f"Ball_{name}", 0.3, (x, -0.7 + 1.1 * row, 0.302), material), name)
 

@@ -105,7 +105,7 @@ def board(name, resolution=24, distribution="MULTI_GGX", sphere_light=False):
         bulb.data.use_soft_falloff = False
     for light in (o for o in scene.objects if o.type == "LIGHT"):
         light.visible_camera = False
-    material = _material(name, distribution)
+    material = board_material(name, distribution)
     # 2 mm above the floor: a glass block's bottom face in the floor's plane is hit by either
     # surface depending on each renderer's rounding (docs/conventions.md, coplanar faces).
     parts.box(scene, "Block", (0.9, 0.9, 0.9), (0.0, 0.1, 0.452), material, rotation_deg=(0, 0, 30))
@@ -114,16 +114,18 @@ def board(name, resolution=24, distribution="MULTI_GGX", sphere_light=False):
     return scene
 
 
-def _material(name, distribution):
+def board_material(name, distribution="MULTI_GGX", **changes):
+    """The material of the board ``name`` of ``BOARDS`` or ``NODE_BOARDS``, with ``changes`` to its
+    socket values (the random scenes draw colours and roughness)."""
     if name in BOARDS:
-        material = parts.principled(name.title(), **BOARDS[name])
+        material = parts.principled(name.title(), **{**BOARDS[name], **changes})
         material.node_tree.nodes["Principled BSDF"].distribution = distribution
         return material
     idname, inputs = NODE_BOARDS[name]
     material = bpy.data.materials.new(name.title())
     node = material.node_tree.nodes.new(idname)
     node.distribution = distribution
-    for socket, value in inputs.items():
+    for socket, value in {**inputs, **changes}.items():
         node.inputs[socket].default_value = value
     output = next(n for n in material.node_tree.nodes if n.bl_idname == "ShaderNodeOutputMaterial")
     material.node_tree.links.new(node.outputs[0], output.inputs["Surface"])

@@ -22,15 +22,21 @@ scene's, so a seed's plain scene is the same with or without them.
 the seed, so the plain and hard draws stay as they were, each of ``VARIED_FEATURES`` by its own
 chance: Principled BSDFs on some objects (metal, dielectric specular over a diffuse base, Oren-Nayar
 diffuse; the ranges ``addon/export/materials.py`` exports), a sphere light (a point light of radius
-> 0, Soft Falloff off: exported exactly), the bundled sky map as the world, and a window in the back
-wall (a sky outside, glazed half of the time).
+> 0, Soft Falloff off: exported exactly), the bundled sky map as the world, a window in the back
+wall (a sky outside, glazed half of the time), the material board's materials as Blender creates
+them (``material_board.BOARDS`` and ``NODE_BOARDS``, Multiscatter GGX), a spot, rectangle or
+ellipse light, the sun through the window, and depth of field.  Sphere lights are shrunk clear of
+the geometry (``clear_sphere_lights``).
 """
 
 import pathlib
 import sys
 
+import bpy
 import numpy as np
 
+from blend_files import feature_board as features
+from blend_files import material_board as boards
 from testing import blender_parts as blocks
 
 HERE = pathlib.Path(__file__).resolve().parent
@@ -183,10 +189,66 @@ def window(scene, rng, room, wall):
         blocks.box(scene, "WindowPane", (w, 0.01, h), (x, y + t / 2, z), blocks.glass("WindowGlass", 1.5))
 
 
+def board_materials(scene, rng, room, wall):
+    """About half of the objects wear a material of the material board as Blender creates it
+    (``material_board.BOARDS`` and ``NODE_BOARDS``: the default Principled BSDF, coat, Principled
+    glass, partial transmission, alpha, emission, Glass and Glossy nodes, Multiscatter GGX), with
+    a drawn colour and, where it has one, a drawn roughness (0.1-0.7)."""
+    names = [*boards.BOARDS, *boards.NODE_BOARDS]
+    for obj in [o for o in scene.objects if o.name.startswith("Obj")]:
+        if rng.random() < 0.5:
+            name = str(rng.choice(names))
+            inputs = boards.BOARDS[name] if name in boards.BOARDS else boards.NODE_BOARDS[name][1]
+            colour = "Base Color" if name in boards.BOARDS else "Color"
+            changes = {colour: (*rng.uniform(0.2, 0.9, 3), 1.0)}
+            if inputs.get("Roughness", 0.0) > 0.0:
+                changes["Roughness"] = rng.uniform(0.1, 0.7)
+            obj.data.materials[0] = boards.board_material(name, **changes)
+
+
+def light_kinds(scene, rng, room, wall):
+    """One more ceiling light of a kind the plain scene has not: a spot (radius, cone and blend
+    drawn, Soft Falloff off), a rectangle or an ellipse area light (``feature_board.LIGHTS``)."""
+    width, depth, height = room
+    feature, kind, _, fields = [entry for entry in features.LIGHTS
+                                if entry[0] in ("spot_sphere", "area_rectangle", "area_ellipse")][rng.integers(3)]
+    fields = dict(fields)
+    if kind == "SPOT":
+        fields.update(shadow_soft_size=rng.uniform(0.02, 0.1), spot_size=np.radians(rng.uniform(30, 120)),
+                      spot_blend=rng.uniform(0.0, 1.0))
+    else:
+        fields.update(size=rng.uniform(0.2, 0.6), size_y=rng.uniform(0.1, 0.4))
+    blocks.light(scene, kind, f"Extra_{feature}", (rng.uniform(-0.3, 0.3) * width, rng.uniform(-0.3, 0.3) * depth,
+                                                   height - 0.15), rng.uniform(15, 60),
+                 rotation_deg=(rng.uniform(-25, 25), rng.uniform(-25, 25), 0), **fields)
+
+
+def sun(scene, rng, room, wall):
+    """A sun (angle 0.5-10 deg, 1-4 W/m^2) shining in through the window, 20-60 deg above the horizon
+    (drawn only with a window: the room is closed but for it and the camera's open front)."""
+    elevation = rng.uniform(20, 60)
+    # A sun shines along its local -Z; tilted by -(90 - elevation) deg about X it shines along -y
+    # and down, into the room through the back wall's window.
+    blocks.light(scene, "SUN", "Sun", (0, room[1], room[2]), rng.uniform(1, 4),
+                 rotation_deg=(elevation - 90, 0, rng.uniform(-30, 30)), angle=np.radians(rng.uniform(0.5, 10)))
+
+
+def depth_of_field(scene, rng, room, wall):
+    """Depth of field focused on one of the objects, f/1.4-f/8 in the room's units (the f-number is
+    divided by the scene's scale, so a 2 mm room is as sharp as a 2 m one)."""
+    dof = scene.camera.data.dof
+    dof.use_dof = True
+    dof.focus_object = rng.choice(sorted((o for o in scene.objects if o.name.startswith("Obj")), key=lambda o: o.name))
+    dof.aperture_fstop = float(np.exp(rng.uniform(np.log(1.4), np.log(8.0)))) / scene.get(SCALE, 1.0)
+
+
 # Seeds of the second stream: (seed, VARIED_STREAM), independent of the plain scene's stream.
 VARIED_STREAM = 1
-VARIED_FEATURES = {f.__name__: f for f in (principled_objects, sphere_light, sky, window)}
-VARIED_CHANCES = {"principled_objects": 0.6, "sphere_light": 0.4, "sky": 0.25, "window": 0.3}
+VARIED_FEATURES = {f.__name__: f for f in (principled_objects, sphere_light, sky, window, board_materials,
+                                           light_kinds, sun, depth_of_field)}
+VARIED_CHANCES = {"principled_objects": 0.6, "sphere_light": 0.4, "sky": 0.25, "window": 0.3,
+                  "board_materials": 0.5, "light_kinds": 0.5, "sun": 0.5, "depth_of_field": 0.3}
+SCALE = "autoblend_scale"
 SKY_FILE = "sky.exr"
 
 
@@ -204,13 +266,14 @@ def add_hard_features(scene, rng, room):
             obj.visible_camera = bool(rng.integers(2))
     scale = float(rng.choice([1e-3, 1.0, 1.0, 1e3]))
     rescale(scene, scale)
+    scene[SCALE] = scale
     scene["autoblend_hard"] = ",".join(names) + ("" if scale == 1.0 else f",scale {scale:g}")
     return scale
 
 
 def rescale(scene, s, objects=None):
-    """Scale every length of ``objects`` (default: the scene's) by ``s`` and every light's power by
-    ``s**2``: the same image."""
+    """Scale every length of ``objects`` (default: the scene's) by ``s`` and every light's power but
+    the sun's by ``s**2``: the same image."""
     if s == 1.0:
         return
     for obj in scene.objects if objects is None else objects:
@@ -220,10 +283,23 @@ def rescale(scene, s, objects=None):
             obj.data.clip_end *= s
         else:
             obj.scale = obj.scale * s
-        if obj.type == "LIGHT":
+        if obj.type == "LIGHT" and obj.data.type != "SUN":  # a sun's strength is irradiance, whatever the scale
             obj.data.energy *= s * s
             if obj.data.type in ("POINT", "SPOT"):  # their radius ignores the object's scale
                 obj.data.shadow_soft_size *= s
+
+
+def clear_sphere_lights(scene):
+    """Shrink every sphere light (a point or spot light of radius > 0) to at most half its distance
+    from the nearest surface: Cycles lights what lies inside a sphere light, and the exporter refuses
+    one that reaches into geometry (a tall box or glass pane under a sphere light did)."""
+    bpy.context.view_layer.update()
+    meshes = [obj for obj in scene.objects if obj.type == "MESH"]
+    for light in (obj for obj in scene.objects if obj.type == "LIGHT" and obj.data.type in ("POINT", "SPOT")):
+        centre = light.matrix_world.translation
+        nearest = min(((obj.matrix_world @ obj.closest_point_on_mesh(obj.matrix_world.inverted() @ centre)[1])
+                       - centre).length for obj in meshes)
+        light.data.shadow_soft_size = min(light.data.shadow_soft_size, nearest / 2.0)
 
 
 def build(seed, resolution=blocks.DEFAULT_RESOLUTION, hard=False, varied=False):
@@ -233,6 +309,8 @@ def build(seed, resolution=blocks.DEFAULT_RESOLUTION, hard=False, varied=False):
     rng = np.random.default_rng(seed)
     extra = np.random.default_rng([seed, VARIED_STREAM])
     chosen = [name for name, chance in VARIED_CHANCES.items() if extra.random() < chance] if varied else []
+    if "sun" in chosen and "window" not in chosen:  # the sun shines in by the window only
+        chosen.remove("sun")
     if "window" in chosen and "sky" not in chosen:  # a window needs a sky outside it
         chosen.insert(chosen.index("window"), "sky")
     scene = blocks.new_scene(resolution)
@@ -262,6 +340,7 @@ def build(seed, resolution=blocks.DEFAULT_RESOLUTION, hard=False, varied=False):
     # the room's size before its scale: scale them too.  Unscaled, a 13 cm sphere light engulfed a 2 mm
     # room (seed 5153: Cycles 0.33x Mitsuba in 21% of the image).
     rescale(scene, scale, [obj for obj in scene.objects if obj not in plain])
+    clear_sphere_lights(scene)
     if varied:
         scene["autoblend_varied"] = ",".join(chosen)
     return scene

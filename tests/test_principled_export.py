@@ -8,6 +8,7 @@ import pytest
 import bpy
 from addon.core import scene_package as sp
 from addon.export import ExportError, export_scene
+from addon.export.gather import triangle_distance
 from testing import blender_parts as parts
 from testing import blender_scenes
 
@@ -92,11 +93,45 @@ def test_soft_falloff_is_a_sphere_only_far_from_geometry(tmp_path):
     scene = blender_scenes.build("cornell", 16, tmp_path)
     _point(scene, (0.0, -10.0, 1.0), 0.1, soft_falloff=True)  # 9 units in front of the box: 90 radii
     assert [x.type for x in _export(scene, tmp_path).lights if x.name == "Bulb"] == ["sphere"]
-    bpy.data.objects["Bulb"].location = (0.0, -2.5, 1.0)  # 1.5 from the box's open front: 15 radii
-    with pytest.raises(ExportError, match=r"light 'Bulb': Soft Falloff is on and geometry lies 1.5 from it"):
+    # 1.5 before the box's open front, 1 from its edges' plane: sqrt(1.5^2 + 1^2) = 1.8 from them, 18 radii.
+    bpy.data.objects["Bulb"].location = (0.0, -2.5, 1.0)
+    with pytest.raises(ExportError, match=r"light 'Bulb': Soft Falloff is on and geometry lies 1.8 from it"):
         _export(scene, tmp_path)
     bpy.data.objects["Bulb"].data.use_soft_falloff = False
     assert [x.type for x in _export(scene, tmp_path).lights if x.name == "Bulb"] == ["sphere"]
+
+
+def test_sphere_light_reaching_into_geometry_or_holding_the_camera_is_refused(tmp_path):
+    """Cycles lights what lies inside a sphere light; the package's sphere is dark inside (seen on
+    random scenes: a spot of radius 7.5 cm 5 cm below the ceiling, Cycles 3-14% brighter)."""
+    scene = blender_scenes.build("cornell", 16, tmp_path)
+    bulb = _point(scene, (0.3, 0.0, 1.85), 0.2, soft_falloff=False)  # the ceiling is 0.15 above it
+    with pytest.raises(ExportError, match=r"light 'Bulb': its sphere \(radius 0.2\) reaches into geometry 0.15 "):
+        _export(scene, tmp_path)
+    bulb.location = (0.3, 0.0, 1.75)  # 0.25 below: the negative control
+    assert [x.type for x in _export(scene, tmp_path).lights if x.name == "Bulb"] == ["sphere"]
+    bulb.location, bulb.data.shadow_soft_size = scene.camera.location, 0.05
+    with pytest.raises(ExportError, match=r"light 'Bulb': the camera is inside its sphere"):
+        _export(scene, tmp_path)
+
+
+def test_triangle_distance_is_the_nearest_point_of_the_triangles():
+    """Against the nearest of 20,000 points spread over each triangle (barycentric grid of step
+    1/200: a point of the triangle is at most 0.7% of its longest edge from the grid)."""
+    rng = np.random.default_rng(4)
+    steps = np.linspace(0.0, 1.0, 201)
+    u, v = np.meshgrid(steps, steps)
+    keep = u + v <= 1.0
+    u, v = u[keep], v[keep]
+    for _ in range(20):
+        a, b, c = rng.normal(size=(3, 2, 3))
+        point = rng.normal(size=3) * 2.0
+        grid = np.concatenate([x + u[:, None] * (y - x) + v[:, None] * (z - x) for x, y, z in zip(a, b, c)])
+        brute = np.linalg.norm(grid - point, axis=1).min()
+        exact = triangle_distance(point, a, b, c)
+        longest = max(np.linalg.norm(np.array([b - a, c - b, a - c]), axis=-1).max(), 1.0)
+        assert exact <= brute + 1e-12 and brute - exact <= 0.01 * longest
+    assert triangle_distance(np.zeros(3), *np.ones((3, 1, 3))) == pytest.approx(3 ** 0.5)  # a degenerate triangle
 
 
 def test_factory_startup_scene_exports(tmp_path):

@@ -224,8 +224,8 @@ def test_blenders_new_spot_and_one_of_radius_are_exported(tmp_path):
     # Power = pi x sphere area x radiance, as for a point light of that radius.
     np.testing.assert_allclose(lamp.radiance, data.energy / (4 * math.pi ** 2 * 0.1 ** 2), rtol=1e-6)
     np.testing.assert_allclose(np.asarray(lamp.to_world)[:3, 2], (0.0, -1.0, 0.0), atol=1e-6)  # local -Z: +y
-    obj.location = (0.0, -2.5, 1.0)                      # 1.5 from the box: 15 radii
-    with pytest.raises(ExportError, match=r"light 'Spot': Soft Falloff is on and geometry lies 1.5 from it"):
+    obj.location = (0.0, -2.5, 1.0)                      # sqrt(1.5^2 + 1) = 1.8 from the box's front edges: 18 radii
+    with pytest.raises(ExportError, match=r"light 'Spot': Soft Falloff is on and geometry lies 1.8 from it"):
         _export(scene, tmp_path / "near")
     data.use_soft_falloff = False
     assert _spot_entry(scene, tmp_path / "exact").type == "spot_sphere"

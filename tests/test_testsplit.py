@@ -23,9 +23,10 @@ from trainer.evaluate.records import errors
 from testing.agreement import judge, render_both, summary
 
 TINY = trainset.Config(resolution=12, budgets=(0.05, 0.1), runs=2, reference_time_s=0.1)
-# Seed 31 draws every varied feature (Principled objects, a sphere light, the sky, a window) and a
-# light facing the camera and two mirrors: the agreement test's scene.
-ALL_VARIED_SEED = 31
+# Seed 165 draws every varied feature (Principled and material-board objects, a sphere light, a spot,
+# the sky, a window with the sun through it, depth of field) and a light facing the camera, two
+# mirrors and a glass pane, at 1e-3 scale: the agreement test's scene.
+ALL_VARIED_SEED = 165
 
 
 def _objects(scene):
@@ -52,6 +53,14 @@ def test_test_split_scenes_export_and_cover_every_varied_feature(tmp_path):
     assert set(random_scene.VARIED_FEATURES) <= set(drawn)
     description = json.loads((tmp_path / f"pkg{trainset.TEST_SEEDS[0]}" / "scene.json").read_text())
     assert description["camera"]["resolution"] == [16, 16]
+
+
+def test_a_rescaled_scene_keeps_its_suns_strength():
+    """A sun's strength is irradiance: the same at any scale (scaled by 1e-6 with the other lights'
+    powers, the sun of a 1e-3 scene was black)."""
+    scene = random_scene.training_scene(ALL_VARIED_SEED, 16)
+    assert "scale 0.001" in scene["autoblend_hard"]
+    assert 1.0 <= bpy.data.objects["Sun"].data.energy <= 4.0, "the drawn 1-4 W/m^2"
 
 
 @pytest.mark.slow

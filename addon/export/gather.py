@@ -42,7 +42,8 @@ def gather_scene(scene, depsgraph, max_path_length):
     world = _guarded(problems, "world", gather_world, scene.world, textures)
     problems += shapes.material_problems()
     problems += [f"light {obj.name!r}: {reason}" for obj, light in lights
-                 if (reason := soft_falloff_problem(obj.data, light, shapes.bounds())
+                 if (reason := sphere_overlap_problem(light, shapes.distance, camera)
+                     or soft_falloff_problem(obj.data, light, shapes.distance)
                      or sun_view_problem(light, camera))]
     lights = [light for _, light in lights]
     if problems:
@@ -256,16 +257,39 @@ def _view_half_diagonal_deg(camera):
 SOFT_FALLOFF_DISTANCE = 32.0
 
 
-def soft_falloff_problem(light, entry, bounds):
+def _sphere_centre(entry):
+    return np.asarray(entry.position if entry.type == "sphere" else np.asarray(entry.to_world)[:3, 3], np.float64)
+
+
+def sphere_overlap_problem(entry, distance, camera):
+    """Why a sphere light (a point or spot light of radius > 0) reaching into geometry or holding the
+    camera cannot be exported (None when it can).
+
+    Cycles' sphere light is not a surface: it lights and shows what lies inside it, while the
+    package's sphere is an emitting surface, dark from inside.  ``distance(point, within)`` is the
+    distance from a point to the nearest triangle of the scene (inf beyond ``within``).
+    """
+    if entry.type not in ("sphere", "spot_sphere"):
+        return None
+    centre = _sphere_centre(entry)
+    nearest = distance(centre, entry.radius)
+    if nearest < entry.radius:
+        return (f"its sphere (radius {entry.radius:.3g}) reaches into geometry {nearest:.3g} from its centre: "
+                "Cycles lights what lies inside a sphere light, the export would not; move the light or make "
+                "its radius smaller")
+    if camera is not None and np.linalg.norm(np.asarray(camera.to_world)[:3, 3] - centre) < entry.radius:
+        return f"the camera is inside its sphere (radius {entry.radius:.3g}); move the light or make its radius smaller"
+    return None
+
+
+def soft_falloff_problem(light, entry, distance):
     """Why a soft-falloff point or spot light cannot be exported as a sphere light (None when it can).
 
-    ``bounds`` are the world-space boxes of the shapes: the distance to a box is a lower bound of the
-    distance to its mesh, so the check never accepts a light that is too near.
+    ``distance(point, within)`` is the distance from a point to the scene's nearest triangle (inf beyond ``within``).
     """
     if entry.type not in ("sphere", "spot_sphere") or not light.use_soft_falloff:
         return None
-    center = entry.position if entry.type == "sphere" else np.asarray(entry.to_world)[:3, 3]
-    nearest = min((_box_distance(center, box) for box in bounds), default=math.inf)
+    nearest = distance(_sphere_centre(entry), SOFT_FALLOFF_DISTANCE * entry.radius)
     if nearest >= SOFT_FALLOFF_DISTANCE * entry.radius:
         return None
     return (f"Soft Falloff is on and geometry lies {nearest:.3g} from it, nearer than {SOFT_FALLOFF_DISTANCE:g} "
@@ -277,6 +301,26 @@ def soft_falloff_problem(light, entry, bounds):
 def _box_distance(point, box):
     lo, hi = box
     return float(np.linalg.norm(np.maximum(np.maximum(lo - point, point - hi), 0.0)))
+
+
+def triangle_distance(point, a, b, c):
+    """Distance from ``point`` to the nearest of the triangles ``(a, b, c)`` ((M, 3) corner arrays):
+    to the plane where the point projects inside a triangle, else to the nearest edge."""
+    normal = np.cross(b - a, c - a)
+    length = np.linalg.norm(normal, axis=1)
+    unit = normal / np.where(length > 0.0, length, 1.0)[:, None]
+    height = np.einsum("ij,ij->i", point - a, unit)
+    foot = point - height[:, None] * unit
+    inside = length > 0.0
+    for u, v in ((a, b), (b, c), (c, a)):
+        inside &= np.einsum("ij,ij->i", np.cross(v - u, foot - u), normal) >= 0.0
+    nearest = np.where(inside, np.abs(height), np.inf)
+    for u, v in ((a, b), (b, c), (c, a)):
+        edge = v - u
+        squared = np.einsum("ij,ij->i", edge, edge)
+        t = np.clip(np.einsum("ij,ij->i", point - u, edge) / np.where(squared > 0.0, squared, 1.0), 0.0, 1.0)
+        nearest = np.minimum(nearest, np.linalg.norm(point - u - t[:, None] * edge, axis=1))
+    return float(nearest.min(initial=np.inf))
 
 
 def _check_light(light):
@@ -384,18 +428,20 @@ class _Instances:
             return None
         return key
 
-    def bounds(self):
-        """World-space bounding boxes ``(lo, hi)`` of the shapes (their object-space boxes transformed)."""
-        boxes = []
+    def distance(self, point, within):
+        """Distance from ``point`` to the nearest triangle of the shapes; inf when none is within
+        ``within`` (a shape whose bounding box is farther is not looked at)."""
+        nearest = math.inf
         for shape, mesh_name in zip(self.shapes, self._shape_meshes):
-            positions = self.meshes[mesh_name].positions
-            if len(positions):
-                corners = np.array([[x, y, z, 1.0] for x in (0, 1) for y in (0, 1) for z in (0, 1)])
-                lo, hi = positions.min(axis=0), positions.max(axis=0)
-                corners[:, :3] = lo + corners[:, :3] * (hi - lo)
-                world = corners @ np.asarray(shape.to_world, dtype=np.float64).T
-                boxes.append((world[:, :3].min(axis=0), world[:, :3].max(axis=0)))
-        return boxes
+            mesh = self.meshes[mesh_name]
+            if not len(mesh.faces):
+                continue
+            matrix = np.asarray(shape.to_world, dtype=np.float64)
+            corners = np.asarray(mesh.positions, np.float64)[mesh.faces] @ matrix[:3, :3].T + matrix[:3, 3]
+            box = corners.reshape(-1, 3).min(axis=0), corners.reshape(-1, 3).max(axis=0)
+            if _box_distance(point, box) <= min(within, nearest):
+                nearest = min(nearest, triangle_distance(point, *corners.transpose(1, 0, 2)))
+        return nearest if nearest <= within else math.inf
 
     def material_problems(self):
         return [f"material {name!r} (objects {', '.join(sorted(set(users)))}): {reason}"
