@@ -39,12 +39,12 @@ def testset_dir(quick):
     return pathlib.Path(os.environ.get("AUTOBLEND_TESTSET", default))
 
 
-def evaluate(model, root, config, seeds=trainset.TEST_SEEDS):
+def evaluate(model, root, config, seeds=trainset.TEST_SEEDS, share=()):
     """Build or resume the test split's set in ``root`` (only opened when it holds every scene already:
-    ``trainset.open_built``) and return the figures of ``model`` on it; prints the error and
-    per-scene tables, writes ``results/``."""
+    ``trainset.open_built``; copying what the ``share`` sets rendered) and return the figures of
+    ``model`` on it; prints the error and per-scene tables, writes ``results/``."""
     dataset = (trainset.open_built(root, config, map(trainset.random_name, seeds))
-               or trainset.build(root, {}, config, random_seeds=seeds))
+               or trainset.build(root, {}, config, share=share, random_seeds=seeds))
     records = model_errors(dataset, model)
     write_results(records, root / "results")
     print(f"== test split: {model} on {len(dataset.scenes)} scenes ({root}) ==")

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from bench import loo as bench_loo
-from trainer.data import trainset
+from trainer.data import assemble, trainset
 from trainer.evaluate.records import expected_optimal_weights
 from trainer.data.dataset import Dataset, render_path
 from trainer.data.exr import read_exr
@@ -282,6 +282,32 @@ def test_pair_set_copies_the_references_of_the_shared_set(lux_run, built):
     # The runs of its own members are its own renders: no other set has them.
     own = root / render_path(SCENES[0], LUX.budgets[0], 0, "b")
     assert read_exr(own).header["algorithm"] == "lux_bdpt"
+
+
+def test_capture_seed_moves_the_captures_and_keeps_the_reference():
+    algorithms = {"a": "cycles", "b": "sppm"}
+    default = assemble.plan("s", algorithms, (1.0, 2.0), 2, 5.0, "path", 7)
+    assert [step.seed for step in default] == list(range(7, 7 + 9)), "reference 7, captures 8, 9, ..."
+    moved = assemble.plan("s", algorithms, (1.0, 2.0), 2, 5.0, "path", 7, capture_seed=1001)
+    assert moved[0] == default[0] and [step.seed for step in moved[1:]] == list(range(1001, 1009))
+    assert [step.relative for step in moved] == [step.relative for step in default]
+    assert "capture_seed" not in TINY.as_dict(), "sets built before the field resume"
+
+
+@pytest.mark.slow
+def test_a_rebuild_with_other_captures_copies_the_references_and_renders_new_captures(built, tmp_path):
+    """An independent rebuild of the set (other capture seeds, ``--share`` the first build): the
+    reference is the first build's file, every capture a new render of its own seed."""
+    root, files, _ = built
+    scene = SCENES[0]
+    config = dataclasses.replace(TINY, capture_seed=5001)
+    trainset.build(tmp_path, {scene: files[scene]}, config, share=[root])
+    assert (tmp_path / scene / "reference.exr").read_bytes() == (root / scene / "reference.exr").read_bytes()
+    for key in ("a", "b"):
+        ours = read_exr(tmp_path / render_path(scene, TINY.budgets[0], 0, key)).header
+        theirs = read_exr(root / render_path(scene, TINY.budgets[0], 0, key)).header
+        assert ours["seed"] >= 5001 and ours["seed"] != theirs["seed"]
+    assert json.loads((tmp_path / trainset.CONFIG_FILE).read_text())["capture_seed"] == 5001
 
 
 @pytest.mark.parametrize("change", ["nothing", "resolution", "seed", "package"])

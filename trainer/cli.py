@@ -164,7 +164,7 @@ def _trainset(args):
     from trainer.data.trainset import Config, build_from_folder
     given = {"resolution": args.resolution, "budgets": args.budgets, "runs": args.runs,
              "reference_time_s": args.reference_time, "max_path_length": args.max_path_length,
-             "seed": args.seed, "pair": args.pair, "frame": args.frame}
+             "seed": args.seed, "capture_seed": args.capture_seed, "pair": args.pair, "frame": args.frame}
     try:
         config = Config(**{name: value for name, value in given.items() if value is not None})
     except ValueError as err:
@@ -240,6 +240,8 @@ COMMANDS = [
         (("--reference-time",), dict(type=SECONDS, help="seconds of each reference render")),
         (("--max-path-length",), dict(type=positive(24), help="longest path in segments")),
         (("--seed",), dict(type=SEED, help="base seed, in [0, 2^31)")),
+        (("--capture-seed",), dict(type=SEED, help="seed of the first capture (default: the base seed + 1): "
+                                                    "a rebuild with other captures, the same references")),
         (("--pair",), dict(help="algorithms A+B (trainer/algorithms.py), e.g. sppm+lux_bdpt")),
         (("--model",), dict(type=pathlib.Path, help="then train on the whole set and write this model")),
         (("--share",), dict(type=pathlib.Path, nargs="*", default=[],

@@ -26,14 +26,16 @@ class PlanStep:
     key: str
 
 
-def plan(scene, algorithms, budgets, runs, reference_time_s, reference_algorithm, seed):
-    """The ``PlanStep`` of every file of ``scene``, reference first; ``algorithms`` maps "a", "b"."""
+def plan(scene, algorithms, budgets, runs, reference_time_s, reference_algorithm, seed, capture_seed=None):
+    """The ``PlanStep`` of every file of ``scene``, reference first (seed ``seed``), then the captures
+    of seeds ``capture_seed``, ``capture_seed`` + 1, ... (default ``seed`` + 1); ``algorithms`` maps "a", "b"."""
+    first = seed + 1 if capture_seed is None else capture_seed
     steps = [PlanStep(f"{scene}/reference.exr", reference_algorithm, reference_time_s, seed, "reference")]
     for budget in budgets:
         for run in range(runs):
             for key in ("a", "b"):
                 steps.append(PlanStep(ds.render_path(scene, budget, run, key), algorithms[key], budget,
-                                      seed + len(steps), key))
+                                      first + len(steps) - 1, key))
     return steps
 
 

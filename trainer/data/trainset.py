@@ -104,6 +104,9 @@ class Config:
     max_path_length: int = 10
     seed: int = 0
     pair: str = DEFAULT_PAIR.name
+    # The seed of the first capture (the next ones count up from it); None: ``seed`` + 1.  A rebuild
+    # with other captures and the same references (``--share`` the first build) changes only this.
+    capture_seed: int = None
     # Crops of a production frame (``frame`` = (width, height)): each capture is the centred
     # ``resolution`` x ``resolution`` crop (Blender's render border), rendered with the work the
     # whole frame gets in each budget on this machine (module docstring, "Crops").
@@ -124,8 +127,10 @@ class Config:
             object.__setattr__(self, "frame", frame)
 
     def as_dict(self):
-        # No "frame" key for a whole-frame set: the sets built before crops existed resume.
+        # No "frame" or "capture_seed" key when unset: the sets built before they existed resume.
         values = {**dataclasses.asdict(self), "budgets": list(self.budgets)}
+        if self.capture_seed is None:
+            del values["capture_seed"]
         if self.frame is None:
             del values["frame"]
         else:
@@ -198,7 +203,7 @@ def build_scene(blend, dataset, scene, config, python=sys.executable, share=(), 
     pair = parse_pair(config.pair)
     members = {"a": pair.a, "b": pair.b}
     plan = assemble.plan(scene, algorithms(pair.name), config.budgets, config.runs, config.reference_time_s,
-                         REFERENCE_ALGORITHM, config.seed)
+                         REFERENCE_ALGORITHM, config.seed, config.capture_seed)
     todo = [step for step in plan if not assemble.complete_render(dataset / step.relative, step)]
     work = dataset / WORK / scene
     cycles = [step for step in todo if step.key in members and _renderer(members[step.key]) == "blender"]
