@@ -1,6 +1,7 @@
 """Issue 17's headline figures as the median and range over independent builds of the sets.
 
-    python -m bench.rebuilds [--builds 3] [--root build]
+    python -m bench.rebuilds [--builds 3] [--root build] [--quick]
+    python -m trainer bench --suite bench.rebuilds
 
 Build 0 is the sets of docs/trainset.md in ``--root``: ``manyscenes`` (``trainset.LARGE_SET``, the
 bundled scenes and random seeds 0-59), ``bundled256`` (``trainset.BUNDLED_256``) and ``testset``
@@ -94,7 +95,17 @@ def summary(builds):
     return result + [{"name": "rebuilds", "value": len(builds), "unit": "builds"}]
 
 
-def run(builds=3, root=trainset.ROOT / "build", recipe=Recipe()):
+# ``--quick`` (``python -m trainer bench --quick``): two builds of the quick leave-one-out's three
+# scenes at its settings, one random test scene, in ``build/rebuilds-quick``.
+QUICK = Recipe(low=bench_loo.QUICK, high=bench_loo.QUICK_HIGH, scenes=bench_loo.QUICK_SCENES, random_seeds=(),
+               test_seeds=tuple(trainset.TEST_SEEDS[:1]))
+
+
+def run(quick=False, builds=None, root=None, recipe=None):
+    """A suite of ``python -m trainer bench``: the builds' figures and their median and range."""
+    builds = builds or (2 if quick else 3)
+    root = pathlib.Path(root or trainset.ROOT / "build" / ("rebuilds-quick" if quick else ""))
+    recipe = recipe or (QUICK if quick else Recipe())
     done = []
     for k in range(builds):
         path = figures_file(root, k)
@@ -115,8 +126,9 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--builds", type=int, default=3, help="number of builds, the first being the sets in --root")
     parser.add_argument("--root", type=pathlib.Path, default=trainset.ROOT / "build")
+    parser.add_argument("--quick", action="store_true", help="the quick recipe (3 scenes at 16x16)")
     args = parser.parse_args(argv)
-    run(args.builds, args.root)
+    run(args.quick, args.builds, args.root)
 
 
 if __name__ == "__main__":

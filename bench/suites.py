@@ -9,7 +9,7 @@ import json
 import sys
 
 SUITES = ("bench.core", "bench.forest", "bench.mitsuba", "bench.memory", "bench.hd", "bench.loo",
-          "bench.testsplit")
+          "bench.testsplit", "bench.rebuilds")
 
 
 def _load(module_name):

@@ -25,7 +25,7 @@ def test_summary_is_the_median_and_range_of_each_figure():
 
 @pytest.mark.slow
 def test_two_tiny_builds(tmp_path, capsys):
-    result = {f["name"]: f["value"] for f in rebuilds.run(2, tmp_path, TINY)}
+    result = {f["name"]: f["value"] for f in rebuilds.run(builds=2, root=tmp_path, recipe=TINY)}
     assert result["rebuilds"] == 2
     first, second = (json.loads(rebuilds.figures_file(tmp_path, k).read_text()) for k in (0, 1))
     names = {f["name"] for f in first}
@@ -41,6 +41,6 @@ def test_two_tiny_builds(tmp_path, capsys):
     # Done builds are read back, not redone.
     stamp = rebuilds.figures_file(tmp_path, 1).stat().st_mtime_ns
     capsys.readouterr()
-    rebuilds.run(2, tmp_path, TINY)
+    rebuilds.run(builds=2, root=tmp_path, recipe=TINY)
     assert rebuilds.figures_file(tmp_path, 1).stat().st_mtime_ns == stamp
     assert "== build 1 ==" in capsys.readouterr().out
