@@ -6,7 +6,7 @@ A grey floor (lit by a sun of Angle 5 deg and a rotated HDRI world, ``sky.exr`` 
 carries a ball per material of ``material_board``'s ``BOARDS`` and ``NODE_BOARDS`` (the Principled
 BSDF's features, the Glossy and Glass nodes' Multiscatter GGX, the Oren-Nayar Diffuse BSDF) and
 upright cards for what needs UVs or a graph (an image texture, a Mix Shader with a textured factor,
-an Add Shader).  The back wall carries a tile per light type, each lit from 0.6 m by its own light
+an Add Shader, a tangent-space normal map on a Mix of a diffuse and a glossy BSDF).  The back wall carries a tile per light type, each lit from 0.6 m by its own light
 (point and spot of radius 0.1, area square, rectangle, disk, ellipse), all hidden from the camera as
 Blender makes them.  Each measured object has the custom property ``autoblend_feature`` naming its
 feature; the floor is the sun's region and the sky above the wall the world's.
@@ -34,6 +34,7 @@ from testing import blender_parts as parts
 HERE = pathlib.Path(__file__).resolve().parent
 DEFAULT_OUT = HERE / "boards" / "features.blend"
 SKIPPED = {"glass_principled_smooth"}  # see the module docstring
+CARDS = ("image_texture", "mix_texture", "add", "normal_map")  # the upright cards' features
 FEATURE = "autoblend_feature"
 # (feature, light type, data fields): each shines on its own wall tile from 0.6 m.
 LIGHTS = [
@@ -109,6 +110,44 @@ def _cards(scene, folder):
                                  location=(x, 1.6, 0.0), rotation_deg=(0, 0, 10 - 10 * i))
         card.data.uv_layers.new(name="UVMap").data.foreach_set("uv", [0, 0, 1, 0, 1, 1, 0, 1])
         _tag(card, feature)
+    # Between the second and third cards: a Mix of a diffuse and a rough glossy BSDF sharing one
+    # tangent-space Normal Map of bumps (UVs a quarter turn, so the tangent is not the card's x).
+    bumps = _normal_mapped(_mix_of_two("NormalMap"), _bumps_png(folder / "bumps.png"))
+    card = parts.mesh_object(scene, "Card_normal_map", [(-0.35, 0, 0.05), (0.35, 0, 0.05), (0.35, 0, 0.75),
+                                                        (-0.35, 0, 0.75)], [(0, 1, 2, 3)], bumps,
+                             location=(1.2, 1.6, 0.0), rotation_deg=(0, 0, -5))
+    card.data.uv_layers.new(name="UVMap").data.foreach_set("uv", [1, 0, 1, 1, 0, 1, 0, 0])
+    _tag(card, "normal_map")
+
+
+def _mix_of_two(name):
+    return _graph(name, "Mix", ("ShaderNodeBsdfDiffuse", {"Color": (0.7, 0.55, 0.4, 1.0)}),
+                  ("ShaderNodeBsdfGlossy", {"Color": (0.8, 0.8, 0.8, 1.0), "Roughness": 0.35}), factor=0.5)
+
+
+def _normal_mapped(material, path):
+    """``material`` with one Normal Map node (tangent space, the image Non-Color) on every BSDF's Normal."""
+    tree = material.node_tree
+    texture = tree.nodes.new("ShaderNodeTexImage")
+    texture.image = bpy.data.images.load(str(path))
+    texture.image.colorspace_settings.name = "Non-Color"
+    normal_map = tree.nodes.new("ShaderNodeNormalMap")
+    tree.links.new(texture.outputs["Color"], normal_map.inputs["Color"])
+    for node in [n for n in tree.nodes if n.bl_idname.startswith("ShaderNodeBsdf")]:
+        tree.links.new(normal_map.outputs["Normal"], node.inputs["Normal"])
+    return material
+
+
+def _bumps_png(path):
+    """A 64x64 8-bit tangent-space normal map of two sine waves along u and v (tilts up to 35 deg),
+    smooth at the texel scale, encoded as (n + 1) / 2."""
+    size = 64
+    wave = 2.0 * np.pi * 2.0 * (np.arange(size) + 0.5) / size
+    n = np.stack(np.broadcast_arrays(0.7 * np.sin(wave)[None, :], 0.7 * np.cos(wave)[:, None], 1.0), -1)
+    n /= np.linalg.norm(n, axis=-1, keepdims=True)
+    rgba = np.ones((size, size, 4), np.float32)
+    rgba[..., :3] = (n + 1.0) / 2.0
+    return parts.write_image(path, rgba, "PNG")
 
 
 def _material(name, idname, inputs, image=None):

@@ -73,7 +73,7 @@ def test_the_board_has_a_region_for_every_feature():
     labels, names = bench.feature_labels(scene, bpy.context.evaluated_depsgraph_get())
     pixels = dict(zip(names, np.bincount(labels[labels >= 0], minlength=len(names))))
     expected = {*material_board.BOARDS, *material_board.NODE_BOARDS} - feature_board.SKIPPED
-    expected |= {"image_texture", "mix_texture", "add", "sun", bench.WORLD}
+    expected |= {*feature_board.CARDS, "sun", bench.WORLD}
     expected |= {feature for feature, *_ in feature_board.LIGHTS}
     assert set(pixels) == expected, "rebuild the board: python -m blend_files.feature_board"
     assert min(pixels.values()) >= 8 * bench.MIN_PIXELS, pixels

@@ -22,7 +22,7 @@ import numpy as np
 from .atomic import atomic_path
 
 FORMAT = "autoblend-scene"
-VERSION = 12
+VERSION = 13
 # Versions this reader loads: 2 added the area lights' ``visible_camera`` (version 1: always true),
 # 3 the ``principled`` material and ``sphere`` lights, 4 ``multiscatter`` on ``conductor`` and
 # ``dielectric`` (before: always GGX) and the camera's ``aperture_radius`` / ``focus_distance``,
@@ -32,7 +32,8 @@ VERSION = 12
 # (``radiance``) and coat, 9 a material's ``opacity`` (the Principled BSDF's Alpha), 10 the texture's
 # ``matrix`` (linear colour spaces of other primaries) and ``interpolation``, 11 an ``opacity`` that
 # is a texture's ``channel`` ``alpha`` (a Principled Alpha linked to an Image Texture's Alpha), 12
-# a texture as a ``conductor`` / ``dielectric`` / ``principled`` ``roughness``.
+# a texture as a ``conductor`` / ``dielectric`` / ``principled`` ``roughness``, 13 a material's
+# ``normal_map`` and the meshes' tangents (PLY ``tx ty tz ts``).
 READABLE_VERSIONS = tuple(range(1, VERSION + 1))
 SCENE_FILE = "scene.json"
 MESH_DIR = "meshes"
@@ -87,6 +88,18 @@ class Texture:
                 **({} if self.matrix is None else {"matrix": [[float(x) for x in row] for row in self.matrix]}),
                 **({} if self.interpolation == "linear" else {"interpolation": self.interpolation}),
                 **({} if self.channel == "color" else {"channel": self.channel})}
+
+
+@dataclass
+class NormalMap:
+    """Blender's Normal Map node in tangent space (Cycles' ``svm_node_normal_map``): the texture's RGB
+    is a tangent-space normal (2 x colour - 1) in the frame of the mesh's MikkTSpace tangents, of the
+    UV map the mesh carries (``MeshData.tangents``)."""
+    texture: Texture
+    strength: float = 1.0
+
+    def to_dict(self):
+        return {"texture": self.texture.to_dict(), "strength": float(self.strength)}
 
 
 @dataclass
@@ -149,6 +162,8 @@ class Material:
     # Texture of ``channel`` "alpha" is an Image Texture's Alpha output.
     # Only on a whole material, not inside a mix or add, and not on one that emits.
     opacity: object = None
+    # A ``NormalMap`` perturbing the shading normal of a diffuse, conductor or dielectric (None: none).
+    normal_map: object = None
 
     def alpha(self):
         """GGX alpha of a constant roughness' lobe, 0 for a smooth (delta) one (see SMOOTH_ALPHA)."""
@@ -172,14 +187,19 @@ class Material:
     def textured(self):
         """Whether an image texture drives any of its inputs (the mesh then needs UVs)."""
         values = (self.color, self.factor, self.reflection_color, self.opacity, self.roughness)
-        return any(isinstance(v, Texture) for v in values) or any(layer.textured() for layer in self.layers)
+        return any(isinstance(v, Texture) for v in values) or self.normal_mapped() or \
+            any(layer.textured() for layer in self.layers)
+
+    def normal_mapped(self):
+        """Whether it or a layer has a normal map (the mesh then needs tangents)."""
+        return self.normal_map is not None or any(layer.normal_mapped() for layer in self.layers)
 
 
 # The JSON keys each material type carries besides "type" (``opacity`` only when it is not None).
 MATERIAL_KEYS = {
-    "diffuse": ("color", "opacity"),
-    "conductor": ("color", "roughness", "multiscatter", "opacity"),
-    "dielectric": ("color", "ior", "roughness", "multiscatter", "reflection_color", "opacity"),
+    "diffuse": ("color", "opacity", "normal_map"),
+    "conductor": ("color", "roughness", "multiscatter", "opacity", "normal_map"),
+    "dielectric": ("color", "ior", "roughness", "multiscatter", "reflection_color", "opacity", "normal_map"),
     "emission": ("radiance", "two_sided"),
     "principled": ("color", "roughness", "ior", "metallic", "specular_ior_level", "specular_tint",
                    "multiscatter", "diffuse_roughness", "radiance", "coat_weight", "coat_roughness", "coat_ior",
@@ -268,6 +288,9 @@ class MeshData:
     faces: np.ndarray               # (M, 3) int, triangles
     normals: object = None          # (N, 3) float or None (flat shading)
     uvs: object = None              # (N, 2) float or None
+    # (N, 4) float or None: MikkTSpace tangent (xyz, object space) and bitangent sign (w, +-1) of
+    # the UV map, per vertex (the exporter splits vertices per face corner); for normal maps.
+    tangents: object = None
 
 
 # ---------------------------------------------------------------------------------------------
@@ -309,7 +332,7 @@ def _entry_dict(obj, keys):
             value = _matrix_list(value)
         elif key == "layers":
             value = [_entry_dict(layer, MATERIAL_KEYS[layer.type]) for layer in value]
-        elif isinstance(value, Texture):
+        elif isinstance(value, (Texture, NormalMap)):
             value = value.to_dict()
         elif isinstance(value, (tuple, list, np.ndarray)):
             value = [float(v) for v in value]
@@ -353,7 +376,7 @@ def _write_files(folder, package, meshes, textures):
         if rel in written:
             raise ScenePackageError(f"meshes {written[rel]!r} and {name!r} both map to file {rel}")
         written[rel] = name
-        write_ply(folder / rel, mesh.positions, mesh.faces, mesh.normals, mesh.uvs)
+        write_ply(folder / rel, mesh.positions, mesh.faces, mesh.normals, mesh.uvs, mesh.tangents)
     for rel, source in textures.items():
         target = folder / _inside(folder, rel, f"texture {rel!r}")
         target.parent.mkdir(parents=True, exist_ok=True)
@@ -372,7 +395,7 @@ def _replace_dir(new, path):
     shutil.rmtree(old, ignore_errors=True)
 
 
-def write_ply(path, positions, faces, normals=None, uvs=None):
+def write_ply(path, positions, faces, normals=None, uvs=None, tangents=None):
     """Binary little-endian PLY of a triangle mesh, written atomically (temp file + rename)."""
     path = pathlib.Path(path)
     positions = np.asarray(positions, dtype=np.float32).reshape(-1, 3)
@@ -381,7 +404,8 @@ def write_ply(path, positions, faces, normals=None, uvs=None):
     if len(faces) and (faces.min() < 0 or faces.max() >= n):
         raise ScenePackageError(f"{path}: face indices out of range 0..{n - 1}")
     columns = [("x", positions[:, 0]), ("y", positions[:, 1]), ("z", positions[:, 2])]
-    for names, extra, width in ((("nx", "ny", "nz"), normals, 3), (("u", "v"), uvs, 2)):
+    for names, extra, width in ((("nx", "ny", "nz"), normals, 3), (("u", "v"), uvs, 2),
+                                (("tx", "ty", "tz", "ts"), tangents, 4)):
         if extra is not None:
             extra = np.asarray(extra, dtype=np.float32).reshape(-1, width)
             if len(extra) != n:
@@ -553,6 +577,8 @@ class _Reader:
             m.reflection_color = self.color(d["reflection_color"], f"{where}.reflection_color")
         if mtype == "principled":
             self.principled(d, where, m)
+        if "normal_map" in d:
+            m.normal_map = self.normal_map(d["normal_map"], f"{where}.normal_map")
         if m.opacity is not None and m.emits():
             # An emitter is two flipped copies (trainer/render/mitsuba/scene.py): a ray would pass
             # both, each with probability 1 - opacity.
@@ -742,6 +768,11 @@ class _Reader:
         if texture.colorspace != "linear" or texture.matrix is not None:
             self.fail(where, "an alpha channel is used as stored: colorspace must be linear, with no matrix")
         return texture
+
+    def normal_map(self, v, where):
+        self.obj(v, where, ("texture", "strength"), ())
+        return NormalMap(self.texture(v["texture"], f"{where}.texture"),
+                         self.number(v["strength"], f"{where}.strength", 0.0))
 
     def color(self, v, where):
         return self.texture(v, where) if isinstance(v, dict) else self.rgb(v, where)

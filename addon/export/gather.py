@@ -381,6 +381,7 @@ class _Instances:
         self._names = set()
         self._material_errors = {}   # material name -> (reason, [object names])
         self._shape_meshes = []      # mesh name of each shape
+        self._uv_names = {}          # mesh name -> name of its render UV map (None: no UVs)
 
     def unique_name(self, obj, instance):
         base = f"{instance.parent.name}/{obj.name}" if instance.is_instance and instance.parent else obj.name
@@ -396,13 +397,19 @@ class _Instances:
         if hidden:
             self.problems.append(f"object {obj.name!r}: ray visibility {', '.join(hidden)} off is not supported")
             return
-        parts = self._mesh_parts(obj.data)
+        try:
+            parts = self._mesh_parts(obj.data, _wants_tangents(obj))
+        except Unsupported as reason:
+            self.problems.append(f"object {obj.name!r}: {reason}")
+            return
         if not parts:
             return
         name = self.unique_name(obj, instance)
         for slot, mesh_name in parts:
             material = obj.material_slots[slot].material if slot < len(obj.material_slots) else None
             key = self._material(material, obj.name, mesh_name)
+            if key is not None and self.materials[key].normal_mapped():
+                key = self._normal_mapped(key, obj, mesh_name, matrix)
             if key is not None:
                 suffix = f".{slot}" if len(parts) > 1 else ""
                 self.shapes.append(Shape(name + suffix, mesh_path(mesh_name), key, tuple(map(tuple, matrix))))
@@ -428,6 +435,28 @@ class _Instances:
             return None
         return key
 
+    def _normal_mapped(self, key, obj, mesh_name, matrix):
+        """The material key, or None (a problem noted) where a normal map cannot be reproduced on
+        this object: its UV map is not the mesh's render UV map, or the object's transform is not a
+        rotation and uniform positive scale (Cycles builds the perturbed normal in object space
+        with unnormalised interpolated vectors, the Mitsuba side in world space: equal only then)."""
+        uv_name = self._uv_names.get(mesh_name)
+        wanted = {name for name in _normal_map_uv_names(obj.material_slots) if name}
+        wrong = sorted(wanted - {uv_name})
+        linear = np.asarray(matrix, np.float64)[:3, :3]
+        scale = np.linalg.norm(linear, axis=0)
+        similar = np.allclose(linear.T @ linear, np.diag(scale ** 2), rtol=1e-5, atol=1e-9 * scale.max() ** 2) \
+            and np.allclose(scale, scale[0], rtol=1e-5) and np.linalg.det(linear) > 0.0
+        if wrong:
+            self.problems.append(f"object {obj.name!r}: material {key!r} has a normal map on UV map(s) "
+                                 f"{', '.join(wrong)}, not the mesh's render UV map {uv_name!r} (only that one is exported)")
+            return None
+        if not similar:
+            self.problems.append(f"object {obj.name!r}: material {key!r} has a normal map and the object is scaled "
+                                 "non-uniformly, sheared or mirrored (not supported: apply the scale)")
+            return None
+        return key
+
     def distance(self, point, within):
         """Distance from ``point`` to the nearest triangle of the shapes; inf when none is within
         ``within`` (a shape whose bounding box is farther is not looked at)."""
@@ -447,17 +476,19 @@ class _Instances:
         return [f"material {name!r} (objects {', '.join(sorted(set(users)))}): {reason}"
                 for name, (reason, users) in self._material_errors.items()]
 
-    def _mesh_parts(self, mesh):
-        pointer = mesh.as_pointer()
-        if pointer not in self._parts:
-            split = split_by_material(*mesh_arrays(mesh))
+    def _mesh_parts(self, mesh, tangents=False):
+        key = (mesh.as_pointer(), tangents)
+        if key not in self._parts:
+            split = split_by_material(*mesh_arrays(mesh, tangents))
+            uv_layer = _render_uv_layer(mesh)
             parts = []
             for slot, data in split:
                 name = self._mesh_name(f"{mesh.name}.{slot}" if len(split) > 1 else mesh.name)
                 self.meshes[name] = data
+                self._uv_names[name] = None if uv_layer is None else uv_layer.name
                 parts.append((slot, name))
-            self._parts[pointer] = parts
-        return self._parts[pointer]
+            self._parts[key] = parts
+        return self._parts[key]
 
     def _mesh_name(self, base):
         name, count = base, 1
@@ -474,11 +505,28 @@ def _array(collection, attribute, count, dtype, width=1):
     return out.reshape(-1, width) if width > 1 else out
 
 
-def mesh_arrays(mesh):
+def _render_uv_layer(mesh):
+    return next((layer for layer in mesh.uv_layers if layer.active_render), None)
+
+
+def _normal_map_uv_names(slots):
+    """UV map names of the Normal Map nodes in the slots' materials ("" for the render UV map)."""
+    return [node.uv_map for slot in slots if slot.material is not None and slot.material.node_tree is not None
+            for node in slot.material.node_tree.nodes if node.bl_idname == "ShaderNodeNormalMap"]
+
+
+def _wants_tangents(obj):
+    """Whether a material of the object has a Normal Map node (its mesh then carries tangents)."""
+    return bool(_normal_map_uv_names(obj.material_slots))
+
+
+def mesh_arrays(mesh, tangents=False):
     """``(MeshData, material index per triangle)`` of an evaluated mesh, all with ``foreach_get``.
 
     Flat meshes keep Blender's vertices.  Smooth-shaded or UV-mapped ones get one vertex per face
-    corner, carrying Blender's corner normals (sharp edges and flat faces included) and UVs.
+    corner, carrying Blender's corner normals (sharp edges and flat faces included) and UVs; with
+    ``tangents`` (and a UV map) also the MikkTSpace tangent and bitangent sign of the render UV map
+    per corner (``calc_tangents``: what Cycles interpolates for a tangent-space Normal Map node).
     """
     triangles = mesh.loop_triangles
     count = len(triangles)
@@ -487,12 +535,26 @@ def mesh_arrays(mesh):
     smooth = bool(_array(triangles, "use_smooth", count, bool).any()) if count else False
     positions = _array(mesh.vertices, "co", len(mesh.vertices), np.float32, 3)
     corner_vertex = _array(mesh.loops, "vertex_index", len(mesh.loops), np.int32)
-    uv_layer = next((layer for layer in mesh.uv_layers if layer.active_render), None)
+    uv_layer = _render_uv_layer(mesh)
     if not smooth and uv_layer is None:
         return MeshData(positions, corner_vertex[corners]), material
     normals = _array(mesh.corner_normals, "vector", len(mesh.loops), np.float32, 3) if smooth else None
     uvs = _array(uv_layer.data, "uv", len(mesh.loops), np.float32, 2) if uv_layer is not None else None
-    return MeshData(positions[corner_vertex], corners, normals, uvs), material
+    frames = _tangents(mesh, uv_layer) if tangents and uv_layer is not None and count else None
+    return MeshData(positions[corner_vertex], corners, normals, uvs, frames), material
+
+
+def _tangents(mesh, uv_layer):
+    """(corners, 4): Blender's MikkTSpace tangent (xyz) and bitangent sign (w) per face corner."""
+    try:
+        mesh.calc_tangents(uvmap=uv_layer.name)
+    except RuntimeError as error:   # n-gons of more than four corners
+        raise Unsupported(f"mesh {mesh.name!r}: tangents for its normal map cannot be computed ({error}); "
+                          "triangulate its n-gons") from None
+    frames = np.empty((len(mesh.loops), 4), np.float32)
+    frames[:, :3] = _array(mesh.loops, "tangent", len(mesh.loops), np.float32, 3)
+    frames[:, 3] = _array(mesh.loops, "bitangent_sign", len(mesh.loops), np.float32)
+    return frames
 
 
 def split_by_material(data, material):
@@ -506,5 +568,5 @@ def split_by_material(data, material):
 def _subset(data, triangles):
     """The triangles selected by a mask, with only the vertices they use."""
     used, faces = np.unique(data.faces[triangles], return_inverse=True)
-    rows = [None if a is None else a[used] for a in (data.normals, data.uvs)]
+    rows = [None if a is None else a[used] for a in (data.normals, data.uvs, data.tangents)]
     return MeshData(data.positions[used], faces.reshape(-1, 3), *rows)

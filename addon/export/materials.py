@@ -10,7 +10,7 @@ import math
 
 import numpy as np
 
-from ..core.scene_package import IDENTITY, SMOOTH_ALPHA, Material, Texture, World
+from ..core.scene_package import IDENTITY, SMOOTH_ALPHA, Material, NormalMap, Texture, World
 from .textures import Unsupported, float_texture, image_alpha, image_texture, read_colorspace, texture_file
 
 _OUTPUT_TARGETS = ("ALL", "CYCLES")
@@ -53,7 +53,12 @@ def gather_material(material, textures):
         raise Unsupported("no material (Cycles renders it with its default grey surface)")
     if material.node_tree is None:
         return Material("diffuse", color=tuple(material.diffuse_color[:3]))
-    return _shader(surface_node(material.node_tree, f"material {material.name!r}"), textures)
+    result = _shader(surface_node(material.node_tree, f"material {material.name!r}"), textures)
+    if result.normal_mapped() and not material.cycles.use_bump_map_correction:
+        # The Mitsuba side reproduces Cycles' corrections for a mapped normal (bump shadowing of
+        # diffuse lobes, the lifted normal of specular ones), which this switch turns off.
+        raise Unsupported(f"material {material.name!r} has a normal map and Bump Map Correction off; turn it on")
+    return result
 
 
 def _shader(node, textures):
@@ -62,9 +67,47 @@ def _shader(node, textures):
     if gather is None:
         raise Unsupported(f"shader node {node.name!r} ({node.bl_idname}) is not supported; "
                           f"use one of {', '.join(_BSDFS)}")
-    if "Normal" in node.inputs and node.inputs["Normal"].is_linked:
-        raise Unsupported(f"node {node.name!r} has a Normal input linked (normal maps are not supported)")
-    return gather(node, textures)
+    if "Normal" not in node.inputs or not node.inputs["Normal"].is_linked:
+        return gather(node, textures)
+    normal_map = _normal_map(node, textures)
+    material = gather(node, textures)
+    if material.type not in _NORMAL_MAPPED:
+        raise Unsupported(f"node {node.name!r} has a normal map and becomes a {material.type!r} material; normal "
+                          f"maps are supported on {', '.join(_NORMAL_MAPPED)} (a Diffuse BSDF of Roughness 0, a "
+                          "Glossy or Glass BSDF, a Principled BSDF with its specular layer off: Metallic 0, "
+                          "Specular IOR Level 0, Diffuse Roughness 0, no coat, no transmission)")
+    return dataclasses.replace(material, normal_map=normal_map)
+
+
+# Package materials a normal map may perturb (Cycles builds one closure with the mapped normal).
+_NORMAL_MAPPED = ("diffuse", "conductor", "dielectric")
+
+
+def _normal_map(node, textures):
+    """The ``NormalMap`` on a BSDF's Normal input: a Normal Map node in tangent space, constant
+    Strength, its Color an Image Texture's (any colour space ``image_texture`` reads as Cycles)."""
+    socket = node.inputs["Normal"]
+    source, link = _linked_node(socket), socket.links[0]
+    where = f"node {node.name!r}: its Normal input"
+    if source.bl_idname == "ShaderNodeBump":
+        raise Unsupported(f"{where} comes from the Bump node {source.name!r} (bump maps are not supported; "
+                          "bake them to a tangent-space normal map)")
+    if source.bl_idname != "ShaderNodeNormalMap" or link.from_socket.name != "Normal":
+        raise Unsupported(f"{where} comes from {source.name!r} ({source.bl_idname} {link.from_socket.name}); "
+                          "only a Normal Map node is supported")
+    problems = []
+    if source.space != "TANGENT":
+        problems.append(f"space {source.space} (only Tangent Space is supported)")
+    strength = source.inputs["Strength"]
+    if strength.is_linked:
+        problems.append("its Strength linked (only a constant is supported)")
+    color = source.inputs["Color"]
+    image = _linked_node(color) if color.is_linked else None
+    if image is None or image.bl_idname != "ShaderNodeTexImage" or color.links[0].from_socket.name != "Color":
+        problems.append("its Color not driven by an Image Texture's Color (only that is supported)")
+    if problems:
+        raise Unsupported(f"Normal Map {source.name!r} has {'; '.join(problems)}")
+    return NormalMap(image_texture(image, textures), float(strength.default_value))
 
 
 def _mix(node, textures):

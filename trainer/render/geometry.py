@@ -23,6 +23,8 @@ class Mesh:
     faces: np.ndarray
     normals: object
     uvs: object
+    # (N, 4) or None: world-space unit tangents (xyz) and bitangent signs (w) of a normal map's UV map
+    tangents: object = None
 
 
 @dataclasses.dataclass
@@ -71,7 +73,8 @@ def world_mesh(path, shape):
     fields = raw.dtype.names if raw is not None and raw.dtype.names else ()
     normals = np.stack([raw[c] for c in ("nx", "ny", "nz")], 1) if "nx" in fields else None
     uvs = np.stack([raw["u"], 1.0 - raw["v"]], 1) if "u" in fields else None  # Blender v is up
-    for name, a in (("positions", positions), ("normals", normals), ("uvs", uvs)):
+    tangents = np.stack([raw[c] for c in ("tx", "ty", "tz", "ts")], 1).astype(np.float64) if "tx" in fields else None
+    for name, a in (("positions", positions), ("normals", normals), ("uvs", uvs), ("tangents", tangents)):
         if a is not None and not np.isfinite(a).all():
             raise sp.ScenePackageError(f"{where}: non-finite vertex {name}")
     if len(faces) and (faces.min() < 0 or faces.max() >= len(positions)):
@@ -82,7 +85,12 @@ def world_mesh(path, shape):
     if normals is not None:
         normals = normals @ np.linalg.inv(m[:3, :3])
         normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-30)
-    return Mesh(world, faces[keep], normals, uvs), int((~keep).sum())
+    if tangents is not None:
+        # A direction: the exporter allows normal maps on rotated, uniformly scaled objects only,
+        # where the object-space frame of Cycles and this world-space one are the same rotated.
+        tangents[:, :3] = tangents[:, :3] @ m[:3, :3].T
+        tangents[:, :3] /= np.maximum(np.linalg.norm(tangents[:, :3], axis=1, keepdims=True), 1e-30)
+    return Mesh(world, faces[keep], normals, uvs, tangents), int((~keep).sum())
 
 
 def non_degenerate(positions, faces):
@@ -102,4 +110,4 @@ def flipped_behind(mesh, offset):
         np.add.at(vertex_n, mesh.faces[:, k], face_n)
     vertex_n /= np.maximum(np.linalg.norm(vertex_n, axis=1, keepdims=True), 1e-300)
     normals = None if mesh.normals is None else -mesh.normals
-    return Mesh(mesh.positions - offset * vertex_n, mesh.faces[:, ::-1].copy(), normals, mesh.uvs)
+    return Mesh(mesh.positions - offset * vertex_n, mesh.faces[:, ::-1].copy(), normals, mesh.uvs, mesh.tangents)

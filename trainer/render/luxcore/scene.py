@@ -146,6 +146,8 @@ def _check_material(name, material, shape_name):
                  else f"{material.opacity:g}")
         _fail(what, f"Principled BSDF Alpha {alpha} (opacity; LuxCore's transparency was not "
                     "verified against Cycles' transparent closure)")
+    if material.normal_mapped():
+        _fail(what, "a normal map (no LuxCore counterpart of Cycles' tangent-space normal map was verified)")
     if material.type == "principled":
         extras = [label for label, on in (("a coat", material.coat_weight > 0.0), ("emission", material.emits())) if on]
         with_extras = f" with {' and '.join(extras)}" if extras else ""

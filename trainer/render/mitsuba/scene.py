@@ -5,7 +5,8 @@ the scene's bounding box and the emitter offsets are world-space facts).  Conver
 opaque BSDFs inside ``twosided`` (the Principled BSDF, ``principled.py``, is two-sided itself); the Mix Shader
 as ``blendbsdf``, the Add Shader as ``autoblend_add`` (``add.py``: the sum of its two BSDFs); image textures as
 ``autoblend_image`` (``image_texture.py``: sRGB decoded after the lookup and other primaries' matrix
-applied, as Cycles); rough Glossy and
+applied, as Cycles); a normal map as ``autoblend_normalmap`` around the BSDF (``normalmap.py``, with the
+mesh's tangents as vertex attributes); rough Glossy and
 Glass as Cycles' GGX closures (``microfacet.py``, alpha = roughness**2) and smooth below ``SMOOTH_ALPHA``; light objects (rectangles, disks, spheres; a spot's sphere with ``autoblend_spot_sphere``, ``spot.py``) are one-sided emitters with a ``null`` BSDF (they do not block
 camera or BSDF rays; see the tracer for shadow rays); an emissive mesh (an ``emission``, or a
 ``principled`` with a ``radiance``) emits from both sides as two copies, the second flipped and
@@ -39,6 +40,7 @@ from trainer.render import mitsuba as _variant  # noqa: F401  (selects llvm_ad_r
 from trainer.render.mitsuba import add as _add  # noqa: F401  (registers autoblend_add)
 from trainer.render.mitsuba import image_texture as _image  # noqa: F401  (registers autoblend_image)
 from trainer.render.mitsuba import microfacet as _microfacet  # noqa: F401  (registers autoblend_microfacet)
+from trainer.render.mitsuba import normalmap
 from trainer.render.mitsuba import ortho as _ortho  # noqa: F401  (registers autoblend_ortho)
 from trainer.render.mitsuba import principled as _principled  # noqa: F401  (registers autoblend_principled)
 from trainer.render.mitsuba.sky import SkyEmitter  # registers autoblend_sky
@@ -53,6 +55,7 @@ FLIP_Z = np.diag([1.0, -1.0, -1.0, 1.0])
 # traced from the lights (photons) need the adjoint of that, which is Mitsuba's Radiance mode.
 CAMERA_PATH_MODE = mi.TransportMode.Importance
 LIGHT_PATH_MODE = mi.TransportMode.Radiance
+assert (normalmap.CAMERA_MODE, normalmap.PHOTON_MODE) == (CAMERA_PATH_MODE, LIGHT_PATH_MODE)
 # Id suffix of a light shape that camera rays do not see (Blender's ``visible_camera`` off): the
 # tag travels with the Mitsuba scene, so ``mi.render`` with either integrator honours it.
 CAMERA_HIDDEN = "_camera_hidden"
@@ -90,6 +93,9 @@ def load_scene(package_dir):
     dropped, meshes = {}, []
     for shape in package.shapes:
         mesh, n_dropped = world_mesh(root / shape.mesh, shape)
+        if package.materials[shape.material].normal_mapped() and mesh.tangents is None:
+            raise sp.ScenePackageError(f"{root / shape.mesh}: shape {shape.name!r} has a normal-mapped material "
+                                       "but its mesh has no tangents")
         dropped[shape.name] = n_dropped
         if len(mesh.faces):
             meshes.append((shape, mesh))
@@ -163,6 +169,8 @@ def transparent_choice(bsdf, si, u, active):
 # Meshes
 # ---------------------------------------------------------------------------------------------
 def _mi_mesh(name, mesh, bsdf, emitter=None):
+    if mesh.tangents is not None and mesh.normals is None:
+        mesh = _per_triangle_corner(mesh)
     props = mi.Properties()
     props["bsdf"] = bsdf
     if emitter is not None:
@@ -177,7 +185,34 @@ def _mi_mesh(name, mesh, bsdf, emitter=None):
     if mesh.uvs is not None:
         params["vertex_texcoords"] = mesh.uvs.astype(np.float32).ravel()
     params.update()
+    if mesh.tangents is not None:
+        _add_tangent_frames(out, mesh)
     return out
+
+
+def _per_triangle_corner(mesh):
+    """The mesh with one vertex per triangle corner: a flat normal-mapped face's corners then carry
+    its own geometric normal (a quad's two triangles share corners, and need not be coplanar)."""
+    corners = mesh.faces.ravel()
+    rows = [None if a is None else a[corners] for a in (mesh.normals, mesh.uvs, mesh.tangents)]
+    return dataclasses.replace(mesh, positions=mesh.positions[corners],
+                               faces=np.arange(len(corners), dtype=mesh.faces.dtype).reshape(-1, 3),
+                               normals=rows[0], uvs=rows[1], tangents=rows[2])
+
+
+def _add_tangent_frames(out, mesh):
+    """The attributes ``normalmap.py`` interpolates: unit tangents, bitangent signs, and the unit
+    normal of each vertex (a smooth mesh's vertex normals; a flat one's triangle normals)."""
+    normals = mesh.normals
+    if normals is None:   # one vertex per triangle corner (_per_triangle_corner)
+        tri = mesh.positions[mesh.faces]
+        face = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        normals = np.zeros_like(mesh.positions)
+        normals[mesh.faces] = (face / np.maximum(np.linalg.norm(face, axis=1, keepdims=True), 1e-300))[:, None]
+    for name, values in ((normalmap.TANGENT, mesh.tangents[:, :3]), (normalmap.SIGN, mesh.tangents[:, 3]),
+                         (normalmap.NORMAL, normals)):
+        values = np.asarray(values, np.float32)
+        out.add_attribute(name, values.shape[1] if values.ndim == 2 else 1, mi.Float(values.ravel()))
 
 
 def _shape_objects(shape, mesh, material, root):
@@ -240,6 +275,11 @@ def _bsdf(material, root):
     if material.type == "add":  # Cycles' Add Shader: the plain sum (add.py; Mitsuba has no additive BSDF)
         return {"type": "autoblend_add", "bsdf_0": _bsdf(material.layers[0], root),
                 "bsdf_1": _bsdf(material.layers[1], root)}
+    if material.normal_map is not None:  # Cycles' tangent-space Normal Map (normalmap.py)
+        normal_map = material.normal_map
+        return {"type": "autoblend_normalmap", "bsdf": _bsdf(dataclasses.replace(material, normal_map=None), root),
+                "normal_map": _color(normal_map.texture, root), "strength": float(normal_map.strength),
+                "lobe": "diffuse" if material.type == "diffuse" else "specular"}
     color = _color(material.color, root)
     if material.type == "diffuse":
         return {"type": "twosided", "bsdf": {"type": "diffuse", "reflectance": color}}
