@@ -75,14 +75,19 @@ def card(scene, name, material, x, uvs=True, smooth=False):
     return obj
 
 
-def cards_scene(tmp_path, resolution=24):
+def cards_scene(tmp_path, resolution=24, behind=False):
     """A diffuse card (left) and a rough glossy card (right), both under the map, lit by one area
-    light from above the camera; the camera looks along +Y."""
+    light from above the camera; the camera looks along +Y.  ``behind``: both cards smooth-shaded,
+    turned about Z by 180 deg (seen from their back, the glossy one now on the left), tilted 17 deg
+    about X and scaled by 1.3 (the transforms the exporter allows)."""
     scene = new_scene(resolution)
     camera(scene, (0.0, -3.2, 0.0), (90.0, 0.0, 0.0), lens=40.0)
-    card(scene, "Matte", normal_mapped(tmp_path, "MatteBumps", Color=(0.8, 0.6, 0.4, 1.0)), -0.5)
-    card(scene, "Metal", normal_mapped(tmp_path, "MetalBumps", "ShaderNodeBsdfGlossy",
-                                       Color=(0.9, 0.9, 0.9, 1.0), Roughness=0.3), 0.5)
+    cards = [card(scene, "Matte", normal_mapped(tmp_path, "MatteBumps", Color=(0.8, 0.6, 0.4, 1.0)), -0.5, smooth=behind),
+             card(scene, "Metal", normal_mapped(tmp_path, "MetalBumps", "ShaderNodeBsdfGlossy",
+                                                Color=(0.9, 0.9, 0.9, 1.0), Roughness=0.3), 0.5, smooth=behind)]
+    if behind:
+        for obj in cards:
+            obj.rotation_euler, obj.scale = (0.3, 0.0, np.pi), (1.3, 1.3, 1.3)
     area_light(scene, "Lamp", (0.0, -1.6, 1.4), 60.0, 1.0, rotation_deg=(50.0, 0.0, 0.0))
     return scene
 
@@ -261,3 +266,32 @@ def test_tagged_classes_sum_to_the_total_and_sppm_sees_the_map(tmp_path):
     matte = np.s_[:, : total.shape[1] // 2]
     sppm_mean = np.stack([sppm.result()[c] for c in "RGB"], -1)[matte].mean(axis=(0, 1))
     np.testing.assert_allclose(sppm_mean, total[matte].mean(axis=(0, 1)), rtol=0.15)
+
+
+def test_the_lifted_normal_reflects_just_above_the_surface():
+    """``ensure_valid_specular_reflection``: a normal whose mirror direction is valid is kept; one
+    whose mirror direction dips below the threshold min(0.9 wi.ng, 0.01) is replaced by a unit
+    normal in the plane of n and ng whose mirror direction lies on the threshold (Cycles' root)."""
+    import mitsuba as mi
+    from trainer.render.mitsuba import normalmap
+    rng = np.random.default_rng(5)
+    count = 2000
+    wi = rng.normal(size=(count, 3))
+    wi[:, 2] = np.abs(wi[:, 2])
+    n = rng.normal(size=(count, 3))
+    n[:, 2] = np.abs(n[:, 2]) * 0.3   # many tilted far enough to reflect below the surface
+    wi, n = (v / np.linalg.norm(v, axis=1, keepdims=True) for v in (wi, n))
+    ng = mi.Vector3f(0.0, 0.0, 1.0)
+    lifted = normalmap.ensure_valid_specular_reflection(ng, mi.Vector3f(wi.T), mi.Vector3f(n.T))
+    lifted = np.array(lifted).T
+    reflect = lambda m: 2 * np.einsum("ij,ij->i", m, wi)[:, None] * m - wi   # noqa: E731
+    threshold = np.minimum(0.9 * wi[:, 2], 0.01)
+    valid = reflect(n)[:, 2] >= threshold
+    assert 0 < valid.sum() < count
+    np.testing.assert_allclose(lifted[valid], n[valid], atol=1e-6)
+    np.testing.assert_allclose(np.linalg.norm(lifted, axis=1), 1.0, atol=1e-5)
+    # float32: the root's b^2 - 4ac cancels at grazing angles (2.4e-4 seen in 2000)
+    np.testing.assert_allclose(reflect(lifted)[~valid, 2], threshold[~valid], atol=1e-3)
+    coplanar = np.einsum("ij,ij->i", np.cross(n[~valid], [0.0, 0.0, 1.0]), lifted[~valid])
+    np.testing.assert_allclose(coplanar, 0.0, atol=1e-5)
+    assert np.isfinite(lifted).all()

@@ -409,7 +409,7 @@ class _Instances:
             material = obj.material_slots[slot].material if slot < len(obj.material_slots) else None
             key = self._material(material, obj.name, mesh_name)
             if key is not None and self.materials[key].normal_mapped():
-                key = self._normal_mapped(key, obj, mesh_name, matrix)
+                key = self._normal_mapped(key, material, obj, mesh_name, matrix)
             if key is not None:
                 suffix = f".{slot}" if len(parts) > 1 else ""
                 self.shapes.append(Shape(name + suffix, mesh_path(mesh_name), key, tuple(map(tuple, matrix))))
@@ -435,13 +435,13 @@ class _Instances:
             return None
         return key
 
-    def _normal_mapped(self, key, obj, mesh_name, matrix):
+    def _normal_mapped(self, key, material, obj, mesh_name, matrix):
         """The material key, or None (a problem noted) where a normal map cannot be reproduced on
         this object: its UV map is not the mesh's render UV map, or the object's transform is not a
         rotation and uniform positive scale (Cycles builds the perturbed normal in object space
         with unnormalised interpolated vectors, the Mitsuba side in world space: equal only then)."""
         uv_name = self._uv_names.get(mesh_name)
-        wanted = {name for name in _normal_map_uv_names(obj.material_slots) if name}
+        wanted = {name for name in _normal_map_uv_names([material]) if name}
         wrong = sorted(wanted - {uv_name})
         linear = np.asarray(matrix, np.float64)[:3, :3]
         scale = np.linalg.norm(linear, axis=0)
@@ -509,15 +509,15 @@ def _render_uv_layer(mesh):
     return next((layer for layer in mesh.uv_layers if layer.active_render), None)
 
 
-def _normal_map_uv_names(slots):
-    """UV map names of the Normal Map nodes in the slots' materials ("" for the render UV map)."""
-    return [node.uv_map for slot in slots if slot.material is not None and slot.material.node_tree is not None
-            for node in slot.material.node_tree.nodes if node.bl_idname == "ShaderNodeNormalMap"]
+def _normal_map_uv_names(materials):
+    """UV map names of the Normal Map nodes in the materials ("" for the render UV map)."""
+    return [node.uv_map for material in materials if material is not None and material.node_tree is not None
+            for node in material.node_tree.nodes if node.bl_idname == "ShaderNodeNormalMap"]
 
 
 def _wants_tangents(obj):
     """Whether a material of the object has a Normal Map node (its mesh then carries tangents)."""
-    return bool(_normal_map_uv_names(obj.material_slots))
+    return bool(_normal_map_uv_names([slot.material for slot in obj.material_slots]))
 
 
 def mesh_arrays(mesh, tangents=False):

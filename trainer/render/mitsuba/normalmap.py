@@ -139,7 +139,7 @@ class NormalMapBSDF(mi.BSDF):
         mapped.wi = local_wi
         return mapped, ng, ns, n
 
-    def _eval_factor(self, ns, n, wo_world, active):
+    def _eval_factor(self, ns, n, wo_world):
         """The factor Cycles applies to an evaluation (light sampling, gathering) of ``wo``."""
         if self.lobe == "diffuse":
             return bump_shadowing_term(ns, n, wo_world)
@@ -149,20 +149,20 @@ class NormalMapBSDF(mi.BSDF):
         return dr.select(reflect == (dr.dot(ns, wo_world) > 0.0), 1.0, 0.0)
 
     def eval(self, ctx, si, wo, active=True):
-        mapped, ng, ns, n = self._frame(si, active)
+        mapped, _, ns, n = self._frame(si, active)
         wo_world = si.to_world(wo)
         value = self.nested.eval(ctx, mapped, mapped.sh_frame.to_local(wo_world), active)
-        return value * self._eval_factor(ns, n, wo_world, active)
+        return value * self._eval_factor(ns, n, wo_world)
 
     def pdf(self, ctx, si, wo, active=True):
         mapped, _, _, _ = self._frame(si, active)
         return self.nested.pdf(ctx, mapped, mapped.sh_frame.to_local(si.to_world(wo)), active)
 
     def eval_pdf(self, ctx, si, wo, active=True):
-        mapped, ng, ns, n = self._frame(si, active)
+        mapped, _, ns, n = self._frame(si, active)
         wo_world = si.to_world(wo)
         value, pdf = self.nested.eval_pdf(ctx, mapped, mapped.sh_frame.to_local(wo_world), active)
-        return value * self._eval_factor(ns, n, wo_world, active), pdf
+        return value * self._eval_factor(ns, n, wo_world), pdf
 
     def sample(self, ctx, si, sample1, sample2, active=True):
         mapped, ng, ns, n = self._frame(si, active)
