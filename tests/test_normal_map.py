@@ -13,7 +13,7 @@ from addon.core import scene_package as sp  # noqa: E402
 from addon.export import ExportError, export_scene  # noqa: E402
 from addon.export.materials import Unsupported, gather_material  # noqa: E402
 from testing.agreement import judge, render_both, summary, tagged_path  # noqa: E402
-from testing.blender_parts import area_light, camera, mesh_object, new_scene  # noqa: E402
+from testing.blender_parts import area_light, camera, diffuse, mesh_object, new_scene  # noqa: E402
 
 SIZE = 16
 # Cycles' bounces of the agreement scene (the package's path length): direct light and one bounce.
@@ -237,6 +237,34 @@ def test_normal_mapped_cards_agree_with_cycles_and_without_the_map_do_not(tmp_pa
         flat(data["materials"][name])
     scene_json.write_text(json.dumps(data))
     unmapped = judge(cycles, tagged_path(tmp_path / "pkg", 256))
+    assert not unmapped["agree"], summary(unmapped)
+
+
+def glass_scene(tmp_path, roughness, resolution=32):
+    """A Glass card (IOR 1.5) under the map in front of a grey wall, lit by the cards' area light."""
+    scene = new_scene(resolution)
+    camera(scene, (0.0, -3.2, 0.0), (90.0, 0.0, 0.0), lens=40.0)
+    card(scene, "Pane", normal_mapped(tmp_path, "GlassBumps", "ShaderNodeBsdfGlass", Roughness=roughness, IOR=1.5), 0.0)
+    mesh_object(scene, "Wall", [(-2, 1.0, -2), (2, 1.0, -2), (2, 1.0, 2), (-2, 1.0, 2)], [(0, 1, 2, 3)],
+                diffuse("Wall", (0.7, 0.7, 0.7)))
+    area_light(scene, "Lamp", (0.0, -1.6, 1.4), 60.0, 1.0, rotation_deg=(50.0, 0.0, 0.0))
+    return scene
+
+
+@pytest.mark.parametrize("roughness", [0.0, 0.2])
+def test_a_normal_mapped_glass_card_agrees_and_without_the_map_does_not(tmp_path, roughness):
+    # judge's FALSE_FAILURE 1e-4 (testing/agreement.py).  Smooth glass: delta lobes in the lifted
+    # frame; rough: the microfacet closure.  Seen at these fixed samples and seeds: |z| 2.0 and 2.1
+    # (limits 5.7, 4.8), the map dropped 23 and 24.  Converged (6 x 1024 vs 16384 spp): the card's
+    # region 0.9962 and 1.0004 of Mitsuba, max |z| 2.3 and 1.8.
+    cycles, mitsuba = render_both(glass_scene(tmp_path, roughness), tmp_path, 6, 128, 2048, 6)
+    judged = judge(cycles, mitsuba)
+    assert judged["agree"], summary(judged)
+    scene_json = tmp_path / "pkg" / "scene.json"
+    data = json.loads(scene_json.read_text())
+    flat(data["materials"]["GlassBumps"])
+    scene_json.write_text(json.dumps(data))
+    unmapped = judge(cycles, tagged_path(tmp_path / "pkg", 2048))
     assert not unmapped["agree"], summary(unmapped)
 
 
