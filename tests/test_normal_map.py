@@ -200,8 +200,8 @@ def test_a_coat_normal_stays_refused(tmp_path):
 
 
 def test_scene_problems_are_listed_together(tmp_path):
-    """A mesh without UVs, a non-uniformly scaled object and a named UV map that is not the render
-    one: one ExportError naming each; the plain scene (negative control) exports."""
+    """A mesh without UVs, a non-uniformly scaled object, a named UV map that is not the render one
+    and an n-gon (no tangents): one ExportError naming each; the plain scene (negative control) exports."""
     scene = cards_scene(tmp_path, 8)
     export(scene, tmp_path)
     bare = card(scene, "Bare", bpy.data.materials["MatteBumps"], 1.5, uvs=False)
@@ -209,10 +209,13 @@ def test_scene_problems_are_listed_together(tmp_path):
     other = bpy.data.materials["MatteBumps"].copy()
     other.node_tree.nodes["Normal Map"].uv_map = "Elsewhere"
     card(scene, "Named", other, -1.5)
+    pentagon = mesh_object(scene, "Pentagon", [(np.cos(a), 0.5, np.sin(a)) for a in np.arange(5) * 2 * np.pi / 5],
+                           [tuple(range(5))], bpy.data.materials["MatteBumps"])
+    pentagon.data.uv_layers.new(name="UVMap")
     with pytest.raises(ExportError) as error:
         export(scene, tmp_path / "again")
     message = str(error.value)
-    assert "3 problem(s)" in message and bare.name in message
+    assert "4 problem(s)" in message and bare.name in message and "triangulate its n-gons" in message
     assert "textured but the mesh has no UV map" in message
     assert "scaled non-uniformly" in message and "UV map(s) Elsewhere" in message
 
