@@ -316,10 +316,6 @@ UNSUPPORTED = {
     "sun light": (lambda p, t: p.lights.append(sp.Light("sun", "Sun")), r"light 'Sun': sun light"),
     "orthographic camera": (lambda p, t: setattr(p.camera, "type", "orthographic"), r"camera: orthographic camera"),
     "render border": (lambda p, t: setattr(p.camera, "crop", (2, 3, 8, 6)), r"camera: render border"),
-    "envmap": (lambda p, t: (setattr(p, "world", sp.World("envmap", texture="textures/t.png")),
-                             _texture(t))[1], r"world: envmap world"),
-    "light hidden from the camera": (lambda p, t: setattr(p.lights[0], "visible_camera", False),
-                                     r"light 'Key': hidden from the camera"),
     # LuxCore's glass scales radiance by 1/IOR^2 per crossing, Cycles' does not.
     "open dielectric": (lambda p, t: p.materials.__setitem__("Red", sp.Material("dielectric", (1, 1, 1))),
                         r"dielectric shape 'Left': an open surface"),

@@ -48,6 +48,15 @@ DISK_SEGMENTS = 256
 # reflection) that carries the emission.
 LIGHT_OBJECT = {"type": "glass", "kr": [0.0, 0.0, 0.0], "kt": [1.0, 1.0, 1.0],
                 "interiorior": 1.0, "exteriorior": 1.0}
+# Equirectangular lookups.  Blender: world direction (x, y, z) -> u = 0.5 - atan2(y, x) / 2pi,
+# v = acos(z) / pi from the top; the package's envmap ``to_world`` maps Mitsuba's envmap frame to
+# the world, and Mitsuba's frame is Blender's lookup frame through ``BLENDER_FROM_MITSUBA``
+# (``addon/export/materials.py`` ENVMAP_TO_WORLD, with the Mapping node's rotation in ``to_world``).
+# LuxCore (``EnvLightSource::ToLatLongMapping``): light-local (x, y, z) -> u = atan2(y, x) / 2pi,
+# v = acos(z) / pi from the top; local = ``LUXCORE_FROM_BLENDER`` x Blender's lookup direction
+# gives the same (u, v).
+BLENDER_FROM_MITSUBA = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+LUXCORE_FROM_BLENDER = np.diag([-1.0, 1.0, 1.0])
 
 
 @dataclasses.dataclass
@@ -83,7 +92,7 @@ def convert(package_dir):
     for i, light in enumerate(package.lights):
         _add_light(props, meshes, f"l{i}", light, unit)
     if package.world is not None:
-        props.update(_world(package.world))
+        props.update(_world(package.world, package.root))
     return LuxScene(props, meshes, tuple(package.camera.resolution), package.max_path_length,
                     package_dir, dropped)
 
@@ -260,10 +269,11 @@ def _add_light(props, meshes, name, light, unit):
         _fail(what, "spot light of radius > 0 (Cycles' sphere with the spot's cone; LuxCore has no such light)")
     if light.type != "area":
         _fail(what, f"{light.type} light")
-    if not light.visible_camera:
-        _fail(what, "hidden from the camera (visible_camera off; its match in LuxCore is not verified)")
     _add_object(props, meshes, name, _light_mesh(light, unit), f"{name}_m",
                 _emitter(LIGHT_OBJECT, light.radiance))
+    if not light.visible_camera:
+        # Camera rays (the first segment only) go through it; BSDF, shadow and light rays do not.
+        props[f"scene.objects.{name}.camerainvisible"] = True
 
 
 def _light_mesh(light, unit):
@@ -284,12 +294,32 @@ def _light_mesh(light, unit):
     return Mesh(positions, faces, None, None)
 
 
-def _world(world):
-    if world.type != "constant":
+def _world(world, root):
+    if world.type == "constant":
+        return {"scene.lights.world.type": "constantinfinite",
+                "scene.lights.world.color": _floats(world.radiance),
+                "scene.lights.world.gain": [1.0, 1.0, 1.0]}
+    if world.type != "envmap":
         _fail("world", f"{world.type} world")
-    return {"scene.lights.world.type": "constantinfinite",
-            "scene.lights.world.color": _floats(world.radiance),
-            "scene.lights.world.gain": [1.0, 1.0, 1.0]}
+    return {"scene.lights.world.type": "infinite",
+            "scene.lights.world.file": str((root / world.texture).resolve()),
+            "scene.lights.world.gamma": 1.0,
+            "scene.lights.world.gain": [float(world.strength)] * 3,
+            "scene.lights.world.transformation": envmap_transformation(world.to_world)}
+
+
+def envmap_transformation(to_world):
+    """LuxCore's ``transformation`` (column-major) of an ``infinite`` light that looks a package
+    envmap's texels up in the directions Blender (and the Mitsuba loader) puts them.
+
+    LuxCore looks up ``inverse(transformation) x direction``; that must be ``LUXCORE_FROM_BLENDER x
+    blender_lookup = LUXCORE_FROM_BLENDER x BLENDER_FROM_MITSUBA x inverse(to_world) x direction``.
+    """
+    to_world = np.asarray(to_world, dtype=np.float64)[:3, :3]
+    rotation = to_world @ np.linalg.inv(LUXCORE_FROM_BLENDER @ BLENDER_FROM_MITSUBA)
+    m = np.eye(4)
+    m[:3, :3] = rotation
+    return _floats(m.T.reshape(-1))
 
 
 def _floats(values):
