@@ -1,16 +1,17 @@
 """LuxCore environment maps and lights hidden from the camera against Mitsuba's tagged path tracer.
 
-Two small scenes: a room open to the bundled sky (``blend_files/sky.exr``, an azimuth-dependent
-map, rotated about the world's Z) with a mirror ball, and a Cornell box whose ceiling light is
-hidden from the camera and reflected by a mirror back wall.  Each is judged with the project's
-region-mean statistic (``testing.agreement.judge``: every 8x8 region and the whole image, per
-channel, Student t with Welch-Satterthwaite degrees of freedom, Bonferroni): a render that agrees
-fails it with probability at most ``FALSE_FAILURE`` = 1e-4 per test.  Every render is a fixed amount
-of work (LuxCore: 16 chunks halted at a sample count, whose spread gives each pixel's variance
-with 15 degrees of freedom; Mitsuba: a fixed number of samples), never a time budget.  Each
-agreement has negative controls that must fail the same judge: the map turned by 90 degrees or
-mirrored, the hidden light shown to the camera.
-"""
+Three small scenes: a random map seen directly (every texel's place), a room open to the bundled
+sky (``blend_files/sky.exr``, an azimuth-dependent map, rotated about the world's Z) with a mirror
+ball, and a Cornell box whose ceiling light is hidden from the camera and reflected by a mirror back
+wall.  Each is judged with the project's region-mean statistic (``testing.agreement.judge``: every
+8x8 region and the whole image, per channel, Student t with Welch-Satterthwaite degrees of freedom,
+Bonferroni): a render that agrees fails it with probability at most 1e-4 per test
+(``testing.agreement.FALSE_FAILURE``).  Every render is a fixed amount of work (LuxCore: 16 chunks
+halted at a sample count, whose spread gives each pixel's variance with 15 degrees of freedom;
+Mitsuba: a fixed number of samples), never a time budget.  Each agreement has negative controls
+that must fail the same judge: the map mirrored, upside down or turned by 90 degrees, the hidden
+light shown to the camera.  BIDIRCPU under an infinite light has a small bias of LuxCore's own: it
+is held to a measured bound instead (``test_bdpt_infinite_light_bias_is_bounded``)."""
 
 import dataclasses
 import pathlib
@@ -20,7 +21,7 @@ import pytest
 
 from addon.core import scene_package as sp
 from testing import packages as scenes
-from testing.agreement import FALSE_FAILURE, judge, summary, tagged_path
+from testing.agreement import judge, summary, tagged_path
 from trainer import algorithms
 from trainer.data.exr import read_exr, rgb, write_exr
 from trainer.render.luxcore import render as lux
@@ -36,8 +37,8 @@ MITSUBA_SPP = 4096
 INFINITE_LIGHT_BIAS_BOUND = 0.01
 SKY_ROTATION = 0.6   # radians about world Z (Blender's Mapping node)
 # LuxCore's path depths do not match Mitsuba's max_depth at short lengths, whatever the light
-# (docs/luxcore.md, "Path depth"); at the package's longest paths the light both renderers cut
-# off is below these renders' noise.
+# (docs/luxcore.md, "Path depth"); at the package's longest paths these scenes agree within the
+# noise (the room and the box lose most of their light through their open sides).
 MAX_PATH_LENGTH = 24
 
 

@@ -119,7 +119,7 @@ LENGTH_PROPERTIES = ("scene.camera.lookat.orig", "scene.camera.lookat.target",
 
 def at_scale(scene, factor):
     """``scene`` (a ``LuxScene``) with every length times ``factor``: the same image with area
-    lights and a constant world, the only lights the converter passes."""
+    lights and a constant or envmap world (directions only), the only lights the converter passes."""
     if factor == 1.0:
         return scene
     props = dict(scene.props)

@@ -20,8 +20,16 @@ Conversions, each checked against Mitsuba's tagged path tracer (``docs/luxcore.m
   object (which must not block camera or BSDF rays) is an IOR-1 ``glass`` with ``kr`` 0: rays go
   straight through it, shadow rays stop at it (as in the package spec), but LuxCore counts the
   crossing as a specular bounce towards the path depth (the Mitsuba tracer does not);
+- an area light hidden from the camera (``visible_camera`` off) -> its object's ``camerainvisible``:
+  LuxCore's intersection passes camera rays (the first segment) through it and its BIDIR engines
+  do not connect its vertices to the camera; reflected and BSDF rays see it, as in Cycles;
 - disk lights -> a ``DISK_SEGMENTS``-gon of the same area (the only geometric approximation);
-- constant world -> ``constantinfinite`` (color = radiance, gain 1).
+- constant world -> ``constantinfinite`` (color = radiance, gain 1);
+- envmap world -> ``infinite`` with the package's image file, ``gain`` = strength, ``gamma`` 1
+  (LuxCore's default 2.2 decodes even an EXR: 1.42x brighter measured), and the
+  ``transformation`` of ``envmap_transformation`` (Blender's lookup mirrored in x, then the
+  package's rotation), under which LuxCore's bilinear lookup at (u W - 0.5, v H - 0.5), wrapping,
+  reads the texels Cycles reads.
 
 Refused with a ``ScenePackageError`` naming the entry (LuxCore has no matching model, or its
 match was not verified): dielectrics where LuxCore's radiance scaling would show (its glass
@@ -31,7 +39,7 @@ Cycles, and so the project's Mitsuba tracers, do neither: an emitter inside IOR-
 every path that enters and leaves, so open dielectric surfaces and emitters or the camera inside
 glass are refused (``_check_dielectrics``); image textures, rough conductors and rough dielectrics (LuxCore's
 ``metal2`` / ``roughglass`` use other Fresnel and microfacet terms), point lights (LuxCore's
-bidirectional engines are biased with them), area lights hidden from the camera, spot lights (another falloff curve; of radius > 0 a sphere with a cone, which LuxCore has not), sun lights, orthographic cameras and the render border (crop; none verified), environment maps (orientation not verified), and shapes without a usable triangle.
+bidirectional engines are biased with them), spot lights (another falloff curve; of radius > 0 a sphere with a cone, which LuxCore has not), sun lights (in or out of an envmap sky; LuxCore's ``distant`` was not checked against Cycles' cone), orthographic cameras and the render border (crop; none verified), and shapes without a usable triangle.
 """
 
 import dataclasses
