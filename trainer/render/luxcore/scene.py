@@ -39,7 +39,7 @@ Cycles, and so the project's Mitsuba tracers, do neither: an emitter inside IOR-
 every path that enters and leaves, so open dielectric surfaces and emitters or the camera inside
 glass are refused (``_check_dielectrics``); image textures, rough conductors and rough dielectrics (LuxCore's
 ``metal2`` / ``roughglass`` use other Fresnel and microfacet terms), point lights (LuxCore's
-bidirectional engines are biased with them), spot lights (another falloff curve; of radius > 0 a sphere with a cone, which LuxCore has not), sun lights (in or out of an envmap sky; LuxCore's ``distant`` was not checked against Cycles' cone), orthographic cameras and the render border (crop; none verified), and shapes without a usable triangle.
+bidirectional engines are biased with them), spot lights (another falloff curve; of radius > 0 a sphere with a cone, which LuxCore has not), sun lights (in or out of an envmap sky: LuxCore's ``distant`` light is an ``InfiniteLightSource`` that is not an environment light, so no ray ever hits its cone; Cycles' is hit by BSDF rays), orthographic cameras and the render border (crop; none verified), and shapes without a usable triangle.
 """
 
 import dataclasses
@@ -275,6 +275,10 @@ def _add_light(props, meshes, name, light, unit):
                     "with one (docs/luxcore.md)")
     if light.type == "spot_sphere":
         _fail(what, "spot light of radius > 0 (Cycles' sphere with the spot's cone; LuxCore has no such light)")
+    if light.type == "sun":
+        _fail(what, "sun light (LuxCore's distant light is not intersectable: camera and BSDF rays never "
+                    "meet its cone, so a mirror would not show it where Cycles' does; its sun is a sky model; "
+                    "angle 0 as sharpdistant was not verified)")
     if light.type != "area":
         _fail(what, f"{light.type} light")
     _add_object(props, meshes, name, _light_mesh(light, unit), f"{name}_m",
