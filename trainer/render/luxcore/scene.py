@@ -20,8 +20,16 @@ Conversions, each checked against Mitsuba's tagged path tracer (``docs/luxcore.m
   object (which must not block camera or BSDF rays) is an IOR-1 ``glass`` with ``kr`` 0: rays go
   straight through it, shadow rays stop at it (as in the package spec), but LuxCore counts the
   crossing as a specular bounce towards the path depth (the Mitsuba tracer does not);
+- an area light hidden from the camera (``visible_camera`` off) -> its object's ``camerainvisible``:
+  LuxCore's intersection passes camera rays (the first segment) through it and its BIDIR engines
+  do not connect its vertices to the camera; reflected and BSDF rays see it, as in Cycles;
 - disk lights -> a ``DISK_SEGMENTS``-gon of the same area (the only geometric approximation);
-- constant world -> ``constantinfinite`` (color = radiance, gain 1).
+- constant world -> ``constantinfinite`` (color = radiance, gain 1);
+- envmap world -> ``infinite`` with the package's image file, ``gain`` = strength, ``gamma`` 1
+  (LuxCore's default 2.2 decodes even an EXR: 1.42x brighter measured), and the
+  ``transformation`` of ``envmap_transformation`` (Blender's lookup mirrored in x, then the
+  package's rotation), under which LuxCore's bilinear lookup at (u W - 0.5, v H - 0.5), wrapping,
+  reads the texels Cycles reads.
 
 Refused with a ``ScenePackageError`` naming the entry (LuxCore has no matching model, or its
 match was not verified): dielectrics where LuxCore's radiance scaling would show (its glass
@@ -31,7 +39,7 @@ Cycles, and so the project's Mitsuba tracers, do neither: an emitter inside IOR-
 every path that enters and leaves, so open dielectric surfaces and emitters or the camera inside
 glass are refused (``_check_dielectrics``); image textures, rough conductors and rough dielectrics (LuxCore's
 ``metal2`` / ``roughglass`` use other Fresnel and microfacet terms), point lights (LuxCore's
-bidirectional engines are biased with them), area lights hidden from the camera, spot lights (another falloff curve; of radius > 0 a sphere with a cone, which LuxCore has not), sun lights, orthographic cameras and the render border (crop; none verified), environment maps (orientation not verified), and shapes without a usable triangle.
+bidirectional engines are biased with them), spot lights (another falloff curve; of radius > 0 a sphere with a cone, which LuxCore has not), sun lights (in or out of an envmap sky: LuxCore's ``distant`` light is an ``InfiniteLightSource`` that is not an environment light, so no ray ever hits its cone; Cycles' is hit by BSDF rays), orthographic cameras and the render border (crop; none verified), and shapes without a usable triangle.
 """
 
 import dataclasses
@@ -48,6 +56,15 @@ DISK_SEGMENTS = 256
 # reflection) that carries the emission.
 LIGHT_OBJECT = {"type": "glass", "kr": [0.0, 0.0, 0.0], "kt": [1.0, 1.0, 1.0],
                 "interiorior": 1.0, "exteriorior": 1.0}
+# Equirectangular lookups.  Blender: world direction (x, y, z) -> u = 0.5 - atan2(y, x) / 2pi,
+# v = acos(z) / pi from the top; the package's envmap ``to_world`` maps Mitsuba's envmap frame to
+# the world, and Mitsuba's frame is Blender's lookup frame through ``BLENDER_FROM_MITSUBA``
+# (``addon/export/materials.py`` ENVMAP_TO_WORLD, with the Mapping node's rotation in ``to_world``).
+# LuxCore (``EnvLightSource::ToLatLongMapping``): light-local (x, y, z) -> u = atan2(y, x) / 2pi,
+# v = acos(z) / pi from the top; local = ``LUXCORE_FROM_BLENDER`` x Blender's lookup direction
+# gives the same (u, v).
+BLENDER_FROM_MITSUBA = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+LUXCORE_FROM_BLENDER = np.diag([-1.0, 1.0, 1.0])
 
 
 @dataclasses.dataclass
@@ -83,7 +100,7 @@ def convert(package_dir):
     for i, light in enumerate(package.lights):
         _add_light(props, meshes, f"l{i}", light, unit)
     if package.world is not None:
-        props.update(_world(package.world))
+        props.update(_world(package.world, package.root))
     return LuxScene(props, meshes, tuple(package.camera.resolution), package.max_path_length,
                     package_dir, dropped)
 
@@ -258,12 +275,17 @@ def _add_light(props, meshes, name, light, unit):
                     "with one (docs/luxcore.md)")
     if light.type == "spot_sphere":
         _fail(what, "spot light of radius > 0 (Cycles' sphere with the spot's cone; LuxCore has no such light)")
+    if light.type == "sun":
+        _fail(what, "sun light (LuxCore's distant light is not intersectable: camera and BSDF rays never "
+                    "meet its cone, so a mirror would not show it where Cycles' does; its sun is a sky model; "
+                    "angle 0 as sharpdistant was not verified)")
     if light.type != "area":
         _fail(what, f"{light.type} light")
-    if not light.visible_camera:
-        _fail(what, "hidden from the camera (visible_camera off; its match in LuxCore is not verified)")
     _add_object(props, meshes, name, _light_mesh(light, unit), f"{name}_m",
                 _emitter(LIGHT_OBJECT, light.radiance))
+    if not light.visible_camera:
+        # Camera rays (the first segment only) go through it; BSDF, shadow and light rays do not.
+        props[f"scene.objects.{name}.camerainvisible"] = True
 
 
 def _light_mesh(light, unit):
@@ -284,12 +306,32 @@ def _light_mesh(light, unit):
     return Mesh(positions, faces, None, None)
 
 
-def _world(world):
-    if world.type != "constant":
+def _world(world, root):
+    if world.type == "constant":
+        return {"scene.lights.world.type": "constantinfinite",
+                "scene.lights.world.color": _floats(world.radiance),
+                "scene.lights.world.gain": [1.0, 1.0, 1.0]}
+    if world.type != "envmap":
         _fail("world", f"{world.type} world")
-    return {"scene.lights.world.type": "constantinfinite",
-            "scene.lights.world.color": _floats(world.radiance),
-            "scene.lights.world.gain": [1.0, 1.0, 1.0]}
+    return {"scene.lights.world.type": "infinite",
+            "scene.lights.world.file": str((root / world.texture).resolve()),
+            "scene.lights.world.gamma": 1.0,
+            "scene.lights.world.gain": [float(world.strength)] * 3,
+            "scene.lights.world.transformation": envmap_transformation(world.to_world)}
+
+
+def envmap_transformation(to_world):
+    """LuxCore's ``transformation`` (column-major) of an ``infinite`` light that looks a package
+    envmap's texels up in the directions Blender (and the Mitsuba loader) puts them.
+
+    LuxCore looks up ``inverse(transformation) x direction``; that must be ``LUXCORE_FROM_BLENDER x
+    blender_lookup = LUXCORE_FROM_BLENDER x BLENDER_FROM_MITSUBA x inverse(to_world) x direction``.
+    """
+    to_world = np.asarray(to_world, dtype=np.float64)[:3, :3]
+    rotation = to_world @ np.linalg.inv(LUXCORE_FROM_BLENDER @ BLENDER_FROM_MITSUBA)
+    m = np.eye(4)
+    m[:3, :3] = rotation
+    return _floats(m.T.reshape(-1))
 
 
 def _floats(values):
