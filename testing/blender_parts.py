@@ -208,6 +208,19 @@ def write_image(path, rgba, file_format):
     return path
 
 
+def write_data_exr(path, rgba):
+    """A float EXR of the (H, W, 4) ``rgba`` as stored, in Blender's row order (bottom row first),
+    tagged Non-Color (``write_image`` would encode a float image as sRGB)."""
+    rgba = np.asarray(rgba, np.float32)
+    image = bpy.data.images.new(pathlib.Path(path).stem, rgba.shape[1], rgba.shape[0], alpha=False, float_buffer=True)
+    image.colorspace_settings.name = "Non-Color"
+    image.pixels.foreach_set(rgba.ravel())
+    image.filepath_raw, image.file_format = str(path), "OPEN_EXR"
+    image.save()
+    bpy.data.images.remove(image)
+    return path
+
+
 def environment_world(scene, path, name="Sky"):
     """A world lit by the linear equirectangular map at ``path``."""
     world = bpy.data.worlds.new(name)

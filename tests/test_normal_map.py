@@ -13,7 +13,7 @@ from addon.core import scene_package as sp  # noqa: E402
 from addon.export import ExportError, export_scene  # noqa: E402
 from addon.export.materials import Unsupported, gather_material  # noqa: E402
 from testing.agreement import judge, render_both, summary, tagged_path  # noqa: E402
-from testing.blender_parts import area_light, camera, diffuse, mesh_object, new_scene  # noqa: E402
+from testing.blender_parts import area_light, camera, diffuse, mesh_object, new_scene, write_data_exr  # noqa: E402
 
 SIZE = 16
 # Cycles' bounces of the agreement scene (the package's path length): direct light and one bounce.
@@ -31,16 +31,6 @@ def bumps_texels(tilt=0.7, waves=2):
     rgba = np.ones((SIZE, SIZE, 4), np.float32)
     rgba[..., :3] = (n + 1.0) / 2.0
     return rgba
-
-
-def write_data_exr(path, rgba):
-    image = bpy.data.images.new(path.stem, SIZE, SIZE, alpha=False, float_buffer=True)
-    image.colorspace_settings.name = "Non-Color"
-    image.pixels.foreach_set(np.asarray(rgba, np.float32).ravel())
-    image.filepath_raw, image.file_format = str(path), "OPEN_EXR"
-    image.save()
-    bpy.data.images.remove(image)
-    return path
 
 
 def normal_mapped(tmp_path, name, node="ShaderNodeBsdfDiffuse", strength=1.0, **inputs):

@@ -16,7 +16,7 @@ bpy = pytest.importorskip("bpy")
 from addon.core.scene_package import Texture  # noqa: E402
 from addon.export.materials import Unsupported, gather_material  # noqa: E402
 from testing.agreement import judge, render_both, summary, tagged_path  # noqa: E402
-from testing.blender_parts import cornell_box, mesh_object, new_scene  # noqa: E402
+from testing.blender_parts import cornell_box, mesh_object, new_scene, write_data_exr  # noqa: E402
 from trainer.render.mitsuba import microfacet, principled  # noqa: E402, F401  (register their plugins)
 from trainer.render.mitsuba import image_texture  # noqa: E402, F401  (registers autoblend_image)
 
@@ -35,17 +35,6 @@ def ramp_texels(low=0.2, high=0.8):
 
 
 METALLIC_RAMP = ramp_texels(0.0, 1.0)
-
-
-def write_data_exr(path, rgba):
-    """A float EXR of ``rgba`` as stored (``write_image`` would encode a float image as sRGB)."""
-    image = bpy.data.images.new(path.stem, SIZE, SIZE, alpha=False, float_buffer=True)
-    image.colorspace_settings.name = "Non-Color"
-    image.pixels.foreach_set(np.asarray(rgba, np.float32).ravel())
-    image.filepath_raw, image.file_format = str(path), "OPEN_EXR"
-    image.save()
-    bpy.data.images.remove(image)
-    return path
 
 
 def rough_material(tmp_path, node="ShaderNodeBsdfGlossy", texels=None, colorspace="Non-Color", socket="Roughness"):
