@@ -466,10 +466,9 @@ class _Instances:
             if not len(mesh.faces):
                 continue
             matrix = np.asarray(shape.to_world, dtype=np.float64)
-            corners = np.asarray(mesh.positions, np.float64)[mesh.faces] @ matrix[:3, :3].T + matrix[:3, 3]
-            box = corners.reshape(-1, 3).min(axis=0), corners.reshape(-1, 3).max(axis=0)
-            if _box_distance(point, box) <= min(within, nearest):
-                nearest = min(nearest, triangle_distance(point, *corners.transpose(1, 0, 2)))
+            positions = np.asarray(mesh.positions, np.float64) @ matrix[:3, :3].T + matrix[:3, 3]
+            if _box_distance(point, (positions.min(axis=0), positions.max(axis=0))) <= min(within, nearest):
+                nearest = min(nearest, triangle_distance(point, *positions[mesh.faces].transpose(1, 0, 2)))
         return nearest if nearest <= within else math.inf
 
     def material_problems(self):
