@@ -16,8 +16,9 @@ two training sets (``trainset.train_model``), the 256x256 leave-one-out of the b
 A build's figures are written to ``<root>/rebuild-<k>/figures.json`` (build 0's too) when it is
 done, and a build with that file is not redone; the sets resume as any set does.  Printed: every
 build's figures, then per figure ``<name>_median``, ``<name>_min`` and ``<name>_max`` over the
-builds, and ``rebuilds`` (how many).  Time: build 0 from nothing about 80 min here; each further
-build about 40 min (its captures ~25 min, the ten leave-one-out forests ~15 min).
+builds, and ``rebuilds`` (how many).  Time measured here: build 0's sets from nothing 56 min (the
+three overlapping), each further build's captures about 26 min, and per build about 7 min of
+training and 17 min of leave-one-out forests (docs/trainset.md).
 """
 
 import argparse
@@ -125,7 +126,8 @@ def run(quick=False, builds=None, root=None, recipe=None):
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--builds", type=int, default=3, help="number of builds, the first being the sets in --root")
-    parser.add_argument("--root", type=pathlib.Path, default=trainset.ROOT / "build")
+    parser.add_argument("--root", type=pathlib.Path, help="folder of build 0's sets (default build/, "
+                                                            "with --quick build/rebuilds-quick/)")
     parser.add_argument("--quick", action="store_true", help="the quick recipe (3 scenes at 16x16)")
     args = parser.parse_args(argv)
     run(args.quick, args.builds, args.root)
